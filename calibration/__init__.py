@@ -1,0 +1,1 @@
+"""Measurements → calibration files: world frame, mount offsets, twin identification."""

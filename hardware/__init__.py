@@ -1,0 +1,1 @@
+"""Episode → motion: Allegro CAN driver, Franka driver, the MuJoCo twin, streaming, safety."""

@@ -1,0 +1,1 @@
+"""Franka arm driver on pylibfranka's API shape."""

@@ -1,0 +1,1 @@
+"""The MuJoCo twin behind the hardware's own boundaries (CAN firmware, Franka server)."""

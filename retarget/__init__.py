@@ -1,0 +1,1 @@
+"""Demo → episode: kinematic reference (IK), SPIDER physics optimization, evaluation."""

@@ -1,0 +1,1 @@
+"""Batched rollout backends behind one interface: MuJoCo CPU and MuJoCo Warp."""

@@ -1,0 +1,1 @@
+"""Versioned file formats: demo, kinematic reference, episode, execution log."""

@@ -1,0 +1,1 @@
+"""Rerun recordings, blueprints and PNG reports for every stage."""
