@@ -1,0 +1,414 @@
+"""Shared machinery of every file format: safe reading, strict checks, atomic writing.
+
+Rules the formats share:
+
+* Files are ``.npz`` archives read with ``np.load(..., allow_pickle=False)``. An object
+  array (pickled Python objects) is refused with :class:`FormatError`; nothing in it is
+  ever unpickled, so nothing in it runs.
+* Every entry is a numeric (or boolean) array or a 0-d/1-d unicode string array.
+* Checks name the file, the field, the value and what was expected, e.g.
+  ``dexmv.npz: field 'right_keypoints' has shape (122, 20, 3), expected (T, 21, 3)``.
+* Unknown keys are ignored on read; writers write only the keys of their format.
+* Writers validate first, then write to a temporary file in the target directory and
+  rename it over the target (``os.replace``), so a reader never sees a half-written file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import os
+import pathlib
+import re
+import tempfile
+import zipfile
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+import numpy as np
+
+from spider_deploy.errors import FormatError
+
+__all__ = [
+    "Dims",
+    "ModelIdentity",
+    "NpzReader",
+    "check_array",
+    "check_names",
+    "check_strictly_increasing",
+    "check_unit_quat",
+    "hash_entries",
+    "write_npz_atomic",
+]
+
+PathLike = str | os.PathLike
+
+_SHA256 = re.compile(r"^[0-9a-f]{64}$")
+
+
+def _fmt_shape(shape: Iterable[Any]) -> str:
+    s = tuple(shape)
+    return "(" + ", ".join(str(d) for d in s) + ("," if len(s) == 1 else "") + ")"
+
+
+class Dims:
+    """Symbolic dimensions bound by the first field that uses them (``T``, ``n``, ...).
+
+    ``check_array(..., shape=("T", 21, 3), dims=dims)`` binds ``T`` on first use and later
+    fields must agree; the error then says where the binding came from.
+    """
+
+    def __init__(self, **fixed: int) -> None:
+        self._v: dict[str, tuple[int, str]] = {k: (v, "given") for k, v in fixed.items()}
+
+    def get(self, name: str) -> int | None:
+        return self._v[name][0] if name in self._v else None
+
+    def bind(self, name: str, value: int, field: str) -> None:
+        self._v.setdefault(name, (value, field))
+
+    def describe(self, name: str) -> str:
+        v, src = self._v[name]
+        return f"{name}={v}" + ("" if src == "given" else f" (from '{src}')")
+
+
+def check_array(
+    where: str,
+    field: str,
+    value: Any,
+    shape: tuple[int | str, ...],
+    dims: Dims | None = None,
+    *,
+    kind: str = "f",
+    finite: bool = True,
+    min_len: Mapping[str, int] | None = None,
+) -> np.ndarray:
+    """Validate one array field and return it as a fresh C-contiguous array.
+
+    ``kind``: ``'f'`` any real number (returned as float64), ``'i'`` integers (returned as
+    int64; floats are refused), ``'b'`` booleans (bools or 0/1 integers, returned as bool).
+    ``shape`` entries are ints (fixed) or names bound through ``dims``. ``min_len`` gives
+    lower bounds for symbolic dims (e.g. ``{"T": 2}``).
+    """
+    if value is None:
+        raise FormatError(f"{where}: field '{field}' is missing")
+    arr = np.asarray(value)
+    if arr.dtype.kind == "O":
+        raise FormatError(f"{where}: field '{field}' is an object array; only numeric and unicode arrays are allowed")
+    if arr.dtype.kind in "USV" or arr.dtype.kind not in "biuf":
+        raise FormatError(
+            f"{where}: field '{field}' has dtype {arr.dtype}, expected a "
+            + {"f": "real number", "i": "integer", "b": "boolean"}[kind]
+            + " array"
+        )
+    if kind == "i" and arr.dtype.kind not in "iu":
+        raise FormatError(f"{where}: field '{field}' has dtype {arr.dtype}, expected an integer dtype")
+    if kind == "b" and arr.dtype.kind not in "biu":
+        raise FormatError(f"{where}: field '{field}' has dtype {arr.dtype}, expected booleans")
+    dims = dims if dims is not None else Dims()
+    expected = _fmt_shape(shape)
+    if arr.ndim != len(shape):
+        raise FormatError(f"{where}: field '{field}' has shape {_fmt_shape(arr.shape)}, expected {expected}")
+    for axis, (got, want) in enumerate(zip(arr.shape, shape, strict=True)):
+        if isinstance(want, int):
+            if got != want:
+                raise FormatError(f"{where}: field '{field}' has shape {_fmt_shape(arr.shape)}, expected {expected}")
+            continue
+        bound = dims.get(want)
+        if bound is not None and bound != got:
+            raise FormatError(
+                f"{where}: field '{field}' has shape {_fmt_shape(arr.shape)}, expected {expected} "
+                f"with {dims.describe(want)}"
+            )
+        lo = (min_len or {}).get(want)
+        if lo is not None and got < lo:
+            raise FormatError(
+                f"{where}: field '{field}' has shape {_fmt_shape(arr.shape)}: axis {axis} ({want}) "
+                f"must be at least {lo}"
+            )
+        dims.bind(want, got, field)
+    if kind == "b":
+        if arr.dtype.kind != "b":
+            bad = ~np.isin(arr, (0, 1))
+            if bad.any():
+                idx = tuple(int(i) for i in np.argwhere(bad)[0])
+                raise FormatError(f"{where}: field '{field}' value {arr[idx]} at index {idx} is not 0/1")
+        return np.array(arr, dtype=bool, order="C", copy=True)
+    if kind == "i":
+        return np.array(arr, dtype=np.int64, order="C", copy=True)
+    out = np.array(arr, dtype=np.float64, order="C", copy=True)
+    if finite and out.size and not np.isfinite(out).all():
+        idx = tuple(int(i) for i in np.argwhere(~np.isfinite(out))[0])
+        raise FormatError(f"{where}: field '{field}' has a non-finite value {out[idx]} at index {idx}")
+    return out
+
+
+def check_unit_quat(where: str, field: str, q: np.ndarray, *, tol: float = 1e-3) -> np.ndarray:
+    """Check quaternions (..., 4) are unit within ``tol``; return them renormalised (idempotent)."""
+    n = np.linalg.norm(q, axis=-1)
+    bad = np.abs(n - 1.0) > tol
+    if bad.any():
+        idx = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise FormatError(
+            f"{where}: field '{field}' quaternion at index {idx} has norm {n[idx]:.6g}, "
+            f"expected a unit quaternion (|norm - 1| <= {tol:g})"
+        )
+    # renormalise only what is off by more than rounding, so that load(save(x)) == x bit for bit
+    fix = np.abs(n - 1.0) > 1e-12
+    return np.where(fix[..., None], q / n[..., None], q)
+
+
+def check_strictly_increasing(where: str, field: str, t: np.ndarray) -> None:
+    """Check a time vector (N,) is strictly increasing; name the first offending index."""
+    d = np.diff(t)
+    if (d <= 0).any():
+        i = int(np.argmax(d <= 0)) + 1
+        raise FormatError(
+            f"{where}: field '{field}' is not strictly increasing: {t[i]:.9g} at index {i} "
+            f"after {t[i - 1]:.9g}"
+        )
+
+
+def check_names(where: str, field: str, names: Any, *, count: int | None = None) -> tuple[str, ...]:
+    """Check a sequence of non-empty, unique names and return it as a tuple of str."""
+    if isinstance(names, str):
+        raise FormatError(f"{where}: field '{field}' must be a sequence of names, got the string {names!r}")
+    arr = np.asarray(names if not isinstance(names, tuple) else list(names))
+    if arr.dtype.kind == "O":
+        if not all(isinstance(n, str) for n in names):
+            raise FormatError(f"{where}: field '{field}' must hold strings only")
+        arr = np.asarray(list(names), dtype=str)
+    if arr.size == 0:
+        arr = arr.reshape(0).astype(str)
+    if arr.dtype.kind != "U":
+        raise FormatError(f"{where}: field '{field}' has dtype {arr.dtype}, expected unicode strings")
+    if arr.ndim != 1:
+        raise FormatError(f"{where}: field '{field}' has shape {_fmt_shape(arr.shape)}, expected (n,)")
+    out = tuple(str(n) for n in arr)
+    if count is not None and len(out) != count:
+        raise FormatError(f"{where}: field '{field}' has {len(out)} names, expected {count}")
+    for i, n in enumerate(out):
+        if not n or n != n.strip():
+            raise FormatError(f"{where}: field '{field}' name {i} ({n!r}) is empty or padded with spaces")
+    seen: set[str] = set()
+    dup = [n for n in out if n in seen or seen.add(n)]  # type: ignore[func-returns-value]
+    if dup:
+        raise FormatError(f"{where}: field '{field}' has duplicate names {sorted(set(dup))}")
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelIdentity:
+    """Which robot model a file was made for: a name and the sha256 of the model's bytes.
+
+    ``name`` is e.g. the MJCF file name or a spec name (``"panda_allegro_right"``);
+    ``sha256`` is 64 lowercase hex digits of the model file (or compiled XML) bytes.
+    """
+
+    name: str
+    sha256: str
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name.strip():
+            raise FormatError(f"ModelIdentity: name {self.name!r} must be a non-empty string")
+        if not isinstance(self.sha256, str) or not _SHA256.match(self.sha256):
+            raise FormatError(f"ModelIdentity: sha256 {self.sha256!r} must be 64 lowercase hex digits")
+
+    @classmethod
+    def of_bytes(cls, name: str, data: bytes) -> ModelIdentity:
+        """Identity of a model given as bytes (e.g. the XML string, encoded)."""
+        return cls(name, hashlib.sha256(data).hexdigest())
+
+    @classmethod
+    def of_file(cls, path: PathLike, name: str | None = None) -> ModelIdentity:
+        """Identity of a model file; ``name`` defaults to the file name."""
+        p = pathlib.Path(path)
+        return cls.of_bytes(name or p.name, p.read_bytes())
+
+
+# --- reading --------------------------------------------------------------------------
+
+
+class NpzReader:
+    """Safe, checking reader of one ``.npz`` file (a context manager).
+
+    Every getter raises :class:`FormatError` naming the file and the field. Keys that no
+    getter asks for are never loaded (unknown keys are ignored).
+    """
+
+    def __init__(self, path: PathLike) -> None:
+        self.path = pathlib.Path(path)
+        self.where = self.path.name
+        try:
+            self._npz = np.load(self.path, allow_pickle=False)
+        except FileNotFoundError as err:
+            raise FormatError(f"{self.path}: no such file") from err
+        except IsADirectoryError as err:
+            raise FormatError(f"{self.path}: is a directory, expected an .npz file") from err
+        except (ValueError, OSError, zipfile.BadZipFile, EOFError) as err:
+            raise FormatError(f"{self.where}: not a readable .npz archive ({err})") from err
+        if not isinstance(self._npz, np.lib.npyio.NpzFile):
+            raise FormatError(f"{self.where}: holds a single array, expected an .npz archive of named fields")
+        self.keys = frozenset(self._npz.files)
+
+    def __enter__(self) -> NpzReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._npz.close()
+
+    def has(self, key: str) -> bool:
+        return key in self.keys
+
+    def raw(self, key: str) -> np.ndarray:
+        """The stored array of a required ``key``; object arrays are refused without unpickling."""
+        if key not in self.keys:
+            raise FormatError(f"{self.where}: field '{key}' is missing")
+        try:
+            return self._npz[key]
+        except ValueError as err:
+            if "allow_pickle" in str(err) or "Object arrays" in str(err):
+                raise FormatError(
+                    f"{self.where}: field '{key}' is an object array (pickled Python objects); refused: "
+                    "only numeric and unicode arrays are allowed"
+                ) from err
+            raise FormatError(f"{self.where}: field '{key}' cannot be read ({err})") from err
+        except (OSError, zipfile.BadZipFile, EOFError) as err:
+            raise FormatError(f"{self.where}: field '{key}' cannot be read ({err})") from err
+
+    def string(self, key: str) -> str:
+        """A required 0-d unicode string field."""
+        a = self.raw(key)
+        if a.dtype.kind != "U" or a.ndim != 0:
+            raise FormatError(
+                f"{self.where}: field '{key}' has dtype {a.dtype} and shape {_fmt_shape(a.shape)}, "
+                "expected a unicode string of shape ()"
+            )
+        return str(a)
+
+    def string_or(self, key: str, default: str) -> str:
+        """An optional 0-d unicode string field (``default`` when absent)."""
+        return self.string(key) if key in self.keys else default
+
+    def names(self, key: str, *, count: int | None = None) -> tuple[str, ...]:
+        """A required 1-d unicode array of unique, non-empty names."""
+        a = self.raw(key)
+        if a.dtype.kind != "U" and not (a.size == 0 and a.ndim == 1):
+            raise FormatError(f"{self.where}: field '{key}' has dtype {a.dtype}, expected unicode strings")
+        return check_names(self.where, key, a, count=count)
+
+    def text_list(self, key: str, dims: Dims, dim: str) -> tuple[str, ...]:
+        """A 1-d unicode array (values may repeat or be empty), length bound to ``dim``."""
+        a = self.raw(key)
+        if a.ndim != 1 or (a.dtype.kind != "U" and a.size):
+            raise FormatError(
+                f"{self.where}: field '{key}' has dtype {a.dtype} and shape {_fmt_shape(a.shape)}, "
+                f"expected unicode strings of shape ({dim},)"
+            )
+        bound = dims.get(dim)
+        if bound is not None and bound != a.shape[0]:
+            raise FormatError(
+                f"{self.where}: field '{key}' has shape {_fmt_shape(a.shape)}, expected ({dim},) with {dims.describe(dim)}"
+            )
+        dims.bind(dim, a.shape[0], key)
+        return tuple(str(s) for s in a)
+
+    def scalar(self, key: str, *, positive: bool = False) -> float:
+        """A required finite 0-d real number (``positive``: must be > 0)."""
+        x = float(check_array(self.where, key, self.raw(key), ()))
+        if positive and not x > 0:
+            raise FormatError(f"{self.where}: field '{key}' is {x:g}, expected a value > 0")
+        return x
+
+    def array(self, key: str, shape: tuple[int | str, ...], dims: Dims | None = None, *,
+              kind: str = "f", min_len: Mapping[str, int] | None = None) -> np.ndarray:
+        """A required, checked array field (see :func:`check_array`)."""
+        return check_array(self.where, key, self.raw(key), shape, dims, kind=kind, min_len=min_len)
+
+    def array_or_none(self, key: str, shape: tuple[int | str, ...], dims: Dims | None = None, *,
+                      kind: str = "f", min_len: Mapping[str, int] | None = None) -> np.ndarray | None:
+        """An optional, checked array field: ``None`` when absent."""
+        if key not in self.keys:
+            return None
+        return self.array(key, shape, dims, kind=kind, min_len=min_len)
+
+    def expect_format(self, expected: str) -> None:
+        """Check the ``format`` field is exactly ``expected``."""
+        got = self.string("format")
+        if got != expected:
+            raise FormatError(f"{self.where}: field 'format' is {got!r}, expected {expected!r}")
+
+
+# --- writing --------------------------------------------------------------------------
+
+
+def _to_entry(key: str, value: Any) -> np.ndarray:
+    if isinstance(value, str):
+        return np.array(value, dtype=str)
+    if isinstance(value, (tuple, list)) and all(isinstance(v, str) for v in value):
+        return np.array(list(value), dtype=str).reshape(len(value))
+    arr = np.asarray(value)
+    if arr.dtype.kind == "O":
+        raise FormatError(f"writing field '{key}': object arrays are never written")
+    if arr.dtype.kind == "U" and arr.ndim > 1:
+        raise FormatError(f"writing field '{key}': string arrays must be 0-d or 1-d")
+    if arr.dtype.kind not in "biufU":
+        raise FormatError(f"writing field '{key}': dtype {arr.dtype} is not allowed")
+    return arr
+
+
+def write_npz_atomic(path: PathLike, entries: Mapping[str, Any], *, compress: bool = True,
+                     fsync: bool = True) -> pathlib.Path:
+    """Write ``entries`` as an ``.npz`` to ``path`` atomically (tmp file + rename).
+
+    Values: str (0-d unicode), sequences of str (1-d unicode), numeric/bool arrays.
+    The temporary file lives in the target directory and is removed on failure.
+    """
+    path = pathlib.Path(path)
+    arrays = {k: _to_entry(k, v) for k, v in entries.items()}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            (np.savez_compressed if compress else np.savez)(f, **arrays)
+            f.flush()
+            if fsync:
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return path
+
+
+def hash_entries(entries: Mapping[str, Any]) -> str:
+    """sha256 (hex) of named arrays/strings: independent of file compression and key order.
+
+    ``None`` values are skipped. Floats are hashed as float64 bytes, so the hash of a record
+    equals the hash of the same record loaded back from its file.
+    """
+    h = hashlib.sha256()
+    for k in sorted(entries):
+        v = entries[k]
+        if v is None:
+            continue
+        a = _to_entry(k, v)
+        if a.dtype.kind == "f":
+            a = a.astype(np.float64)
+        elif a.dtype.kind in "iu":
+            a = a.astype(np.int64)
+        buf = io.BytesIO()
+        buf.write(k.encode())
+        buf.write(b"\0")
+        buf.write(a.dtype.str.encode())
+        buf.write(repr(a.shape).encode())
+        buf.write(np.ascontiguousarray(a).tobytes())
+        h.update(buf.getvalue())
+    return h.hexdigest()
