@@ -31,6 +31,7 @@ import mujoco
 import numpy as np
 
 from spider_deploy.errors import ConfigError
+from spider_deploy.geometry import quat_conjugate, quat_continuous, quat_log, quat_multiply
 
 __all__ = [
     "STATE_SPEC",
@@ -208,11 +209,7 @@ def _normalize_quats(q: np.ndarray, name: str) -> np.ndarray:
         raise ConfigError(
             f"RetargetProblem.{name}: quaternion at row {bad[0]} has norm {n[bad[0]]:.6f}, expected 1"
         )
-    out = q / n[..., None]
-    # sign-continuous over time (q and -q are the same rotation)
-    for t in range(1, out.shape[0]):
-        if np.dot(out[t], out[t - 1]) < 0:
-            out[t] = -out[t]
+    out = quat_continuous(q / n[..., None])  # q and -q are the same rotation
     out.setflags(write=False)
     return out
 
@@ -424,7 +421,7 @@ class RetargetProblem:
         obj, palm, q = self.object_ref, self.palm_ref, self.qpos_robot_ref
         dt = self.dt
         lin = (obj[rows, :3] - obj[prev, :3]) / dt
-        ang = _quat_diff_world(obj[prev, 3:], obj[rows, 3:]) / dt
+        ang = quat_log(quat_multiply(obj[rows, 3:], quat_conjugate(obj[prev, 3:]))) / dt  # world frame
         objvel = np.concatenate([lin, ang], axis=1) * valid[:, None]
         jvel = (q[rows] - q[prev]) / dt * valid[:, None]
         crow = np.minimum(np.arange(start, start + horizon), n - 1)
@@ -445,18 +442,3 @@ class RetargetProblem:
             guidance_gate=gate,
             valid=valid,
         )
-
-
-def _quat_diff_world(q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
-    """Rotation vector [rad] (world frame) taking q0 to q1, i.e. of q1 q0⁻¹; shapes (..., 4)."""
-    w0, v0 = q0[..., :1], q0[..., 1:]
-    w1, v1 = q1[..., :1], q1[..., 1:]
-    # q1 * conj(q0)
-    w = w1 * w0 + np.sum(v1 * v0, axis=-1, keepdims=True)
-    v = -w1 * v0 + w0 * v1 - np.cross(v1, v0)
-    sign = np.where(w < 0, -1.0, 1.0)
-    w, v = w * sign, v * sign
-    s = np.linalg.norm(v, axis=-1, keepdims=True)
-    ang = 2.0 * np.arctan2(s, w)
-    scale = np.where(s > 1e-12, ang / np.maximum(s, 1e-12), 2.0)
-    return v * scale

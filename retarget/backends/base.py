@@ -33,15 +33,22 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
+import mujoco
 import numpy as np
 
-from retarget.problem import SimState, TickWindow
+from retarget.config import CostWeights, GuidanceConfig
+from retarget.costs import joint_weights
+from retarget.guidance import GuidanceElements, add_guidance
+from retarget.problem import STATE_SPEC, RetargetProblem, SimState, TickWindow, resolve_names
+from spider_deploy.errors import ConfigError
 
 __all__ = [
     "COST_TERMS",
     "NominalTrajectory",
     "RolloutBackend",
+    "RolloutModel",
     "RolloutResult",
+    "build_rollout_model",
 ]
 
 #: Names of the unweighted per-term diagnostics a backend reports (means over valid rows):
@@ -154,3 +161,145 @@ class RolloutBackend(Protocol):
     def __enter__(self): ...
 
     def __exit__(self, *exc) -> None: ...
+
+
+# --- the rollout model shared by backends ----------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class RolloutModel:
+    """The scene compiled for rollouts: cost sensors and guidance actuators added.
+
+    Built once per problem by :func:`build_rollout_model`; every backend (CPU, Warp)
+    uses the same model and layout, so their physics agree.
+
+    Attributes:
+        model: the augmented :class:`mujoco.MjModel` (same state layout as the scene).
+        robot_actuator_ids: (nu,) ids of the optimised actuators (problem order).
+        guide_actuator_ids: (n_tips,) ids of the guidance actuators ([] without guidance).
+        qpos_index / qvel_index: (n_joints,) columns of the robot joints in a
+            ``mjSTATE_FULLPHYSICS`` state row (time first, then qpos, qvel, ...).
+        obj_qpos_index: (7,) columns of the object free joint's qpos in a state row;
+            obj_qvel_index: (6,) of its qvel (linear world, angular body frame).
+        palm_pos_adr, palm_quat_adr: first sensordata column of the palm framepos
+            (3) / framequat (4); tip_pos_adr: (n_tips,) first column of each fingertip
+            framepos (3).
+        object_body_id, object_geom_ids, robot_geom_ids, tip_geom_ids (list per tip).
+        joint_weights: (n_joints,) joint-error weights of the cost.
+        guidance: the added guidance elements, or None.
+    """
+
+    model: mujoco.MjModel
+    robot_actuator_ids: np.ndarray
+    guide_actuator_ids: np.ndarray
+    qpos_index: np.ndarray
+    qvel_index: np.ndarray
+    obj_qpos_index: np.ndarray
+    obj_qvel_index: np.ndarray
+    palm_pos_adr: int
+    palm_quat_adr: int
+    tip_pos_adr: np.ndarray
+    object_body_id: int
+    object_geom_ids: np.ndarray
+    robot_geom_ids: np.ndarray
+    tip_geom_ids: tuple[np.ndarray, ...]
+    joint_weights: np.ndarray
+    guidance: GuidanceElements | None
+
+    @property
+    def nstate(self) -> int:
+        return int(mujoco.mj_stateSize(self.model, STATE_SPEC))
+
+    @property
+    def n_guides(self) -> int:
+        return int(self.guide_actuator_ids.size)
+
+
+_SENSOR_PREFIX = "spider_cost_"
+
+
+def build_rollout_model(problem: RetargetProblem, cost: CostWeights, guidance: GuidanceConfig | None) -> RolloutModel:
+    """Copy the problem's spec, add cost sensors (+ guidance if configured and the problem
+    has contact inputs), compile, and resolve the layout.
+
+    Raises:
+        ConfigError: if the compiled model's state layout differs from ``problem.model``.
+    """
+    spec = problem.spec.copy()
+    site = mujoco.mjtObj.mjOBJ_SITE
+    spec.add_sensor(name=f"{_SENSOR_PREFIX}palm_pos", type=mujoco.mjtSensor.mjSENS_FRAMEPOS,
+                    objtype=site, objname=problem.palm_site_name)
+    spec.add_sensor(name=f"{_SENSOR_PREFIX}palm_quat", type=mujoco.mjtSensor.mjSENS_FRAMEQUAT,
+                    objtype=site, objname=problem.palm_site_name)
+    for tip in problem.tip_site_names:
+        spec.add_sensor(name=f"{_SENSOR_PREFIX}tip_{tip}", type=mujoco.mjtSensor.mjSENS_FRAMEPOS,
+                        objtype=site, objname=tip)
+    elems = None
+    if guidance is not None and guidance.enabled and problem.has_guidance_inputs:
+        elems = add_guidance(
+            spec,
+            tip_site_names=problem.tip_site_names,
+            object_body_name=problem.object_body_name,
+            contact_points_obj=problem.contact_points_obj,
+            cfg=guidance,
+        )
+    try:
+        m = spec.compile()
+    except Exception as err:  # mujoco raises ValueError with the compiler's message
+        raise ConfigError(f"rollout model does not compile: {err}") from err
+    base = problem.model
+    if (m.nq, m.nv, m.na, mujoco.mj_stateSize(m, STATE_SPEC)) != (
+        base.nq, base.nv, base.na, mujoco.mj_stateSize(base, STATE_SPEC)
+    ):
+        raise ConfigError(
+            f"rollout model state layout (nq {m.nq}, nv {m.nv}, na {m.na}) differs from the scene "
+            f"(nq {base.nq}, nv {base.nv}, na {base.na}): the spec does not match the model"
+        )
+    act = resolve_names(m, mujoco.mjtObj.mjOBJ_ACTUATOR, problem.actuator_names, "robot actuator(s)")
+    guide = (
+        resolve_names(m, mujoco.mjtObj.mjOBJ_ACTUATOR, elems.actuator_names, "guidance actuator(s)")
+        if elems
+        else np.zeros(0, dtype=int)
+    )
+    jids = resolve_names(m, mujoco.mjtObj.mjOBJ_JOINT, problem.robot_joint_names, "robot joint(s)")
+    (oj,) = resolve_names(m, mujoco.mjtObj.mjOBJ_JOINT, problem.object_joint_name, "object joint")
+    (ob,) = resolve_names(m, mujoco.mjtObj.mjOBJ_BODY, problem.object_body_name, "object body")
+
+    def sadr(name: str) -> int:
+        return int(m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, name)])
+
+    tip_adr = np.array([sadr(f"{_SENSOR_PREFIX}tip_{t}") for t in problem.tip_site_names], dtype=int)
+    # robot bodies: any body moved by a robot joint (the joint's body and its subtree)
+    robot_bodies = set(int(b) for b in m.jnt_bodyid[jids])
+    for b in range(m.nbody):
+        p = b
+        while p > 0:
+            if p in robot_bodies:
+                robot_bodies.add(b)
+                break
+            p = int(m.body_parentid[p])
+    gbody = m.geom_bodyid
+    robot_geoms = np.flatnonzero(np.isin(gbody, sorted(robot_bodies)))
+    obj_geoms = np.flatnonzero(gbody == ob)
+    tip_sites = resolve_names(m, mujoco.mjtObj.mjOBJ_SITE, problem.tip_site_names, "fingertip site(s)") if problem.tip_site_names else []
+    tip_geoms = tuple(np.flatnonzero(gbody == m.site_bodyid[s]) for s in tip_sites)
+    nq = m.nq
+    qadr, dadr = int(m.jnt_qposadr[oj]), int(m.jnt_dofadr[oj])
+    return RolloutModel(
+        model=m,
+        robot_actuator_ids=act,
+        guide_actuator_ids=guide,
+        qpos_index=1 + m.jnt_qposadr[jids].astype(int),
+        qvel_index=1 + nq + m.jnt_dofadr[jids].astype(int),
+        obj_qpos_index=1 + qadr + np.arange(7),
+        obj_qvel_index=1 + nq + dadr + np.arange(6),
+        palm_pos_adr=sadr(f"{_SENSOR_PREFIX}palm_pos"),
+        palm_quat_adr=sadr(f"{_SENSOR_PREFIX}palm_quat"),
+        tip_pos_adr=tip_adr,
+        object_body_id=int(ob),
+        object_geom_ids=obj_geoms,
+        robot_geom_ids=robot_geoms,
+        tip_geom_ids=tip_geoms,
+        joint_weights=joint_weights(problem.robot_joint_names, cost),
+        guidance=elems,
+    )

@@ -1,0 +1,307 @@
+"""Typed, frozen configuration of the physics optimizer (SPIDER) and its named presets.
+
+Every constant of the method is a field here, with the paper's value as the default
+(see ``shared/docs/METHOD.md``). Build from plain data with
+:func:`spider_deploy.config.from_dict` (unknown keys are refused) or start from a preset::
+
+    cfg = preset("cpu")
+    cfg = spider_deploy.config.replace(cfg, n_samples=96)
+
+Presets:
+
+* ``paper``: the paper's optimizer (1024 samples, 1.6 s horizon, ≤ 32 iterations per
+  0.4 s tick, 4 dynamics variations); meant for the GPU backend.
+* ``cpu``: sized for a 2-core machine (64 samples, ≤ 8 iterations, 2 variations).
+* ``ci``: tiny, for tests and smoke runs (16 samples, short horizon, 3 iterations).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from spider_deploy.config import replace
+from spider_deploy.errors import ConfigError
+
+__all__ = [
+    "PRESETS",
+    "CostWeights",
+    "GuidanceConfig",
+    "NoiseConfig",
+    "OptimizerConfig",
+    "VariationConfig",
+    "WeightingConfig",
+    "preset",
+]
+
+
+def _positive(obj, *names: str) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        if not v > 0:
+            raise ConfigError(f"{type(obj).__name__}.{n} must be > 0, got {v}")
+
+
+def _nonneg(obj, *names: str) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        if not v >= 0:
+            raise ConfigError(f"{type(obj).__name__}.{n} must be >= 0, got {v}")
+
+
+def _range(obj, name: str, lo_min: float | None = None) -> None:
+    lo, hi = getattr(obj, name)
+    if not lo <= hi:
+        raise ConfigError(f"{type(obj).__name__}.{name}: lower {lo} must be <= upper {hi}")
+    if lo_min is not None and lo < lo_min:
+        raise ConfigError(f"{type(obj).__name__}.{name}: lower {lo} must be >= {lo_min}")
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Sampling noise: σ = s_k · c_j · g_i (knot scale · component scale · annealing).
+
+    Knots: ``n_knots`` knots at the centres of ``n_knots`` equal segments of the horizon
+    (for 160 steps and 4 knots: steps 20, 60, 100, 140), linearly interpolated between
+    them and held constant before the first / after the last one. With the paper's
+    horizon (4 ticks) each knot owns one tick of motion; the first executed tick is fully
+    steerable (no knot pinned to zero at step 0).
+
+    Attributes:
+        n_knots: K.
+        near_scale, far_scale: s_k grows linearly from near (k = 0) to far (k = K-1).
+        arm: c_j of each arm joint [rad] (0.03 rad moves a Panda palm ≈ 1-2.5 cm per joint).
+        wrist_pos: c_j of the floating wrist translations [m].
+        wrist_rot: c_j of the floating wrist rotations [rad].
+        finger: c_j of each hand joint [rad].
+        final_scale: g at the end of the schedule: β = final_scale^(1/N_iter), g_i = β^i.
+        exploit_fraction: share of samples with tiny noise (at least one).
+        exploit_scale: their σ relative to the full σ.
+    """
+
+    n_knots: int = 4
+    near_scale: float = 0.5
+    far_scale: float = 1.0
+    arm: float = 0.03
+    wrist_pos: float = 0.03
+    wrist_rot: float = 0.03
+    finger: float = 0.15
+    final_scale: float = 0.1
+    exploit_fraction: float = 0.01
+    exploit_scale: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.n_knots < 1:
+            raise ConfigError(f"NoiseConfig.n_knots must be >= 1, got {self.n_knots}")
+        _positive(self, "near_scale", "far_scale", "final_scale")
+        _nonneg(self, "arm", "wrist_pos", "wrist_rot", "finger", "exploit_fraction", "exploit_scale")
+        if self.final_scale > 1:
+            raise ConfigError(f"NoiseConfig.final_scale must be <= 1, got {self.final_scale}")
+        if self.exploit_fraction >= 1:
+            raise ConfigError(f"NoiseConfig.exploit_fraction must be < 1, got {self.exploit_fraction}")
+
+
+@dataclass(frozen=True)
+class WeightingConfig:
+    """Elite weighting: keep the best ``top_fraction`` (at least one sample), z-normalise
+    their scores, softmax of ``-z / temperature``."""
+
+    top_fraction: float = 0.1
+    temperature: float = 0.1
+
+    def __post_init__(self) -> None:
+        _positive(self, "top_fraction", "temperature")
+        if self.top_fraction > 1:
+            raise ConfigError(f"WeightingConfig.top_fraction must be <= 1, got {self.top_fraction}")
+
+
+@dataclass(frozen=True)
+class CostWeights:
+    """Per-step cost: plain L2 norm of the weighted tangent-space error, plus
+    ``velocity`` · L2 norm of the velocity error (object twist and robot joint rates).
+
+    Units: weights on positions per metre, on rotations per radian, on joints per rad.
+    ``arm_joint`` / ``finger_joint`` / ``wrist_joint`` weight the robot joint errors by
+    group (arm = Franka joints, wrist = the floating hand's 6 virtual joints).
+    """
+
+    obj_pos: float = 1.0
+    obj_rot: float = 0.3
+    palm_pos: float = 1.0
+    palm_rot: float = 0.3
+    finger_joint: float = 0.003
+    arm_joint: float = 0.0
+    wrist_joint: float = 0.0
+    velocity: float = 1e-4
+
+    def __post_init__(self) -> None:
+        _nonneg(self, "obj_pos", "obj_rot", "palm_pos", "palm_rot", "finger_joint", "arm_joint",
+                "wrist_joint", "velocity")
+
+
+@dataclass(frozen=True)
+class GuidanceConfig:
+    """Virtual contact guidance (:mod:`retarget.guidance`).
+
+    One spatial tendon per fingertip, from its site to the reference contact point on
+    the object, driven by an affine actuator: force = -(stiffness · length + damping ·
+    length_rate) · u, clipped to [-max_force, 0], with u = contact_flag · curriculum.
+
+    Curriculum over the iterations i = 0..N-1 of a tick: ``start`` at i = 0, falling to 0
+    at iteration ``round(release_fraction · (N - 1))`` (and 0 from there on), with the
+    given ``shape``; ``"step"`` holds ``start`` until the release iteration. The last
+    iteration always runs with guidance off, so the committed plan is chosen on
+    guidance-free returns.
+
+    Attributes:
+        stiffness [N/m], damping [N·s/m], max_force [N] of each tendon.
+    """
+
+    enabled: bool = True
+    stiffness: float = 400.0
+    damping: float = 10.0
+    max_force: float = 15.0
+    start: float = 1.0
+    release_fraction: float = 0.5
+    shape: Literal["linear", "cosine", "step"] = "linear"
+
+    def __post_init__(self) -> None:
+        _nonneg(self, "stiffness", "damping")
+        _positive(self, "max_force")
+        if not 0 <= self.start <= 1:
+            raise ConfigError(f"GuidanceConfig.start must be in [0, 1], got {self.start}")
+        if not 0 <= self.release_fraction <= 1:
+            raise ConfigError(f"GuidanceConfig.release_fraction must be in [0, 1], got {self.release_fraction}")
+
+
+@dataclass(frozen=True)
+class VariationConfig:
+    """Dynamics variations (:mod:`retarget.robust`). Row 0 is always the nominal world;
+    the other ``n_variations - 1`` rows are drawn uniformly from the ranges with ``seed``.
+
+    Attributes:
+        mass_scale: object mass (and inertia) factor range.
+        friction_scale: factor on every geom's sliding friction (contacts use the max of
+            the two geoms', so scaling one side only would often do nothing).
+        kp_scale: factor on every robot position servo's stiffness.
+        object_offset: radius [m] of the object's start position offset in the table
+            plane (applied only while the object touches no robot geom).
+        latency_steps: inclusive range of control latency [sim steps].
+        score: how a sample's V costs become one score: worst case, CVaR_α (mean of the
+            worst ceil(α V)), or the mean.
+    """
+
+    n_variations: int = 4
+    mass_scale: tuple[float, float] = (0.7, 1.4)
+    friction_scale: tuple[float, float] = (0.6, 1.2)
+    kp_scale: tuple[float, float] = (0.8, 1.2)
+    object_offset: float = 0.01
+    latency_steps: tuple[int, int] = (0, 2)
+    score: Literal["worst", "cvar", "mean"] = "worst"
+    cvar_alpha: float = 0.5
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.n_variations < 1:
+            raise ConfigError(f"VariationConfig.n_variations must be >= 1, got {self.n_variations}")
+        _range(self, "mass_scale", 1e-3)
+        _range(self, "friction_scale", 0.0)
+        _range(self, "kp_scale", 1e-3)
+        _range(self, "latency_steps", 0)
+        _nonneg(self, "object_offset")
+        if not 0 < self.cvar_alpha <= 1:
+            raise ConfigError(f"VariationConfig.cvar_alpha must be in (0, 1], got {self.cvar_alpha}")
+
+
+@dataclass(frozen=True)
+class OptimizerConfig:
+    """Annealed sampling MPC (receding horizon).
+
+    Attributes:
+        n_samples: S, samples per iteration (sample 0 is the current mean).
+        horizon: optimisation window [s]; tick: executed part of it per MPC step [s].
+            Both must be whole numbers of sim steps, tick <= horizon.
+        max_iterations: N_iter per tick; min_iterations before early stop may fire.
+        tolerance: early stop once (score of the mean − best score) < tolerance, in the
+            cost's units (mean per-step cost ≈ metres of object error), checked only in
+            guidance-free iterations.
+        seed: noise seed (same seed → same result).
+        n_threads: worker threads of the CPU backend.
+    """
+
+    n_samples: int = 1024
+    horizon: float = 1.6
+    tick: float = 0.4
+    max_iterations: int = 32
+    min_iterations: int = 1
+    tolerance: float = 1e-3
+    seed: int = 0
+    n_threads: int = 2
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    weighting: WeightingConfig = field(default_factory=WeightingConfig)
+    cost: CostWeights = field(default_factory=CostWeights)
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+    variations: VariationConfig = field(default_factory=VariationConfig)
+
+    def __post_init__(self) -> None:
+        if self.n_samples < 2:
+            raise ConfigError(f"OptimizerConfig.n_samples must be >= 2, got {self.n_samples}")
+        _positive(self, "horizon", "tick")
+        _nonneg(self, "tolerance")
+        if self.tick > self.horizon + 1e-12:
+            raise ConfigError(f"OptimizerConfig.tick {self.tick} s must be <= horizon {self.horizon} s")
+        if self.max_iterations < 1:
+            raise ConfigError(f"OptimizerConfig.max_iterations must be >= 1, got {self.max_iterations}")
+        if not 1 <= self.min_iterations <= self.max_iterations:
+            raise ConfigError(
+                f"OptimizerConfig.min_iterations {self.min_iterations} must be in 1..max_iterations "
+                f"({self.max_iterations})"
+            )
+        if self.n_threads < 0:
+            raise ConfigError(f"OptimizerConfig.n_threads must be >= 0, got {self.n_threads}")
+
+    def steps(self, seconds: float, dt: float, what: str) -> int:
+        n = round(seconds / dt)
+        if n < 1 or abs(n * dt - seconds) > 1e-6:
+            raise ConfigError(f"OptimizerConfig.{what} {seconds} s is not a whole number of {dt} s steps")
+        return n
+
+    def horizon_steps(self, dt: float) -> int:
+        """H, the rollout length [steps]."""
+        return self.steps(self.horizon, dt, "horizon")
+
+    def tick_steps(self, dt: float) -> int:
+        """Steps executed per MPC tick."""
+        return self.steps(self.tick, dt, "tick")
+
+
+PRESETS: dict[str, OptimizerConfig] = {
+    "paper": OptimizerConfig(),
+    "cpu": OptimizerConfig(
+        n_samples=64,
+        max_iterations=8,
+        min_iterations=4,
+        variations=VariationConfig(n_variations=2),
+    ),
+    "ci": OptimizerConfig(
+        n_samples=16,
+        horizon=0.2,
+        tick=0.1,
+        max_iterations=3,
+        min_iterations=1,
+        n_threads=1,
+        noise=NoiseConfig(n_knots=2),
+        variations=VariationConfig(n_variations=2),
+    ),
+}
+
+
+def preset(name: str, **overrides) -> OptimizerConfig:
+    """The named preset (``paper``, ``cpu``, ``ci``), optionally with top-level overrides
+    (validated like :func:`spider_deploy.config.from_dict`)."""
+    try:
+        cfg = PRESETS[name]
+    except KeyError:
+        raise ConfigError(f"unknown optimizer preset {name!r}; valid: {sorted(PRESETS)}") from None
+    return replace(cfg, **overrides) if overrides else cfg
+
