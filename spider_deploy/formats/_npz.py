@@ -38,7 +38,10 @@ __all__ = [
     "check_names",
     "check_strictly_increasing",
     "check_unit_quat",
+    "check_sha256",
     "hash_entries",
+    "name_index",
+    "readonly",
     "write_npz_atomic",
 ]
 
@@ -196,6 +199,30 @@ def check_names(where: str, field: str, names: Any, *, count: int | None = None)
     if dup:
         raise FormatError(f"{where}: field '{field}' has duplicate names {sorted(set(dup))}")
     return out
+
+
+def check_sha256(where: str, field: str, value: object) -> str:
+    """Check a sha256 hex digest (64 lowercase hex digits)."""
+    if not isinstance(value, str) or not _SHA256.match(value):
+        raise FormatError(f"{where}: field '{field}' is {value!r}, expected 64 lowercase hex digits (sha256)")
+    return value
+
+
+def readonly(a: np.ndarray | None) -> np.ndarray | None:
+    """Mark an array read-only (records are immutable); ``None`` passes through."""
+    if a is not None:
+        a.setflags(write=False)
+    return a
+
+
+def name_index(where: str, names: tuple[str, ...], query: str | Iterable[str], *, what: str = "joint") -> np.ndarray:
+    """Indices (k,) of ``query`` names in ``names``; unknown names list the valid ones."""
+    q = [query] if isinstance(query, str) else list(query)
+    lut = {n: i for i, n in enumerate(names)}
+    missing = [n for n in q if n not in lut]
+    if missing:
+        raise FormatError(f"{where}: unknown {what}(s) {missing}; valid: {list(names)}")
+    return np.array([lut[n] for n in q], dtype=int)
 
 
 @dataclasses.dataclass(frozen=True)

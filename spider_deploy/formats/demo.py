@@ -46,6 +46,7 @@ from spider_deploy.formats._npz import (
     check_array,
     check_unit_quat,
     hash_entries,
+    readonly,
     write_npz_atomic,
 )
 
@@ -141,12 +142,6 @@ def bone_lengths(demo: Demo | np.ndarray) -> np.ndarray:
         raise FormatError(f"{_WHERE}: field 'right_keypoints' is absent (demo from a SPIDER file); no bones")
     series = bone_length_series(kp)
     return series.mean(axis=0) if series.ndim == 3 else series
-
-
-def _readonly(a: np.ndarray | None) -> np.ndarray | None:
-    if a is not None:
-        a.setflags(write=False)
-    return a
 
 
 def _check_mesh(where: str, vfield: str, ffield: str, v: Any, f: Any, dims: Dims, vdim: str, fdim: str,
@@ -247,7 +242,7 @@ class Demo:
         s(self, "table_height", table)
         for name, arr in (("wrist_pose", wrist), ("fingertips", tips), ("object_pose", obj),
                           ("right_keypoints", kp), ("object_vertices", verts), ("object_faces", faces)):
-            s(self, name, _readonly(arr))
+            s(self, name, readonly(arr))
 
     # --- construction -----------------------------------------------------------------
 
