@@ -1,0 +1,634 @@
+"""Execution log: what the streamer commanded and measured, written incrementally.
+
+**Writing** (:class:`ExecLogWriter`): rows go into preallocated numpy blocks (a few array
+stores per tick, no allocation). Every ``flush_every_s`` (default 0.5 s, wall clock) or
+when a block is full, the block is handed to a private I/O thread that writes it as one
+complete chunk ``<path>.parts/chunk_NNNNNN.npz`` (temporary file + rename, fsync). An
+event of level ``error``/``fault`` is handed off at once. A crash therefore loses at most
+the rows of the last ``flush_every_s`` (plus a chunk in flight). :meth:`ExecLogWriter.close`
+(also run by the context manager on an exception) writes the rest, consolidates the parts
+into the final ``<path>`` (atomically) and removes ``<path>.parts/``.
+
+**Threading**: one thread — the control loop — calls ``append``/``event``/``flush``/
+``close``; the writer is not thread-safe beyond that. It owns one background I/O thread
+(``background=True``), joined by ``close``. An I/O failure in that thread is raised from
+the next hand-off (``append`` at a flush point, ``flush``, or ``close``). Non-finite values
+and times that do not increase are detected per block at hand-off and raise
+:class:`FormatError` naming the field and the tick.
+
+**Reading** (:func:`load_execlog`): a consolidated file, or — after a crash — the parts
+directory (``complete=False``). :func:`recover_execlog` turns a parts directory into the
+final file.
+
+Consolidated file (``format == "spider-deploy/execlog/1"``), N ticks, E events:
+
+===================== ========== ==============================================================
+key                   shape      meaning
+===================== ========== ==============================================================
+``episode_hash``      ()         :attr:`Episode.content_hash` of the episode executed
+``robot_name``        ()         robot spec name; ``model_name``/``model_sha256`` its model
+``mode``              ()         ``"dry-run"`` or ``"play"``
+``start_wall_time``   ()         [s] Unix time when the log was opened
+``tick_dt``           ()         [s] nominal tick period
+``config``            ()         JSON object: streamer settings (speed scale, limits, ...)
+``arm_joint_names``   (na,)      columns of ``arm_q_*`` (may be empty)
+``hand_joint_names``  (nh,)      columns of ``hand_q_*``
+``t``                 (N,)       [s] tick time on the executor's clock, strictly increasing
+``arm_q_cmd/_meas``   (N, na)    [rad] commanded / measured arm joint positions
+``hand_q_cmd/_meas``  (N, nh)    [rad] commanded / measured hand joint positions
+``object_pose_twin``  (N, 7)     only if ``has_object_pose``: twin object pose ``xyz + wxyz``
+``compute_s``         (N,)       [s] compute time of the tick
+``overrun``           (N,)       bool: the tick missed its deadline
+``event_t``           (E,)       [s] event times; ``event_level``/``event_source``/``event_text`` (E,)
+``complete``          ()         bool: closed normally (False: recovered after a crash)
+===================== ========== ==============================================================
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pathlib
+import queue
+import re
+import shutil
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from spider_deploy.errors import FormatError
+from spider_deploy.formats._npz import (
+    Dims,
+    ModelIdentity,
+    NpzReader,
+    check_array,
+    check_names,
+    check_sha256,
+    check_unit_quat,
+    readonly,
+    write_npz_atomic,
+)
+from spider_deploy.formats.episode import canonical_json
+
+__all__ = [
+    "EVENT_LEVELS",
+    "EXECLOG_FORMAT",
+    "EXEC_MODES",
+    "ExecLog",
+    "ExecLogHeader",
+    "ExecLogWriter",
+    "load_execlog",
+    "recover_execlog",
+]
+
+EXECLOG_FORMAT = "spider-deploy/execlog/1"
+_CHUNK_FORMAT = "spider-deploy/execlog-chunk/1"
+_HEADER_FORMAT = "spider-deploy/execlog-header/1"
+EVENT_LEVELS = ("debug", "info", "warning", "error", "fault")
+EXEC_MODES = ("dry-run", "play")
+PathLike = str | os.PathLike
+_CHUNK_RE = re.compile(r"^chunk_(\d{6})\.npz$")
+_ROW_FIELDS = ("t", "arm_q_cmd", "arm_q_meas", "hand_q_cmd", "hand_q_meas", "object_pose_twin",
+               "compute_s", "overrun")
+
+
+def parts_dir(path: PathLike) -> pathlib.Path:
+    """The directory of incremental chunks for the log ``path``: ``<path>.parts``."""
+    p = pathlib.Path(path)
+    return p.with_name(p.name + ".parts")
+
+
+@dataclasses.dataclass(frozen=True)
+class ExecLogHeader:
+    """What a log is about (see the module docstring for units)."""
+
+    episode_hash: str
+    robot_name: str
+    model: ModelIdentity
+    mode: str
+    arm_joint_names: tuple[str, ...]
+    hand_joint_names: tuple[str, ...]
+    start_wall_time: float
+    tick_dt: float = 0.001
+    has_object_pose: bool = False
+    config: str = "{}"
+
+    def __post_init__(self) -> None:
+        w = "ExecLogHeader"
+        check_sha256(w, "episode_hash", self.episode_hash)
+        if not isinstance(self.robot_name, str) or not self.robot_name.strip():
+            raise FormatError(f"{w}: field 'robot_name' must be a non-empty string, got {self.robot_name!r}")
+        if not isinstance(self.model, ModelIdentity):
+            raise FormatError(f"{w}: field 'model' must be a ModelIdentity, got {type(self.model).__name__}")
+        if self.mode not in EXEC_MODES:
+            raise FormatError(f"{w}: field 'mode' is {self.mode!r}, expected one of {list(EXEC_MODES)}")
+        arm = check_names(w, "arm_joint_names", self.arm_joint_names)
+        hand = check_names(w, "hand_joint_names", self.hand_joint_names)
+        if set(arm) & set(hand):
+            raise FormatError(f"{w}: joints {sorted(set(arm) & set(hand))} are in both arm and hand names")
+        t0 = float(check_array(w, "start_wall_time", self.start_wall_time, ()))
+        dt = float(check_array(w, "tick_dt", self.tick_dt, ()))
+        if not dt > 0:
+            raise FormatError(f"{w}: field 'tick_dt' is {dt:g}, expected a value > 0")
+        if not isinstance(self.has_object_pose, (bool, np.bool_)):
+            raise FormatError(f"{w}: field 'has_object_pose' must be a bool")
+        s = object.__setattr__
+        s(self, "arm_joint_names", arm)
+        s(self, "hand_joint_names", hand)
+        s(self, "start_wall_time", t0)
+        s(self, "tick_dt", dt)
+        s(self, "has_object_pose", bool(self.has_object_pose))
+        s(self, "config", canonical_json(w, "config", self.config))
+
+    def _entries(self) -> dict[str, object]:
+        return {
+            "episode_hash": self.episode_hash,
+            "robot_name": self.robot_name,
+            "model_name": self.model.name,
+            "model_sha256": self.model.sha256,
+            "mode": self.mode,
+            "arm_joint_names": list(self.arm_joint_names),
+            "hand_joint_names": list(self.hand_joint_names),
+            "start_wall_time": np.float64(self.start_wall_time),
+            "tick_dt": np.float64(self.tick_dt),
+            "has_object_pose": np.bool_(self.has_object_pose),
+            "config": self.config,
+        }
+
+    @classmethod
+    def _read(cls, r: NpzReader) -> ExecLogHeader:
+        try:
+            return cls(
+                episode_hash=r.string("episode_hash"),
+                robot_name=r.string("robot_name"),
+                model=ModelIdentity(r.string("model_name"), r.string("model_sha256")),
+                mode=r.string("mode"),
+                arm_joint_names=r.names("arm_joint_names"),
+                hand_joint_names=r.names("hand_joint_names"),
+                start_wall_time=r.scalar("start_wall_time"),
+                tick_dt=r.scalar("tick_dt"),
+                has_object_pose=bool(r.array("has_object_pose", (), kind="b")),
+                config=r.string("config"),
+            )
+        except FormatError as err:
+            if str(err).startswith(r.where):
+                raise
+            raise FormatError(f"{r.where}: {err}") from err
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ExecLog:
+    """A loaded execution log (read-only arrays; shapes in the module docstring)."""
+
+    header: ExecLogHeader
+    t: np.ndarray
+    arm_q_cmd: np.ndarray
+    arm_q_meas: np.ndarray
+    hand_q_cmd: np.ndarray
+    hand_q_meas: np.ndarray
+    compute_s: np.ndarray
+    overrun: np.ndarray
+    event_t: np.ndarray
+    event_level: tuple[str, ...]
+    event_source: tuple[str, ...]
+    event_text: tuple[str, ...]
+    object_pose_twin: np.ndarray | None = None
+    complete: bool = True
+    n_chunks: int = 0
+
+    def __post_init__(self) -> None:
+        w = "ExecLog"
+        h = self.header
+        dims = Dims(na=len(h.arm_joint_names), nh=len(h.hand_joint_names))
+        t = check_array(w, "t", self.t, ("N",), dims)
+        bad = np.flatnonzero(np.diff(t) <= 0)
+        if bad.size:
+            i = int(bad[0]) + 1
+            raise FormatError(f"{w}: field 't' is not strictly increasing: {t[i]:.9g} at tick {i} after {t[i - 1]:.9g}")
+        arrays = {"t": t}
+        for k, shape in (("arm_q_cmd", ("N", "na")), ("arm_q_meas", ("N", "na")), ("hand_q_cmd", ("N", "nh")),
+                         ("hand_q_meas", ("N", "nh")), ("compute_s", ("N",))):
+            arrays[k] = check_array(w, k, getattr(self, k), shape, dims)
+        arrays["overrun"] = check_array(w, "overrun", self.overrun, ("N",), dims, kind="b")
+        if h.has_object_pose:
+            obj = check_array(w, "object_pose_twin", self.object_pose_twin, ("N", 7), dims)
+            obj[:, 3:] = check_unit_quat(w, "object_pose_twin", obj[:, 3:])
+            arrays["object_pose_twin"] = obj
+        elif self.object_pose_twin is not None:
+            raise FormatError(f"{w}: field 'object_pose_twin' given but the header says has_object_pose=False")
+        arrays["event_t"] = check_array(w, "event_t", self.event_t, ("E",), dims)
+        for k in ("event_level", "event_source", "event_text"):
+            v = tuple(getattr(self, k))
+            if len(v) != dims.get("E") or not all(isinstance(s, str) for s in v):
+                raise FormatError(f"{w}: field '{k}' must hold {dims.get('E')} strings (one per event)")
+            object.__setattr__(self, k, v)
+        bad_lv = [lv for lv in self.event_level if lv not in EVENT_LEVELS]
+        if bad_lv:
+            raise FormatError(f"{w}: field 'event_level' has {bad_lv[0]!r}, expected one of {list(EVENT_LEVELS)}")
+        for k, v in arrays.items():
+            object.__setattr__(self, k, readonly(v))
+        object.__setattr__(self, "complete", bool(self.complete))
+
+    @property
+    def n_ticks(self) -> int:
+        return int(self.t.shape[0])
+
+    @property
+    def events(self) -> list[tuple[float, str, str, str]]:
+        """All events as ``(t, level, source, text)``, in the order they were logged."""
+        return [(float(t), lv, s, x) for t, lv, s, x in
+                zip(self.event_t, self.event_level, self.event_source, self.event_text, strict=True)]
+
+    @property
+    def faults(self) -> list[tuple[float, str, str, str]]:
+        """The events of level ``fault``."""
+        return [e for e in self.events if e[1] == "fault"]
+
+    def _entries(self) -> dict[str, object]:
+        e: dict[str, object] = {"format": EXECLOG_FORMAT, **self.header._entries()}
+        for k in _ROW_FIELDS:
+            v = getattr(self, k)
+            if v is not None:
+                e[k] = v
+        e.update(event_t=self.event_t, event_level=list(self.event_level), event_source=list(self.event_source),
+                 event_text=list(self.event_text), complete=np.bool_(self.complete), n_chunks=np.int64(self.n_chunks))
+        return e
+
+
+# --- reading --------------------------------------------------------------------------
+
+
+def _read_rows(r: NpzReader, header: ExecLogHeader, dims: Dims) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k in _ROW_FIELDS:
+        if k == "object_pose_twin" and not header.has_object_pose:
+            continue
+        out[k] = r.raw(k)
+    out["event_t"] = r.raw("event_t")
+    for k in ("event_level", "event_source", "event_text"):
+        out[k] = r.text_list(k, dims, "E")
+    return out
+
+
+def _load_consolidated(path: pathlib.Path) -> ExecLog:
+    with NpzReader(path) as r:
+        r.expect_format(EXECLOG_FORMAT)
+        header = ExecLogHeader._read(r)
+        fields = _read_rows(r, header, Dims())
+        complete = bool(r.array("complete", (), kind="b"))
+        n_chunks = int(r.array("n_chunks", (), kind="i"))
+    try:
+        return ExecLog(header=header, complete=complete, n_chunks=n_chunks, **fields)
+    except FormatError as err:
+        raise FormatError(f"{path.name}: {err}") from err
+
+
+def _load_parts(parts: pathlib.Path, *, complete: bool) -> ExecLog:
+    hp = parts / "header.npz"
+    if not hp.is_file():
+        raise FormatError(f"{parts}: no header.npz: not an execution-log parts directory")
+    with NpzReader(hp) as r:
+        r.expect_format(_HEADER_FORMAT)
+        header = ExecLogHeader._read(r)
+    chunks = sorted((int(m.group(1)), f) for f in parts.iterdir() if (m := _CHUNK_RE.match(f.name)))
+    for expect, (idx, f) in enumerate(chunks):
+        if idx != expect:
+            raise FormatError(f"{parts}: chunk {expect:06d} is missing (found {f.name})")
+    cols: dict[str, list[Any]] = {k: [] for k in _ROW_FIELDS + ("event_t", "event_level", "event_source", "event_text")}
+    for _, f in chunks:
+        with NpzReader(f) as r:
+            r.expect_format(_CHUNK_FORMAT)
+            part = _read_rows(r, header, Dims())
+        for k, v in part.items():
+            cols[k].append(v)
+    na, nh = len(header.arm_joint_names), len(header.hand_joint_names)
+    empty = {"t": (0,), "arm_q_cmd": (0, na), "arm_q_meas": (0, na), "hand_q_cmd": (0, nh),
+             "hand_q_meas": (0, nh), "object_pose_twin": (0, 7), "compute_s": (0,), "overrun": (0,), "event_t": (0,)}
+    fields: dict[str, Any] = {}
+    for k, parts_list in cols.items():
+        if k in ("event_level", "event_source", "event_text"):
+            fields[k] = tuple(s for p in parts_list for s in p)
+        elif k == "object_pose_twin" and not header.has_object_pose:
+            continue
+        else:
+            arrs = [np.asarray(p) for p in parts_list]
+            fields[k] = np.concatenate(arrs, axis=0) if arrs else np.zeros(empty[k], dtype=bool if k == "overrun" else float)
+    try:
+        return ExecLog(header=header, complete=complete, n_chunks=len(chunks), **fields)
+    except FormatError as err:
+        raise FormatError(f"{parts.name}: {err}") from err
+
+
+def load_execlog(path: PathLike) -> ExecLog:
+    """Load an execution log: the consolidated file, else its crash-left parts directory.
+
+    From a parts directory the result has ``complete=False``. A consolidated file wins
+    over a parts directory left beside it (consolidation writes the file first).
+    """
+    p = pathlib.Path(path)
+    if p.is_file():
+        return _load_consolidated(p)
+    parts = parts_dir(p)
+    if parts.is_dir():
+        return _load_parts(parts, complete=False)
+    raise FormatError(f"{p}: no such execution log (nor a parts directory {parts.name})")
+
+
+def recover_execlog(path: PathLike) -> pathlib.Path:
+    """Consolidate a parts directory left by a crash into ``<path>`` (``complete=False``)."""
+    p = pathlib.Path(path)
+    parts = parts_dir(p)
+    if p.is_file():
+        if parts.is_dir():
+            shutil.rmtree(parts)
+        return p
+    log = _load_parts(parts, complete=False)
+    write_npz_atomic(p, log._entries())
+    shutil.rmtree(parts)
+    return p
+
+
+# --- writing --------------------------------------------------------------------------
+
+
+class _Block:
+    __slots__ = ("arm_cmd", "arm_meas", "compute", "hand_cmd", "hand_meas", "obj", "overrun", "t")
+
+    def __init__(self, rows: int, na: int, nh: int, has_obj: bool) -> None:
+        self.t = np.empty(rows)
+        self.arm_cmd = np.empty((rows, na))
+        self.arm_meas = np.empty((rows, na))
+        self.hand_cmd = np.empty((rows, nh))
+        self.hand_meas = np.empty((rows, nh))
+        self.obj = np.empty((rows, 7)) if has_obj else None
+        self.compute = np.empty(rows)
+        self.overrun = np.empty(rows, dtype=bool)
+
+
+class ExecLogWriter:
+    """Incremental, crash-tolerant writer of one execution log (see the module docstring).
+
+    ``flush_every_s`` [s]: the longest time rows stay only in memory (measured with
+    ``clock``, default :func:`time.monotonic`). ``block_rows``: rows per preallocated block
+    (a full block is handed off at once). ``background``: write chunks on a private I/O
+    thread (default) or synchronously in ``append``. ``overwrite``: replace an existing log.
+    """
+
+    def __init__(
+        self,
+        path: PathLike,
+        header: ExecLogHeader,
+        *,
+        flush_every_s: float = 0.5,
+        block_rows: int = 1024,
+        background: bool = True,
+        fsync: bool = True,
+        overwrite: bool = False,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if not isinstance(header, ExecLogHeader):
+            raise FormatError(f"ExecLogWriter: header must be an ExecLogHeader, got {type(header).__name__}")
+        if not (flush_every_s > 0 and np.isfinite(flush_every_s)):
+            raise FormatError(f"ExecLogWriter: flush_every_s {flush_every_s} must be a finite value > 0")
+        if not (isinstance(block_rows, int) and block_rows >= 1):
+            raise FormatError(f"ExecLogWriter: block_rows {block_rows!r} must be an integer >= 1")
+        self.path = pathlib.Path(path)
+        self.parts = parts_dir(self.path)
+        self.header = header
+        if self.path.exists() or self.parts.exists():
+            if not overwrite:
+                raise FormatError(f"{self.path}: execution log (or its parts directory) exists; pass overwrite=True")
+            if self.parts.exists():
+                shutil.rmtree(self.parts)
+            self.path.unlink(missing_ok=True)
+        self.parts.mkdir(parents=True)
+        self._fsync = fsync
+        write_npz_atomic(self.parts / "header.npz", {"format": _HEADER_FORMAT, **header._entries()},
+                         compress=False, fsync=fsync)
+        self._na = len(header.arm_joint_names)
+        self._nh = len(header.hand_joint_names)
+        self._has_obj = header.has_object_pose
+        self._rows = block_rows
+        self._flush_s = float(flush_every_s)
+        self._clock = clock
+        self._blk = _Block(block_rows, self._na, self._nh, self._has_obj)
+        self._n = 0
+        self._rows_total = 0
+        self._last_t = -np.inf
+        self._events: list[tuple[float, str, str, str]] = []
+        self._chunk = 0
+        self._next_flush = clock() + self._flush_s
+        self._closed = False
+        self._error: BaseException | None = None
+        self._queue: queue.SimpleQueue[dict[str, Any] | None] | None = None
+        self._thread: threading.Thread | None = None
+        if background:
+            self._queue = queue.SimpleQueue()
+            self._thread = threading.Thread(target=self._io_loop, args=(self._queue,),
+                                            name=f"execlog-io:{self.path.name}", daemon=True)
+            self._thread.start()
+
+    # --- context manager --------------------------------------------------------------
+
+    def __enter__(self) -> ExecLogWriter:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: object) -> None:
+        self.close(exc)
+
+    # --- hot path ---------------------------------------------------------------------
+
+    def append(
+        self,
+        t: float,
+        arm_q_cmd: Any,
+        arm_q_meas: Any,
+        hand_q_cmd: Any,
+        hand_q_meas: Any,
+        *,
+        compute_s: float = 0.0,
+        overrun: bool = False,
+        object_pose_twin: Any = None,
+    ) -> None:
+        """Record one tick: time [s], arm (na,) and hand (nh,) commanded/measured [rad].
+
+        Costs a few array stores; at a flush point it hands the block off (see class doc).
+        """
+        if self._closed:
+            raise FormatError(f"{self.path.name}: append after close")
+        i = self._n
+        b = self._blk
+        try:
+            b.t[i] = t
+            b.arm_cmd[i] = arm_q_cmd
+            b.arm_meas[i] = arm_q_meas
+            b.hand_cmd[i] = hand_q_cmd
+            b.hand_meas[i] = hand_q_meas
+            b.compute[i] = compute_s
+            b.overrun[i] = overrun
+            if b.obj is not None:
+                b.obj[i] = object_pose_twin
+        except (ValueError, TypeError) as err:
+            raise self._row_error(t, arm_q_cmd, arm_q_meas, hand_q_cmd, hand_q_meas, object_pose_twin) from err
+        self._n = i + 1
+        if self._n == self._rows or self._clock() >= self._next_flush:
+            self._handoff()
+
+    def event(self, t: float, level: str, source: str, text: str) -> None:
+        """Record an event (time [s], level in :data:`EVENT_LEVELS`, source, text).
+
+        ``error`` and ``fault`` events are handed off to disk at once.
+        """
+        if self._closed:
+            raise FormatError(f"{self.path.name}: event after close")
+        if level not in EVENT_LEVELS:
+            raise FormatError(f"{self.path.name}: event level {level!r}, expected one of {list(EVENT_LEVELS)}")
+        if not (isinstance(source, str) and source and isinstance(text, str)):
+            raise FormatError(f"{self.path.name}: event source must be a non-empty string and text a string")
+        if not np.isfinite(t):
+            raise FormatError(f"{self.path.name}: event time {t} is not finite")
+        self._events.append((float(t), level, source, text))
+        if level in ("error", "fault"):
+            self._handoff()
+
+    def fault(self, t: float, source: str, text: str) -> None:
+        """Shorthand for ``event(t, "fault", source, text)``."""
+        self.event(t, "fault", source, text)
+
+    @property
+    def rows_written(self) -> int:
+        """Rows appended so far (in memory or on disk)."""
+        return self._rows_total + self._n
+
+    @property
+    def chunks_written(self) -> int:
+        """Chunks handed off so far."""
+        return self._chunk
+
+    def flush(self) -> None:
+        """Hand the rows and events gathered so far to disk now."""
+        self._handoff()
+
+    # --- internals --------------------------------------------------------------------
+
+    def _row_error(self, t: Any, *vals: Any) -> FormatError:
+        names = ("arm_q_cmd", "arm_q_meas", "hand_q_cmd", "hand_q_meas", "object_pose_twin")
+        want = {"arm_q_cmd": (self._na,), "arm_q_meas": (self._na,), "hand_q_cmd": (self._nh,),
+                "hand_q_meas": (self._nh,), "object_pose_twin": (7,)}
+        for n, v in zip(names, vals, strict=True):
+            if n == "object_pose_twin" and not self._has_obj:
+                continue
+            if v is None or np.shape(v) != want[n]:
+                return FormatError(f"{self.path.name}: tick t={t}: field '{n}' has shape {np.shape(v)}, expected {want[n]}")
+        return FormatError(f"{self.path.name}: tick t={t}: a value is not a number")
+
+    def _raise_io_error(self) -> None:
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
+
+    def _handoff(self) -> None:
+        self._raise_io_error()
+        n = self._n
+        self._next_flush = self._clock() + self._flush_s
+        if n == 0 and not self._events:
+            return
+        b = self._blk
+        chunk: dict[str, Any] = {
+            "format": _CHUNK_FORMAT,
+            "index": np.int64(self._chunk),
+            "t": b.t[:n], "arm_q_cmd": b.arm_cmd[:n], "arm_q_meas": b.arm_meas[:n],
+            "hand_q_cmd": b.hand_cmd[:n], "hand_q_meas": b.hand_meas[:n],
+            "compute_s": b.compute[:n], "overrun": b.overrun[:n],
+            "event_t": np.array([e[0] for e in self._events], dtype=np.float64),
+            "event_level": [e[1] for e in self._events],
+            "event_source": [e[2] for e in self._events],
+            "event_text": [e[3] for e in self._events],
+        }
+        if b.obj is not None:
+            chunk["object_pose_twin"] = b.obj[:n]
+        self._check_block(chunk, n)
+        # new block for the next rows; the old one now belongs to the I/O thread
+        self._blk = _Block(self._rows, self._na, self._nh, self._has_obj)
+        self._rows_total += n
+        self._n = 0
+        self._events = []
+        self._chunk += 1
+        if self._queue is not None:
+            self._queue.put(chunk)
+        else:
+            self._write_chunk(chunk)
+
+    def _check_block(self, chunk: dict[str, Any], n: int) -> None:
+        for k in ("t", "arm_q_cmd", "arm_q_meas", "hand_q_cmd", "hand_q_meas", "compute_s", "object_pose_twin"):
+            a = chunk.get(k)
+            if a is None or a.size == 0:
+                continue
+            fin = np.isfinite(a)
+            if not fin.all():
+                row = int(np.argwhere(~fin)[0][0])
+                raise FormatError(
+                    f"{self.path.name}: field '{k}' has a non-finite value at tick {self._rows_total + row} "
+                    f"(t={chunk['t'][row]:.6f} s)"
+                )
+        t = chunk["t"]
+        if n:
+            prev = np.concatenate([[self._last_t], t[:-1]])
+            bad = np.flatnonzero(t <= prev)
+            if bad.size:
+                i = int(bad[0])
+                raise FormatError(
+                    f"{self.path.name}: field 't' is not strictly increasing: {t[i]:.9g} at tick "
+                    f"{self._rows_total + i} after {prev[i]:.9g}"
+                )
+            self._last_t = float(t[-1])
+
+    def _write_chunk(self, chunk: dict[str, Any]) -> None:
+        write_npz_atomic(self.parts / f"chunk_{int(chunk['index']):06d}.npz", chunk, compress=False,
+                         fsync=self._fsync)
+
+    def _io_loop(self, q: queue.SimpleQueue[dict[str, Any] | None]) -> None:
+        while True:
+            chunk = q.get()
+            if chunk is None:
+                return
+            if self._error is not None:
+                continue  # keep draining; the first error is reported
+            try:
+                self._write_chunk(chunk)
+            except BaseException as err:  # reported to the control thread at the next hand-off
+                self._error = err
+
+    def close(self, exc: BaseException | None = None) -> None:
+        """Write what is left, stop the I/O thread, consolidate into ``path``. Idempotent.
+
+        ``exc``: the exception that ended the run, if any (recorded as an ``error`` event).
+        If chunks could not be written the parts directory is left in place and the I/O
+        error is raised.
+        """
+        if self._closed:
+            return
+        handoff_error: BaseException | None = None
+        try:
+            if exc is not None:
+                t_last = self._blk.t[self._n - 1] if self._n else (self._last_t if np.isfinite(self._last_t) else 0.0)
+                self._events.append((float(t_last), "error", "execlog", f"closed by exception: {type(exc).__name__}: {exc}"))
+            self._handoff()
+        except BaseException as err:  # still stop the thread and keep what is on disk
+            handoff_error = err
+        finally:
+            self._closed = True
+            if self._thread is not None and self._queue is not None:
+                self._queue.put(None)
+                self._thread.join()
+                self._thread = None
+        if handoff_error is not None:
+            raise handoff_error
+        self._raise_io_error()
+        log = _load_parts(self.parts, complete=True)
+        write_npz_atomic(self.path, log._entries(), fsync=self._fsync)
+        shutil.rmtree(self.parts)
+
