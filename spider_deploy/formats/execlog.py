@@ -1,7 +1,7 @@
 """Execution log: what the streamer commanded and measured, written incrementally.
 
-**Writing** (:class:`ExecLogWriter`): rows go into preallocated numpy blocks (a few array
-stores per tick, no allocation). Every ``flush_every_s`` (default 0.5 s, wall clock) or
+**Writing** (:class:`ExecLogWriter`): joint rows go into preallocated numpy blocks, the
+per-tick scalars into lists (a few stores per tick, no array allocation). Every ``flush_every_s`` (default 0.5 s, wall clock) or
 when a block is full, the block is handed to a private I/O thread that writes it as one
 complete chunk ``<path>.parts/chunk_NNNNNN.npz`` (temporary file + rename, fsync). An
 event of level ``error``/``fault`` is handed off at once. A crash therefore loses at most
@@ -355,17 +355,19 @@ def recover_execlog(path: PathLike) -> pathlib.Path:
 
 
 class _Block:
+    """Preallocated joint-array rows; per-tick scalars go to lists (cheaper than 0-d stores)."""
+
     __slots__ = ("arm_cmd", "arm_meas", "compute", "hand_cmd", "hand_meas", "obj", "overrun", "t")
 
     def __init__(self, rows: int, na: int, nh: int, has_obj: bool) -> None:
-        self.t = np.empty(rows)
+        self.t: list[float] = []
         self.arm_cmd = np.empty((rows, na))
         self.arm_meas = np.empty((rows, na))
         self.hand_cmd = np.empty((rows, nh))
         self.hand_meas = np.empty((rows, nh))
         self.obj = np.empty((rows, 7)) if has_obj else None
-        self.compute = np.empty(rows)
-        self.overrun = np.empty(rows, dtype=bool)
+        self.compute: list[float] = []
+        self.overrun: list[bool] = []
 
 
 class ExecLogWriter:
@@ -462,17 +464,17 @@ class ExecLogWriter:
         i = self._n
         b = self._blk
         try:
-            b.t[i] = t
             b.arm_cmd[i] = arm_q_cmd
             b.arm_meas[i] = arm_q_meas
             b.hand_cmd[i] = hand_q_cmd
             b.hand_meas[i] = hand_q_meas
-            b.compute[i] = compute_s
-            b.overrun[i] = overrun
             if b.obj is not None:
                 b.obj[i] = object_pose_twin
         except (ValueError, TypeError) as err:
             raise self._row_error(t, arm_q_cmd, arm_q_meas, hand_q_cmd, hand_q_meas, object_pose_twin) from err
+        b.t.append(t)
+        b.compute.append(compute_s)
+        b.overrun.append(overrun)
         self._n = i + 1
         if self._n == self._rows or self._clock() >= self._next_flush:
             self._handoff()
@@ -537,12 +539,18 @@ class ExecLogWriter:
         if n == 0 and not self._events:
             return
         b = self._blk
+        try:
+            t = np.array(b.t, dtype=np.float64).reshape(n)
+            compute = np.array(b.compute, dtype=np.float64).reshape(n)
+            overrun = np.array(b.overrun, dtype=bool).reshape(n)
+        except (TypeError, ValueError) as err:
+            raise FormatError(f"{self.path.name}: a tick time, compute_s or overrun value is not a number") from err
         chunk: dict[str, Any] = {
             "format": _CHUNK_FORMAT,
             "index": np.int64(self._chunk),
-            "t": b.t[:n], "arm_q_cmd": b.arm_cmd[:n], "arm_q_meas": b.arm_meas[:n],
+            "t": t, "arm_q_cmd": b.arm_cmd[:n], "arm_q_meas": b.arm_meas[:n],
             "hand_q_cmd": b.hand_cmd[:n], "hand_q_meas": b.hand_meas[:n],
-            "compute_s": b.compute[:n], "overrun": b.overrun[:n],
+            "compute_s": compute, "overrun": overrun,
             "event_t": np.array([e[0] for e in self._events], dtype=np.float64),
             "event_level": [e[1] for e in self._events],
             "event_source": [e[2] for e in self._events],
@@ -614,7 +622,7 @@ class ExecLogWriter:
         handoff_error: BaseException | None = None
         try:
             if exc is not None:
-                t_last = self._blk.t[self._n - 1] if self._n else (self._last_t if np.isfinite(self._last_t) else 0.0)
+                t_last = self._blk.t[-1] if self._n else (self._last_t if np.isfinite(self._last_t) else 0.0)
                 self._events.append((float(t_last), "error", "execlog", f"closed by exception: {type(exc).__name__}: {exc}"))
             self._handoff()
         except BaseException as err:  # still stop the thread and keep what is on disk
