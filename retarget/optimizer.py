@@ -24,8 +24,11 @@ Per iteration ``i`` of a tick (``N`` = ``max_iterations``):
 4. **Early stop** (only in guidance-free iterations, after ``min_iterations``): when
    ``score(mean) − best score < tolerance``.
 
-The committed plan is the best-scoring sample of the guidance-free iterations (sample 0
-included, so never worse than the incoming mean under guidance-free physics).
+The committed plan is the best guidance-free candidate of the tick: per guidance-free
+iteration the candidate is the mean (sample 0) unless a sample beats it by at least
+``tolerance`` (then that sample). Preferring the evaluated mean keeps the executed
+controls free of single-sample noise; evaluating every candidate guidance-free keeps
+the commitment honest (never worse than the incoming plan under guidance-free physics).
 """
 
 from __future__ import annotations
@@ -360,9 +363,12 @@ def _optimize(problem, cfg, backend, progress, tail) -> RetargetResult:
             mean_hist.append(float(scores[0]))
             best_hist.append(float(scores[b]))
             g_hist.append(g)
-            if g == 0.0 and scores[b] < best_score:
-                best_score, best_u = float(scores[b]), U[b].copy()
-                best_terms = {k: float(np.mean(v[b])) for k, v in res.terms.items()}
+            if g == 0.0:
+                # candidate: the mean (sample 0, smooth) unless a sample beats it by >= tol
+                c = 0 if scores[0] <= scores[b] + cfg.tolerance else b
+                if scores[c] < best_score:
+                    best_score, best_u = float(scores[c]), U[c].copy()
+                    best_terms = {k: float(np.mean(v[c])) for k, v in res.terms.items()}
             w = elite_weights(scores, cfg.weighting)
             mean = np.einsum("s,shj->hj", w, U)
             if progress is not None:

@@ -158,7 +158,7 @@ class CpuBackend:
         """Load the references of this tick."""
         if window.horizon != self.horizon:
             raise ConfigError(f"TickWindow horizon {window.horizon} != backend horizon {self.horizon}")
-        if window.guidance_gate.shape[1] not in (0, self.rm.n_guides):
+        if self.rm.n_guides and window.guidance_gate.shape[1] != self.rm.n_guides:
             raise ConfigError(
                 f"TickWindow.guidance_gate has {window.guidance_gate.shape[1]} columns, "
                 f"the model has {self.rm.n_guides} guidance actuators"
