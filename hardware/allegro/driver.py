@@ -57,6 +57,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -91,7 +92,8 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-V4_SCALE = 1200.0  # gains are given at the v4 scale (1200 PWM = full torque)
+V4_SCALE = 1200.0
+_PACK_4H = struct.Struct("<4h").pack_into  # gains are given at the v4 scale (1200 PWM = full torque)
 _EPS = 1e-9
 
 
@@ -301,7 +303,11 @@ class AllegroDriver:
         self._caps_v4 = a["pwm_caps"]
         self._kp, self._kd = config.gains(spec)
         m = config.position_limit_margin_rad
-        self._lo_m, self._hi_m = self._lo - m, self._hi + m
+        lo_m, hi_m = self._lo - m, self._hi + m
+        self._lo_f = [lo_m[4 * f: 4 * f + 4].tolist() for f in range(4)]
+        self._hi_f = [hi_m[4 * f: 4 * f + 4].tolist() for f in range(4)]
+        jv = self._vmax * config.jump_velocity_factor
+        self._jump_v = [jv[4 * f: 4 * f + 4].tolist() for f in range(4)]
         self._c2r = spec.counts_to_rad
         self._period = config.period_s
         self._tau_max = spec.max_joint_torque
@@ -317,6 +323,9 @@ class AllegroDriver:
         self.info: HandInfo | None = None
         self.pwm_full_scale = 0
         self._caps = self._caps_v4.copy()
+        self._torque_msgs = [P.encode(P.SetTorque(f, (0, 0, 0, 0), config.device_id)) for f in range(4)]
+        for msg in self._torque_msgs:
+            msg.data = bytearray(msg.data)
         # frame bookkeeping
         self._rx = self._tx = self._bits = self._bits_worst = 0
         self._malformed = self._implausible = self._unknown = self._foreign = self._errors = 0
@@ -326,8 +335,8 @@ class AllegroDriver:
         self._occupied: list[str] = []
         # position pipeline
         self._t_seen: list[float | None] = [None] * 4
-        self._q_ref: list[np.ndarray | None] = [None] * 4
-        self._t_ref = np.full(4, -math.inf)
+        self._q_ref: list[list[float] | None] = [None] * 4
+        self._t_ref = [-math.inf] * 4
         self._confirmed = [False] * 4
         self._mask = 0
         self._t_cycle0 = 0.0
@@ -540,35 +549,42 @@ class AllegroDriver:
         self._t_seen[f] = now
 
     def _on_position(self, m: P.Position, now: float) -> bool:
+        # Plain Python on the finger's 4 values: numpy's per-call overhead dominates at n = 4.
         f = m.finger
         if m.device_id != self.config.device_id:
             self._foreign += 1
             return False
         self._seen(f, now)
-        sl = slice(4 * f, 4 * f + 4)
-        q4 = np.array(m.counts, dtype=float) * self._c2r
-        if np.any(q4 < self._lo_m[sl]) or np.any(q4 > self._hi_m[sl]):
-            self._implausible += 1
-            j = int(np.argmax(np.maximum(self._lo_m[sl] - q4, q4 - self._hi_m[sl])))
-            log.debug("allegro driver: rejected %s position %.3f rad beyond limits [%.3f, %.3f] ± margin",
-                      self.joint_names[4 * f + j], q4[j], self._lo[4 * f + j], self._hi[4 * f + j])
-            return False
+        c2r = self._c2r
+        c = m.counts
+        q4 = [c[0] * c2r, c[1] * c2r, c[2] * c2r, c[3] * c2r]
+        lo, hi = self._lo_f[f], self._hi_f[f]
+        for j in range(4):
+            if q4[j] < lo[j] or q4[j] > hi[j]:
+                self._implausible += 1
+                log.debug("allegro driver: rejected %s position %.3f rad beyond limits [%.3f, %.3f] + margin",
+                          self.joint_names[4 * f + j], q4[j], self._lo[4 * f + j], self._hi[4 * f + j])
+                return False
         ref = self._q_ref[f]
         if ref is None:  # first frame of this finger: provisional until confirmed
             self._q_ref[f], self._t_ref[f] = q4, now
             return False
-        dt = max(now - self._t_ref[f], self._period)
-        thr = self._vmax[sl] * self.config.jump_velocity_factor * dt + self.config.jump_margin_rad
-        if np.any(np.abs(q4 - ref) > thr):
-            self._implausible += 1
-            j = int(np.argmax(np.abs(q4 - ref) - thr))
-            log.debug("allegro driver: rejected %s jump %.3f rad in %.4f s (limit %.3f rad)",
-                      self.joint_names[4 * f + j], q4[j] - ref[j], dt, thr[j])
-            if not self._confirmed[f]:
-                self._q_ref[f], self._t_ref[f] = q4, now
-            return False
+        dt = now - self._t_ref[f]
+        if dt < self._period:
+            dt = self._period
+        vj = self._jump_v[f]
+        for j in range(4):
+            thr = vj[j] * dt + self.config.jump_margin_rad
+            if abs(q4[j] - ref[j]) > thr:
+                self._implausible += 1
+                log.debug("allegro driver: rejected %s jump %.3f rad in %.4f s (limit %.3f rad)",
+                          self.joint_names[4 * f + j], q4[j] - ref[j], dt, thr)
+                if not self._confirmed[f]:
+                    self._q_ref[f], self._t_ref[f] = q4, now
+                return False
         self._confirmed[f] = True
         self._q_ref[f], self._t_ref[f] = q4, now
+        sl = slice(4 * f, 4 * f + 4)
         self._q_meas[sl] = q4
         bit = 1 << f
         if self._mask & bit or (self._mask and now - self._t_cycle0 > 0.5 * self._period):
@@ -620,18 +636,24 @@ class AllegroDriver:
             if self._gravity is not None:
                 self._tau_g = np.asarray(self._gravity.torques(self._q_f), dtype=float)
                 u = u + self._tau_g / self._tau_max
-            self._pwm = np.clip(np.rint(u * self.pwm_full_scale), -self._caps, self._caps)
+            self._pwm = np.minimum(np.maximum(np.rint(u * self.pwm_full_scale), -self._caps), self._caps)
         self._send_torque(self._pwm)
         return True
 
     def _send_torque(self, pwm: np.ndarray) -> None:
+        # Hot path: the 4 torque frames are built once (P.encode) and refilled in place;
+        # every python-can interface and the file loggers used here copy or serialize a
+        # frame inside send() / on_message_received().
         v = pwm.astype(int).tolist()
-        dev = self.config.device_id
         for f in range(4):
-            self._send(P.SetTorque(f, (v[4 * f], v[4 * f + 1], v[4 * f + 2], v[4 * f + 3]), dev))
+            msg = self._torque_msgs[f]
+            _PACK_4H(msg.data, 0, v[4 * f], v[4 * f + 1], v[4 * f + 2], v[4 * f + 3])
+            self._send_msg(msg)
 
     def _send(self, m: P.Message) -> None:
-        msg = P.encode(m)
+        self._send_msg(P.encode(m))
+
+    def _send_msg(self, msg: can.Message) -> None:
         self._bus.send(msg)  # type: ignore[union-attr]
         self._tx += 1
         self._count_bits(msg)
@@ -695,9 +717,10 @@ class AllegroDriver:
         ph = self.phase
         if ph == DriverPhase.RUNNING:
             limit = c.watchdog_periods * self._period + _EPS
-            ages = now - self._t_ref
-            f = int(np.argmax(ages))
-            if ages[f] > limit:
+            t_old = min(self._t_ref)
+            if now - t_old > limit:
+                f = self._t_ref.index(t_old)
+                ages = [now - t for t in self._t_ref]
                 self._fail(AllegroTimeout(
                     FaultReason.POSITION_TIMEOUT,
                     f"{FINGERS[f]} finger position frames stopped: last accepted {ages[f] * 1e3:.1f} ms ago "

@@ -175,6 +175,8 @@ def _check_int(name: str, value: int, lo: int, hi: int) -> None:
 def _check_4(name: str, values: tuple[int, ...], lo: int, hi: int) -> None:
     if len(values) != 4:
         raise FormatError(f"{name}: expected 4 values, got {len(values)}")
+    if all(type(v) is int for v in values) and lo <= min(values) and max(values) <= hi:
+        return  # the common case, checked cheaply
     for j, v in enumerate(values):
         _check_int(f"{name}[{j}]", v, lo, hi)
 
