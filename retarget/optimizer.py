@@ -203,7 +203,8 @@ class TickStats:
     """One MPC tick: window start row, iterations run, score histories (per iteration:
     score of the mean (sample 0) and best score), guidance scales, committed score,
     wall time [s], whether early stop fired, terms of the committed plan (mean over V
-    of the window-mean unweighted errors)."""
+    of the window-mean unweighted errors), iterations whose rollouts overflowed a
+    contact/constraint buffer (results suspect; should be 0)."""
 
     start: int
     iterations: int
@@ -214,6 +215,7 @@ class TickStats:
     wall_time: float
     early_stop: bool
     committed_terms: dict[str, float] = field(default_factory=dict)
+    overflow_iterations: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -352,12 +354,14 @@ def _optimize(problem, cfg, backend, progress, tail) -> RetargetResult:
         mean_hist, best_hist, g_hist = [], [], []
         early = False
         it = 0
+        n_overflow = 0
         for it in range(N_iter):
             g = curriculum(cfg.guidance, it, N_iter) if guided else 0.0
             sigma = sk[:, None] * cj[None, :] * gi[it]
             U = sample_controls(rng, mean, sigma, interp, S, n_exp, cfg.noise.exploit_scale, lo, hi)
             res = backend.rollout(U, guidance_scale=g, terms=(g == 0.0))
             rollout_steps += S * V * H
+            n_overflow += int(res.overflow)
             scores = aggregate(res.costs, cfg.variations)
             b = int(np.argmin(np.where(np.isfinite(scores), scores, np.inf)))
             mean_hist.append(float(scores[0]))
@@ -396,6 +400,7 @@ def _optimize(problem, cfg, backend, progress, tail) -> RetargetResult:
                 wall_time=time.perf_counter() - t_tick,
                 early_stop=early,
                 committed_terms=best_terms,
+                overflow_iterations=n_overflow,
             )
         )
         if progress is not None:

@@ -231,3 +231,25 @@ def test_diverged_rollouts_score_inf():
         res = be.rollout(random_controls(be, p, seed=6, scale=0.3))
         assert np.all(np.isfinite(res.costs[:, 0]))
         assert np.all(np.isinf(res.costs[:, 1]))
+
+
+def test_contact_buffer_overflow_is_reported():
+    import dataclasses
+
+    p = pinch_problem()
+    with CpuBackend(p, small_cfg()) as be:  # enough memory: grasp the box, no overflow
+        for start in range(0, 60, 20):
+            be.set_tick(p.window(start, be.horizon))
+            be.step_nominal(p.window(start, be.horizon).ctrl_ref[:20])
+        be.set_tick(p.window(60, be.horizon))
+        assert not be.rollout(random_controls(be, p, start=60)).overflow
+        grasped = be.get_state()
+    spec = p.spec.copy()
+    spec.memory = 12000  # bytes: too small for the constraints of the 12 grasp contacts
+    q = dataclasses.replace(p, model=spec.compile(), spec=spec, initial_state=None)
+    with CpuBackend(q, small_cfg()) as be:
+        be.reset(grasped)
+        be.set_tick(q.window(60, be.horizon))
+        assert be.rollout(random_controls(be, q, start=60)).overflow
+        with pytest.raises(ConfigError, match="overflowed"):
+            be.step_nominal(q.window(60, be.horizon).ctrl_ref[:10])

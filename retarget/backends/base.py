@@ -67,8 +67,9 @@ class RolloutResult:
         terms: {name: (S, V)} unweighted diagnostics, names from :data:`COST_TERMS`
             (a backend may return an empty dict if asked not to compute them).
         overflow: True if any world hit a contact/constraint buffer limit in this
-            rollout (its results are then suspect; the optimizer treats those samples
-            as diverged via ``costs`` and reports the flag).
+            rollout (contacts were dropped: results are suspect). A backend that knows
+            which worlds overflowed sets their costs to inf; the optimizer counts the
+            flag per tick (``TickStats.overflow_iterations``).
     """
 
     costs: np.ndarray

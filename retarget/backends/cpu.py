@@ -13,6 +13,9 @@
 * Divergence: MuJoCo resets a world whose state blows up (time restarts at 0), so a row
   whose recorded time is not ``t0 + (h+1)·dt`` at every step, or that holds a NaN, is
   reported with cost ``inf``.
+* Buffer overflow: MuJoCo drops contacts when its arena is full and counts a warning on
+  the worker's MjData; the warning counters are compared before/after every rollout
+  (``RolloutResult.overflow``; the nominal execution raises instead).
 
 Not thread-safe: use a backend from one thread. Close it (or use ``with``) to stop the
 worker threads.
@@ -232,6 +235,7 @@ class CpuBackend:
         if not 0.0 <= guidance_scale <= 1.0:
             raise ConfigError(f"guidance_scale {guidance_scale} must be in [0, 1]")
         self._fill_controls(u, guidance_scale)
+        before = self._overflow_count()
         self._pool.rollout(
             self._model_list,
             self._datas,
@@ -245,12 +249,19 @@ class CpuBackend:
             sensordata=self._sens,
             chunk_size=self._chunk,
         )
+        overflow = self._overflow_count() > before
         cost, tm, _ = self._costs(self._state, self._sens, float(self._state0.physics[0]), terms)
         return RolloutResult(
             costs=cost.reshape(V, S).T.copy(),
             terms={k: v.reshape(V, S).T.copy() for k, v in tm.items()},
-            overflow=False,
+            overflow=overflow,
         )
+
+    _OVERFLOW = (int(mujoco.mjtWarning.mjWARN_CONTACTFULL), int(mujoco.mjtWarning.mjWARN_CNSTRFULL))
+
+    def _overflow_count(self, datas=None) -> int:
+        """Contact/constraint-buffer-full warnings so far on the worker datas (cumulative)."""
+        return sum(int(d.warning[w].number) for d in (datas or self._datas) for w in self._OVERFLOW)
 
     def step_nominal(self, controls: np.ndarray) -> NominalTrajectory:
         """Execute ``controls`` (h, nu) in the nominal world with guidance off (see interface)."""
@@ -270,6 +281,7 @@ class CpuBackend:
         f6 = np.zeros(6)
         d.ctrl[:] = 0.0
         t0 = float(d.time)
+        nominal_overflow = self._overflow_count([d])
         for i in range(h):
             d.ctrl[rm.robot_actuator_ids] = u[i]
             mujoco.mj_step(m, d)
@@ -296,6 +308,11 @@ class CpuBackend:
         err = self._step_errors(st, se, rows=slice(0, h))
         oq = st[0][:, rm.obj_qpos_index]
         pa, qa = rm.palm_pos_adr, rm.palm_quat_adr
+        if self._overflow_count([d]) > nominal_overflow:
+            raise ConfigError(
+                f"nominal execution between t={t0:.3f} s and t={t0 + h * self.problem.dt:.3f} s overflowed "
+                "MuJoCo's contact/constraint buffer (contacts were dropped): raise the scene's memory"
+            )
         expect = t0 + self.problem.dt * np.arange(1, h + 1)
         if np.any(np.abs(states[:h, 0] - expect) > 1e-6) or not np.all(np.isfinite(states[:h])):
             raise ConfigError(
