@@ -41,11 +41,11 @@ def idx(*names: str) -> list[int]:
 
 
 @contextlib.contextmanager
-def rig(*, firmware: FirmwareConfig = FirmwareConfig(), faults: FaultInjection = FaultInjection(),
+def rig(*, firmware: FirmwareConfig | None = None, faults: FaultInjection | None = None,
         gravity: bool = False, sniff: bool = False, start: bool = True, model=None, **cfg):
     name = f"t-{uuid.uuid4().hex[:8]}"
     clock = SimClock()
-    twin = HandTwin(name, clock=clock, firmware=firmware, faults=faults, model=model)
+    twin = HandTwin(name, clock=clock, firmware=firmware or FirmwareConfig(), faults=faults or FaultInjection(), model=model)
     sniffer = can.Bus(interface="virtual", channel=name) if sniff else None
     g = MujocoGravityModel(twin.model) if gravity else None
     drv = AllegroDriver(AllegroDriverConfig(channel=name, gravity_compensation=gravity, **cfg), clock,
