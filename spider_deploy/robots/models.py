@@ -106,6 +106,7 @@ import numpy as np
 from spider_deploy.errors import ConfigError
 from spider_deploy.robots.spec import (
     FINGERS,
+    ArmSpec,
     HandSpec,
     JointSpec,
     MountTransform,
@@ -345,11 +346,12 @@ def _add_geom_box(body: mujoco.MjsBody, name: str, center: Any, half: Any, rgba:
                   rgba=rgba, condim=contact["condim"], friction=contact["friction"], mass=0.0)
 
 
-def _add_arm(spec: mujoco.MjSpec, rs: RobotSpec) -> mujoco.MjsBody:
+def _add_arm(spec: mujoco.MjSpec, arm_spec: ArmSpec) -> mujoco.MjsBody:
     """Arm links ``<arm>_link0..7`` under the worldbody; returns link7 (with site ``flange``)."""
-    assert rs.arm is not None
     data = _asset("franka_arm.json")
-    arm = data["arms"][rs.arm.name]
+    if arm_spec.name not in data["arms"]:
+        raise ConfigError(f"no model data for arm {arm_spec.name!r} in franka_arm.json; known: {list(data['arms'])}")
+    arm = data["arms"][arm_spec.name]
     col = data["collision"]
     white, grey = [0.95, 0.95, 0.95, 1.0], [0.35, 0.35, 0.37, 1.0]
     contact = {"condim": 3, "friction": col["friction"]}
@@ -362,7 +364,7 @@ def _add_arm(spec: mujoco.MjSpec, rs: RobotSpec) -> mujoco.MjsBody:
             a, d, alpha = data["kinematics"]["dh_a_d_alpha"][i - 1]
             pos = _snap([a, -d * math.sin(alpha), d * math.cos(alpha)])
             quat = _snap([math.cos(alpha / 2), math.sin(alpha / 2), 0.0, 0.0])
-        body = parent.add_body(name=f"{rs.arm.name}_link{i}", pos=pos, quat=quat)
+        body = parent.add_body(name=f"{arm_spec.name}_link{i}", pos=pos, quat=quat)
         link = arm["links"][i]
         body.explicitinertial = True
         body.mass = link["mass"]
@@ -376,7 +378,7 @@ def _add_arm(spec: mujoco.MjSpec, rs: RobotSpec) -> mujoco.MjsBody:
             body.gravcomp = 1.0
             joint = body.add_joint(type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0.0, 0.0, 1.0])
             dyn = {k: arm[k][i - 1] for k in ("armature", "damping", "frictionloss")}
-            _set_joint_limits(joint, rs.arm.joints[i - 1], dyn, gravcomp=True)
+            _set_joint_limits(joint, arm_spec.joints[i - 1], dyn, gravcomp=True)
         prims = col["links"][i]
         for k, (p0, p1, r) in enumerate(prims.get("capsules", [])):
             body.add_geom(name=f"{body.name}_capsule{k}", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
@@ -517,7 +519,7 @@ def _own_hand_masses() -> tuple[float, float]:
 def _build_own(rs: RobotSpec, mount: MountTransform, hand_actuation: str, arm_actuation: str, timestep: float) -> mujoco.MjSpec:
     spec = _new_spec(rs.name, timestep)
     if rs.arm:
-        link7 = _add_arm(spec, rs)
+        link7 = _add_arm(spec, rs.arm)
         pos, quat = _mount_in_link7(mount)
         palm = _add_hand(spec, rs, link7, pos, quat)
         for a, b in _asset("franka_arm.json").get("exclude", []):
