@@ -192,7 +192,8 @@ def _print_summary(rrd: Path) -> None:
     s = read_rrd(rrd)
     tab = Table(title=f"{rrd} ({s.size_bytes / 1024:.0f} KiB, {s.application_id}, "
                 f"blueprint: {'yes' if s.has_blueprint else 'no'})", title_justify="left")
-    for c in ("entity", "rows", "static", "timelines", "components"):
+    tab.add_column("entity", no_wrap=True)
+    for c in ("rows", "static", "timelines", "components"):
         tab.add_column(c, justify="right" if c == "rows" else "left")
     for path in sorted(s.entities):
         e = s.entities[path]
@@ -201,7 +202,10 @@ def _print_summary(rrd: Path) -> None:
         comps = sorted({c.split(":")[0] for c in e.components})
         tab.add_row(path, str(e.rows), "yes" if e.static_rows else "", ", ".join(sorted(e.timelines)),
                     ", ".join(comps))
-    Console().print(tab)
+    con = Console()
+    if not con.is_terminal:
+        con = Console(width=200)  # a pipe or a log file: do not cut entity paths at 80 columns
+    con.print(tab)
 
 
 def _send_rrd(rrd: Path, addr: str) -> None:

@@ -141,9 +141,12 @@ class _Writer:
                                       quaternion=wxyz_to_xyzw(self.ref_obj[:, 3:], name="episode object pose")))
             self.rec.log("world/target/object", rr.TransformAxes3D(0.05), static=True)
 
-    def write_ticks(self, t, wall, qc, qm, obj=None, compute=None, overrun=None, pose_stride: int = 1) -> None:
+    def write_ticks(self, t, wall, qc, qm, obj=None, compute=None, overrun=None, pose_stride: int = 1,
+                    tick_index=None) -> None:
         """Columns for ``n`` ticks: ``t``, ``wall`` (n,) [s]; ``qc``, ``qm`` (n, J) [rad];
-        ``obj`` (n, 7) or None; ``compute`` (n,) [s]; ``overrun`` (n,) bool."""
+        ``obj`` (n, 7) or None; ``compute`` (n,) [s]; ``overrun`` (n,) bool. 3D poses and the
+        object use the ticks whose global index (``tick_index``, default 0..n-1) is a
+        multiple of ``pose_stride``, so their rate does not depend on how ticks are batched."""
         n = t.shape[0]
         if n == 0:
             return
@@ -160,7 +163,8 @@ class _Writer:
             cum = self.overruns + np.cumsum(overrun.astype(np.int64))
             self.overruns = int(cum[-1])
             self._send("plots/loop/overruns", idx, rr.Scalars.columns(scalars=cum.astype(np.float64)))
-        sel = np.arange(0, n, max(1, pose_stride))
+        ks = np.arange(n) if tick_index is None else np.asarray(tick_index)
+        sel = np.flatnonzero(ks % max(1, pose_stride) == 0)
         if obj is not None:
             sel_obj = sel[np.all(np.isfinite(obj[sel]), axis=1)]  # ticks that carry an object pose
             if sel_obj.size:
@@ -176,7 +180,7 @@ class _Writer:
                         scalars=np.linalg.norm(o[:, :3] - ref[:, :3], axis=1)))
                     self._send("plots/object/rot_err", oidx, rr.Scalars.columns(
                         scalars=geo.quat_angle(o[:, 3:], ref[:, 3:])))
-        if self.scene is not None:
+        if self.scene is not None and sel.size:
             have_obj = obj is not None and bool(np.all(np.isfinite(obj[sel])))
             free = {self.object_body: obj[sel]} if (have_obj and self.object_body) else None
             qpos = self.scene.qpos_from(self.joint_names, qm[sel], free_bodies=free)
@@ -277,7 +281,9 @@ class ExecutionRerunLogger:
         self._dropped = 0
         self._logged = 0
         self._decimate = int(decimate)
-        self._pose_stride = max(1, int(round(nominal_rate_hz / decimate / pose_rate_hz)))
+        # 3D poses every `stride` raw ticks (a multiple of `decimate`, so kept ticks carry them)
+        stride = max(1, int(round(nominal_rate_hz / pose_rate_hz)))
+        self._pose_stride = -(-stride // self._decimate) * self._decimate
         self._events: collections.deque = collections.deque(maxlen=event_capacity)
         self._events_pushed = 0
         self._events_dropped = 0
@@ -372,7 +378,7 @@ class ExecutionRerunLogger:
             ks, t, wall, qc, qm, obj, comp, ovr = b
             o = obj if np.any(np.isfinite(obj[:, 0])) else None
             self._writer.write_ticks(t, wall, qc, qm, obj=o, compute=comp, overrun=ovr,
-                                     pose_stride=self._pose_stride)
+                                     pose_stride=self._pose_stride, tick_index=ks)
             self._logged += int(ks.size)
             self._last_t, self._last_wall = float(t[-1]), float(wall[-1])
         with self._ev_lock:

@@ -165,7 +165,11 @@ def print_tables(*tables: Table, console: Console | None = None) -> None:
 def _figure(w: float, h: float):
     from matplotlib.figure import Figure
 
-    return Figure(figsize=(w, h), dpi=_DPI, layout="constrained")
+    # fixed margins: constrained layout doubles the drawing time
+    fig = Figure(figsize=(w, h), dpi=_DPI)
+    fig.subplots_adjust(left=0.07, right=0.93, top=1.0 - 0.55 / h, bottom=0.45 / h + 0.02,
+                        hspace=0.6, wspace=0.3)
+    return fig
 
 
 def _save(fig, path: str | Path) -> Path:
@@ -231,12 +235,15 @@ def retarget_figure(
     groups = joint_groups(joint_names)
     rows = 3 if ablation else 2
     fig = _figure(max(10.0, 2.6 * len(groups)), 3.0 * rows)
-    fig.suptitle(title)
-    gs = fig.add_gridspec(rows, len(groups))
-    _object_panel(fig.add_subplot(gs[0, :]), times, object_pos_err, object_rot_err, "object error")
+    fig.suptitle(title, y=1.0 - 0.08 / fig.get_figheight())
+    gs = fig.add_gridspec(rows, 1)
+    _object_panel(fig.add_subplot(gs[0, 0]), times, object_pos_err, object_rot_err, "object error")
+    row = gs[1, 0].subgridspec(1, len(groups), wspace=0.3)
     rt = times if ref_times is None else np.asarray(ref_times, dtype=np.float64)
+    first = None
     for c, g in enumerate(groups):
-        ax = fig.add_subplot(gs[1, c])
+        ax = fig.add_subplot(row[0, c])
+        first = first or ax
         for j, n in enumerate(joint_names):
             if joint_group(n) != g:
                 continue
@@ -247,9 +254,10 @@ def retarget_figure(
         ax.set_xlabel("time [s]")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6, loc="best")
-    fig.axes[1].set_ylabel("joint position [rad]")
+    if first is not None:
+        first.set_ylabel("joint position [rad]")
     if ablation:
-        _ablation_panel(fig.add_subplot(gs[2, :]), ablation)
+        _ablation_panel(fig.add_subplot(gs[2, 0]), ablation)
     return _save(fig, path)
 
 
@@ -273,10 +281,11 @@ def execution_figure(
     err = np.asarray(q_cmd, dtype=np.float64) - np.asarray(q_meas, dtype=np.float64)
     groups = joint_groups(joint_names)
     fig = _figure(max(11.0, 2.6 * len(groups)), 9.0)
-    fig.suptitle(title)
-    gs = fig.add_gridspec(3, max(len(groups), 2))
+    fig.suptitle(title, y=1.0 - 0.08 / fig.get_figheight())
+    gs = fig.add_gridspec(3, 1)
+    top = gs[0, 0].subgridspec(1, len(groups), wspace=0.3)
     for c, g in enumerate(groups):
-        ax = fig.add_subplot(gs[0, c])
+        ax = fig.add_subplot(top[0, c])
         for j, n in enumerate(joint_names):
             if joint_group(n) == g:
                 ax.plot(t, err[:, j] * 1e3, lw=0.9, label=n)
@@ -285,7 +294,7 @@ def execution_figure(
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6, loc="best")
     fig.axes[0].set_ylabel("tracking error [mrad]")
-    ax = fig.add_subplot(gs[1, :])
+    ax = fig.add_subplot(gs[1, 0])
     x = np.arange(len(stats))
     ax.bar(x - 0.2, [s.max * 1e3 for s in stats], 0.4, label="max |err|", color="tab:red")
     ax.bar(x + 0.2, [s.rms * 1e3 for s in stats], 0.4, label="RMS", color="tab:blue")
@@ -294,14 +303,14 @@ def execution_figure(
     ax.set_title("per-joint tracking error", fontsize=9)
     ax.legend(fontsize=7)
     ax.grid(axis="y", alpha=0.3)
-    half = max(len(groups), 2) // 2
-    ax = fig.add_subplot(gs[2, :half])
+    bottom = gs[2, 0].subgridspec(1, 2, wspace=0.35)
+    ax = fig.add_subplot(bottom[0, 0])
     if object_pos_err is not None and object_rot_err is not None:
         _object_panel(ax, t[: len(object_pos_err)], object_pos_err, object_rot_err, "twin object vs episode")
     else:
         ax.text(0.5, 0.5, "no object pose in this log", ha="center", va="center", transform=ax.transAxes)
         ax.set_axis_off()
-    ax = fig.add_subplot(gs[2, half:])
+    ax = fig.add_subplot(bottom[0, 1])
     if compute_s is not None:
         c = np.asarray(compute_s, dtype=np.float64) * 1e3
         ax.plot(t, c, lw=0.6, color="tab:green", label="compute")

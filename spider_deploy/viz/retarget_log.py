@@ -361,7 +361,7 @@ def free_body_name(model) -> str | None:
     """The one body with a free joint in ``model`` (the object), or None if not exactly one."""
     import mujoco
 
-    bodies = {int(model.jnt_bodyid[j]) for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE}
+    bodies = {int(model.jnt_bodyid[j]) for j in range(model.njnt) if int(model.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_FREE)}
     if len(bodies) != 1:
         return None
     return mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, bodies.pop())

@@ -224,14 +224,14 @@ class SceneLogger:
             jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, jn)
             if jid < 0:
                 raise ConfigError(f"joint {jn!r} not in the model; valid: {valid}")
-            if m.jnt_type[jid] not in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
+            if int(m.jnt_type[jid]) not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
                 raise ConfigError(f"joint {jn!r}: only hinge/slide joints take a scalar value")
             qpos[:, m.jnt_qposadr[jid]] = q[:, k]
         for bname, pose in (free_bodies or {}).items():
             bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, bname)
             if bid < 0:
                 raise ConfigError(f"body {bname!r} not in the model; valid: {self.body_names}")
-            jids = [j for j in range(m.njnt) if m.jnt_bodyid[j] == bid and m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+            jids = [j for j in range(m.njnt) if m.jnt_bodyid[j] == bid and int(m.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_FREE)]
             if not jids:
                 raise ConfigError(f"body {bname!r} has no free joint")
             pose = np.asarray(pose, dtype=np.float64)
