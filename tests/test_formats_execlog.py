@@ -73,7 +73,7 @@ def test_chunks_then_consolidated(tmp_path, background):
         write_ticks(w, clock, 0, 1200)
         w.event(0.3, "info", "streamer", "start")
         # 1200 ticks at 1 ms: hand-offs at 0.5 s and 1.0 s
-        assert w.chunks_written == 2
+        assert w.chunks_handed_off == 2
         assert w.rows_written == 1200
         write_ticks(w, clock, 1200, 1800)
         w.fault(2.5, "safety", "joint panda_joint4 velocity 2.61 rad/s exceeds limit 2.175")

@@ -22,6 +22,7 @@ import os
 import pathlib
 import re
 import tempfile
+import time
 import zipfile
 from collections.abc import Iterable, Mapping
 from typing import Any
@@ -388,12 +389,28 @@ def _to_entry(key: str, value: Any) -> np.ndarray:
     return arr
 
 
+def _savez_yielding(f: Any, arrays: Mapping[str, np.ndarray]) -> None:
+    """Uncompressed .npz like ``np.savez``, giving up the GIL between entries.
+
+    A background writer that holds the GIL through a whole archive can stall a real-time
+    thread for up to the interpreter's switch interval (5 ms); ``time.sleep(0)`` after each
+    entry lets a waiting thread run at once.
+    """
+    with zipfile.ZipFile(f, mode="w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for k, a in arrays.items():
+            with zf.open(k + ".npy", mode="w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, np.asanyarray(a), allow_pickle=False)
+            time.sleep(0)
+
+
 def write_npz_atomic(path: PathLike, entries: Mapping[str, Any], *, compress: bool = True,
-                     fsync: bool = True) -> pathlib.Path:
+                     fsync: bool = True, cooperative: bool = False) -> pathlib.Path:
     """Write ``entries`` as an ``.npz`` to ``path`` atomically (tmp file + rename).
 
     Values: str (0-d unicode), sequences of str (1-d unicode), numeric/bool arrays.
     The temporary file lives in the target directory and is removed on failure.
+    ``cooperative`` (uncompressed only): yield the GIL between entries, for writers on a
+    background thread beside a real-time loop.
     """
     path = pathlib.Path(path)
     arrays = {k: _to_entry(k, v) for k, v in entries.items()}
@@ -401,7 +418,10 @@ def write_npz_atomic(path: PathLike, entries: Mapping[str, Any], *, compress: bo
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            (np.savez_compressed if compress else np.savez)(f, **arrays)
+            if cooperative and not compress:
+                _savez_yielding(f, arrays)
+            else:
+                (np.savez_compressed if compress else np.savez)(f, **arrays)
             f.flush()
             if fsync:
                 os.fsync(f.fileno())

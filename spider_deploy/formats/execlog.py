@@ -11,10 +11,14 @@ into the final ``<path>`` (atomically) and removes ``<path>.parts/``.
 
 **Threading**: one thread — the control loop — calls ``append``/``event``/``flush``/
 ``close``; the writer is not thread-safe beyond that. It owns one background I/O thread
-(``background=True``), joined by ``close``. An I/O failure in that thread is raised from
-the next hand-off (``append`` at a flush point, ``flush``, or ``close``). Non-finite values
-and times that do not increase are detected per block at hand-off and raise
-:class:`FormatError` naming the field and the tick.
+(``background=True``), joined by ``close``. A hand-off costs the control thread O(1) (swap
+in a spare block, enqueue the full one); converting, checking and writing happen on the
+I/O thread. Non-finite values and times that do not increase are found there and raise
+:class:`FormatError` naming the field and the tick; that error, or an I/O failure, is
+raised in the control thread from the next hand-off (``append`` at a flush point,
+``flush``, ``event`` of level error/fault, or ``close``). After such an error nothing more
+is written; ``close`` raises it and leaves the parts directory for :func:`load_execlog`.
+With ``background=False`` the same happens synchronously inside the hand-off.
 
 **Reading** (:func:`load_execlog`): a consolidated file, or — after a crash — the parts
 directory (``complete=False``). :func:`recover_execlog` turns a parts directory into the
@@ -419,16 +423,20 @@ class ExecLogWriter:
         self._blk = _Block(block_rows, self._na, self._nh, self._has_obj)
         self._n = 0
         self._rows_total = 0
-        self._last_t = -np.inf
+        self._last_t = -np.inf  # owned by the writing side (I/O thread)
+        self._t_handed: float = 0.0
+        self._written = 0
         self._events: list[tuple[float, str, str, str]] = []
         self._chunk = 0
         self._next_flush = clock() + self._flush_s
         self._closed = False
         self._error: BaseException | None = None
-        self._queue: queue.SimpleQueue[dict[str, Any] | None] | None = None
+        self._queue: queue.SimpleQueue[Any] | None = None
+        self._spare: queue.SimpleQueue[_Block] = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
         if background:
             self._queue = queue.SimpleQueue()
+            self._spare.put(_Block(block_rows, self._na, self._nh, self._has_obj))
             self._thread = threading.Thread(target=self._io_loop, args=(self._queue,),
                                             name=f"execlog-io:{self.path.name}", daemon=True)
             self._thread.start()
@@ -506,8 +514,8 @@ class ExecLogWriter:
         return self._rows_total + self._n
 
     @property
-    def chunks_written(self) -> int:
-        """Chunks handed off so far."""
+    def chunks_handed_off(self) -> int:
+        """Chunks handed off to be written so far (written ones may lag behind)."""
         return self._chunk
 
     def flush(self) -> None:
@@ -533,44 +541,65 @@ class ExecLogWriter:
             raise err
 
     def _handoff(self) -> None:
+        """Pass the current block and events on (to the I/O thread, or write them now).
+
+        In the control thread this is O(1): swap in a spare block and enqueue the full one.
+        Conversion, checks and the file write happen on the I/O thread; a problem found
+        there is raised from a later hand-off.
+        """
         self._raise_io_error()
         n = self._n
         self._next_flush = self._clock() + self._flush_s
         if n == 0 and not self._events:
             return
-        b = self._blk
-        try:
-            t = np.array(b.t, dtype=np.float64).reshape(n)
-            compute = np.array(b.compute, dtype=np.float64).reshape(n)
-            overrun = np.array(b.overrun, dtype=bool).reshape(n)
-        except (TypeError, ValueError) as err:
-            raise FormatError(f"{self.path.name}: a tick time, compute_s or overrun value is not a number") from err
-        chunk: dict[str, Any] = {
-            "format": _CHUNK_FORMAT,
-            "index": np.int64(self._chunk),
-            "t": t, "arm_q_cmd": b.arm_cmd[:n], "arm_q_meas": b.arm_meas[:n],
-            "hand_q_cmd": b.hand_cmd[:n], "hand_q_meas": b.hand_meas[:n],
-            "compute_s": compute, "overrun": overrun,
-            "event_t": np.array([e[0] for e in self._events], dtype=np.float64),
-            "event_level": [e[1] for e in self._events],
-            "event_source": [e[2] for e in self._events],
-            "event_text": [e[3] for e in self._events],
-        }
-        if b.obj is not None:
-            chunk["object_pose_twin"] = b.obj[:n]
-        self._check_block(chunk, n)
-        # new block for the next rows; the old one now belongs to the I/O thread
-        self._blk = _Block(self._rows, self._na, self._nh, self._has_obj)
+        item = (self._rows_total, n, self._blk, self._events)
+        if n:
+            self._t_handed = self._blk.t[-1]
         self._rows_total += n
         self._n = 0
         self._events = []
         self._chunk += 1
         if self._queue is not None:
-            self._queue.put(chunk)
+            try:
+                self._blk = self._spare.get_nowait()
+            except queue.Empty:
+                self._blk = _Block(self._rows, self._na, self._nh, self._has_obj)
+            self._queue.put(item)
         else:
-            self._write_chunk(chunk)
+            self._blk = _Block(self._rows, self._na, self._nh, self._has_obj)
+            self._write_item(item)
 
-    def _check_block(self, chunk: dict[str, Any], n: int) -> None:
+    def _write_item(self, item: tuple[int, int, _Block, list[tuple[float, str, str, str]]]) -> None:
+        first_row, n, b, events = item
+        index = self._written  # consecutive on disk: only successful writes take a number
+        try:
+            t = np.array(b.t, dtype=np.float64).reshape(n)
+            compute = np.array(b.compute, dtype=np.float64).reshape(n)
+            overrun = np.array(b.overrun, dtype=bool).reshape(n)
+        except (TypeError, ValueError) as err:
+            raise FormatError(
+                f"{self.path.name}: ticks {first_row}..{first_row + n - 1}: a tick time, compute_s or "
+                "overrun value is not a number"
+            ) from err
+        chunk: dict[str, Any] = {
+            "format": _CHUNK_FORMAT,
+            "index": np.int64(index),
+            "t": t, "arm_q_cmd": b.arm_cmd[:n], "arm_q_meas": b.arm_meas[:n],
+            "hand_q_cmd": b.hand_cmd[:n], "hand_q_meas": b.hand_meas[:n],
+            "compute_s": compute, "overrun": overrun,
+            "event_t": np.array([e[0] for e in events], dtype=np.float64),
+            "event_level": [e[1] for e in events],
+            "event_source": [e[2] for e in events],
+            "event_text": [e[3] for e in events],
+        }
+        if b.obj is not None:
+            chunk["object_pose_twin"] = b.obj[:n]
+        self._check_chunk(chunk, first_row, n)
+        write_npz_atomic(self.parts / f"chunk_{index:06d}.npz", chunk, compress=False, fsync=self._fsync,
+                         cooperative=self._queue is not None)
+        self._written += 1
+
+    def _check_chunk(self, chunk: dict[str, Any], first_row: int, n: int) -> None:
         for k in ("t", "arm_q_cmd", "arm_q_meas", "hand_q_cmd", "hand_q_meas", "compute_s", "object_pose_twin"):
             a = chunk.get(k)
             if a is None or a.size == 0:
@@ -579,9 +608,11 @@ class ExecLogWriter:
             if not fin.all():
                 row = int(np.argwhere(~fin)[0][0])
                 raise FormatError(
-                    f"{self.path.name}: field '{k}' has a non-finite value at tick {self._rows_total + row} "
+                    f"{self.path.name}: field '{k}' has a non-finite value at tick {first_row + row} "
                     f"(t={chunk['t'][row]:.6f} s)"
                 )
+        if not np.isfinite(chunk["event_t"]).all():
+            raise FormatError(f"{self.path.name}: an event time is not finite")
         t = chunk["t"]
         if n:
             prev = np.concatenate([[self._last_t], t[:-1]])
@@ -590,25 +621,23 @@ class ExecLogWriter:
                 i = int(bad[0])
                 raise FormatError(
                     f"{self.path.name}: field 't' is not strictly increasing: {t[i]:.9g} at tick "
-                    f"{self._rows_total + i} after {prev[i]:.9g}"
+                    f"{first_row + i} after {prev[i]:.9g}"
                 )
             self._last_t = float(t[-1])
 
-    def _write_chunk(self, chunk: dict[str, Any]) -> None:
-        write_npz_atomic(self.parts / f"chunk_{int(chunk['index']):06d}.npz", chunk, compress=False,
-                         fsync=self._fsync)
-
-    def _io_loop(self, q: queue.SimpleQueue[dict[str, Any] | None]) -> None:
+    def _io_loop(self, q: queue.SimpleQueue[Any]) -> None:
         while True:
-            chunk = q.get()
-            if chunk is None:
+            item = q.get()
+            if item is None:
                 return
             if self._error is not None:
                 continue  # keep draining; the first error is reported
             try:
-                self._write_chunk(chunk)
+                self._write_item(item)
             except BaseException as err:  # reported to the control thread at the next hand-off
                 self._error = err
+            # a fresh spare block, allocated here rather than in the control thread
+            self._spare.put(_Block(self._rows, self._na, self._nh, self._has_obj))
 
     def close(self, exc: BaseException | None = None) -> None:
         """Write what is left, stop the I/O thread, consolidate into ``path``. Idempotent.
@@ -622,7 +651,7 @@ class ExecLogWriter:
         handoff_error: BaseException | None = None
         try:
             if exc is not None:
-                t_last = self._blk.t[-1] if self._n else (self._last_t if np.isfinite(self._last_t) else 0.0)
+                t_last = self._blk.t[-1] if self._n else self._t_handed
                 self._events.append((float(t_last), "error", "execlog", f"closed by exception: {type(exc).__name__}: {exc}"))
             self._handoff()
         except BaseException as err:  # still stop the thread and keep what is on disk
