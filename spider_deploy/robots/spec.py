@@ -130,11 +130,17 @@ class HandSpec:
     kp_pwm_per_rad: float = 4000.0  # public driver gain [PWM/rad]
     kd_pwm_s_per_rad: float = 200.0  # public driver range 150..300 [PWM·s/rad]
     side: str = "right"
+    version: str = "v4"  # selects pwm_full_scale
     source: str = ""
 
     @property
     def joint_names(self) -> tuple[str, ...]:
         return tuple(j.name for j in self.joints)
+
+    @property
+    def pwm_scale(self) -> int:
+        """PWM counts at normalized torque 1.0 for this hand's :attr:`version`."""
+        return self.pwm_full_scale[self.version]
 
     def can_index(self, finger: int, joint: int) -> int:
         """Index into :attr:`joints` of joint ``joint`` (0..3) of CAN finger ``finger`` (0..3)."""
@@ -154,12 +160,14 @@ class MountTransform:
 
     ``pos`` [m] and ``quat`` (w, x, y, z). The hand base frame is the one the hand MJCF
     defines at the palm's mounting face: +z out of the palm toward the fingers' bases,
-    +x toward the palm side (where fingers flex). Default: a 15 mm adapter plate, hand
-    rotated so the palm faces the flange's +x.
+    +x out of the palm front (the flexion side), +y toward index and thumb (see
+    :mod:`spider_deploy.robots.models`). Default: a 15 mm adapter plate and the hand turned
+    −45° about the flange z axis, the Franka Hand / libfranka end-effector convention, so at
+    the arm's home pose the palm faces the robot's +x with the thumb toward −y.
     """
 
     pos: tuple[float, float, float] = (0.0, 0.0, 0.015)
-    quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    quat: tuple[float, float, float, float] = (0.9238795325112867, 0.0, 0.0, -0.3826834323650898)
 
     def __post_init__(self) -> None:
         n = math.sqrt(sum(c * c for c in self.quat))
@@ -302,8 +310,9 @@ ALLEGRO_V4_RIGHT = HandSpec(
     "acc/jerk are project streaming limits",
 )
 
-# Virtual wrist of allegro_floating: 3 world-aligned slides, then 3 hinges about the
-# world x, y, z axes applied in that order (so qpos[3:6] are intrinsic x-y-z angles).
+# Virtual wrist of allegro_floating: 3 world-aligned slides, then 3 hinges, each about the
+# palm's axis as rotated by the hinges before it: R_palm = Rx(q3) · Ry(q4) · Rz(q5)
+# (intrinsic x-y-z angles), p_palm = q[0:3].
 _WRIST = (
     JointSpec("wrist_x", -2.0, 2.0, 2.0, 20.0, 2000.0, 200.0),
     JointSpec("wrist_y", -2.0, 2.0, 2.0, 20.0, 2000.0, 200.0),
