@@ -161,3 +161,42 @@ def make_twin(robot_name: str = "franka_allegro", realtime: bool = False, dynami
     twin = Twin(standin_model(robot_name, **kw), spec, realtime=realtime, dynamics=dynamics)
     twin.set_state(arm_q=np.array(spec.arm.home), hand_q=spec.home[len(spec.arm.joints):])
     return twin
+
+
+def synthetic_episode(robot_name: str = "franka_allegro", *, duration: float = 1.0, dt: float = 0.01,
+                      arm_amp=(0.25, -0.15, 0.15, 0.2, 0.25, -0.25, 0.3), hand_amp: float = 0.3,
+                      start_offset=None, object_pose=(0.55, 0.0, 0.03, 1.0, 0.0, 0.0, 0.0),
+                      model_identity=("standin", "0" * 64), table_height: float = 0.0):
+    """A smooth episode from the spec's home pose: q = home + amp · (1 - cos(2π t / T)) / 2.
+
+    Returns a real :class:`~spider_deploy.formats.episode.Episode` (starts and ends at rest).
+    """
+    from spider_deploy.formats import ModelIdentity
+    from spider_deploy.formats.episode import Episode
+
+    spec = get_robot_spec(robot_name)
+    n = spec.n_joints
+    N = int(round(duration / dt)) + 1
+    t = np.arange(N) * dt
+    s = 0.5 * (1 - np.cos(2 * np.pi * t / duration))
+    sd = 0.5 * (2 * np.pi / duration) * np.sin(2 * np.pi * t / duration)
+    home = spec.home.copy()
+    if start_offset is not None:
+        home[:7] += np.asarray(start_offset)
+    amp = np.zeros(n)
+    amp[:7] = arm_amp
+    amp[7:] = hand_amp
+    q = home + s[:, None] * amp
+    qd = sd[:, None] * amp
+    lim = spec.limits()
+    q = np.clip(q, lim["lower"] + 0.03, lim["upper"] - 0.03)
+    tips = spec.fingertip_sites
+    return Episode(
+        dt=dt, times=t, joint_names=spec.joint_names, q=q, qd=qd, tau_ff=np.zeros((N, n)),
+        object_pose=np.tile(np.asarray(object_pose, dtype=float), (N, 1)), tip_names=tips,
+        tip_contact=np.zeros((N, len(tips)), dtype=bool), contact_links=(),
+        contact_wrench=np.zeros((N, 0, 6)), robot_name=robot_name,
+        model=ModelIdentity(*model_identity), placement=np.array([0, 0, 0, 1.0, 0, 0, 0]),
+        table_height=table_height,
+        provenance={"demo_hash": "1" * 64, "tool_version": "test"},
+    )

@@ -78,22 +78,36 @@ class JointMotionChecker:
         self.pos_dependent = arm.position_dependent_velocity
         n = len(self.names)
         self.q_prev = np.zeros(n)
-        self.dq = np.zeros(n)
-        self.ddq = np.zeros(n)
-        self.dddq = np.zeros(n)
-        self._dq_prev = np.zeros(n)
-        self._ddq_prev = np.zeros(n)
+        # rows: velocity, acceleration, jerk of the last command / the one before (swapped)
+        self._D = np.zeros((3, n))
+        self._Dp = np.zeros((3, n))
+        self._T = np.zeros((3, n))
+        self._L = np.stack([self.vel, self.acc, self.jerk])
+        self._mid = 0.5 * (self.lower + self.upper)
+        self._half = 0.5 * (self.upper - self.lower)
         self._tmp = np.zeros(n)
         self._vlim = self.vel.copy()
         self.last_q = np.zeros(n)
         self.last_flags = 0
 
+    @property
+    def dq(self) -> np.ndarray:
+        """Backward-difference velocity of the last command [rad/s] (n,)."""
+        return self._D[0]
+
+    @property
+    def ddq(self) -> np.ndarray:
+        return self._D[1]
+
+    @property
+    def dddq(self) -> np.ndarray:
+        return self._D[2]
+
     def reset(self, q_c: np.ndarray) -> None:
         """Start a stream from the commanded pose ``q_c`` [rad] (7,), at rest."""
         self.q_prev[:] = q_c
-        self.dq[:] = 0.0
-        self.ddq[:] = 0.0
-        self.dddq[:] = 0.0
+        self._D[:] = 0.0
+        self._Dp[:] = 0.0
         self.last_flags = 0
 
     def velocity_limit(self, q: np.ndarray) -> np.ndarray:
@@ -104,31 +118,35 @@ class JointMotionChecker:
 
     def check(self, q: np.ndarray) -> int:
         """Check the next command ``q`` [rad] (7,); return a ``CHECK_*`` bit mask."""
-        flags = 0
-        t = self._tmp
-        self.last_q[:] = q
-        self._dq_prev[:] = self.dq
-        self._ddq_prev[:] = self.ddq
-        np.subtract(q, self.q_prev, out=self.dq)
-        self.dq *= self.inv_dt
-        np.subtract(self.dq, self._dq_prev, out=self.ddq)
-        self.ddq *= self.inv_dt
-        np.subtract(self.ddq, self._ddq_prev, out=self.dddq)
-        self.dddq *= self.inv_dt
+        self._D, self._Dp = self._Dp, self._D
+        D, Dp, T, inv = self._D, self._Dp, self._T, self.inv_dt
+        np.subtract(q, self.q_prev, out=D[0])
+        D[0] *= inv
+        np.subtract(D[0], Dp[0], out=D[1])
+        D[1] *= inv
+        np.subtract(D[1], Dp[1], out=D[2])
+        D[2] *= inv
         self.q_prev[:] = q
-        if not np.isfinite(self.dddq).all():
+        if self.pos_dependent:
+            self._L[0] = self.velocity_limit(q)
+        np.abs(D, out=T)
+        np.subtract(q, self._mid, out=self._tmp)
+        np.abs(self._tmp, out=self._tmp)
+        if (T <= self._L).all() and (self._tmp <= self._half).all():
+            self.last_flags = 0
+            return 0  # the common case: 10 array operations
+        self.last_q[:] = q
+        if not np.isfinite(T).all() or not np.isfinite(q).all():
             self.last_flags = CHECK_NONFINITE
             return CHECK_NONFINITE
-        if (q < self.lower).any() or (q > self.upper).any():
+        flags = 0
+        if (self._tmp > self._half).any():
             flags |= CHECK_POS
-        np.abs(self.dq, out=t)
-        if (t > self.velocity_limit(q)).any():
+        if (T[0] > self._L[0]).any():
             flags |= CHECK_VEL
-        np.abs(self.ddq, out=t)
-        if (t > self.acc).any():
+        if (T[1] > self._L[1]).any():
             flags |= CHECK_ACC
-        np.abs(self.dddq, out=t)
-        if (t > self.jerk).any():
+        if (T[2] > self._L[2]).any():
             flags |= CHECK_JERK
         self.last_flags = flags
         return flags
@@ -139,7 +157,7 @@ class JointMotionChecker:
         out: list[dict] = []
         q = self.last_q
         if flags & CHECK_NONFINITE:
-            for i in np.nonzero(~np.isfinite(self.dddq))[0]:
+            for i in np.nonzero(~(np.isfinite(self.dddq) & np.isfinite(q)))[0]:
                 out.append(dict(joint=self.names[i], quantity="position (non-finite)",
                                 value=float(q[i]), limit=None, unit="rad",
                                 flag=CHECK_FLAGS[CHECK_NONFINITE][0]))

@@ -35,6 +35,7 @@ from spider_deploy.robots.spec import RobotSpec
 __all__ = [
     "TWIN_DT",
     "Twin",
+    "build_twin_model",
     "TwinDevice",
     "TwinDynamics",
     "load_twin_dynamics",
@@ -103,6 +104,61 @@ def load_twin_dynamics(path: str | pathlib.Path) -> TwinDynamics:
     return from_dict(TwinDynamics, data)
 
 
+def _quat_conj(q: np.ndarray) -> np.ndarray:
+    return np.array([q[0], -q[1], -q[2], -q[3]])
+
+
+def build_twin_model(
+    robot_name: str,
+    *,
+    table_height: float = 0.0,
+    object_pose: np.ndarray | None = None,
+    object_vertices: np.ndarray | None = None,
+    object_faces: np.ndarray | None = None,
+    object_density: float = 500.0,
+    table_size: tuple[float, float] = (1.2, 1.6),
+    table_center_xy: tuple[float, float] = (0.6, 0.0),
+) -> mujoco.MjModel:
+    """Robot + table + object at 1 kHz, arm and hand torque-driven, for the twin.
+
+    Uses ``spider_deploy.scene`` when it provides ``twin_mjspec``/``scene_mjspec``; else
+    assembles the project's robot model (``spider_deploy.robots.models.robot_mjspec`` with
+    ``arm_actuation="torque"``, ``hand_actuation="torque"``, ``timestep=0.001``) with a table
+    (box, top at ``table_height`` [m], ``table_size`` [m] centred at ``table_center_xy``)
+    and a free ``object`` body: the episode's mesh when given (``object_vertices`` (V, 3)
+    [m] in the object frame, ``object_faces`` (F, 3)), else a 5 cm box, at ``object_pose``
+    (7,) (xyz + wxyz, world = robot base frame), density [kg/m³].
+    """
+    try:
+        from spider_deploy.robots.models import robot_mjspec
+    except ImportError as err:
+        raise ConfigError(f"the twin needs the project's robot models ({err})") from err
+    spec = robot_mjspec(robot_name, arm_actuation="torque", hand_actuation="torque", timestep=TWIN_DT)
+    spec.modelname = f"twin_{robot_name}"
+    wb = spec.worldbody
+    sx, sy = table_size
+    cx, cy = table_center_xy
+    wb.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[sx / 2, sy / 2, 0.02],
+                pos=[cx, cy, table_height - 0.02], rgba=[0.55, 0.45, 0.35, 1.0],
+                friction=[0.8, 0.01, 0.001])
+    pose = np.array([0.5, 0.0, table_height + 0.05, 1.0, 0.0, 0.0, 0.0]) if object_pose is None \
+        else np.asarray(object_pose, dtype=float)
+    body = wb.add_body(name="object", pos=pose[:3].tolist(), quat=pose[3:].tolist())
+    body.add_freejoint(name="object_free")
+    if object_vertices is not None and object_faces is not None:
+        spec.add_mesh(name="object_mesh", uservert=np.asarray(object_vertices, dtype=float).ravel().tolist(),
+                      userface=np.asarray(object_faces, dtype=np.int32).ravel().tolist())
+        body.add_geom(name="object_geom", type=mujoco.mjtGeom.mjGEOM_MESH, meshname="object_mesh",
+                      density=object_density, friction=[1.0, 0.01, 0.001], condim=4, rgba=[0.9, 0.7, 0.1, 1.0])
+    else:
+        body.add_geom(name="object_geom", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.025, 0.025, 0.025],
+                      density=object_density, friction=[1.0, 0.01, 0.001], condim=4, rgba=[0.9, 0.7, 0.1, 1.0])
+    try:
+        return spec.compile()
+    except ValueError as err:
+        raise ConfigError(f"twin scene for {robot_name} does not compile: {err}") from err
+
+
 class TwinDevice(Protocol):
     """Something that runs inside every twin step (the Franka server, the hand firmware)."""
 
@@ -169,6 +225,9 @@ class Twin:
         self.hand_qadr = model.jnt_qposadr[hand_j].astype(int)
         self.hand_dadr = model.jnt_dofadr[hand_j].astype(int)
         self._check_arm_actuators(arm_j)
+        # The emulated Franka controller compensates gravity of the whole robot tree
+        # (qfrc_bias); model-side gravity compensation would count it twice.
+        model.body_gravcomp[:] = 0.0
         self.object_body = -1
         self.object_qadr = -1
         self.object_dadr = -1
@@ -184,6 +243,7 @@ class Twin:
             self.object_dadr = int(model.jnt_dofadr[jadr])
         # Disturbance forces (fault injection, tests): generalized force, added each step.
         self.qfrc_disturbance = np.zeros(model.nv)
+        self._joint_torque = np.zeros(model.nv)
         self._push: tuple[int, np.ndarray] | None = None
         self._impedance_damping = np.zeros(7)
         self._physical_arm_damping = model.dof_damping[self.arm_dadr].copy()
@@ -335,15 +395,24 @@ class Twin:
         injection and tests (a push the robot's collision detection should see)."""
         if body is None or force is None or not np.any(force):
             self._push = None
-            self.qfrc_disturbance[:] = 0.0
-            return
-        b = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, body)
-        if b < 0:
-            raise ConfigError(f"twin model has no body {body!r}")
-        self._push = (int(b), np.asarray(force, dtype=float).copy())
+        else:
+            b = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, body)
+            if b < 0:
+                raise ConfigError(f"twin model has no body {body!r}")
+            self._push = (int(b), np.asarray(force, dtype=float).copy())
+        self._update_push()
+
+    def disturb_joint(self, joint: str, torque: float) -> None:
+        """Apply a constant external torque [N·m] to ``joint`` from now on (0 removes it);
+        e.g. a finger blocked by an obstacle."""
+        j = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, joint)
+        if j < 0:
+            raise ConfigError(f"twin model has no joint {joint!r}")
+        self._joint_torque[self.model.jnt_dofadr[j]] = float(torque)
+        self._update_push()
 
     def _update_push(self) -> None:
-        self.qfrc_disturbance[:] = 0.0
+        self.qfrc_disturbance[:] = self._joint_torque
         if self._push is None:
             return
         b, f = self._push

@@ -1,0 +1,163 @@
+"""Per-tick cost of the streamer, and 1 kHz period jitter in real time.
+
+Three measurements (``python benchmarks/stream_tick.py [--seconds S] [--json OUT]``):
+
+1. ``isolated``: the streamer's loop (spline + ruckig arm/hand filters + the robot's
+   limit checks + monitors + execution log) against an ideal arm and hand that answer at
+   once, so only the streamer's own compute is timed (thread CPU time per tick: the
+   time from ``readOnce`` returning to the next ``readOnce``).
+2. ``lockstep``: a dry-run on the twin in lockstep (real Allegro driver on the virtual
+   CAN bus + emulated firmware): per-tick compute with and without the hand driver's calls.
+3. ``realtime``: the same dry-run paced by the wall clock at 1 kHz: period jitter
+   (``|period - 1 ms|``) and compute (wall time) per tick.
+
+Target: p99 of the streamer's compute < 100 µs (libfranka's budget is ≈ 300 µs).
+The machine's load is printed with the figures: on a shared machine every number moves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from hardware.franka.types import RobotState
+from hardware.stream import StreamConfig, Streamer, dry_run, episode_streamer_args
+from spider_deploy.formats import ModelIdentity
+from spider_deploy.formats.episode import Episode
+from spider_deploy.formats.execlog import ExecLogHeader, ExecLogWriter
+from spider_deploy.robots.spec import get_robot_spec
+
+
+def smooth_episode(robot_name: str, seconds: float, dt: float = 0.01) -> Episode:
+    """From the spec's home pose, every joint on a smooth cosine bump (starts/ends at rest)."""
+    spec = get_robot_spec(robot_name)
+    n = spec.n_joints
+    N = int(round(seconds / dt)) + 1
+    t = np.arange(N) * dt
+    w = 2 * np.pi / seconds
+    amp = np.zeros(n)
+    amp[:7] = (0.25, -0.15, 0.15, 0.2, 0.25, -0.25, 0.3)
+    amp[7:] = 0.3
+    q = spec.home + 0.5 * (1 - np.cos(w * t))[:, None] * amp
+    qd = 0.5 * w * np.sin(w * t)[:, None] * amp
+    lim = spec.limits()
+    q = np.clip(q, lim["lower"] + 0.03, lim["upper"] - 0.03)
+    tips = spec.fingertip_sites
+    from spider_deploy.robots.models import model_identity, robot_mjspec
+
+    ident = model_identity(robot_mjspec(robot_name))
+    return Episode(dt=dt, times=t, joint_names=spec.joint_names, q=q, qd=qd, tau_ff=np.zeros((N, n)),
+                   object_pose=np.tile([0.55, 0.0, 0.025, 1.0, 0.0, 0.0, 0.0], (N, 1)), tip_names=tips,
+                   tip_contact=np.zeros((N, len(tips)), dtype=bool), contact_links=(),
+                   contact_wrench=np.zeros((N, 0, 6)), robot_name=robot_name,
+                   model=ModelIdentity(ident["name"], ident["sha256"]),
+                   placement=np.array([0, 0, 0, 1.0, 0, 0, 0]), table_height=0.0,
+                   provenance={"demo_hash": "0" * 64, "tool_version": "benchmark"})
+
+
+class _IdealArm:
+    """Answers at once; measured = commanded (the streamer's work alone is timed)."""
+
+    def __init__(self, q0: np.ndarray) -> None:
+        self.state = RobotState(q=q0.copy(), q_d=q0.copy())
+        self.fault = None
+        self.cycles = 0
+
+    def read_idle(self) -> RobotState:
+        return self.state
+
+    def start(self) -> RobotState:
+        return self.state
+
+    def read(self) -> int:
+        self.cycles += 1
+        return 0
+
+    def write(self, q: np.ndarray, finished: bool = False) -> int:
+        self.state.q_d[:] = q
+        self.state.q[:] = q
+        return 0
+
+
+class _IdealHand:
+    fault = None
+    running = True
+
+    def __init__(self, q0: np.ndarray) -> None:
+        self.q = q0.copy()
+
+    def spin_once(self, timeout: float = 0.0) -> int:
+        return 0
+
+    def set_target(self, q, qd_ff=None):
+        self.q[:] = q
+        return ()
+
+    def state(self):
+        return self
+
+    def hold(self) -> None: ...
+
+    def release(self) -> None: ...
+
+
+def _pct(xs) -> dict[str, float]:
+    a = np.asarray(xs, dtype=float)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+def bench_isolated(seconds: float, tmp: str) -> dict:
+    spec = get_robot_spec("franka_allegro")
+    ep = smooth_episode(spec.name, seconds)
+    arm, hand = _IdealArm(np.array(ep.q[0, :7])), _IdealHand(np.array(ep.q[0, 7:]))
+    header = ExecLogHeader(episode_hash=ep.content_hash, robot_name=spec.name, model=ep.model, mode="dry-run",
+                           arm_joint_names=spec.arm.joint_names, hand_joint_names=spec.hand.joint_names,
+                           start_wall_time=time.time(), has_object_pose=True)
+    obj = np.array([0.55, 0.0, 0.025, 1.0, 0.0, 0.0, 0.0])
+    with ExecLogWriter(os.path.join(tmp, "iso.npz"), header) as log:
+        st = Streamer(spec, arm=arm, hand=hand, config=StreamConfig(install_signal_handlers=False), log=log,
+                      observer=lambda: obj, clock_now=time.thread_time, **episode_streamer_args(ep))
+        res = st.run()
+    return {"ticks": res.ticks, "completed": res.completed, "compute_us": res.compute_us,
+            "limit_violations": res.limit_violations}
+
+
+def bench_twin(seconds: float, tmp: str, realtime: bool) -> dict:
+    ep = smooth_episode("franka_allegro", seconds)
+    r = dry_run(ep, log_path=os.path.join(tmp, f"twin_{realtime}.npz"), realtime=realtime,
+                config=StreamConfig(install_signal_handlers=False))
+    rep = r.report()
+    keep = ("completed", "stop_reason", "ticks", "overruns", "limit_violations", "compute_us",
+            "stream_compute_us", "hand_io_us", "period_jitter_us", "wall_s")
+    return {k: rep[k] for k in keep}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=3.0, help="episode length [s]")
+    ap.add_argument("--json", help="write the figures here")
+    ap.add_argument("--skip-realtime", action="store_true")
+    args = ap.parse_args(argv)
+    out = {"load_avg_1min_before": os.getloadavg()[0], "cpus": os.cpu_count(), "python": sys.version.split()[0]}
+    with tempfile.TemporaryDirectory() as tmp:
+        out["isolated"] = bench_isolated(args.seconds, tmp)
+        out["lockstep"] = bench_twin(args.seconds, tmp, realtime=False)
+        if not args.skip_realtime:
+            out["realtime"] = bench_twin(args.seconds, tmp, realtime=True)
+    out["load_avg_1min_after"] = os.getloadavg()[0]
+    text = json.dumps(out, indent=2)
+    print(text)
+    if args.json:
+        with open(args.json, "w") as f:
+            f.write(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,288 @@
+"""``spider-deploy check | dry-run | play``: parse, call the hardware library, print.
+
+* ``check EPISODE [--json]``: pre-flight checks (:func:`hardware.safety.preflight`);
+  exit 0 when they pass, 2 with every violation listed when not.
+* ``dry-run EPISODE --log LOG --report REPORT.json [--realtime] [--fault SPEC]``: the
+  pre-flight report, then the episode on the MuJoCo twin through the real drivers
+  (:func:`hardware.stream.dry_run`); the report JSON holds ``completed``, ``stop_reason``,
+  ``arm_track_err_max_rad``, ``hand_track_err_max_rad``, ``object_pos_err_final_m``,
+  ``limit_violations``, ``faults``, ``ticks``, ``overruns``, ``log_path`` and more.
+  Exit 0 when completed, 1 after a controlled stop, 2 when refused.
+* ``play EPISODE --arm franka:HOST --hand can:INTERFACE:CHANNEL [--speed F] [--yes]``:
+  the pre-flight report, then asks to type ``yes`` (or ``--yes``) before anything moves;
+  streams to the real Franka (pylibfranka) and Allegro (CAN).
+
+``dry-run`` and ``play`` also take a demo (HOI-npz) instead of an episode: it is retargeted
+first (the ``retarget`` command's options), the episode saved beside it
+(``<demo>.episode.npz``), and the run goes on with it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from spider_deploy.errors import ConfigError, FormatError, NotBuiltError
+
+__all__ = [
+    "add_check_parser",
+    "add_dry_run_parser",
+    "add_play_parser",
+    "check_main",
+    "dry_run_main",
+    "load_episode_or_demo",
+    "play_main",
+]
+
+EXIT_OK, EXIT_STOPPED, EXIT_REFUSED = 0, 1, 2
+
+
+# --- shared options --------------------------------------------------------------------
+
+
+def _add_preflight_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("pre-flight")
+    g.add_argument("--speed", type=float, default=1.0, help="playback time scale (default 1.0)")
+    g.add_argument("--position-margin", type=float, default=0.02, metavar="RAD",
+                   help="keep joint targets this far inside their limits (default 0.02 rad)")
+    g.add_argument("--limit-fraction", type=float, default=0.9,
+                   help="fraction of the velocity/acceleration/jerk limits the episode may use (default 0.9)")
+    g.add_argument("--no-model-check", action="store_true",
+                   help="skip the model identity check (the episode's model sha256 vs the project's)")
+
+
+def _add_retarget_args(p: argparse.ArgumentParser) -> bool:
+    """The ``retarget`` command's options, when the retargeting package provides them."""
+    try:
+        from retarget import cli_retarget  # type: ignore[attr-defined]
+    except ImportError:
+        return False
+    add = getattr(cli_retarget, "add_retarget_options", None)
+    if add is None:
+        return False
+    add(p.add_argument_group("retargeting (when the input is a demo)"))
+    return True
+
+
+def _preflight_config(args: argparse.Namespace) -> Any:
+    from hardware.safety import PreflightConfig
+
+    return PreflightConfig(speed=args.speed, position_margin_rad=args.position_margin,
+                           limit_fraction=args.limit_fraction, check_model_identity=not args.no_model_check)
+
+
+def _stream_config(args: argparse.Namespace, **kw: Any) -> Any:
+    from hardware.stream import StreamConfig
+
+    return StreamConfig(speed=args.speed, limit_fraction=args.limit_fraction,
+                        hand_on_stop=getattr(args, "hand_on_stop", "hold"), **kw)
+
+
+def _file_format(path: pathlib.Path) -> str:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return str(z["format"]) if "format" in z.files else ""
+    except (OSError, ValueError) as err:
+        raise FormatError(f"{path}: not a readable .npz file ({err})") from err
+
+
+def load_episode_or_demo(path: str | pathlib.Path, args: argparse.Namespace | None = None) -> Any:
+    """The episode at ``path``; a demo (HOI-npz) is retargeted first and the episode saved
+    beside it as ``<demo stem>.episode.npz``."""
+    from spider_deploy.formats.episode import EPISODE_FORMAT, load_episode
+
+    p = pathlib.Path(path)
+    if not p.is_file():
+        raise FormatError(f"{p}: no such file")
+    fmt = _file_format(p)
+    if fmt == EPISODE_FORMAT:
+        return load_episode(p)
+    if fmt.startswith("hoi-npz/"):
+        try:
+            from retarget import cli_retarget  # type: ignore[attr-defined]
+        except ImportError as err:
+            raise NotBuiltError(f"{p} is a demo; retargeting it needs the retarget package ({err})") from err
+        fn = getattr(cli_retarget, "retarget_demo_file", None)
+        if fn is None:
+            raise NotBuiltError(f"{p} is a demo, but retarget.cli_retarget has no retarget_demo_file(args, demo, out)")
+        out = p.with_name(p.stem + ".episode.npz")
+        print(f"{p} is a demo: retargeting it to {out}", file=sys.stderr)
+        return load_episode(fn(args, p, out))
+    raise FormatError(f"{p}: format {fmt!r} is neither an episode ({EPISODE_FORMAT}) nor a demo (hoi-npz/1)")
+
+
+def _run_preflight(episode: Any, args: argparse.Namespace) -> Any:
+    from hardware.safety import preflight
+    from spider_deploy.robots.spec import get_robot_spec
+
+    robot = get_robot_spec(episode.robot_name)
+    return preflight(episode, robot, config=_preflight_config(args))
+
+
+def _write_json(path: str | None, data: dict) -> None:
+    if path:
+        p = pathlib.Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+# --- check -----------------------------------------------------------------------------
+
+
+def add_check_parser(subparsers: Any) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("check", help="pre-flight checks of an episode against every limit",
+                              description="Pre-flight checks of an episode: model identity, NaN, joint "
+                              "limits with margin, velocity/acceleration/jerk after interpolation at 1 kHz, "
+                              "fingertips and flange above the table and inside the workspace. Exit 2 "
+                              "lists every violation.")
+    p.add_argument("episode", help="episode .npz")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    _add_preflight_args(p)
+    return p
+
+
+def check_main(args: argparse.Namespace) -> int:
+    from spider_deploy.formats.episode import load_episode
+
+    episode = load_episode(args.episode)
+    report = _run_preflight(episode, args)
+    print(json.dumps(report.to_dict(), indent=2, default=_json_default) if args.json else report.to_text())
+    return EXIT_OK if report.ok else EXIT_REFUSED
+
+
+# --- dry-run ------------------------------------------------------------------------------
+
+
+def add_dry_run_parser(subparsers: Any) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("dry-run", help="play an episode (or a demo) on the simulated twin",
+                              description="Pre-flight checks, then the episode on the MuJoCo twin through "
+                              "the real Franka/Allegro drivers: homing, playback, controlled stop on faults.")
+    p.add_argument("episode", help="episode .npz (or a demo .npz, retargeted first)")
+    p.add_argument("--log", required=True, help="execution log to write (.npz)")
+    p.add_argument("--report", required=True, help="dry-run report to write (.json)")
+    p.add_argument("--realtime", action="store_true", help="pace the twin by the wall clock (default lockstep)")
+    p.add_argument("--fault", default=None, metavar="SPEC",
+                   help="inject faults: KIND@SECONDS[,...] with KIND in hand, collision, comm, track, "
+                   "overrun, sigint, sigterm, estop (seconds of playback)")
+    p.add_argument("--twin-calibration", default=None, metavar="FILE",
+                   help="twin dynamics parameters (JSON, spider-twin-dynamics/1)")
+    p.add_argument("--hand-on-stop", choices=("hold", "release"), default="hold")
+    _add_preflight_args(p)
+    _add_retarget_args(p)
+    return p
+
+
+def dry_run_main(args: argparse.Namespace) -> int:
+    from hardware.safety import parse_fault_spec
+    from hardware.stream import dry_run
+    from hardware.twin.twin import load_twin_dynamics
+
+    faults = parse_fault_spec(args.fault)
+    dynamics = load_twin_dynamics(args.twin_calibration) if args.twin_calibration else None
+    episode = load_episode_or_demo(args.episode, args)
+    report = _run_preflight(episode, args)
+    print(report.to_text())
+    if not report.ok:
+        _write_json(args.report, {"completed": False, "stop_reason": "preflight", "preflight": report.to_dict(),
+                                  "limit_violations": 0, "faults": [], "ticks": 0, "overruns": 0,
+                                  "log_path": None, "arm_track_err_max_rad": None,
+                                  "hand_track_err_max_rad": None, "object_pos_err_final_m": None})
+        return EXIT_REFUSED
+    res = dry_run(episode, log_path=args.log, realtime=args.realtime, config=_stream_config(args),
+                  faults=faults, dynamics=dynamics)
+    rep = res.report()
+    rep["preflight"] = report.to_dict()
+    rep["episode"] = str(args.episode)
+    _write_json(args.report, rep)
+    print(f"dry-run ({'real time' if args.realtime else 'lockstep'}): {rep['stop_reason']}, "
+          f"{rep['ticks']} ticks, limit violations {rep['limit_violations']}, "
+          f"arm tracking error max {rep['arm_track_err_max_rad']:.4f} rad, "
+          f"hand {rep['hand_track_err_max_rad']:.3f} rad, final object error {rep['object_pos_err_final_m'] * 1000:.1f} mm; "
+          f"log {rep['log_path']}, report {args.report}")
+    for f in rep["faults"]:
+        print(f"  fault at t={f['t']:.3f} s [{f['source']}]: {f['text']}")
+    return EXIT_OK if rep["completed"] else EXIT_STOPPED
+
+
+# --- play ---------------------------------------------------------------------------------
+
+
+def _parse_arm(text: str) -> str:
+    kind, sep, host = text.partition(":")
+    if kind != "franka" or not sep or not host:
+        raise ConfigError(f"--arm {text!r}: expected franka:HOST (the robot's FCI address)")
+    return host
+
+
+def _parse_hand(text: str) -> tuple[str, str]:
+    kind, sep, rest = text.partition(":")
+    iface, sep2, channel = rest.partition(":")
+    if kind != "can" or not sep or not sep2 or not iface or not channel:
+        raise ConfigError(f"--hand {text!r}: expected can:INTERFACE:CHANNEL (e.g. can:socketcan:can0)")
+    return iface, channel
+
+
+def add_play_parser(subparsers: Any) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("play", help="stream an episode (or a demo) to the real Franka + Allegro",
+                              description="Pre-flight checks, then (after typing 'yes') homing, open-loop "
+                              "playback at 1 kHz / 333 Hz and a controlled stop on any fault or Ctrl-C.")
+    p.add_argument("episode", help="episode .npz (or a demo .npz, retargeted first)")
+    p.add_argument("--arm", required=True, metavar="franka:HOST", help="the Franka's FCI address")
+    p.add_argument("--hand", required=True, metavar="can:INTERFACE:CHANNEL", help="the Allegro's CAN bus")
+    p.add_argument("--yes", action="store_true", help="do not ask before moving")
+    p.add_argument("--log", default=None, help="execution log (default: <episode>.execlog.npz)")
+    p.add_argument("--report", default=None, help="run report (.json)")
+    p.add_argument("--realtime-config", choices=("enforce", "ignore"), default="enforce",
+                   help="libfranka real-time check (default enforce: needs a PREEMPT_RT kernel)")
+    p.add_argument("--hand-on-stop", choices=("hold", "release"), default="hold")
+    _add_preflight_args(p)
+    _add_retarget_args(p)
+    return p
+
+
+def play_main(args: argparse.Namespace, input_fn: Any = input) -> int:
+    from hardware.stream import play
+
+    host = _parse_arm(args.arm)
+    iface, channel = _parse_hand(args.hand)
+    episode = load_episode_or_demo(args.episode, args)
+    report = _run_preflight(episode, args)
+    print(report.to_text())
+    if not report.ok:
+        return EXIT_REFUSED
+    print(f"About to move the Franka at {host} and the Allegro on {iface}:{channel}: homing from the "
+          f"measured pose to the episode's start, then {episode.duration / args.speed:.1f} s of playback.")
+    if not args.yes:
+        try:
+            answer = input_fn("Type 'yes' to move the robot: ")
+        except EOFError:
+            answer = ""
+        if answer.strip() != "yes":
+            print("not confirmed: nothing moved", file=sys.stderr)
+            return EXIT_REFUSED
+    log_path = args.log or str(pathlib.Path(args.episode).with_suffix(".execlog.npz"))
+    t0 = time.time()
+    res = play(episode, host=host, can_interface=iface, can_channel=channel, log_path=log_path,
+               config=_stream_config(args), realtime_config=args.realtime_config)
+    rep = res.to_dict()
+    rep["preflight"] = report.to_dict()
+    rep["wall_start"] = t0
+    _write_json(args.report, rep)
+    print(f"play: {res.stop_reason}, {res.ticks} ticks, limit violations {res.limit_violations}; log {log_path}")
+    for f in res.faults:
+        print(f"  fault at t={f['t']:.3f} s [{f['source']}]: {f['text']}")
+    return EXIT_OK if res.completed else EXIT_STOPPED

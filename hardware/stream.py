@@ -1,0 +1,1132 @@
+"""The streamer: one clock driving the Franka at 1 kHz and the Allegro at 333 Hz.
+
+An episode (samples at its own ``dt``) is interpolated by a C² cubic spline
+(:class:`SplineTrack`) and played open loop through ruckig online filters
+(:class:`JointFilter`): the arm's every 1 ms with the robot's velocity / acceleration /
+jerk limits times a safety fraction (FR3: the position-dependent velocity limit), the
+hand's every 3rd tick with the hand's limits. Ruckig's community edition has no position
+limits, so the filter clamps targets to the joint range minus a margin and retargets a
+joint whose braking distance would cross it. Everything the streamer sends to the arm
+also goes through :class:`~hardware.franka.limits.JointMotionChecker` (the robot's own
+backward-difference checks), so a violation would be counted (``limit_violations``).
+
+Phases of :meth:`Streamer.run`, all on the arm's cycle (each ``arm.read()`` waits for the
+next 1 ms robot cycle; in lockstep on the twin it steps the simulation):
+
+1. **start**: start joint-position control, first command = the robot's ``q_d``;
+2. **homing** (slow, ``homing_fraction`` of the limits, time-synchronized straight lines):
+   open the hand; move the arm to the episode's start; close the hand to its start pose.
+   A phase whose distance is below ``homing_tolerance_rad`` is skipped;
+3. **play**: reference at the scaled time ``speed · t`` (pause/resume ramp the rate);
+4. **finish**: hold the episode's last sample until the filters are at rest, then send
+   the last command with ``motion_finished``.
+
+Any fault (hand fault, arm error, arm/hand tracking error above a bound for
+``track_err_ticks`` ticks, ``overrun_streak`` ticks over the compute budget, SIGINT /
+SIGTERM, the e-stop callback, :meth:`Streamer.request_stop`, a filter error) switches to a
+**controlled stop**: the arm filter brakes to zero velocity within the limits (velocity
+interface), the hand holds or releases (``hand_on_stop``), then the motion is finished.
+After an arm error the robot has already stopped itself; only the hand is handled.
+
+Execution log: every tick goes to :class:`~spider_deploy.formats.execlog.ExecLogWriter`
+(commanded / measured arm and hand joints, twin object pose when an ``observer`` is given,
+compute time, overrun); phases, faults and the stop reason are events. The writer hands
+blocks to its I/O thread every 0.5 s and is always closed.
+
+The hot loop uses status codes and preallocated arrays; exceptions are caught only at the
+driver boundary. Threading: :meth:`Streamer.run` on one thread (the main thread when
+signal handlers are to be installed); :meth:`request_stop`, :meth:`pause`,
+:meth:`resume` from any thread.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import signal
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol
+
+import numpy as np
+import ruckig
+
+from hardware.franka.driver import ARM_OK, FrankaArm
+from hardware.franka.limits import JointMotionChecker
+from spider_deploy.errors import ConfigError, DriverError, SafetyError
+from spider_deploy.robots.spec import RobotSpec
+
+__all__ = [
+    "FILTER_ERROR",
+    "FILTER_FINISHED",
+    "FILTER_LIMIT",
+    "FILTER_WORKING",
+    "HandPort",
+    "JointFilter",
+    "SplineTrack",
+    "StreamConfig",
+    "StreamResult",
+    "Streamer",
+]
+
+ARM_DT = 0.001  # [s] Franka cycle
+FILTER_WORKING, FILTER_FINISHED, FILTER_ERROR, FILTER_LIMIT = 0, 1, -1, -2
+
+
+# --- reference: C² cubic spline ---------------------------------------------------------
+
+
+class SplineTrack:
+    """C² cubic spline through samples ``q`` (N, n) at uniform times ``t0 + k·dt``.
+
+    End conditions: clamped to ``qd0``/``qd1`` (n,) [units/s] when given, else natural.
+    Outside ``[t0, t_end]`` the end samples are held with zero velocity. Evaluation is
+    allocation-free (:meth:`eval` writes into caller arrays).
+    """
+
+    def __init__(self, t0: float, dt: float, q: np.ndarray,
+                 qd0: np.ndarray | None = None, qd1: np.ndarray | None = None) -> None:
+        q = np.asarray(q, dtype=float)
+        if q.ndim != 2 or q.shape[0] < 1:
+            raise ConfigError(f"SplineTrack: q must be (N, n) with N >= 1, got {q.shape}")
+        if not dt > 0:
+            raise ConfigError(f"SplineTrack: dt {dt} must be > 0")
+        self.t0, self.dt, self.n = float(t0), float(dt), q.shape[1]
+        N = q.shape[0]
+        self.t_end = self.t0 + (N - 1) * self.dt
+        self.q_first, self.q_last = q[0].copy(), q[-1].copy()
+        if N == 1:
+            self.coef = np.zeros((1, 4, self.n))
+            self.coef[0, 0] = q[0]
+            self.nseg = 1
+            self._init_scratch()
+            return
+        h = self.dt
+        M = self._second_derivatives(q, h, qd0, qd1)
+        a = q[:-1]
+        b = (q[1:] - q[:-1]) / h - h * (2 * M[:-1] + M[1:]) / 6.0
+        c = M[:-1] / 2.0
+        d = (M[1:] - M[:-1]) / (6.0 * h)
+        self.coef = np.ascontiguousarray(np.stack([a, b, c, d], axis=1))  # (N-1, 4, n)
+        self.nseg = N - 1
+        self._init_scratch()
+
+    def _init_scratch(self) -> None:
+        self._W = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 2.0, 0]])
+        self._out = np.zeros((3, self.n))
+
+    @staticmethod
+    def _second_derivatives(q: np.ndarray, h: float, qd0: np.ndarray | None, qd1: np.ndarray | None) -> np.ndarray:
+        N, n = q.shape
+        sub = np.ones(N)
+        diag = np.full(N, 4.0)
+        sup = np.ones(N)
+        rhs = np.zeros((N, n))
+        rhs[1:-1] = 6.0 / h**2 * (q[2:] - 2 * q[1:-1] + q[:-2])
+        if qd0 is not None:
+            diag[0], sup[0] = 2.0, 1.0
+            rhs[0] = 6.0 / h * ((q[1] - q[0]) / h - np.asarray(qd0, dtype=float))
+        else:
+            diag[0], sup[0], rhs[0] = 1.0, 0.0, 0.0
+        if qd1 is not None:
+            sub[-1], diag[-1] = 1.0, 2.0
+            rhs[-1] = 6.0 / h * (np.asarray(qd1, dtype=float) - (q[-1] - q[-2]) / h)
+        else:
+            sub[-1], diag[-1], rhs[-1] = 0.0, 1.0, 0.0
+        # Thomas algorithm, vectorized over the n columns
+        cp = np.zeros(N)
+        dp = np.zeros((N, n))
+        cp[0] = sup[0] / diag[0]
+        dp[0] = rhs[0] / diag[0]
+        for i in range(1, N):
+            den = diag[i] - sub[i] * cp[i - 1]
+            cp[i] = sup[i] / den if i < N - 1 else 0.0
+            dp[i] = (rhs[i] - sub[i] * dp[i - 1]) / den
+        M = np.zeros((N, n))
+        M[-1] = dp[-1]
+        for i in range(N - 2, -1, -1):
+            M[i] = dp[i] - cp[i] * M[i + 1]
+        return M
+
+    @property
+    def duration(self) -> float:
+        return self.t_end - self.t0
+
+    def eval(self, t: float, p: np.ndarray, v: np.ndarray, a: np.ndarray) -> None:
+        """Position, velocity, acceleration at time ``t`` [s] into ``p``, ``v``, ``a`` (n,)."""
+        if t >= self.t_end or t <= self.t0:
+            p[:] = self.q_last if t >= self.t_end else self.q_first
+            v[:] = 0.0
+            a[:] = 0.0
+            return
+        i = min(int((t - self.t0) / self.dt), self.nseg - 1)
+        u = t - (self.t0 + i * self.dt)
+        W = self._W  # rows: [1 u u² u³], [0 1 2u 3u²], [0 0 2 6u]
+        W[0, 1] = u
+        W[0, 2] = u * u
+        W[0, 3] = u * u * u
+        W[1, 2] = 2.0 * u
+        W[1, 3] = 3.0 * u * u
+        W[2, 3] = 6.0 * u
+        np.dot(W, self.coef[i], out=self._out)
+        p[:] = self._out[0]
+        v[:] = self._out[1]
+        a[:] = self._out[2]
+
+    def sample(self, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Vectorized (K, n) position, velocity, acceleration at times ``ts`` (K,)."""
+        ts = np.asarray(ts, dtype=float)
+        x = np.clip((ts - self.t0) / self.dt, 0.0, None)
+        i = np.minimum(x.astype(int), self.nseg - 1)
+        u = (np.clip(ts, self.t0, self.t_end) - (self.t0 + i * self.dt))[:, None]
+        c = self.coef[i]  # (K, 4, n)
+        p = c[:, 0] + u * (c[:, 1] + u * (c[:, 2] + u * c[:, 3]))
+        v = c[:, 1] + u * (2 * c[:, 2] + 3 * u * c[:, 3])
+        a = 2 * c[:, 2] + 6 * u * c[:, 3]
+        out = (ts >= self.t_end) | (ts <= self.t0)
+        if out.any():
+            p[ts >= self.t_end] = self.q_last
+            p[ts <= self.t0] = self.q_first
+            v[out] = 0.0
+            a[out] = 0.0
+        return p, v, a
+
+
+# --- ruckig online filter with position limits -------------------------------------------
+
+
+class JointFilter:
+    """Ruckig online filter over ``n`` joints at period ``dt``, positions kept in range.
+
+    Targets are clamped to ``[lower + margin, upper - margin]`` (velocity zero where
+    clamped); a joint whose braking distance at its current velocity would pass that
+    range is retargeted to the range's edge. An output outside ``[lower, upper]`` returns
+    :data:`FILTER_LIMIT` (the caller stops). ``velocity_fn(q)`` (optional) gives
+    position-dependent velocity limits (FR3), applied each update times ``fraction``.
+
+    Status codes: :data:`FILTER_WORKING`, :data:`FILTER_FINISHED`, :data:`FILTER_ERROR`
+    (ruckig refused the input), :data:`FILTER_LIMIT`.
+    """
+
+    def __init__(self, n: int, dt: float, lower: np.ndarray, upper: np.ndarray, vel: np.ndarray,
+                 acc: np.ndarray, jerk: np.ndarray, *, margin: float = 0.0,
+                 velocity_fn: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+        self.n, self.dt = n, dt
+        self.otg = ruckig.Ruckig(n, dt)
+        self.inp = ruckig.InputParameter(n)
+        self.out = ruckig.OutputParameter(n)
+        self.lower = np.asarray(lower, dtype=float).copy()
+        self.upper = np.asarray(upper, dtype=float).copy()
+        self.lo = self.lower + margin
+        self.hi = self.upper - margin
+        if (self.lo >= self.hi).any():
+            raise ConfigError(f"JointFilter: position margin {margin} leaves no range for some joints")
+        self._vel0 = np.asarray(vel, dtype=float).copy()
+        self._acc0 = np.asarray(acc, dtype=float).copy()
+        self._jerk0 = np.asarray(jerk, dtype=float).copy()
+        self.velocity_fn = velocity_fn
+        self.fraction = 1.0
+        self.vel = self._vel0.copy()
+        self.acc = self._acc0.copy()
+        self.jerk = self._jerk0.copy()
+        self.q = np.zeros(n)
+        self.dq = np.zeros(n)
+        self.ddq = np.zeros(n)
+        self._tp, self._tv, self._ta = np.zeros(n), np.zeros(n), np.zeros(n)
+        self._stop = np.zeros(n)
+        self._nvel = np.zeros(n)
+        self._nacc = np.zeros(n)
+        self._inv2a = np.zeros(n)
+        self._mid = 0.5 * (self.lo + self.hi)
+        self._half = 0.5 * (self.hi - self.lo)
+        self._mode = ""
+        self.error = ""
+        self.set_fraction(1.0, synchronized=False)
+
+    def set_fraction(self, fraction: float, synchronized: bool) -> None:
+        """Use ``fraction`` of the limits; ``synchronized``: straight-line (phase) moves."""
+        self.fraction = float(fraction)
+        np.multiply(self._vel0, fraction, out=self.vel)
+        np.multiply(self._acc0, fraction, out=self.acc)
+        np.multiply(self._jerk0, fraction, out=self.jerk)
+        np.negative(self.acc, out=self._nacc)
+        np.divide(0.5, self.acc, out=self._inv2a)
+        self.inp.max_velocity = self.vel.tolist()
+        self.inp.max_acceleration = self.acc.tolist()
+        self.inp.max_jerk = self.jerk.tolist()
+        self.inp.synchronization = ruckig.Synchronization.Phase if synchronized else ruckig.Synchronization.No
+
+    def reset(self, q: np.ndarray, dq: np.ndarray | None = None, ddq: np.ndarray | None = None) -> None:
+        """Set the filter state (the state the robot is commanded at)."""
+        self.q[:] = q
+        self.dq[:] = 0.0 if dq is None else dq
+        self.ddq[:] = 0.0 if ddq is None else ddq
+        self.inp.current_position = self.q.tolist()
+        self.inp.current_velocity = self.dq.tolist()
+        self.inp.current_acceleration = self.ddq.tolist()
+
+    def _vel_limits(self) -> np.ndarray:
+        if self.velocity_fn is not None:
+            v = self.velocity_fn(self.q) * self.fraction
+            np.minimum(v, self.vel, out=v)
+            np.maximum(v, 1e-3, out=v)
+            self.inp.max_velocity = v.tolist()
+            return v
+        return self.vel
+
+    def track(self, p: np.ndarray, v: np.ndarray, a: np.ndarray) -> int:
+        """One update toward the target state (position ``p``, velocity ``v``, acceleration ``a``)."""
+        tp, tv, ta, s = self._tp, self._tv, self._ta, self._stop
+        vel = self._vel_limits()
+        # (np.minimum/np.maximum: several times cheaper than np.clip on small arrays)
+        np.minimum(np.maximum(p, self.lo, out=tp), self.hi, out=tp)
+        np.minimum(v, vel, out=tv)
+        np.maximum(tv, self._neg(vel), out=tv)
+        np.minimum(np.maximum(a, self._nacc, out=ta), self.acc, out=ta)
+        # braking-distance guard: q + v|v| / (2 a_max) must stay in range
+        np.abs(self.dq, out=s)
+        s *= self.dq
+        s *= self._inv2a
+        s += self.q
+        s -= self._mid
+        np.abs(s, out=s)
+        if (s > self._half).any() or (tp != p).any():
+            self._guard(p)
+        if self._mode != "pos":
+            self.inp.control_interface = ruckig.ControlInterface.Position
+            self._mode = "pos"
+        inp = self.inp
+        inp.target_position = tp.tolist()
+        inp.target_velocity = tv.tolist()
+        inp.target_acceleration = ta.tolist()
+        return self._update()
+
+    def _neg(self, vel: np.ndarray) -> np.ndarray:
+        np.negative(vel, out=self._nvel)
+        return self._nvel
+
+    def _guard(self, p: np.ndarray) -> None:
+        """Zero the target velocity where the target was clamped; retarget joints whose
+        braking distance crosses the range."""
+        tp, tv, ta = self._tp, self._tv, self._ta
+        m = tp != p
+        tv[m] = 0.0
+        ta[m] = 0.0
+        stop = self.q + self.dq * np.abs(self.dq) * self._inv2a
+        over_hi = stop > self.hi
+        over_lo = stop < self.lo
+        tp[over_hi] = self.hi[over_hi]
+        tp[over_lo] = self.lo[over_lo]
+        m = over_hi | over_lo
+        tv[m] = 0.0
+        ta[m] = 0.0
+
+    def brake(self) -> int:
+        """One update of a stop: velocity interface, target velocity and acceleration zero."""
+        self._vel_limits()
+        if self._mode != "vel":
+            self.inp.control_interface = ruckig.ControlInterface.Velocity
+            self.inp.target_velocity = [0.0] * self.n
+            self.inp.target_acceleration = [0.0] * self.n
+            self._mode = "vel"
+        return self._update()
+
+    def _update(self) -> int:
+        try:
+            r = self.otg.update(self.inp, self.out)
+        except RuntimeError as err:  # ruckig.RuckigError: input refused
+            self.error = str(err).strip()
+            return FILTER_ERROR
+        if r != ruckig.Result.Working and r != ruckig.Result.Finished:
+            self.error = f"ruckig returned {r}"
+            return FILTER_ERROR
+        out = self.out
+        out.pass_to_input(self.inp)
+        self.q[:] = out.new_position
+        self.dq[:] = out.new_velocity
+        self.ddq[:] = out.new_acceleration
+        if (self.q < self.lower).any() or (self.q > self.upper).any():
+            i = int(np.argmax(np.maximum(self.lower - self.q, self.q - self.upper)))
+            self.error = f"filter output joint {i} at {self.q[i]:.5f} outside [{self.lower[i]}, {self.upper[i]}]"
+            return FILTER_LIMIT
+        return FILTER_FINISHED if r == ruckig.Result.Finished else FILTER_WORKING
+
+
+# --- configuration and result -----------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StreamConfig:
+    """Streamer settings. Fractions are of the robot's limits; times [s]; angles [rad]."""
+
+    speed: float = 1.0  # time scale of the playback (0.5 = half speed)
+    limit_fraction: float = 0.9  # of velocity / acceleration / jerk used by the filters
+    position_margin_rad: float = 0.01  # kept from the joint limits by the filters
+    homing_fraction: float = 0.2  # of the limits during homing
+    homing_tolerance_rad: float = 1e-3  # below this a homing phase is skipped
+    settle_s: float = 0.05  # rest at the end of each homing phase and of the playback
+    arm_track_err_max_rad: float = 0.1  # |q - q_d| bound (measured vs commanded)
+    hand_track_err_max_rad: float = 0.4  # |q - target| bound of the hand
+    track_err_ticks: int = 20  # consecutive ticks above a bound before the fault
+    compute_budget_s: float = 3e-4  # per tick (libfranka's ≈ 300 µs)
+    overrun_streak: int = 20  # consecutive ticks over budget → fault
+    pause_ramp_s: float = 0.3  # rate ramp of pause / resume
+    hand_on_stop: Literal["hold", "release"] = "hold"
+    hand_period_ticks: int = 3  # hand update every 3 ms (333 Hz)
+    hand_start_timeout_s: float = 2.0
+    install_signal_handlers: bool = True
+
+    def __post_init__(self) -> None:
+        if not (0 < self.speed <= 2.0):
+            raise ConfigError(f"StreamConfig.speed {self.speed} must be in (0, 2]")
+        for k in ("limit_fraction", "homing_fraction"):
+            v = getattr(self, k)
+            if not 0 < v <= 1:
+                raise ConfigError(f"StreamConfig.{k} {v} must be in (0, 1]")
+        if self.hand_period_ticks < 1 or self.track_err_ticks < 1 or self.overrun_streak < 1:
+            raise ConfigError("StreamConfig: hand_period_ticks, track_err_ticks and overrun_streak must be >= 1")
+
+
+@dataclass
+class StreamResult:
+    """What a run did. Times [s], errors [rad]."""
+
+    completed: bool
+    stop_reason: str
+    ticks: int = 0
+    overruns: int = 0
+    limit_violations: int = 0
+    arm_track_err_max_rad: float = 0.0
+    hand_track_err_max_rad: float = 0.0
+    faults: list[dict[str, Any]] = field(default_factory=list)
+    events: list[dict[str, Any]] = field(default_factory=list)
+    compute_us: dict[str, float] = field(default_factory=dict)  # whole tick, hand I/O included
+    stream_compute_us: dict[str, float] = field(default_factory=dict)  # without the hand driver calls
+    hand_io_us: dict[str, float] = field(default_factory=dict)  # spin_once + set_target + state
+    period_jitter_us: dict[str, float] = field(default_factory=dict)
+    homing_s: float = 0.0
+    play_s: float = 0.0
+    stop_s: float = 0.0
+    log_path: str | None = None
+    arm_q_final: list[float] = field(default_factory=list)
+    hand_q_final: list[float] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+class HandPort(Protocol):
+    """What the streamer needs from the hand driver (:class:`hardware.allegro.driver.AllegroDriver`)."""
+
+    @property
+    def fault(self) -> Any: ...
+
+    def spin_once(self, timeout: float = 0.0) -> int: ...
+
+    def set_target(self, q: np.ndarray, qd_ff: np.ndarray | None = None) -> Any: ...
+
+    def state(self) -> Any: ...
+
+    def hold(self) -> None: ...
+
+    def release(self) -> None: ...
+
+
+def _hand_q(state: Any) -> np.ndarray:
+    """Measured hand positions from a driver state (an object with ``.q`` or a tuple)."""
+    return np.asarray(state.q if hasattr(state, "q") else state[0], dtype=float)
+
+
+# phases
+_START, _HOME_HAND_OPEN, _HOME_ARM, _HOME_HAND, _PLAY, _FINISH, _STOP, _DONE = range(8)
+_PHASE_NAMES = ("start", "homing_hand_open", "homing_arm", "homing_hand", "play", "finish", "stop", "done")
+
+
+class Streamer:
+    """Plays one episode on an arm driver and a hand port (see the module docstring).
+
+    Args:
+        robot: robot spec (joint names, limits).
+        q_ref: episode joint targets (N, n) in ``joint_names`` order, at ``dt`` from ``t0``.
+        joint_names: columns of ``q_ref`` (must contain the robot's arm and hand joints).
+        dt, t0: episode sample period and first time [s].
+        qd0, qd1: episode velocities at the first / last sample (n,), optional.
+        arm: an opened :class:`~hardware.franka.driver.FrankaArm`.
+        hand: a hand port (the Allegro driver), already started (``begin()``) or running.
+        log: an :class:`~spider_deploy.formats.execlog.ExecLogWriter` (or None).
+        observer: returns the twin's object pose (7,) each tick (dry-run), or None.
+        estop: polled every tick; returning True triggers a controlled stop.
+        hooks: called every tick as ``hook(streamer, t_play)`` (fault injection, tests).
+        hand_open: hand pose used for homing (16,), default the spec's open pose.
+    """
+
+    def __init__(
+        self,
+        robot: RobotSpec,
+        q_ref: np.ndarray,
+        joint_names: Sequence[str],
+        dt: float,
+        arm: FrankaArm,
+        hand: HandPort,
+        *,
+        t0: float = 0.0,
+        qd0: np.ndarray | None = None,
+        qd1: np.ndarray | None = None,
+        config: StreamConfig = StreamConfig(),
+        log: Any = None,
+        observer: Callable[[], np.ndarray] | None = None,
+        estop: Callable[[], bool] | None = None,
+        hooks: Sequence[Callable[[Streamer, float], None]] = (),
+        hand_open: np.ndarray | None = None,
+        clock_now: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        if robot.arm is None:
+            raise ConfigError(f"Streamer: robot {robot.name} has no arm; streaming drives a Franka + Allegro")
+        self.robot, self.config = robot, config
+        self.arm, self.hand, self.log = arm, hand, log
+        self.observer, self.estop, self.hooks = observer, estop, list(hooks)
+        self._now = clock_now
+        names = list(joint_names)
+        lut = {n: i for i, n in enumerate(names)}
+        arm_names, hand_names = robot.arm.joint_names, robot.hand.joint_names
+        missing = [n for n in arm_names + hand_names if n not in lut]
+        if missing:
+            raise ConfigError(f"Streamer: episode lacks joint(s) {missing}; it has {names}")
+        ia = np.array([lut[n] for n in arm_names])
+        ih = np.array([lut[n] for n in hand_names])
+        q_ref = np.asarray(q_ref, dtype=float)
+        if not np.isfinite(q_ref).all():
+            raise SafetyError("Streamer: episode targets contain NaN/inf (run the pre-flight checks)")
+        self.arm_track = SplineTrack(t0, dt, q_ref[:, ia], None if qd0 is None else np.asarray(qd0)[ia],
+                                     None if qd1 is None else np.asarray(qd1)[ia])
+        self.hand_track = SplineTrack(t0, dt, q_ref[:, ih], None if qd0 is None else np.asarray(qd0)[ih],
+                                      None if qd1 is None else np.asarray(qd1)[ih])
+        la, lh = robot.arm.as_arrays(), robot.hand.as_arrays()
+        vfn = robot.arm.velocity_limits if robot.arm.position_dependent_velocity else None
+        m = config.position_margin_rad
+        self.arm_filter = JointFilter(7, ARM_DT, la["lower"], la["upper"], la["vel"], la["acc"], la["jerk"],
+                                      margin=m, velocity_fn=vfn)
+        hdt = ARM_DT * config.hand_period_ticks
+        self.hand_filter = JointFilter(16, hdt, lh["lower"], lh["upper"], lh["vel"], lh["acc"], lh["jerk"],
+                                       margin=m)
+        self.checker = JointMotionChecker(robot.arm, dt=ARM_DT)
+        self.hand_open = np.asarray(robot.home[-16:] if hand_open is None else hand_open, dtype=float)
+        # run state
+        self._stop_request: str | None = None
+        self._lock = threading.Lock()
+        self._paused = False
+        self.rate = 1.0
+        self.t_play = 0.0  # playback time [s] (wall/sim time since play began)
+        self.t_ep = 0.0  # episode time [s]
+        self.phase = _START
+        self.tick = 0
+        self.violations = 0
+        self.faults: list[dict[str, Any]] = []
+        self.events: list[dict[str, Any]] = []
+        # scratch
+        self._p, self._v, self._a = np.zeros(7), np.zeros(7), np.zeros(7)
+        self._hp, self._hv, self._ha = np.zeros(16), np.zeros(16), np.zeros(16)
+        self.q_cmd = np.zeros(7)
+        self.hand_cmd = np.zeros(16)
+        self.hand_meas = np.zeros(16)
+        self._nan7 = np.full(7, np.nan)
+        self._z16 = np.zeros(16)
+
+    # --- control from other threads / callbacks -------------------------------------------
+
+    def request_stop(self, reason: str = "abort") -> None:
+        """Ask for a controlled stop (thread-safe; the first reason wins)."""
+        with self._lock:
+            if self._stop_request is None:
+                self._stop_request = reason
+
+    def pause(self) -> None:
+        """Ramp the playback rate to zero (the robot comes to rest on the trajectory)."""
+        self._paused = True
+
+    def resume(self) -> None:
+        self._paused = False
+
+    # --- events ---------------------------------------------------------------------------
+
+    def event(self, level: str, source: str, text: str) -> None:
+        t = self.tick * ARM_DT
+        rec = {"t": t, "level": level, "source": source, "text": text}
+        self.events.append(rec)
+        if level == "fault":
+            self.faults.append(rec)
+        if self.log is not None:
+            self.log.event(t, level, source, text)
+
+    # --- the run --------------------------------------------------------------------------
+
+    def run(self) -> StreamResult:
+        """Home, play, finish (or stop on a fault). Returns the :class:`StreamResult`.
+
+        Raises only for errors before anything moved (e.g. the arm refuses to start:
+        :class:`~hardware.franka.types.FrankaError`).
+        """
+        old_handlers = self._install_signals()
+        try:
+            return self._run()
+        finally:
+            for sig, h in old_handlers:
+                signal.signal(sig, h)
+
+    def _install_signals(self) -> list[tuple[int, Any]]:
+        if not self.config.install_signal_handlers or threading.current_thread() is not threading.main_thread():
+            return []
+        def handler(signum: int, frame: Any) -> None:
+            self.request_stop(f"signal:{signal.Signals(signum).name}")
+
+        return [(sig, signal.signal(sig, handler)) for sig in (signal.SIGINT, signal.SIGTERM)]
+
+    def _start_hand(self) -> None:
+        """Bring the hand driver to running, ticking the arm (holding) meanwhile."""
+        hand = self.hand
+        phase = getattr(hand, "phase", None)
+        if phase is not None and getattr(phase, "value", None) == "new":
+            hand.begin()
+        if getattr(hand, "running", True):
+            return
+        deadline = self.config.hand_start_timeout_s
+        n = 0
+        while not getattr(hand, "running", True):
+            if hand.fault is not None:
+                raise DriverError(f"hand failed to start: {hand.fault}")
+            if n * ARM_DT > deadline:
+                raise DriverError(f"hand did not start within {deadline} s")
+            self.arm.read_idle()
+            hand.spin_once()
+            n += 1
+
+    def _run(self) -> StreamResult:
+        cfg = self.config
+        arm, hand = self.arm, self.hand
+        self._start_hand()
+        state = arm.start()
+        q_c = np.asarray(state.q_d, dtype=float)
+        self.q_cmd[:] = q_c
+        self.checker.reset(q_c)
+        self.arm_filter.reset(q_c)
+        self.arm_filter.set_fraction(cfg.homing_fraction, synchronized=True)
+        hq = _hand_q(hand.state())
+        self.hand_meas[:] = hq
+        self.hand_filter.reset(np.clip(hq, self.hand_filter.lo, self.hand_filter.hi))
+        self.hand_filter.set_fraction(cfg.homing_fraction, synchronized=True)
+        self.hand_cmd[:] = self.hand_filter.q
+        arm.write(self.q_cmd)  # first command: exactly q_d
+        self.event("info", "stream", f"start: arm q_d {np.round(q_c, 4).tolist()}")
+        self._enter(_HOME_HAND_OPEN)
+        compute: list[float] = []
+        hand_io: list[float] = []
+        now = self._now
+        periods: list[float] = []
+        arm_err_max = hand_err_max = 0.0
+        arm_err_n = hand_err_n = 0
+        over_n = overruns = 0
+        t_prev = None
+        period_ticks = cfg.hand_period_ticks
+        ha_lim = cfg.hand_track_err_max_rad
+        aa_lim = cfg.arm_track_err_max_rad
+        arm_alive = True
+        log = self.log
+        observer = self.observer
+        while self.phase != _DONE:
+            if arm.read() != ARM_OK:
+                arm_alive = False
+                self._fault("arm", f"arm error: {arm.fault}", "arm_error")
+                break
+            t0 = self._now()
+            if t_prev is not None:
+                periods.append(t0 - t_prev)
+            t_prev = t0
+            self.tick += 1
+            st = arm.state
+            # --- hand I/O and monitors --------------------------------------------------
+            hs = hand.spin_once()
+            t_io = now() - t0
+            hfault = hand.fault
+            if hfault is not None and self.phase != _STOP:
+                self._fault("hand", f"hand fault: {hfault}", "hand_fault")
+            elif hs is not None and int(hs) == 3 and self.phase != _STOP:  # SpinStatus.FAULT
+                self._fault("hand", "hand driver reports FAULT", "hand_fault")
+            e = float(np.max(np.abs(st.q - st.q_d)))
+            if e > arm_err_max:
+                arm_err_max = e
+            if e > aa_lim:
+                arm_err_n += 1
+                if arm_err_n >= cfg.track_err_ticks and self.phase != _STOP:
+                    self._fault("stream", f"arm tracking error {e:.4f} rad exceeds {aa_lim} rad "
+                                f"for {arm_err_n} ticks", "tracking_error")
+            else:
+                arm_err_n = 0
+            if self._stop_request is not None and self.phase != _STOP:
+                reason = self._stop_request
+                self._fault("stream" if not reason.startswith("signal") else "signal", f"stop requested: {reason}", reason)
+            if self.estop is not None and self.phase != _STOP and self.estop():
+                self._fault("estop", "e-stop callback fired", "estop")
+            for h in self.hooks:
+                h(self, self.t_play)
+            # --- arm command -------------------------------------------------------------
+            ph = self.phase
+            af = self.arm_filter
+            if ph == _PLAY or ph == _FINISH:
+                if not self._paused and self.rate < 1.0:
+                    self.rate = min(1.0, self.rate + ARM_DT / cfg.pause_ramp_s)
+                elif self._paused and self.rate > 0.0:
+                    self.rate = max(0.0, self.rate - ARM_DT / cfg.pause_ramp_s)
+                s = cfg.speed * self.rate
+                self.t_play += ARM_DT
+                self.t_ep += s * ARM_DT
+                self.arm_track.eval(self.arm_track.t0 + self.t_ep, self._p, self._v, self._a)
+                self._v *= s
+                self._a *= s * s
+                r = af.track(self._p, self._v, self._a)
+            elif ph == _HOME_ARM:
+                self._p[:] = self.arm_track.q_first
+                self._v[:] = 0.0
+                self._a[:] = 0.0
+                r = af.track(self._p, self._v, self._a)
+            elif ph == _STOP:
+                r = af.brake() if arm_alive else FILTER_FINISHED
+            else:  # holding while the hand homes
+                self._p[:] = af.q
+                self._v[:] = 0.0
+                self._a[:] = 0.0
+                r = af.track(self._p, self._v, self._a)
+            if r < 0:
+                if ph != _STOP:
+                    self._fault("stream", f"arm filter: {af.error}", "filter_error")
+                    r = af.brake()
+                if r < 0:  # even the stop failed: hold the last command (robot will judge)
+                    af.reset(self.q_cmd, None, None)
+            self.q_cmd[:] = af.q
+            # --- hand command (333 Hz) ----------------------------------------------------
+            if self.tick % period_ticks == 0:
+                hf = self.hand_filter
+                hr = FILTER_WORKING
+                if ph == _HOME_HAND_OPEN or ph == _HOME_ARM:
+                    hr = hf.track(self.hand_open, self._z16, self._z16)
+                elif ph == _HOME_HAND:
+                    hr = hf.track(self.hand_track.q_first, self._z16, self._z16)
+                elif ph == _PLAY or ph == _FINISH:
+                    s = cfg.speed * self.rate
+                    self.hand_track.eval(self.hand_track.t0 + self.t_ep, self._hp, self._hv, self._ha)
+                    self._hv *= s
+                    self._ha *= s * s
+                    hr = hf.track(self._hp, self._hv, self._ha)
+                if ph != _STOP:
+                    self.hand_cmd[:] = hf.q
+                    if hfault is None:
+                        try:
+                            t_a = now()
+                            hand.set_target(self.hand_cmd)
+                            t_io += now() - t_a
+                        except DriverError as err:
+                            self._fault("hand", f"hand set_target: {err}", "hand_fault")
+                self._hand_done = hr == FILTER_FINISHED
+                t_a = now()
+                hst = hand.state()
+                t_io += now() - t_a
+                self.hand_meas[:] = _hand_q(hst)
+                if ph >= _HOME_HAND and ph != _STOP:
+                    e = float(np.max(np.abs(self.hand_meas - self.hand_cmd)))
+                    if e > hand_err_max:
+                        hand_err_max = e
+                    if e > ha_lim:
+                        hand_err_n += period_ticks
+                        if hand_err_n >= cfg.track_err_ticks and self.phase != _STOP:
+                            j = int(np.argmax(np.abs(self.hand_meas - self.hand_cmd)))
+                            self._fault("stream", f"hand tracking error {e:.3f} rad on "
+                                        f"{self.robot.hand.joint_names[j]} exceeds {ha_lim} rad", "tracking_error")
+                    else:
+                        hand_err_n = 0
+            # --- robot's own check of what we send, then send --------------------------------
+            flags = self.checker.check(self.q_cmd)
+            if flags:
+                self.violations += 1
+                if self.violations <= 10:
+                    self.event("error", "stream", f"limit violation in the command: {self.checker.describe(flags)}")
+            finished = False
+            ph = self.phase
+            if ph == _STOP and (r == FILTER_FINISHED or not arm_alive):
+                finished = True
+            elif ph == _FINISH and r == FILTER_FINISHED and getattr(self, "_hand_done", True) \
+                    and self.t_play - self._t_finish >= cfg.settle_s:
+                finished = True
+            if arm_alive and arm.write(self.q_cmd, finished=finished) != ARM_OK:
+                arm_alive = False
+                self._fault("arm", f"arm error on write: {arm.fault}", "arm_error")
+                finished = True
+            # --- phase transitions -------------------------------------------------------------
+            if finished:
+                self._enter(_DONE)
+            elif ph in (_HOME_HAND_OPEN, _HOME_ARM, _HOME_HAND):
+                self._homing_step(ph, r)
+            elif ph == _PLAY and self.t_ep >= self.arm_track.duration:
+                self._t_finish = self.t_play
+                self._enter(_FINISH)
+            # --- log -----------------------------------------------------------------------
+            c = self._now() - t0
+            over = c > cfg.compute_budget_s
+            if over:
+                overruns += 1
+                over_n += 1
+                if over_n >= cfg.overrun_streak and self.phase not in (_STOP, _DONE):
+                    self._fault("stream", f"{over_n} consecutive ticks over the compute budget "
+                                f"{cfg.compute_budget_s * 1e6:.0f} us (last {c * 1e6:.0f} us)", "overrun")
+            else:
+                over_n = 0
+            compute.append(c)
+            hand_io.append(t_io)
+            if log is not None:
+                log.append(self.tick * ARM_DT, self.q_cmd, st.q, self.hand_cmd, self.hand_meas,
+                           compute_s=c, overrun=over,
+                           object_pose_twin=observer() if observer is not None else None)
+        # --- wrap up ---------------------------------------------------------------------------
+        completed = self._stop_reason == "completed"
+        self.event("info", "stream", f"done: {self._stop_reason}")
+        res = StreamResult(
+            completed=completed, stop_reason=self._stop_reason, ticks=self.tick, overruns=overruns,
+            limit_violations=self.violations, arm_track_err_max_rad=arm_err_max,
+            hand_track_err_max_rad=hand_err_max, faults=list(self.faults), events=list(self.events),
+            compute_us=_stats_us(compute), period_jitter_us=_jitter_us(periods),
+            stream_compute_us=_stats_us([c - h for c, h in zip(compute, hand_io, strict=True)]),
+            hand_io_us=_stats_us(hand_io),
+            homing_s=self._phase_time.get("homing", 0.0), play_s=self.t_play,
+            stop_s=self._phase_time.get("stop", 0.0),
+            log_path=str(getattr(log, "path", "")) or None,
+            arm_q_final=[float(x) for x in (arm.state.q if arm.state is not None else self._nan7)],
+            hand_q_final=[float(x) for x in self.hand_meas],
+        )
+        return res
+
+    # --- phases -----------------------------------------------------------------------------
+
+    _stop_reason = "completed"
+    _t_finish = 0.0
+    _phase_t0 = 0
+    _hand_done = True
+
+    @property
+    def _phase_time(self) -> dict[str, float]:
+        return getattr(self, "_ptimes", {})
+
+    def _enter(self, phase: int) -> None:
+        prev = self.phase
+        if not hasattr(self, "_ptimes"):
+            self._ptimes: dict[str, float] = {}
+        dur = (self.tick - self._phase_t0) * ARM_DT
+        key = "homing" if prev in (_HOME_HAND_OPEN, _HOME_ARM, _HOME_HAND) else _PHASE_NAMES[prev]
+        self._ptimes[key] = self._ptimes.get(key, 0.0) + dur
+        self._phase_t0 = self.tick
+        self.phase = phase
+        if phase == _PLAY:
+            self.arm_filter.set_fraction(self.config.limit_fraction, synchronized=False)
+            self.hand_filter.set_fraction(self.config.limit_fraction, synchronized=False)
+            self.t_play = 0.0
+            self.t_ep = 0.0
+        elif phase == _STOP:
+            self.arm_filter.set_fraction(self.config.limit_fraction, synchronized=False)
+        if phase != _DONE:
+            self.event("info", "stream", f"phase {_PHASE_NAMES[phase]}")
+        self._hand_done = False
+        self._phase_settle = 0
+
+    def _homing_step(self, ph: int, r: int) -> None:
+        cfg = self.config
+        tol = cfg.homing_tolerance_rad
+        if ph == _HOME_HAND_OPEN:
+            if self.tick - self._phase_t0 == 1 and np.max(np.abs(self.hand_filter.q - self.hand_open)) < tol:
+                self._enter(_HOME_ARM)
+                return
+            if self._hand_done:
+                self._settle_then(_HOME_ARM)
+        elif ph == _HOME_ARM:
+            if r == FILTER_FINISHED:
+                self._settle_then(_HOME_HAND)
+        elif ph == _HOME_HAND:
+            if self._hand_done and r == FILTER_FINISHED:
+                self._settle_then(_PLAY)
+
+    def _settle_then(self, nxt: int) -> None:
+        self._phase_settle = getattr(self, "_phase_settle", 0) + 1
+        if self._phase_settle * ARM_DT >= self.config.settle_s:
+            self._enter(nxt)
+
+    def _fault(self, source: str, text: str, reason: str) -> None:
+        if self.phase in (_STOP, _DONE):
+            self.event("warning", source, f"during stop: {text}")
+            return
+        self._stop_reason = reason
+        self.event("fault", source, text)
+        self._enter(_STOP)
+        self._stop_hand()
+
+    def _stop_hand(self) -> None:
+        hand = self.hand
+        try:
+            if self.config.hand_on_stop == "release":
+                hand.release()
+            else:
+                hand.hold()
+            self.event("info", "stream", f"hand {self.config.hand_on_stop}")
+        except DriverError as err:
+            self.event("warning", "hand", f"hand {self.config.hand_on_stop} failed: {err}")
+
+
+def _stats_us(xs: list[float]) -> dict[str, float]:
+    if not xs:
+        return {}
+    a = np.asarray(xs) * 1e6
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+            "max": float(a.max()), "mean": float(a.mean())}
+
+
+def _jitter_us(periods: list[float]) -> dict[str, float]:
+    if not periods:
+        return {}
+    j = np.abs(np.asarray(periods) - ARM_DT) * 1e6
+    return {"p50": float(np.percentile(j, 50)), "p99": float(np.percentile(j, 99)), "max": float(j.max())}
+
+
+def describe_result(res: StreamResult) -> str:
+    """A short human-readable summary line."""
+    return json.dumps({k: v for k, v in res.to_dict().items() if k not in ("events", "faults")}, default=float)
+
+
+
+# --- wiring: dry-run on the twin, play on the robot ----------------------------------------
+
+
+def episode_streamer_args(episode: Any) -> dict[str, Any]:
+    """The :class:`Streamer` arguments taken from an Episode (targets, names, timing)."""
+    return dict(q_ref=np.asarray(episode.q), joint_names=tuple(episode.joint_names), dt=float(episode.dt),
+                t0=float(episode.times[0]), qd0=np.asarray(episode.qd[0]), qd1=np.asarray(episode.qd[-1]))
+
+
+def _log_header(episode: Any, robot: RobotSpec, mode: str, config: StreamConfig, has_object: bool) -> Any:
+    from spider_deploy.formats.execlog import ExecLogHeader
+
+    return ExecLogHeader(
+        episode_hash=episode.content_hash, robot_name=robot.name, model=episode.model, mode=mode,
+        arm_joint_names=robot.arm.joint_names if robot.arm else (), hand_joint_names=robot.hand.joint_names,
+        start_wall_time=time.time(), tick_dt=ARM_DT, has_object_pose=has_object,
+        config=json.dumps(dataclasses.asdict(config)),
+    )
+
+
+class _FirmwareDevice:
+    """Runs the emulated Allegro firmware inside each twin step (before mj_step)."""
+
+    def __init__(self, firmware: Any) -> None:
+        self.firmware = firmware
+
+    def pre_step(self, twin: Any) -> None:
+        self.firmware.step(twin.dt)
+
+    def post_step(self, twin: Any) -> None:
+        pass
+
+
+_channel_counter = [0]
+
+
+def twin_allegro(twin: Any, *, driver_config: Any = None) -> tuple[Any, Any, Callable[[], None]]:
+    """The emulated Allegro firmware on the twin's hand joints + the real driver on a fresh
+    virtual CAN channel. Returns ``(driver, firmware, close)``; the streamer starts the
+    driver (``begin()``, then spins it while the arm ticks the twin)."""
+    import can
+
+    from hardware.allegro.config import AllegroDriverConfig
+    from hardware.allegro.driver import AllegroDriver
+    from hardware.twin.allegro_firmware import AllegroFirmware
+    from hardware.twin.hand_plant import MujocoHandPlant
+
+    _channel_counter[0] += 1
+    channel = f"spider-twin-{id(twin):x}-{_channel_counter[0]}"
+    fw_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    plant = MujocoHandPlant(twin.model, twin.data, twin.hand_joint_names)
+    firmware = AllegroFirmware(fw_bus, plant, twin.clock)
+    device = _FirmwareDevice(firmware)
+    twin.add_device(device)
+    cfg = driver_config or AllegroDriverConfig(interface="virtual", channel=channel)
+    if cfg.channel != channel or cfg.interface != "virtual":
+        cfg = dataclasses.replace(cfg, interface="virtual", channel=channel)
+    driver = AllegroDriver(cfg, twin.clock)
+
+    def close() -> None:
+        try:
+            driver.close(raise_fault=False)
+        finally:
+            twin.remove_device(device)
+            fw_bus.shutdown()
+
+    return driver, firmware, close
+
+
+@dataclass
+class DryRunResult:
+    """A dry-run: the stream's result plus what the twin did with the object."""
+
+    stream: StreamResult
+    object_pos_err_final_m: float
+    object_pose_final: list[float]
+    server: dict[str, Any]
+    hand: dict[str, Any]
+    realtime: bool
+    wall_s: float
+
+    def report(self) -> dict[str, Any]:
+        """The dry-run report (JSON-ready)."""
+        s = self.stream
+        return {
+            "completed": s.completed,
+            "stop_reason": s.stop_reason,
+            "arm_track_err_max_rad": s.arm_track_err_max_rad,
+            "hand_track_err_max_rad": s.hand_track_err_max_rad,
+            "object_pos_err_final_m": self.object_pos_err_final_m,
+            "object_pose_final": self.object_pose_final,
+            "limit_violations": s.limit_violations,
+            "faults": s.faults,
+            "ticks": s.ticks,
+            "overruns": s.overruns,
+            "log_path": s.log_path,
+            "realtime": self.realtime,
+            "wall_s": self.wall_s,
+            "homing_s": s.homing_s,
+            "play_s": s.play_s,
+            "compute_us": s.compute_us,
+            "stream_compute_us": s.stream_compute_us,
+            "hand_io_us": s.hand_io_us,
+            "period_jitter_us": s.period_jitter_us,
+            "events": s.events,
+            "server": self.server,
+            "hand": self.hand,
+        }
+
+
+def dry_run(
+    episode: Any,
+    *,
+    log_path: str | None,
+    realtime: bool = False,
+    config: StreamConfig = StreamConfig(),
+    faults: Sequence[Any] = (),
+    dynamics: Any = None,
+    model: Any = None,
+    start_arm_q: np.ndarray | None = None,
+    hand_factory: Callable[[Any], tuple[Any, Any, Callable[[], None]]] | None = None,
+    settle_s: float = 0.3,
+    overwrite_log: bool = True,
+) -> DryRunResult:
+    """Play ``episode`` on the twin through the real drivers (see the module docstring).
+
+    The twin starts with the arm at ``start_arm_q`` (default the spec's home), the hand
+    open and the object at the episode's first pose, and settles ``settle_s``; the
+    streamer then homes and plays. ``faults``: :class:`hardware.safety.FaultSpec` list.
+    ``hand_factory(twin) -> (hand_port, firmware_or_None, close)`` replaces the emulated
+    Allegro (tests). ``model``: the scene (default :func:`hardware.twin.twin.build_twin_model`).
+    """
+    from hardware.franka.driver import FrankaArm
+    from hardware.safety import FaultInjector
+    from hardware.twin.franka_server import TwinFrankaServer
+    from hardware.twin.twin import Twin, build_twin_model
+    from spider_deploy.robots.spec import get_robot_spec
+
+    robot = get_robot_spec(episode.robot_name)
+    if model is None:
+        model = build_twin_model(
+            robot.name, table_height=float(episode.table_height), object_pose=np.asarray(episode.object_pose[0]),
+            object_vertices=episode.object_mesh_vertices, object_faces=episode.object_mesh_faces)
+    twin = Twin(model, robot, realtime=realtime, dynamics=dynamics)
+    n_arm = len(robot.arm_joints)
+    twin.set_state(arm_q=np.asarray(robot.arm.home if start_arm_q is None else start_arm_q, dtype=float),
+                   hand_q=robot.home[n_arm:], object_pose=np.asarray(episode.object_pose[0]))
+    server = TwinFrankaServer(twin, flange_site=robot.flange_site)
+    hand, firmware, close_hand = (hand_factory or twin_allegro)(twin)
+    log = None
+    t_wall = time.perf_counter()
+    try:
+        for _ in range(int(round(settle_s / ARM_DT))):
+            server.read_once()
+        injector = FaultInjector(list(faults), twin=twin, server=server, firmware=firmware,
+                                 push_body=robot.palm_site if robot.palm_site else None)
+        if log_path is not None:
+            from spider_deploy.formats.execlog import ExecLogWriter
+
+            log = ExecLogWriter(log_path, _log_header(episode, robot, "dry-run", config, True),
+                                overwrite=overwrite_log)
+        with FrankaArm(server) as arm:
+            streamer = Streamer(robot, arm=arm, hand=hand, config=config, log=log, observer=twin.object_pose,
+                                estop=injector.estop, hooks=[injector] if faults else [],
+                                clock_now=time.perf_counter if realtime else time.thread_time,
+                                **episode_streamer_args(episode))
+            res = streamer.run()
+        # let the object come to rest with the arm holding
+        for _ in range(int(round(settle_s / ARM_DT))):
+            server.read_once()
+    finally:
+        try:
+            close_hand()
+        finally:
+            if log is not None:
+                log.close()
+    obj = twin.object_pose()
+    err = float(np.linalg.norm(obj[:3] - np.asarray(episode.object_pose[-1, :3])))
+    hand_stats: dict[str, Any] = {}
+    stats_fn = getattr(hand, "stats", None)
+    if stats_fn is not None:
+        st = stats_fn()
+        hand_stats = dataclasses.asdict(st) if dataclasses.is_dataclass(st) else dict(st)
+        hand_stats = {k: v for k, v in hand_stats.items() if isinstance(v, (int, float, str, bool))}
+    srv = {"cycles": server.cycles, "missed_cycles": server.missed_total, "errors": server.errors.active(),
+           "error_detail": getattr(server, "error_detail", "")}
+    return DryRunResult(res, err, [float(x) for x in obj], srv, hand_stats, realtime, time.perf_counter() - t_wall)
+
+
+def play(
+    episode: Any,
+    *,
+    host: str,
+    can_interface: str,
+    can_channel: str,
+    log_path: str | None,
+    config: StreamConfig = StreamConfig(),
+    realtime_config: str = "enforce",
+    arm_config: Any = None,
+    hand_config: Any = None,
+) -> StreamResult:
+    """Stream ``episode`` to the real robot: Franka at ``host`` (pylibfranka), Allegro on
+    ``can_interface:can_channel``. Run the pre-flight checks and ask first (the CLI does).
+
+    Both drivers are context managers: whatever happens, the arm's motion is stopped, the
+    hand gets zero torque and servo off, and the execution log is closed.
+    """
+    from hardware.allegro.config import AllegroDriverConfig
+    from hardware.allegro.driver import AllegroDriver
+    from hardware.franka.driver import FrankaArm, FrankaArmConfig
+    from hardware.franka.libfranka_backend import LibfrankaRobot
+    from spider_deploy.clock import WallClock
+    from spider_deploy.formats.execlog import ExecLogWriter
+    from spider_deploy.robots.spec import get_robot_spec
+
+    robot = get_robot_spec(episode.robot_name)
+    hcfg = hand_config or AllegroDriverConfig(interface=can_interface, channel=can_channel)
+    backend = LibfrankaRobot(host, realtime=realtime_config)
+    log = ExecLogWriter(log_path, _log_header(episode, robot, "play", config, False)) if log_path else None
+    hand = AllegroDriver(hcfg, WallClock())
+    try:
+        with FrankaArm(backend, arm_config or FrankaArmConfig()) as arm:
+            try:
+                streamer = Streamer(robot, arm=arm, hand=hand, config=config, log=log,
+                                    clock_now=time.perf_counter, **episode_streamer_args(episode))
+                return streamer.run()
+            finally:
+                hand.close(raise_fault=False)
+    finally:
+        if log is not None:
+            log.close()
