@@ -106,6 +106,8 @@ def check_array(
             + {"f": "real number", "i": "integer", "b": "boolean"}[kind]
             + " array"
         )
+    if kind == "f" and arr.dtype.kind == "b":
+        raise FormatError(f"{where}: field '{field}' has dtype bool, expected a real number array")
     if kind == "i" and arr.dtype.kind not in "iu":
         raise FormatError(f"{where}: field '{field}' has dtype {arr.dtype}, expected an integer dtype")
     if kind == "b" and arr.dtype.kind not in "biu":
