@@ -169,8 +169,9 @@ def test_mujoco_and_pinocchio_agree(robot):
         for s, fid in frames.items():
             worst_p = max(worst_p, np.linalg.norm(pd.oMf[fid].translation - d.site_xpos[m.site(s).id]))
             worst_r = max(worst_r, np.abs(pd.oMf[fid].rotation - d.site_xmat[m.site(s).id].reshape(3, 3)).max())
-    # 1 µm: the MJCF text Pinocchio parses carries the mount quaternion to ~7 digits
-    assert worst_p < 1e-6 and worst_r < 1e-6
+    # MuJoCo's to_xml writes 6 significant digits, so the mount quaternion Pinocchio parses
+    # differs by ~1e-6 rad from the double in the MjSpec: allow 1 µm and 5e-6 (rotation entries).
+    assert worst_p < 1e-6 and worst_r < 5e-6
     # same inertia: joint-space mass matrices (armature included on both sides)
     d.qpos[:] = q
     mujoco.mj_forward(m, d)
