@@ -75,18 +75,26 @@ def test_static_geometry_and_poses(tmp_path, model):
     s = read_rrd(path)
     assert s.has_blueprint and s.timelines == {"episode_time"}
     e = s.entities
-    assert {"Boxes3D:half_sizes", "Boxes3D:fill_mode"} <= e["/world/scene/world/table"].components
-    assert "/world/scene/link1/l1_col" not in e  # auto: link1 has a visual geom, so no collision geom
-    assert {"Ellipsoids3D:half_sizes"} <= e["/world/scene/link1/l1_vis"].components
-    assert {"Mesh3D:vertex_positions", "Mesh3D:triangle_indices", "Mesh3D:vertex_normals"} <= \
-        e["/world/scene/link2/tetra"].components
-    assert "/world/scene/object/hidden" not in e
+    # primitives of a body are batched into one entity, one archetype per kind, labelled by geom
+    assert {"Boxes3D:half_sizes", "Boxes3D:fill_mode"} <= e["/world/scene/world/primitives"].components
+    _, labels = read_column(path, "world/scene/world/primitives", "Boxes3D:labels")
+    assert labels == [["floor", "table"]]
+    # auto: link1 has a visual geom, so its collision capsule is not drawn
+    assert "Capsules3D:lengths" not in e["/world/scene/link1/primitives"].components
+    assert {"Ellipsoids3D:half_sizes"} <= e["/world/scene/link1/primitives"].components
+    assert "Ellipsoids3D:half_sizes" in e["/world/scene/link2/primitives"].components  # the tip sphere
+    assert {"Mesh3D:vertex_positions", "Mesh3D:triangle_indices", "Mesh3D:vertex_normals",
+            "Transform3D:translation"} <= e["/world/scene/link2/tetra"].components
+    _, labels = read_column(path, "world/scene/object/primitives", "Boxes3D:labels")
+    assert labels == [["object_box"]]  # the alpha-0 sphere is never drawn
+    assert "Ellipsoids3D:half_sizes" not in e["/world/scene/object/primitives"].components
     for body in ("link1", "link2", "object"):
         ent = e[f"/world/scene/{body}"]
         assert ent.rows == len(t) and ent.timelines == {"episode_time"}
     assert e["/world/scene/base"].static and e["/world/scene/base"].rows == 0
     # geometry is static: no per-frame rows below the bodies
-    assert all(v.rows == 0 for k, v in e.items() if k.count("/") == 4 and k.startswith("/world/scene/"))
+    below = [v for k, v in e.items() if k.startswith("/world/scene/") and k.count("/") == 4]
+    assert below and all(v.rows == 0 and v.static_rows for v in below)
     # poses read back equal MuJoCo's forward kinematics (float32 storage)
     xpos, xquat = sl.body_poses(qpos)
     b = model.body("link2").id
@@ -101,23 +109,23 @@ def test_static_geometry_and_poses(tmp_path, model):
 
 def test_primitive_conventions(tmp_path, model):
     path, *_ = _write(tmp_path, model, n=2, geoms="collision")
-    # MuJoCo capsule: centred, half-length 0.1 -> Rerun capsule of length 0.2 starting at z = -0.1
-    _, ln = read_column(path, "world/scene/link1/l1_col", "Capsules3D:lengths")
-    _, tr = read_column(path, "world/scene/link1/l1_col", "Capsules3D:translations")
+    # MuJoCo capsule: centred at its geom pos (0, 0, 0.1) in the body, half-length 0.1 ->
+    # Rerun capsule of length 0.2 starting at the body-frame point (0, 0, 0)
+    _, ln = read_column(path, "world/scene/link1/primitives", "Capsules3D:lengths")
+    _, tr = read_column(path, "world/scene/link1/primitives", "Capsules3D:translations")
     assert ln == [[pytest.approx(0.2)]]
-    np.testing.assert_allclose(tr[0][0], [0, 0, -0.1], atol=1e-7)
-    # the geom's pose in its body is a static transform on the geom entity
-    _, gp = read_column(path, "world/scene/link1/l1_col", "Transform3D:translation")
-    np.testing.assert_allclose(gp[0][0], [0, 0, 0.1], atol=1e-7)
-    _, hs = read_column(path, "world/scene/world/floor", "Boxes3D:half_sizes")
+    np.testing.assert_allclose(tr[0][0], [0, 0, 0.0], atol=1e-7)
+    _, hs = read_column(path, "world/scene/world/primitives", "Boxes3D:half_sizes")
     np.testing.assert_allclose(hs[0][0][:2], [1.0, 1.0])  # infinite plane drawn 2 m x 2 m
+    _, c = read_column(path, "world/scene/world/primitives", "Boxes3D:centers")
+    np.testing.assert_allclose(c[0][1], [0.5, 0, 0.2], atol=1e-7)  # the table box at its geom pos
     s = read_rrd(path)
-    assert "/world/scene/link1/l1_vis" not in s.entities  # collision only
+    assert "Ellipsoids3D:half_sizes" not in s.entities["/world/scene/link1/primitives"].components
 
 
 def test_material_colour_and_errors(tmp_path, model):
     path, *_ = _write(tmp_path, model, n=2)
-    _, col = read_column(path, "world/scene/link1/l1_vis", "Ellipsoids3D:colors")
+    _, col = read_column(path, "world/scene/link1/primitives", "Ellipsoids3D:colors")
     assert col[0][0] == 0xFF0000FF  # material red, packed RGBA
     sl = SceneLogger(model)
     with pytest.raises(ConfigError, match=r"joint 'nope' not in the model; valid: .*panda_joint1"):

@@ -27,7 +27,7 @@ import numpy as np
 import rerun as rr
 
 from spider_deploy.errors import ConfigError, FormatError
-from spider_deploy.viz.quat import wxyz_to_xyzw
+from spider_deploy.viz.quat import quat_wxyz_to_matrix, wxyz_to_xyzw
 from spider_deploy.viz.rr_util import TIMELINE_EPISODE, entity_name, time_column
 
 __all__ = ["SceneLogger", "SceneStats", "vertex_normals"]
@@ -37,6 +37,9 @@ _DEFAULT_RGBA = np.array([0.5, 0.5, 0.5, 1.0], dtype=np.float32)
 _PLANE_INF_HALF = 1.0  # [m] half extent drawn for an infinite plane (size 0)
 _PLANE_THICK = 0.0005  # [m] half thickness of the slab drawn for a plane
 _SOLID = rr.components.FillMode.Solid
+# Rerun archetype that draws each MuJoCo primitive (one batch per archetype and body)
+_BATCH = {"plane": rr.Boxes3D, "box": rr.Boxes3D, "sphere": rr.Ellipsoids3D, "ellipsoid": rr.Ellipsoids3D,
+          "capsule": rr.Capsules3D, "cylinder": rr.Cylinders3D}
 
 
 @dataclass
@@ -128,67 +131,93 @@ class SceneLogger:
         rgba[3] *= self.alpha
         return np.clip(np.round(rgba * 255), 0, 255).astype(np.uint8)
 
-    def _geom_archetype(self, g: int, stats: SceneStats):
+    def _mesh_archetype(self, g: int, stats: SceneStats):
         m = self.model
-        t = mujoco.mjtGeom(int(m.geom_type[g]))
-        size = np.asarray(m.geom_size[g], dtype=np.float64)
-        rgba = self._rgba(g)
+        mid = int(m.geom_dataid[g])
+        if mid < 0:
+            stats.skipped.append(f"geom {_name(m, mujoco.mjtObj.mjOBJ_GEOM, g, 'geom')}: mesh without data")
+            return None
+        va, vn = int(m.mesh_vertadr[mid]), int(m.mesh_vertnum[mid])
+        fa, fnum = int(m.mesh_faceadr[mid]), int(m.mesh_facenum[mid])
+        v = np.asarray(m.mesh_vert[va:va + vn], dtype=np.float32)
+        f = np.asarray(m.mesh_face[fa:fa + fnum], dtype=np.uint32)
+        stats.mesh_vertices += vn
+        stats.mesh_faces += fnum
+        return rr.Mesh3D(vertex_positions=v, triangle_indices=f,
+                         vertex_normals=vertex_normals(v, f.astype(np.int64)), albedo_factor=self._rgba(g))
+
+    def _primitives(self, gids: list[int], stats: SceneStats) -> tuple[list, list[int]]:
+        """One batched archetype per primitive kind of a body (instances placed in the body
+        frame, labelled with the geom names); returns (archetypes, mesh geom ids)."""
+        m = self.model
         G = mujoco.mjtGeom
-        if t == G.mjGEOM_PLANE:
-            hx = size[0] if size[0] > 0 else _PLANE_INF_HALF
-            hy = size[1] if size[1] > 0 else _PLANE_INF_HALF
-            # the slab's top face is the plane z = 0
-            return "plane", rr.Boxes3D(half_sizes=[[hx, hy, _PLANE_THICK]], centers=[[0, 0, -_PLANE_THICK]],
-                                       colors=[rgba], fill_mode=_SOLID)
-        if t == G.mjGEOM_SPHERE:
-            r = size[0]
-            return "sphere", rr.Ellipsoids3D(half_sizes=[[r, r, r]], colors=[rgba], fill_mode=_SOLID)
-        if t == G.mjGEOM_ELLIPSOID:
-            return "ellipsoid", rr.Ellipsoids3D(half_sizes=[size], colors=[rgba], fill_mode=_SOLID)
-        if t == G.mjGEOM_CAPSULE:
-            # MuJoCo: centred, half-length size[1] along z; Rerun: from the origin along +z.
-            r, h = size[0], size[1]
-            return "capsule", rr.Capsules3D(lengths=[2 * h], radii=[r], translations=[[0, 0, -h]],
-                                            colors=[rgba], fill_mode=_SOLID)
-        if t == G.mjGEOM_CYLINDER:
-            r, h = size[0], size[1]
-            return "cylinder", rr.Cylinders3D(lengths=[2 * h], radii=[r], colors=[rgba], fill_mode=_SOLID)
-        if t == G.mjGEOM_BOX:
-            return "box", rr.Boxes3D(half_sizes=[size], colors=[rgba], fill_mode=_SOLID)
-        if t == G.mjGEOM_MESH:
-            mid = int(m.geom_dataid[g])
-            if mid < 0:
-                stats.skipped.append(f"geom {_name(m, mujoco.mjtObj.mjOBJ_GEOM, g, 'geom')}: mesh without data")
-                return None, None
-            va, vn = int(m.mesh_vertadr[mid]), int(m.mesh_vertnum[mid])
-            fa, fnum = int(m.mesh_faceadr[mid]), int(m.mesh_facenum[mid])
-            v = np.asarray(m.mesh_vert[va:va + vn], dtype=np.float32)
-            f = np.asarray(m.mesh_face[fa:fa + fnum], dtype=np.uint32)
-            stats.mesh_vertices += vn
-            stats.mesh_faces += fnum
-            return "mesh", rr.Mesh3D(vertex_positions=v, triangle_indices=f,
-                                     vertex_normals=vertex_normals(v, f.astype(np.int64)),
-                                     albedo_factor=rgba)
-        stats.skipped.append(f"geom {_name(m, mujoco.mjtObj.mjOBJ_GEOM, g, 'geom')}: type {t.name} not drawn")
-        return None, None
+        kinds: dict[type, dict[str, list]] = {}
+        meshes: list[int] = []
+
+        def add(kind: str, **fields) -> None:
+            stats.geoms[kind] += 1
+            d = kinds.setdefault(_BATCH[kind], {})
+            for k, v in fields.items():
+                d.setdefault(k, []).append(v)
+
+        for g in gids:
+            t = mujoco.mjtGeom(int(m.geom_type[g]))
+            size = np.asarray(m.geom_size[g], dtype=np.float64)
+            pos = np.asarray(m.geom_pos[g], dtype=np.float64)
+            qw = np.asarray(m.geom_quat[g], dtype=np.float64)
+            rot = quat_wxyz_to_matrix(qw)
+            common = dict(quaternions=wxyz_to_xyzw(qw), colors=self._rgba(g),
+                          labels=_name(m, mujoco.mjtObj.mjOBJ_GEOM, g, "geom"))
+            if t == G.mjGEOM_PLANE:
+                hx = size[0] if size[0] > 0 else _PLANE_INF_HALF
+                hy = size[1] if size[1] > 0 else _PLANE_INF_HALF
+                # a thin slab whose top face is the plane
+                add("plane", centers=pos + rot @ [0, 0, -_PLANE_THICK], half_sizes=[hx, hy, _PLANE_THICK], **common)
+            elif t == G.mjGEOM_BOX:
+                add("box", centers=pos, half_sizes=size, **common)
+            elif t == G.mjGEOM_SPHERE:
+                add("sphere", centers=pos, half_sizes=[size[0]] * 3, **common)
+            elif t == G.mjGEOM_ELLIPSOID:
+                add("ellipsoid", centers=pos, half_sizes=size, **common)
+            elif t == G.mjGEOM_CAPSULE:
+                # MuJoCo: centred, half-length size[1] along z; Rerun: from the origin along +z
+                add("capsule", translations=pos + rot @ [0, 0, -size[1]], lengths=2 * size[1], radii=size[0],
+                    **common)
+            elif t == G.mjGEOM_CYLINDER:
+                add("cylinder", centers=pos, lengths=2 * size[1], radii=size[0], **common)
+            elif t == G.mjGEOM_MESH:
+                meshes.append(g)
+            else:
+                stats.skipped.append(f"geom {_name(m, mujoco.mjtObj.mjOBJ_GEOM, g, 'geom')}: type {t.name} not drawn")
+        archs = [cls(**f, fill_mode=_SOLID, show_labels=False) for cls, f in kinds.items()]
+        return archs, meshes
 
     def log_static(self, rec: rr.RecordingStream) -> SceneStats:
-        """Log every selected geom once (static) and the static transforms of fixed bodies."""
+        """Log every selected geom once (static) and the static transforms of fixed bodies.
+
+        Per body: ``<body>/primitives`` holds all its primitive geoms (one batched archetype
+        per kind, labelled with the geom names; boxes and planes share one ``Boxes3D``,
+        spheres and ellipsoids one ``Ellipsoids3D``), and each mesh geom is its own entity
+        ``<body>/<geom>`` with the geom's pose as a static transform. Few entities keep
+        the file small (each static chunk carries its own schema).
+        """
         m, d = self.model, self._data
         mujoco.mj_forward(m, d)  # default pose for bodies welded to the world
         stats = SceneStats()
         for b, gids in self._selected.items():
             stats.bodies += 1
             body = self.body_paths[b]
-            for g in gids:
-                kind, arch = self._geom_archetype(g, stats)
+            archs, meshes = self._primitives(gids, stats)
+            if archs:
+                rec.log(f"{body}/primitives", *archs, static=True)
+            for g in meshes:
+                arch = self._mesh_archetype(g, stats)
                 if arch is None:
                     continue
-                stats.geoms[kind] += 1
-                path = f"{body}/{entity_name(_name(m, mujoco.mjtObj.mjOBJ_GEOM, g, 'geom'))}"
-                rec.log(path, rr.Transform3D(translation=m.geom_pos[g],
-                                             quaternion=wxyz_to_xyzw(m.geom_quat[g])), static=True)
-                rec.log(path, arch, static=True)
+                stats.geoms["mesh"] += 1
+                rec.log(f"{body}/{entity_name(_name(m, mujoco.mjtObj.mjOBJ_GEOM, g, 'geom'))}",
+                        rr.Transform3D(translation=m.geom_pos[g], quaternion=wxyz_to_xyzw(m.geom_quat[g])),
+                        arch, static=True)
         for b in range(m.nbody):
             if not self.dynamic[b] and b in self._selected:
                 rec.log(self.body_paths[b], rr.Transform3D(translation=d.xpos[b],
