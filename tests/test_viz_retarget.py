@@ -16,6 +16,7 @@ from spider_deploy.viz.rrd_read import read_column, read_rrd
 
 XML = """
 <mujoco>
+  <option timestep="0.01"/>
   <worldbody>
     <body name="link1" pos="0 0 0.1">
       <joint name="panda_joint1" axis="0 0 1"/>
@@ -87,12 +88,12 @@ def test_recorder_all_streams(tmp_path, model):
     assert s.application_id == "spider-deploy-retarget" and s.has_blueprint
     assert {"episode_time", "tick", "opt_step", "wall_clock"} <= s.timelines
     # per iteration: 12 rows on opt_step (and tick)
-    assert e["/plots/optimizer/best_return"].rows == 12
-    assert e["/plots/optimizer/best_return"].timelines == {"opt_step", "tick", "wall_clock"}
-    st, best = read_column(path, "plots/optimizer/best_return", "Scalars:scalars", "opt_step")
+    assert e["/plots/optimizer/best"].rows == 12
+    assert e["/plots/optimizer/best"].timelines == {"opt_step", "tick", "wall_clock"}
+    st, best = read_column(path, "plots/optimizer/best", "Scalars:scalars", "opt_step")
     np.testing.assert_array_equal(st, np.arange(12))
     assert [b[0] for b in best][:5] == [-10, -9, -8, -7, -9]
-    for k in ("mean_return", "guidance", "noise", "n_valid", "iteration"):
+    for k in ("mean", "guidance", "noise", "n_valid", "iteration"):
         assert e[f"/plots/optimizer/{k}"].rows == 12
     # per tick: 3 rows on episode_time + tick
     tt, cost = read_column(path, "plots/tick/cost", "Scalars:scalars", "episode_time")
@@ -177,3 +178,48 @@ def test_log_episode(tmp_path, model):
     _, doc = read_column(path, "info/episode", "TextDocument:text")
     assert '"obj_err_m": 0.02' in doc[0][0] and "friction" in doc[0][0]
     assert json.loads(ep.metrics)["success"] is True
+
+
+def test_optimizer_shortcuts(tmp_path, model):
+    """progress_callback / log_result speak retarget.optimizer's types (field names checked)."""
+    from types import SimpleNamespace
+
+    from retarget.optimizer import ProgressEvent, TickStats
+
+    path = tmp_path / "opt.rrd"
+    r = RetargetRecorder(path, joint_names=JOINTS, model=model, tip_names=("index_tip", "thumb_tip"))
+    cb = r.progress_callback()
+    for tick in range(2):
+        for it in range(3):
+            cb(ProgressEvent(tick, 2, it, 3, 40 * tick, 80, 1.0 / (it + 1), 2.0, 1.0 - it / 2, 0.1 * it + tick))
+        cb(ProgressEvent(tick, 2, 2, 3, 40 * (tick + 1), 80, 0.3, 0.4, 0.0, tick + 0.5, tick_done=True))
+    n = 21
+    t, q, obj = _traj(n)
+    qpos = np.zeros((n, model.nq))
+    qpos[:, [model.joint(j).qposadr[0] for j in JOINTS]] = q
+    qpos[:, 3:10] = obj  # object free joint after the 3 hinges
+    ticks = (TickStats(0, 3, np.ones(3), np.ones(3) * 0.5, np.zeros(3), 0.5, 1.0, False),)
+    res = SimpleNamespace(time=t, qpos=qpos, object_pose=obj, tip_contact=np.ones((n - 1, 2), dtype=bool),
+                          object_contact_force=np.full(n - 1, 4.0), costs=np.full(n - 1, 0.02),
+                          terms={"object_pos": np.full(n - 1, 0.01)}, ticks=ticks)
+    r.log_result(res, target_pose=obj)
+    r.close()
+    e = read_rrd(path).entities
+    assert e["/plots/optimizer/best"].rows == 6  # live iterations; result.ticks not logged twice
+    tt, cost = read_column(path, "plots/tick/cost", "Scalars:scalars", "episode_time")
+    np.testing.assert_allclose(tt, [0.4, 0.8])  # step 40 and 80 at the model's dt 0.01
+    _, wall = read_column(path, "plots/tick/wall_s", "Scalars:scalars", "episode_time")
+    np.testing.assert_allclose([w[0] for w in wall], [0.5, 1.0])
+    _, its = read_column(path, "plots/tick/iterations", "Scalars:scalars", "episode_time")
+    assert [i[0] for i in its] == [3, 3]
+    _, opt = read_column(path, "plots/joints/arm/panda_joint1/opt", "Scalars:scalars", "episode_time")
+    np.testing.assert_allclose(np.array(opt)[:, 0], q[:, 0])
+    assert e["/world/scene/object"].rows == n
+    assert e["/plots/cost/object_pos"].rows == n - 1 and e["/plots/contact/thumb_tip"].rows == n - 1
+    _, pe = read_column(path, "plots/object/pos_err", "Scalars:scalars", "episode_time")
+    assert max(p[0] for p in pe) == 0.0
+
+    r2 = RetargetRecorder(tmp_path / "opt2.rrd", joint_names=JOINTS, model=model)
+    r2.log_result(res)  # no live iterations: the tick histories are logged from the result
+    r2.close()
+    assert read_rrd(tmp_path / "opt2.rrd").entities["/plots/optimizer/best"].rows == 3

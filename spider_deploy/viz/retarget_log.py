@@ -19,12 +19,17 @@ How retargeting calls the recorder (one per run; every method is cheap next to a
     rr_rec.log_contacts(times, points=[...], forces=[...])       # per frame (k_i, 3)
     rr_rec.close()
 
-Returns are logged as given (higher = better); costs as given (lower = better).
+``best``/``mean`` are logged as given: the optimizer's scores (SPIDER: mean per-step cost,
+lower is better) or returns, whichever the caller has. With :mod:`retarget.optimizer`
+the two shortcuts are::
+
+    result = optimize(problem, cfg, backend, progress=rr_rec.progress_callback())
+    rr_rec.log_result(result, target_pose=problem_object_reference)   # whole trajectory
 
 Entities: ``world/scene/*`` (optimized robot + simulated object, from the MuJoCo model),
 ``world/reference/*`` (optional ghost of the IK reference), ``world/target/object`` (the
 demo object), ``world/contacts/{points,forces}``, ``plots/joints/<group>/<joint>/{ref,opt}``,
-``plots/optimizer/{best_return,mean_return,guidance,noise}`` on ``opt_step`` (+ ``tick``),
+``plots/optimizer/{best,mean,guidance,noise,iteration,n_valid}`` on ``opt_step`` (+ ``tick``),
 ``plots/tick/{cost,iterations,wall_s}``, ``plots/object/{pos_err,rot_err}``,
 ``plots/variations/<name>``, ``info/variations``, ``events``.
 
@@ -203,8 +208,8 @@ class RetargetRecorder:
         rec.set_time(TIMELINE_TICK, sequence=int(tick))
         rec.set_time(TIMELINE_WALL, timestamp=time.time())
         self._step += 1
-        rec.log("plots/optimizer/best_return", rr.Scalars([float(best)]))
-        rec.log("plots/optimizer/mean_return", rr.Scalars([float(mean)]))
+        rec.log("plots/optimizer/best", rr.Scalars([float(best)]))
+        rec.log("plots/optimizer/mean", rr.Scalars([float(mean)]))
         rec.log("plots/optimizer/iteration", rr.Scalars([float(iteration)]))
         if guidance is not None:
             rec.log("plots/optimizer/guidance", rr.Scalars([float(guidance)]))
@@ -339,6 +344,83 @@ class RetargetRecorder:
         for k, n in enumerate(names):
             send_series(self.rec, f"plots/contact/{entity_name(n)}", times, flags[:, k].astype(float),
                         names=[f"{n} contact"], timeline=self.timeline)
+
+    # --- retarget.optimizer shortcuts (duck-typed: viz does not import retarget) -------------
+
+    def progress_callback(self):
+        """A callable for ``retarget.optimizer.optimize(progress=...)``.
+
+        It takes the optimizer's ``ProgressEvent`` (fields ``tick``, ``iteration``,
+        ``best_score``, ``mean_score``, ``guidance``, ``elapsed``, ``step``, ``tick_done``):
+        an iteration event goes to :meth:`log_iteration`; a ``tick_done`` event to
+        :meth:`log_tick` at the episode time ``step * dt`` (``dt`` = the model's timestep)
+        with the tick's compute time.
+        """
+        dt = float(self.scene.model.opt.timestep) if self.scene is not None else 0.01
+        state = {"t_prev": 0.0, "iters": 0}
+
+        def on_event(ev) -> None:
+            if getattr(ev, "tick_done", False):
+                self.log_tick(int(ev.tick), float(ev.step) * dt, cost=float(ev.best_score),
+                              iterations=state["iters"], wall_s=float(ev.elapsed) - state["t_prev"])
+                state["t_prev"], state["iters"] = float(ev.elapsed), 0
+            else:
+                state["iters"] = int(ev.iteration) + 1
+                self.log_iteration(int(ev.tick), int(ev.iteration), best=float(ev.best_score),
+                                   mean=float(ev.mean_score), guidance=float(ev.guidance))
+
+        return on_event
+
+    def log_result(self, result, *, target_pose: np.ndarray | None = None, tip_names: Sequence[str] | None = None) -> None:
+        """Log a ``retarget.optimizer.RetargetResult`` (duck-typed) in one go.
+
+        Uses ``time`` (N,), ``qpos`` (N, nq) (3D scene + joint series ``opt`` of
+        :attr:`joint_names`), ``object_pose`` (N, 7) (error vs ``target_pose`` (N, 7) when
+        given), ``tip_contact`` (N-1, n_tips), ``object_contact_force`` (N-1,), ``costs``
+        (N-1,) and ``terms`` {name: (N-1,)} (``plots/cost/*``). When no iteration was logged
+        live, the per-tick histories in ``result.ticks`` (``best_scores``/``mean_scores``/
+        ``guidance``) are logged on ``opt_step`` too.
+        """
+        t = np.asarray(result.time, dtype=np.float64)
+        qpos = np.asarray(result.qpos, dtype=np.float64)
+        if self.scene is not None:
+            import mujoco
+
+            m = self.scene.model
+            if qpos.shape[1] != m.nq:
+                raise FormatError(f"result.qpos has {qpos.shape[1]} columns, the recorder's model nq={m.nq}")
+            self.scene.log_poses(self.rec, t, qpos, timeline=self.timeline)
+            adr = []
+            for n in self.joint_names:
+                j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)
+                if j < 0:
+                    raise ConfigError(f"joint {n!r} not in the recorder's model")
+                adr.append(int(m.jnt_qposadr[j]))
+            log_joint_series(self.rec, t, self.joint_names, qpos[:, adr], "opt", timeline=self.timeline)
+        if target_pose is not None:
+            self.log_object_error(t, result.object_pose, target_pose)
+        ts = t[1:]
+        flags = np.asarray(result.tip_contact)
+        names = tuple(tip_names) if tip_names is not None else self.tip_names
+        if flags.size and len(names) == flags.shape[1]:
+            self.log_contact_flags(ts, flags, names)
+        send_series(self.rec, "plots/contact/object_force", ts, np.asarray(result.object_contact_force),
+                    names=["object contact force [N]"], timeline=self.timeline)
+        send_series(self.rec, "plots/cost/total", ts, np.asarray(result.costs), names=["cost per step"],
+                    timeline=self.timeline)
+        for k, v in result.terms.items():
+            send_series(self.rec, f"plots/cost/{entity_name(k)}", ts, np.asarray(v), names=[k], timeline=self.timeline)
+        if self._step == 0 and result.ticks:
+            best = np.concatenate([np.asarray(tk.best_scores, dtype=np.float64) for tk in result.ticks])
+            mean = np.concatenate([np.asarray(tk.mean_scores, dtype=np.float64) for tk in result.ticks])
+            guid = np.concatenate([np.asarray(tk.guidance, dtype=np.float64) for tk in result.ticks])
+            tick = np.concatenate([np.full(len(tk.best_scores), i) for i, tk in enumerate(result.ticks)])
+            steps = np.arange(best.shape[0])
+            extra = [time_column(TIMELINE_TICK, tick, "sequence")]
+            for name, v in (("best", best), ("mean", mean), ("guidance", guid)):
+                send_series(self.rec, f"plots/optimizer/{name}", steps, v, timeline=TIMELINE_OPT_STEP,
+                            kind="sequence", extra_indexes=extra)
+            self._step = int(best.shape[0])
 
     def close(self) -> None:
         """Flush; close the recording if this recorder opened it. Idempotent."""
