@@ -1,0 +1,270 @@
+"""Placement: where the demo's world frame goes in the robot base frame.
+
+A demo lives in its own world frame (z up, table at ``demo.table_height``). A
+:class:`Placement` maps it into the robot base frame by a yaw about +z and a translation,
+so that the table lands at ``table_height`` (robot base frame; 0 = the robot stands on the
+table)::
+
+    p_robot = Rz(yaw) @ (p_demo - [0, 0, demo_table_height]) + [x, y, table_height]
+
+It comes from a placement file (JSON, :func:`load_placement`) or from
+:func:`auto_placement`, a deterministic search over the object's start position on the
+table in front of the robot (distance and bearing from the base) and the demo's yaw. Each
+candidate is scored by solving the arm IK along the palm path (subsampled): the worst
+palm residual, the smallest joint-limit margin, and the smallest manipulability. The best
+grid point is refined by a local search.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import pathlib
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from spider_deploy import geometry as geo
+from spider_deploy.config import from_dict
+from spider_deploy.errors import ConfigError, FormatError
+
+__all__ = [
+    "PLACEMENT_FORMAT",
+    "Placement",
+    "PlacementConfig",
+    "auto_placement",
+    "load_placement",
+    "save_placement",
+    "transform_demo",
+]
+
+PLACEMENT_FORMAT = "spider-deploy/placement/1"
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Demo world → robot base frame: yaw [rad] about +z, then ``(x, y)`` [m] and the table.
+
+    Attributes:
+        yaw: rotation of the demo frame about +z [rad].
+        x, y: where the demo's origin (projected on its table) lands [m].
+        table_height: z of the table top in the robot base frame [m].
+        demo_table_height: z of the table in the demo frame [m].
+        source: ``"auto"`` (searched), ``"file"`` or ``"manual"``.
+        score: diagnostics of the search (plain numbers), empty for a file.
+    """
+
+    yaw: float
+    x: float
+    y: float
+    table_height: float = 0.0
+    demo_table_height: float = 0.0
+    source: str = "manual"
+    score: dict = field(default_factory=dict, compare=False)
+
+    def __post_init__(self) -> None:
+        for k in ("yaw", "x", "y", "table_height", "demo_table_height"):
+            v = getattr(self, k)
+            if not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ConfigError(f"Placement.{k}: expected a finite number, got {v!r}")
+            object.__setattr__(self, k, float(v))
+
+    @property
+    def pose(self) -> np.ndarray:
+        """(7,) pose of the demo frame in the robot base frame."""
+        half = 0.5 * self.yaw
+        return np.array([self.x, self.y, self.table_height - self.demo_table_height,
+                         math.cos(half), 0.0, 0.0, math.sin(half)])
+
+    def apply_points(self, p: np.ndarray) -> np.ndarray:
+        """Points (..., 3) demo frame → robot base frame."""
+        return geo.pose_apply(self.pose, np.asarray(p, float))
+
+    def apply_poses(self, poses: np.ndarray) -> np.ndarray:
+        """Poses (..., 7) demo frame → robot base frame (quaternions stay continuous)."""
+        return geo.pose_multiply(np.broadcast_to(self.pose, np.shape(poses)), np.asarray(poses, float))
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["format"] = PLACEMENT_FORMAT
+        return d
+
+
+def transform_demo(demo, placement: Placement):
+    """The demo (:class:`spider_deploy.formats.demo.Demo`) expressed in the robot base frame."""
+    kp = None if demo.right_keypoints is None else placement.apply_points(demo.right_keypoints)
+    return dataclasses.replace(
+        demo,
+        wrist_pose=placement.apply_poses(demo.wrist_pose),
+        fingertips=placement.apply_points(demo.fingertips),
+        object_pose=placement.apply_poses(demo.object_pose),
+        right_keypoints=kp,
+        table_height=placement.table_height + (demo.table_height - placement.demo_table_height),
+    )
+
+
+def save_placement(placement: Placement, path: str | os.PathLike) -> pathlib.Path:
+    """Write ``placement`` as JSON (atomically). Returns the path."""
+    p = pathlib.Path(path)
+    tmp = p.with_suffix(p.suffix + ".tmp")
+    tmp.write_text(json.dumps(placement.to_dict(), indent=2, sort_keys=True))
+    os.replace(tmp, p)
+    return p
+
+
+def load_placement(path: str | os.PathLike) -> Placement:
+    """Read a placement file; unknown keys and a wrong ``format`` raise :class:`FormatError`."""
+    p = pathlib.Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise FormatError(f"{p}: cannot read placement JSON ({err})") from err
+    if not isinstance(data, dict):
+        raise FormatError(f"{p}: placement must be a JSON object, got {type(data).__name__}")
+    fmt = data.pop("format", None)
+    if fmt != PLACEMENT_FORMAT:
+        raise FormatError(f"{p}: field 'format' is {fmt!r}, expected {PLACEMENT_FORMAT!r}")
+    data.setdefault("source", "file")
+    try:
+        return from_dict(Placement, data)
+    except ConfigError as err:
+        raise FormatError(f"{p}: {err}") from err
+
+
+# --- automatic placement --------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PlacementConfig:
+    """Search space and score of :func:`auto_placement`.
+
+    Attributes:
+        table_height: table top in the robot base frame [m].
+        distance: (min, max) distance of the object's start from the base axis [m].
+        bearing: (min, max) bearing of the object's start, from the base's +x [rad].
+        n_distance, n_bearing, n_yaw: grid sizes (yaw covers the full circle).
+        n_frames: palm-path frames scored per candidate (evenly subsampled).
+        margin_target: joint-limit margin [rad] below which a candidate is penalised.
+        w_pos [1/m], w_rot [1/rad], w_margin [1/rad], w_manip: score weights.
+        refine_steps: rounds of local refinement (each halves the steps).
+    """
+
+    table_height: float = 0.0
+    distance: tuple[float, float] = (0.40, 0.70)
+    bearing: tuple[float, float] = (-0.8, 0.8)
+    n_distance: int = 3
+    n_bearing: int = 5
+    n_yaw: int = 8
+    n_frames: int = 10
+    margin_target: float = 0.3
+    w_pos: float = 20.0
+    w_rot: float = 2.0
+    w_margin: float = 3.0
+    w_manip: float = 5.0
+    refine_steps: int = 2
+
+
+def _candidate_placement(demo, r: float, phi: float, yaw: float, cfg: PlacementConfig) -> Placement:
+    o = np.asarray(demo.object_pose[0, :3], float)
+    c, s = math.cos(yaw), math.sin(yaw)
+    rot_o = np.array([c * o[0] - s * o[1], s * o[0] + c * o[1]])
+    target = np.array([r * math.cos(phi), r * math.sin(phi)])
+    off = target - rot_o
+    return Placement(yaw=yaw, x=float(off[0]), y=float(off[1]), table_height=cfg.table_height,
+                     demo_table_height=float(demo.table_height), source="auto")
+
+
+def auto_placement(demo, kin, palm_targets_demo: np.ndarray, config: PlacementConfig = PlacementConfig(),
+                   ik_config=None) -> Placement:
+    """Search the placement that makes the palm path reachable with margin.
+
+    Args:
+        demo: the demo (its object start pose and table height are used).
+        kin: :class:`retarget.kinematic.RobotKinematics` of the robot (with an arm).
+        palm_targets_demo: (T, 7) robot palm-frame targets in the **demo** frame (from
+            :func:`retarget.kinematic.hand_targets`).
+        config: search space and score.
+
+    Returns the best :class:`Placement` with its ``score`` diagnostics. Deterministic.
+    """
+    from retarget.kinematic import IKConfig, IKSolver, IKTargets
+
+    if kin.spec.arm is None:
+        # A floating hand reaches everywhere: keep the demo where it is, table matched.
+        return Placement(yaw=0.0, x=0.0, y=0.0, table_height=config.table_height,
+                         demo_table_height=float(demo.table_height), source="auto",
+                         score={"note": "floating hand: identity placement"})
+    T = palm_targets_demo.shape[0]
+    idx = np.unique(np.linspace(0, T - 1, min(config.n_frames, T)).round().astype(int))
+    path = np.asarray(palm_targets_demo, float)[idx]
+    icfg = ik_config or IKConfig(tip_weight=0.0, tip_weight_contact=0.0, smooth_weight=0.0,
+                                 iterations=15, first_iterations=60, first_starts=2, object_weight=0.0)
+    solver = IKSolver(kin, icfg)
+    arm = kin.arm_mask
+    lo, hi = kin.lower[arm], kin.upper[arm]
+    pfid = kin.palm_fid
+    import pinocchio as pin
+
+    def score(pl: Placement) -> tuple[float, dict]:
+        palm = pl.apply_poses(path)
+        tips = np.repeat(palm[:, None, :3], len(kin.tip_fids), axis=1)
+        tg = IKTargets(palm=palm, tips=tips, contact=np.zeros((len(idx), len(kin.tip_fids))),
+                       table_height=pl.table_height)
+        res = solver.solve(tg)
+        margin = float(np.min(np.minimum(res.q[:, arm] - lo, hi - res.q[:, arm])))
+        manip = np.inf
+        for q in res.q:
+            pin.computeJointJacobians(kin.model, kin.data, kin.pin_q(q))
+            J = pin.getFrameJacobian(kin.model, kin.data, pfid, pin.LOCAL_WORLD_ALIGNED)[:, kin.q_index[arm]]
+            manip = min(manip, float(np.sqrt(max(np.linalg.det(J @ J.T), 0.0))))
+        pe, re = float(res.palm_pos_err.max()), float(res.palm_rot_err.max())
+        c = config
+        s = (c.w_pos * pe + c.w_rot * re + c.w_margin * max(0.0, c.margin_target - margin)
+             - c.w_manip * min(manip, 0.1))
+        return s, {"palm_pos_err_max_m": pe, "palm_rot_err_max_rad": re, "min_limit_margin_rad": margin,
+                   "min_manipulability": manip, "score": s}
+
+    c = config
+    rs = np.linspace(*c.distance, c.n_distance)
+    ps = np.linspace(*c.bearing, c.n_bearing)
+    ys = np.arange(c.n_yaw) * (2 * math.pi / c.n_yaw)
+    best = None
+    evaluated = 0
+    for r in rs:
+        for p in ps:
+            for y in ys:
+                pl = _candidate_placement(demo, float(r), float(p), float(y), c)
+                s, info = score(pl)
+                evaluated += 1
+                if best is None or s < best[0] - 1e-12:
+                    best = (s, (float(r), float(p), float(y)), info)
+    steps = np.array([
+        (rs[1] - rs[0]) / 2 if len(rs) > 1 else 0.05,
+        (ps[1] - ps[0]) / 2 if len(ps) > 1 else 0.1,
+        (2 * math.pi / c.n_yaw) / 2,
+    ])
+    for _ in range(c.refine_steps):
+        improved = True
+        while improved:
+            improved = False
+            center = np.array(best[1])
+            for d in range(3):
+                for sgn in (-1.0, 1.0):
+                    cand = center.copy()
+                    cand[d] += sgn * steps[d]
+                    cand[0] = float(np.clip(cand[0], *c.distance))
+                    cand[1] = float(np.clip(cand[1], *c.bearing))
+                    pl = _candidate_placement(demo, *map(float, cand), c)
+                    s, info = score(pl)
+                    evaluated += 1
+                    if s < best[0] - 1e-9:
+                        best = (s, tuple(map(float, cand)), info)
+                        improved = True
+        steps = steps / 2
+    s, (r, p, y), info = best
+    pl = _candidate_placement(demo, r, p, y % (2 * math.pi), c)
+    info = dict(info, object_distance_m=r, object_bearing_rad=p, candidates=evaluated)
+    return dataclasses.replace(pl, score=info)
