@@ -118,15 +118,26 @@ def test_silence_faults_within_4_periods_and_zeroes_torque():
 
 
 def test_one_finger_silent_faults_naming_the_finger():
-    # from t = 0.1 s every thumb (finger 3) frame is implausible: rejected, the others flow
-    with rig() as r:
-        fw = r.twin.firmware
-        orig = fw._position
+    # from t = 0.1 s the thumb's encoders read an impossible 2.66 rad on joint 0: every
+    # thumb frame is rejected, the other fingers flow; the watchdog names the thumb
+    class BrokenThumb:
+        def __init__(self, plant, clock):
+            self.plant, self.clock, self.joint_names = plant, clock, plant.joint_names
 
-        def broken(finger):
-            m = orig(finger)
-            return P.Position(finger, (30000, 0, 0, 0)) if finger == 3 and r.clock.now() > 0.1 else m
-        fw._position = broken
+        def q(self):
+            q = self.plant.q()
+            if self.clock.now() > 0.1:
+                q[12] = 30000 * 8.876e-5
+            return q
+
+        def qd(self):
+            return self.plant.qd()
+
+        def apply_torque(self, tau):
+            self.plant.apply_torque(tau)
+
+    with rig() as r:
+        r.twin.firmware.plant = BrokenThumb(r.twin.plant, r.clock)
         run(r, 0.2)
         assert isinstance(r.drv.fault, AllegroTimeout) and "thumb finger" in str(r.drv.fault)
         assert r.drv.stats().implausible >= 3

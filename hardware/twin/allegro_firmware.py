@@ -361,10 +361,14 @@ class AllegroFirmware:
         elif msg_id == P.MsgId.STATUS:
             self._send(P.Status(self.status_byte(), device_id=self.device_id), now, "status")
 
-    def _position(self, finger: int) -> P.Position:
-        q = self.plant.q()[4 * finger: 4 * finger + 4]
-        c = np.clip(np.rint(q * self._counts_per_rad), P.INT16_MIN, P.INT16_MAX).astype(int)
-        return P.Position(finger, (int(c[0]), int(c[1]), int(c[2]), int(c[3])), self.device_id)
+    def _counts(self) -> list[int]:
+        q = self.plant.q() * self._counts_per_rad
+        return np.minimum(np.maximum(np.rint(q), P.INT16_MIN), P.INT16_MAX).astype(int).tolist()
+
+    def _position(self, finger: int, counts: list[int] | None = None) -> P.Position:
+        c = self._counts() if counts is None else counts
+        k = 4 * finger
+        return P.Position(finger, (c[k], c[k + 1], c[k + 2], c[k + 3]), self.device_id)
 
     def _temperature(self, finger: int) -> P.Temperature:
         t = np.clip(np.rint(self.temperature[4 * finger: 4 * finger + 4]), 0, 255).astype(int)
@@ -387,8 +391,9 @@ class AllegroFirmware:
             self._due[kind] = due if due > now + _EPS else now + period
             if kind == "position":
                 self.stats.position_broadcasts += 1
+                counts = self._counts()
                 for f in range(4):
-                    self._send(self._position(f), now, "position")
+                    self._send(self._position(f, counts), now, "position")
             elif kind == "temperature":
                 for f in range(4):
                     self._send(self._temperature(f), now, "temperature")
@@ -423,18 +428,19 @@ class AllegroFirmware:
         if self.servo_on:
             late = now - self._t_torque > c.comm_timeout_s
             new = late & ~self._timed_out
-            if np.any(new):
+            if new.any():
                 self.stats.comm_timeouts += int(np.sum(new))
                 log.debug("twin firmware: comm timeout on fingers %s at t=%.4f", np.flatnonzero(new), now)
             self._timed_out |= late
-        u = np.clip(self.pwm / self._scale, -1.0, 1.0)
         if not self.servo_on:
             u = np.zeros(16)
         else:
-            u = u * ~np.repeat(self._timed_out, 4)
-        gain = np.where(self.temperature > c.over_temperature_c, 0.0,
-                        np.where(self.throttled, c.throttle_factor, 1.0))
-        u = u * gain
+            u = np.minimum(np.maximum(self.pwm * (1.0 / self._scale), -1.0), 1.0)
+            if self._timed_out.any():
+                u = u * ~np.repeat(self._timed_out, 4)
+        if self.temperature.max() > c.throttle_c:
+            u = u * np.where(self.temperature > c.over_temperature_c, 0.0,
+                             np.where(self.throttled, c.throttle_factor, 1.0))
         tau_motor = u * c.max_torque_nm
         qd = self.plant.qd()
         tau_fric = -c.coulomb_friction_nm * np.tanh(qd / c.friction_smoothing_rad_s) - c.viscous_friction_nm_s * qd
