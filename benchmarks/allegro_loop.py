@@ -1,10 +1,10 @@
 """Allegro v4 host loop on the twin, in lockstep over the virtual CAN bus: the figures.
 
-    /tmp/venv/bin/python benchmarks/allegro_loop.py [--seconds 4] [--json out.json]
+    /tmp/venv/bin/python benchmarks/allegro_loop.py [--seconds 4] [--model hand_only|allegro_floating] [--json out.json]
 
 Measures, with the real driver code against the emulated firmware and the MuJoCo hand
-(hand-only model, fingers horizontal = worst case for gravity; 1 kHz physics; position
-broadcasts every 3 ms of sim time):
+(default the hand-only model, palm fixed, fingers horizontal = worst case for gravity;
+1 kHz physics; position broadcasts every 3 ms of sim time):
 
 * hold at a target pose: steady-state error per joint (max over the last 0.5 s) [rad],
   with and without gravity compensation;
@@ -32,6 +32,7 @@ import numpy as np
 from hardware.allegro import AllegroDriver, AllegroDriverConfig, MujocoGravityModel, SpinStatus
 from hardware.allegro import protocol as P
 from hardware.twin.allegro_firmware import HandTwin
+from hardware.twin.hand_plant import build_hand_model
 from spider_deploy.clock import SimClock
 from spider_deploy.robots.spec import ALLEGRO_V4_RIGHT as SPEC
 
@@ -39,10 +40,21 @@ MOVING = ("index_j1", "index_j2", "index_j3", "middle_j1", "middle_j2", "middle_
 AMPLITUDE = (0.8, 0.9, 0.7, 0.8, 0.9, 0.7)  # [rad]
 
 
+MODEL = {"name": "hand_only"}
+
+
+def _model():
+    if MODEL["name"] == "hand_only":
+        return build_hand_model()
+    from spider_deploy.robots.models import load_model
+
+    return load_model("allegro_floating", hand_actuation="torque", timestep=0.001)
+
+
 def _rig(gravity: bool):
     name = f"bench-{uuid.uuid4().hex[:8]}"
     clock = SimClock()
-    twin = HandTwin(name, clock=clock)
+    twin = HandTwin(name, clock=clock, model=_model())
     g = MujocoGravityModel(twin.model) if gravity else None
     drv = AllegroDriver(AllegroDriverConfig(channel=name, gravity_compensation=gravity), clock,
                         advance=twin.step, gravity=g)
@@ -165,7 +177,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=4.0, help="trajectory duration [s of sim time]")
     ap.add_argument("--json", default=None, help="write the figures to this JSON file")
+    ap.add_argument("--model", choices=("hand_only", "allegro_floating"), default="hand_only",
+                    help="hand_only: palm fixed, fingers horizontal (worst case for gravity); "
+                         "allegro_floating: the project model (spider_deploy.robots.models), wrist held")
     args = ap.parse_args()
+    MODEL["name"] = args.model
     hold_g = hold_error(True)
     hold_n = hold_error(False)
     tr = tracking(args.seconds)
@@ -177,6 +193,7 @@ def main() -> int:
         "tracking": tr,
         "bus": bus,
     }
+    print(f"model: {args.model}")
     print(f"hold max error: {hold_g.max():.2e} rad with gravity comp, {hold_n.max():.2e} rad without")
     print("  per joint (gc / no gc): " + ", ".join(
         f"{n} {a:.1e}/{b:.1e}" for n, a, b in zip(SPEC.joint_names, hold_g, hold_n, strict=True)))

@@ -3,8 +3,9 @@
 ``spider-deploy hand info --can INTERFACE:CHANNEL`` prints the hand's info (hardware and
 firmware versions, side, PWM scale), serial, joint temperatures and status, read with RTR
 requests only: it never turns the servos on or changes the report periods. ``--can twin``
-starts an emulated Allegro v4 (MuJoCo hand-only twin, real time, background thread) on an
-in-process virtual channel and queries it with the same code.
+starts an emulated Allegro v4 (the project's ``allegro_floating`` model, or the hand-only
+model while that is not available; real time, background thread) on an in-process
+virtual channel and queries it with the same code.
 """
 
 from __future__ import annotations
@@ -73,12 +74,15 @@ def hand_info_main(args: argparse.Namespace) -> int:
     clock = WallClock()
     if iface == "twin":
         from hardware.twin.allegro_firmware import FirmwareConfig, HandTwin
+        from hardware.twin.hand_plant import default_hand_model
 
+        model, source = default_hand_model()
         channel = f"spider-hand-twin-{uuid.uuid4().hex[:8]}"
         config = AllegroDriverConfig(interface="virtual", channel=channel, **kw)  # type: ignore[arg-type]
-        with HandTwin(channel, clock=clock, firmware=FirmwareConfig(device_id=args.device_id)) as twin:
+        with HandTwin(channel, clock=clock, model=model, firmware=FirmwareConfig(device_id=args.device_id)) as twin:
             twin.start_thread()
-            info = dataclasses.replace(read_hand_info(config, clock), can=f"twin (emulated, virtual:{channel})")
+            info = dataclasses.replace(read_hand_info(config, clock),
+                                       can=f"twin (emulated, virtual:{channel}, model {source.split()[0]})")
     else:
         config = AllegroDriverConfig(interface=iface, channel=channel, **kw)  # type: ignore[arg-type]
         info = read_hand_info(config, clock)

@@ -480,3 +480,16 @@ def test_plant_qfrc_applied_and_actuator_paths():
     np.testing.assert_allclose(data.qfrc_applied, 1.0 + tau)
     with pytest.raises(ConfigError, match="not in the model"):
         MujocoHandPlant(model_q, data, joint_names=("index_j0", "nope"))
+
+
+def test_on_project_allegro_floating_model():
+    """The project's own hand model (torque actuation): hold a pose with gravity compensation."""
+    models = pytest.importorskip("spider_deploy.robots.models", reason="project model module not present")
+    model = models.load_model("allegro_floating", hand_actuation="torque", timestep=0.001)
+    with rig(model=model, gravity=True) as r:
+        assert r.twin.plant.actuation == "actuator"  # motors, ctrl in N·m
+        tgt = target_pose()
+        r.drv.set_target(tgt)
+        run(r, 1.0)
+        assert np.abs(tgt - r.twin.q()).max() < 2e-3
+        assert r.drv.fault is None
