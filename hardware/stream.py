@@ -397,6 +397,7 @@ class StreamResult:
     stop_reason: str
     ticks: int = 0
     overruns: int = 0
+    missed_cycles: int = 0  # robot cycles without our command (extrapolated by the robot)
     limit_violations: int = 0
     arm_track_err_max_rad: float = 0.0
     hand_track_err_max_rad: float = 0.0
@@ -523,6 +524,7 @@ class Streamer:
         self.phase = _START
         self.tick = 0
         self.violations = 0
+        self.missed_cycles = 0
         self.faults: list[dict[str, Any]] = []
         self.events: list[dict[str, Any]] = []
         # scratch
@@ -640,6 +642,8 @@ class Streamer:
                 self._fault("arm", f"arm error: {arm.fault}", "arm_error")
                 break
             t0 = self._now()
+            if arm.period_ms > 1:
+                self._resync(arm.state, arm.period_ms - 1)
             if t_prev is not None:
                 periods.append(t0 - t_prev)
             t_prev = t0
@@ -791,6 +795,7 @@ class Streamer:
         self.event("info", "stream", f"done: {self._stop_reason}")
         res = StreamResult(
             completed=completed, stop_reason=self._stop_reason, ticks=self.tick, overruns=overruns,
+            missed_cycles=self.missed_cycles,
             limit_violations=self.violations, arm_track_err_max_rad=arm_err_max,
             hand_track_err_max_rad=hand_err_max, faults=list(self.faults), events=list(self.events),
             compute_us=_stats_us(compute), period_jitter_us=_jitter_us(periods),
@@ -851,6 +856,21 @@ class Streamer:
         elif ph == _HOME_HAND:
             if self._hand_done and r == FILTER_FINISHED:
                 self._settle_then(_PLAY)
+
+    def _resync(self, st: Any, missed: int) -> None:
+        """The robot ran ``missed`` cycles on extrapolated commands: continue the filter
+        and the limit checks from the motion it actually commanded."""
+        self.missed_cycles += missed
+        if self.missed_cycles <= 10 * missed:  # log the first few
+            self.event("warning", "arm", f"{missed} cycle(s) without a command: the robot extrapolated; "
+                       "continuing from its commanded state")
+        q, dq, ddq = (np.asarray(x, dtype=float) for x in (st.q_d, st.dq_d, st.ddq_d))
+        # dq_d / ddq_d are backward differences; ruckig's state is the trajectory's own
+        # velocity at the sample: for the robot's constant-acceleration extrapolation that is
+        # dq_d + ddq_d·dt/2 (without this the next command would carry a jerk of a/(2 dt²))
+        self.arm_filter.reset(q, dq + 0.5 * ARM_DT * ddq, ddq)
+        self.checker.resync(q, dq, ddq)
+        self.q_cmd[:] = q
 
     def _settle_then(self, nxt: int) -> None:
         self._phase_settle = getattr(self, "_phase_settle", 0) + 1
@@ -994,6 +1014,7 @@ class DryRunResult:
             "faults": s.faults,
             "ticks": s.ticks,
             "overruns": s.overruns,
+            "missed_cycles": s.missed_cycles,
             "log_path": s.log_path,
             "realtime": self.realtime,
             "wall_s": self.wall_s,

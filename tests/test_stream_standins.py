@@ -175,6 +175,8 @@ def synthetic_episode(robot_name: str = "franka_allegro", *, duration: float = 1
     from spider_deploy.formats.episode import Episode
 
     spec = get_robot_spec(robot_name)
+    if model_identity == "project":
+        model_identity = project_identity(robot_name)
     n = spec.n_joints
     N = int(round(duration / dt)) + 1
     t = np.arange(N) * dt
@@ -200,3 +202,11 @@ def synthetic_episode(robot_name: str = "franka_allegro", *, duration: float = 1
         table_height=table_height,
         provenance={"demo_hash": "1" * 64, "tool_version": "test"},
     )
+
+
+def project_identity(robot_name: str = "franka_allegro") -> tuple[str, str]:
+    """(name, sha256) of the project's model of the robot (what the pre-flight expects)."""
+    from spider_deploy.robots.models import model_identity, robot_mjspec
+
+    ident = model_identity(robot_mjspec(robot_name))
+    return ident["name"], ident["sha256"]

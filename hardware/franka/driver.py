@@ -76,6 +76,7 @@ class FrankaArm:
         self.fault: FrankaError | None = None
         self.finished = False
         self.cycles = 0
+        self.period_ms = 1  # robot cycles since the previous read (> 1: the robot ran without us)
         self._opened = False
 
     # --- lifecycle ---------------------------------------------------------------------
@@ -135,12 +136,15 @@ class FrankaArm:
     # --- hot loop ------------------------------------------------------------------------
 
     def read(self) -> int:
-        """Wait for the next cycle, store :attr:`state`. Returns ARM_OK or ARM_ERROR."""
+        """Wait for the next cycle, store :attr:`state` and :attr:`period_ms` (cycles since
+        the last read; more than 1 means the robot extrapolated missed commands: continue
+        from ``state.q_d``/``dq_d``/``ddq_d``). Returns ARM_OK or ARM_ERROR."""
         try:
-            self.state, _ = self.control.readOnce()
+            self.state, period = self.control.readOnce()
         except FrankaError as err:
             self.fault = err
             return ARM_ERROR
+        self.period_ms = period.to_msec()
         self.cycles += 1
         return ARM_OK
 

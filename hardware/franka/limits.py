@@ -110,6 +110,14 @@ class JointMotionChecker:
         self._Dp[:] = 0.0
         self.last_flags = 0
 
+    def resync(self, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray) -> None:
+        """Continue from a stream state the robot reports (after missed cycles): last
+        command ``q``, its velocity ``dq`` and acceleration ``ddq``."""
+        self.q_prev[:] = q
+        self._D[0] = dq
+        self._D[1] = ddq
+        self._D[2] = 0.0
+
     def velocity_limit(self, q: np.ndarray) -> np.ndarray:
         """Velocity limit [rad/s] at ``q`` (scaled, with tolerance)."""
         if self.pos_dependent:

@@ -16,7 +16,8 @@ robot's controller:
   acceleration (``velocity_discontinuity``), jerk (``acceleration_discontinuity``); on the
   measured motion: joint position and velocity limits.
 * **communication**: a cycle without a new command is missed; the robot extrapolates the
-  command at constant velocity and aborts after 20 consecutive misses
+  command at constant acceleration (FCI's model for lost packets) and aborts after 20
+  consecutive misses
   (``communication_constraints_violation``).
 * **collision reflex**: the estimated external torque (low-pass filtered, 5 ms) above
   ``upper_torque_thresholds`` → ``joint_reflex``; the external wrench at the flange above
@@ -29,7 +30,8 @@ Like the robot, a violation aborts the motion (the arm holds where it is, robot 
 
 Timing: every ``readOnce`` (and ``Robot.read_once``) is one 1 ms robot cycle. In lockstep
 it steps the twin once and returns at once; in real-time mode it first waits for the next
-1 ms boundary of the wall clock, and cycles the host was late for are stepped as missed.
+1 ms boundary of the wall clock, and cycles the host was late for (its response time
+beyond one period) are stepped as missed.
 """
 
 from __future__ import annotations
@@ -107,6 +109,8 @@ class TwinFrankaServer:
         self.cycles = 0
         self.missed_total = 0
         self._t_base: float | None = None  # real-time pacing origin
+        self._t_return: float | None = None  # when the last read returned (real time)
+        self.realtime_lag_s = 0.0  # how far the twin fell behind the wall clock, at most
         # Fault injection: the next n commands are lost on the "network".
         self.drop_commands = 0
         twin.add_device(self)
@@ -212,20 +216,34 @@ class TwinFrankaServer:
             raise FrankaError(f"{what}: not allowed while a motion is running", kind="invalid_operation")
 
     def _cycle(self, commanded: bool) -> None:
-        """One robot cycle (and, in real time, the cycles the host was late for)."""
+        """One robot cycle (and, in real time, the cycles the host was late for).
+
+        Real time: the host's response time is the wall time from the previous return of
+        a read to this call; every full period beyond the first is a cycle the robot ran
+        without a command (extrapolated, counted as missed). The twin's own physics time
+        is not charged to the host (the robot computes on its own hardware); if the
+        physics cannot keep up, the twin runs slower than real time and
+        :attr:`realtime_lag_s` grows.
+        """
         twin = self.twin
         late = 0
-        if twin.realtime:
-            now = twin.clock.now()
+        if twin.wall is not None:
+            clock = twin.wall
+            now = clock.now()
+            if self._t_return is not None:
+                late = int((now - self._t_return) / twin.dt)  # host response > 1 period
             if self._t_base is None:
                 self._t_base = now - twin.time
-            target = self._t_base + twin.time + twin.dt
-            twin.clock.sleep_until(target)
-            now = twin.clock.now()
-            late = int((now - target) / twin.dt)
+            target = self._t_base + (twin.time + (late + 1) * twin.dt)
+            if now < target:
+                clock.sleep_until(target)
+            else:
+                self.realtime_lag_s = max(self.realtime_lag_s, now - target)
         for _ in range(late):
             self._advance(commanded=False)
         self._advance(commanded=commanded)
+        if twin.wall is not None:
+            self._t_return = twin.wall.now()
 
     def _advance(self, commanded: bool) -> None:
         ctrl = self.control
@@ -235,8 +253,9 @@ class TwinFrankaServer:
             else:
                 ctrl.missed_streak += 1
                 self.missed_total += 1
-                # extrapolate the command at constant velocity, as the robot does
-                self._accept(self.q_c + self.dq_c * self.twin.dt, extrapolated=True)
+                # extrapolate the command at constant acceleration, as FCI does
+                dt = self.twin.dt
+                self._accept(self.q_c + (self.dq_c + self.ddq_c * dt) * dt, extrapolated=True)
                 if ctrl.missed_streak >= MISSED_CYCLES_LIMIT and not self.errors:
                     self._abort("communication_constraints_violation",
                                 f"{ctrl.missed_streak} consecutive cycles without a command")

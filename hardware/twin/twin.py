@@ -7,16 +7,20 @@ controller and the robot's own checks) and the Allegro firmware (driven through 
 to those devices exactly as they talk to the hardware, so the twin sits at the hardware's
 boundary.
 
-Clock: in **lockstep** the twin owns a :class:`~spider_deploy.clock.SimClock` and advances
-it by ``dt`` per step; nothing sleeps, runs are deterministic and faster than real time.
-In **real-time** mode the clock is a :class:`~spider_deploy.clock.WallClock`; the Franka
-server paces the steps to wall time (as the robot's 1 kHz packets pace libfranka).
+Clock: the twin owns a :class:`~spider_deploy.clock.SimClock` (:attr:`Twin.clock`) and
+advances it by ``dt`` per step; the hand firmware and the drivers read time from it. In
+**lockstep** nothing sleeps: runs are deterministic and faster than real time. In
+**real-time** mode the Franka server additionally paces the steps to a
+:class:`~spider_deploy.clock.WallClock` (:attr:`Twin.wall`), as the robot's 1 kHz packets
+pace libfranka; if the process stalls, simulated time stalls with it (a real hand would go
+on broadcasting, so the driver's watchdog must not see a gap the hardware would not make).
 
 Threading: a twin is stepped by one thread (the control loop's); not thread-safe.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import pathlib
@@ -104,10 +108,6 @@ def load_twin_dynamics(path: str | pathlib.Path) -> TwinDynamics:
     return from_dict(TwinDynamics, data)
 
 
-def _quat_conj(q: np.ndarray) -> np.ndarray:
-    return np.array([q[0], -q[1], -q[2], -q[3]])
-
-
 def build_twin_model(
     robot_name: str,
     *,
@@ -115,48 +115,69 @@ def build_twin_model(
     object_pose: np.ndarray | None = None,
     object_vertices: np.ndarray | None = None,
     object_faces: np.ndarray | None = None,
+    object_mass: float | None = None,
     object_density: float = 500.0,
-    table_size: tuple[float, float] = (1.2, 1.6),
-    table_center_xy: tuple[float, float] = (0.6, 0.0),
 ) -> mujoco.MjModel:
     """Robot + table + object at 1 kHz, arm and hand torque-driven, for the twin.
 
-    Uses ``spider_deploy.scene`` when it provides ``twin_mjspec``/``scene_mjspec``; else
-    assembles the project's robot model (``spider_deploy.robots.models.robot_mjspec`` with
-    ``arm_actuation="torque"``, ``hand_actuation="torque"``, ``timestep=0.001``) with a table
-    (box, top at ``table_height`` [m], ``table_size`` [m] centred at ``table_center_xy``)
-    and a free ``object`` body: the episode's mesh when given (``object_vertices`` (V, 3)
-    [m] in the object frame, ``object_faces`` (F, 3)), else a 5 cm box, at ``object_pose``
-    (7,) (xyz + wxyz, world = robot base frame), density [kg/m³].
+    The scene is :func:`spider_deploy.scene.build_scene` (the one retargeting uses) with
+    ``arm_actuation="torque"``, ``hand_actuation="torque"``, ``timestep=0.001``: table top at
+    ``table_height`` [m], the object from the episode's mesh (``object_vertices`` (V, 3) [m]
+    in the object frame, ``object_faces`` (F, 3)) at ``object_pose`` (7,) (xyz + wxyz, world
+    = robot base frame), mass ``object_mass`` [kg] or uniform ``object_density`` [kg/m³].
+    Without a mesh the object is a 5 cm box. If the scene module is unavailable the same
+    scene is assembled here from the robot model.
     """
-    try:
-        from spider_deploy.robots.models import robot_mjspec
-    except ImportError as err:
-        raise ConfigError(f"the twin needs the project's robot models ({err})") from err
-    spec = robot_mjspec(robot_name, arm_actuation="torque", hand_actuation="torque", timestep=TWIN_DT)
-    spec.modelname = f"twin_{robot_name}"
-    wb = spec.worldbody
-    sx, sy = table_size
-    cx, cy = table_center_xy
-    wb.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[sx / 2, sy / 2, 0.02],
-                pos=[cx, cy, table_height - 0.02], rgba=[0.55, 0.45, 0.35, 1.0],
-                friction=[0.8, 0.01, 0.001])
-    pose = np.array([0.5, 0.0, table_height + 0.05, 1.0, 0.0, 0.0, 0.0]) if object_pose is None \
+    pose = np.array([0.5, 0.0, table_height + 0.025, 1.0, 0.0, 0.0, 0.0]) if object_pose is None \
         else np.asarray(object_pose, dtype=float)
-    body = wb.add_body(name="object", pos=pose[:3].tolist(), quat=pose[3:].tolist())
-    body.add_freejoint(name="object_free")
-    if object_vertices is not None and object_faces is not None:
-        spec.add_mesh(name="object_mesh", uservert=np.asarray(object_vertices, dtype=float).ravel().tolist(),
-                      userface=np.asarray(object_faces, dtype=np.int32).ravel().tolist())
-        body.add_geom(name="object_geom", type=mujoco.mjtGeom.mjGEOM_MESH, meshname="object_mesh",
-                      density=object_density, friction=[1.0, 0.01, 0.001], condim=4, rgba=[0.9, 0.7, 0.1, 1.0])
+    has_mesh = object_vertices is not None and object_faces is not None
+    try:
+        from spider_deploy.scene import ObjectSpec, TableSpec, build_scene
+    except ImportError:
+        build_scene = None  # type: ignore[assignment]
+    if build_scene is not None:
+        obj = None
+        if has_mesh:
+            kw = {"mass": object_mass} if object_mass is not None else {"density": object_density}
+            obj = ObjectSpec.from_mesh("object", np.asarray(object_vertices), np.asarray(object_faces), pose, **kw)
+        scene = build_scene(robot_name, obj, table=TableSpec(height=table_height), arm_actuation="torque",
+                            hand_actuation="torque", timestep=TWIN_DT)
+        spec = scene.spec
+        if obj is None:
+            _add_box_object(spec, pose, object_mass, object_density)
     else:
-        body.add_geom(name="object_geom", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.025, 0.025, 0.025],
-                      density=object_density, friction=[1.0, 0.01, 0.001], condim=4, rgba=[0.9, 0.7, 0.1, 1.0])
+        try:
+            from spider_deploy.robots.models import robot_mjspec
+        except ImportError as err:
+            raise ConfigError(f"the twin needs the project's robot models ({err})") from err
+        spec = robot_mjspec(robot_name, arm_actuation="torque", hand_actuation="torque", timestep=TWIN_DT)
+        spec.worldbody.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.75, 0.9, 0.02],
+                                pos=[0.45, 0.0, table_height - 0.02], friction=[0.8, 0.005, 0.0001])
+        if has_mesh:
+            body = spec.worldbody.add_body(name="object", pos=pose[:3].tolist(), quat=pose[3:].tolist())
+            body.add_freejoint(name="object_free")
+            spec.add_mesh(name="object_mesh", uservert=np.asarray(object_vertices, dtype=float).ravel().tolist(),
+                          userface=np.asarray(object_faces, dtype=np.int32).ravel().tolist())
+            g = body.add_geom(name="object_geom", type=mujoco.mjtGeom.mjGEOM_MESH, meshname="object_mesh",
+                              density=object_density, friction=[1.0, 0.005, 0.0001], condim=4)
+            if object_mass is not None:
+                g.mass = object_mass
+        else:
+            _add_box_object(spec, pose, object_mass, object_density)
+    spec.modelname = f"twin_{robot_name}"
     try:
         return spec.compile()
     except ValueError as err:
         raise ConfigError(f"twin scene for {robot_name} does not compile: {err}") from err
+
+
+def _add_box_object(spec: mujoco.MjSpec, pose: np.ndarray, mass: float | None, density: float) -> None:
+    body = spec.worldbody.add_body(name="object", pos=pose[:3].tolist(), quat=pose[3:].tolist())
+    body.add_freejoint(name="object_free")
+    g = body.add_geom(name="object_geom", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.025, 0.025, 0.025],
+                      density=density, friction=[1.0, 0.005, 0.0001], condim=4, rgba=[0.9, 0.7, 0.1, 1.0])
+    if mass is not None:
+        g.mass = mass
 
 
 class TwinDevice(Protocol):
@@ -185,7 +206,8 @@ class Twin:
     """One MuJoCo simulation of robot + table + object at 1 kHz, with attached devices.
 
     Args:
-        model: compiled model of the scene; its timestep must be :data:`TWIN_DT`. The
+        model: compiled model of the scene (copied: the twin edits its own copy); its
+            timestep must be :data:`TWIN_DT`. The
             robot's joints carry the spec's names; the object (optional) is a free body
             named ``object_body``. Arm joints must not be driven by position actuators
             (the twin applies the emulated controller's torques itself).
@@ -208,12 +230,14 @@ class Twin:
             raise ConfigError(f"twin model timestep {model.opt.timestep} s must be {TWIN_DT} s (1 kHz)")
         if robot.arm is None:
             raise ConfigError(f"robot {robot.name} has no arm; the twin serves Franka + Allegro robots")
+        model = copy.copy(model)  # the twin edits its model (dynamics, damping, gravcomp)
         self.model = model
         self.data = mujoco.MjData(model)
         self.robot = robot
         self.dt = TWIN_DT
         self.realtime = bool(realtime)
-        self.clock: Clock = WallClock() if realtime else SimClock()
+        self.clock = SimClock()
+        self.wall: Clock | None = WallClock() if realtime else None
         self.dynamics = dynamics or TwinDynamics()
         self.steps = 0  # physics steps taken
         self.arm_joint_names = robot.arm.joint_names
@@ -316,7 +340,7 @@ class Twin:
     def step(self, n: int = 1) -> None:
         """Advance physics by ``n`` steps of 1 ms, running every device around each step.
 
-        In lockstep the clock advances with each step; in real-time mode the caller paces.
+        The clock advances with each step; in real-time mode the caller paces the steps.
         """
         d = self.data
         for _ in range(n):
@@ -327,8 +351,7 @@ class Twin:
                 dev.pre_step(self)  # devices add their actuation (qfrc_applied / ctrl)
             mujoco.mj_step(self.model, d)
             self.steps += 1
-            if not self.realtime:
-                self.clock.advance(self.dt)  # type: ignore[union-attr]
+            self.clock.advance(self.dt)
             for dev in self._devices:
                 dev.post_step(self)
 
