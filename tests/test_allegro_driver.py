@@ -493,3 +493,42 @@ def test_on_project_allegro_floating_model():
         run(r, 1.0)
         assert np.abs(tgt - r.twin.q()).max() < 2e-3
         assert r.drv.fault is None
+
+
+def test_firmware_as_device_of_the_project_twin():
+    """The firmware inside hardware.twin.twin.Twin (Franka + Allegro, lockstep): the driver
+    holds a pose with gravity compensation fed the palm's orientation every cycle."""
+    models = pytest.importorskip("spider_deploy.robots.models", reason="project model module not present")
+    from hardware.twin.allegro_firmware import AllegroFirmware
+    from hardware.twin.twin import Twin
+    from spider_deploy.robots.spec import get_robot_spec
+
+    rs = get_robot_spec("franka_allegro")
+    model = models.load_model("franka_allegro", hand_actuation="torque", arm_actuation="torque", timestep=0.001)
+    twin = Twin(model, rs, object_body=None)
+    twin.set_state(arm_q=np.array(rs.arm.home))
+    arm_act = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in rs.arm.joint_names]
+
+    class ArmHold:  # stands in for the Franka server: a stiff joint PD on the arm's motors
+        def pre_step(self, tw):
+            tw.data.ctrl[arm_act] = 200 * (np.array(rs.arm.home) - tw.arm_q()) - 20 * tw.arm_dq()
+
+        def post_step(self, tw):
+            pass
+
+    twin.add_device(ArmHold())
+    name = f"t-{uuid.uuid4().hex[:8]}"
+    palm = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "palm")
+    with can.Bus(interface="virtual", channel=name) as bus:
+        fw = AllegroFirmware(bus, MujocoHandPlant(twin.model, twin.data, accumulate=True), twin.clock)
+        twin.add_device(fw)
+        cfg = AllegroDriverConfig(channel=name, gravity_compensation=True)
+        with AllegroDriver(cfg, twin.clock, advance=twin.step, gravity=MujocoGravityModel(model)) as drv:
+            tgt = target_pose()
+            drv.set_target(tgt)
+            for _ in range(800):
+                twin.step()
+                drv.set_orientation(twin.data.xquat[palm])
+                drv.spin_once()
+            assert drv.fault is None
+            assert np.abs(tgt - twin.hand_q()).max() < 2e-3

@@ -340,3 +340,16 @@ def test_fault_is_a_driver_error_with_reason_and_time():
         f = r.drv.fault
         assert isinstance(f, DriverError) and f.reason == FaultReason.POSITION_TIMEOUT
         assert 0.1 < f.t < 0.1 + 4 * PERIOD
+
+
+def test_enobufs_fault_gives_the_txqueuelen_hint():
+    class FullQueue(FaultyBus):
+        def send(self, msg, timeout=None):
+            if self._failing("send"):
+                raise can.CanOperationError("Failed to transmit: [Errno 105] No buffer space available", 105)
+            self.inner.send(msg, timeout)
+
+    wrap = lambda inner, clock: FullQueue(inner, clock, fail_at=0.1, ops=("send",))  # noqa: E731
+    with rig(bus_wrap=wrap) as r:
+        run(r, 0.12)
+        assert isinstance(r.drv.fault, AllegroBusError) and "txqueuelen" in str(r.drv.fault)

@@ -476,9 +476,13 @@ class AllegroDriver:
                     msg = bus.recv(0.0)
                 self._tick(self.clock.now())
         except can.CanError as err:
+            hint = ""
+            if "No buffer space" in str(err) or "ENOBUFS" in str(err) or getattr(err, "error_code", None) == 105:
+                hint = (f" (socketcan transmit queue full: raise it, e.g. "
+                        f"'ip link set {self.config.channel} txqueuelen 1000')")
             with self._lock:
                 exc = AllegroBusError(FaultReason.BUS_ERROR,
-                                      f"CAN bus {self.config.can_arg} failed at t={self.clock.now():.4f} s: {err}",
+                                      f"CAN bus {self.config.can_arg} failed at t={self.clock.now():.4f} s: {err}{hint}",
                                       self.clock.now())
                 exc.__cause__ = err
                 self._fail(exc)
