@@ -114,13 +114,14 @@ def build_recording(path: Path, out: Path, *, kind: str | None = None, episode_p
     tgt = target or RecordingTarget(path=out)
     if kind == "demo":
         from spider_deploy.formats import load_demo
-        from spider_deploy.viz.demo_log import log_demo
+        from spider_deploy.viz.demo_log import demo_focus, log_demo
+        from spider_deploy.viz.rr_util import make_blueprint
 
         demo = load_demo(path, fps=fps) if fps is not None else load_demo(path)
         dist = _demo_contacts(demo)
         if dist is None:
             notes.append("no contact flags (needs the object mesh and retarget.mesh)")
-        rec = open_recording("demo", tgt)
+        rec = open_recording("demo", tgt, blueprint=make_blueprint("demo", focus=demo_focus(demo)))
         try:
             log_demo(rec, demo, tip_distance=dist)
         finally:
@@ -136,7 +137,10 @@ def build_recording(path: Path, out: Path, *, kind: str | None = None, episode_p
             model, why = _robot_model(ep.robot_name)
             if model is None:
                 notes.append(why + "; joints and object only")
-        rec = open_recording("episode", tgt, blueprint=make_blueprint("episode", joint_names=ep.joint_names))
+        from spider_deploy.viz.scene_log import model_focus
+
+        rec = open_recording("episode", tgt, blueprint=make_blueprint(
+            "episode", joint_names=ep.joint_names, focus=model_focus(model) if model is not None else None))
         try:
             log_episode(rec, ep, model=model)
         finally:
@@ -157,7 +161,10 @@ def build_recording(path: Path, out: Path, *, kind: str | None = None, episode_p
             if model is None:
                 notes.append(why + "; joints only")
         names = tuple(log.header.arm_joint_names) + tuple(log.header.hand_joint_names)
-        rec = open_recording("execution", tgt, blueprint=make_blueprint("execution", joint_names=names))
+        from spider_deploy.viz.scene_log import model_focus
+
+        rec = open_recording("execution", tgt, blueprint=make_blueprint(
+            "execution", joint_names=names, focus=model_focus(model) if model is not None else None))
         try:
             log_execlog(rec, log, model=model, episode=ep)
         finally:

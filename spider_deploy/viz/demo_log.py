@@ -38,7 +38,7 @@ from spider_deploy.viz.rr_util import (
 )
 from spider_deploy.viz.scene_log import vertex_normals
 
-__all__ = ["FINGER_COLORS", "DemoLogStats", "bone_strips", "log_demo"]
+__all__ = ["FINGER_COLORS", "DemoLogStats", "bone_strips", "demo_focus", "log_demo"]
 
 FINGERS = ("thumb", "index", "middle", "ring", "pinky")
 FINGER_COLORS = ((230, 120, 30), (40, 160, 60), (40, 110, 220), (160, 60, 200), (200, 170, 30))
@@ -63,6 +63,20 @@ def bone_strips(keypoints: np.ndarray) -> np.ndarray:
         raise FormatError(f"keypoints: expected shape (T, 21, 3), got {kp.shape}")
     chains = np.array([[0, 4 * f + 1, 4 * f + 2, 4 * f + 3, 4 * f + 4] for f in range(5)])
     return kp[:, chains, :]
+
+
+def demo_focus(demo) -> tuple[np.ndarray, float, np.ndarray]:
+    """(centre (3,) [m], radius [m], view direction (3,)) for the 3D camera: around the
+    object's track (where the grasp happens), seen from the side the hand comes from (so
+    the hand is in front of the object, not hidden behind it)."""
+    obj = demo.object_pose[:, :3]
+    lo, hi = obj.min(0), obj.max(0)
+    size = 0.1
+    if demo.object_vertices is not None:
+        size = float(np.ptp(demo.object_vertices, axis=0).max())
+    side = demo.wrist_pose[0, :3] - demo.object_pose[0, :3]
+    # the object's track plus a hand's reach around it
+    return 0.5 * (lo + hi), float(0.3 * np.linalg.norm(hi - lo) + 0.4 * size + 0.04), side
 
 
 def _check_tip_array(name: str, a: np.ndarray | None, T: int) -> np.ndarray | None:

@@ -56,7 +56,7 @@ from spider_deploy.viz.rr_util import (
     open_recording,
     time_column,
 )
-from spider_deploy.viz.scene_log import SceneLogger
+from spider_deploy.viz.scene_log import SceneLogger, model_focus
 
 __all__ = ["LEVELS", "ExecutionRerunLogger", "LoggerStats", "log_execlog"]
 
@@ -241,7 +241,7 @@ class ExecutionRerunLogger:
         joint_names: Sequence[str],
         *,
         capacity: int = 8192,
-        period_s: float = 0.1,
+        period_s: float = 0.25,
         decimate: int = 1,
         model=None,
         object_body: str | None = None,
@@ -263,8 +263,9 @@ class ExecutionRerunLogger:
         if isinstance(target, rr.RecordingStream):
             self.rec, self._owns = target, False
         else:
-            self.rec = open_recording("execution", target,
-                                      blueprint=make_blueprint("execution", joint_names=self.joint_names))
+            focus = model_focus(model) if model is not None else None
+            self.rec = open_recording("execution", target, blueprint=make_blueprint(
+                "execution", joint_names=self.joint_names, focus=focus))
             self._owns = True
         self._writer = _Writer(self.rec, self.joint_names, model=model, object_body=object_body)
         self._cap = int(capacity)

@@ -63,7 +63,7 @@ from spider_deploy.viz.rr_util import (
     send_series,
     time_column,
 )
-from spider_deploy.viz.scene_log import SceneLogger, SceneStats, vertex_normals
+from spider_deploy.viz.scene_log import SceneLogger, SceneStats, model_focus, vertex_normals
 
 __all__ = ["RetargetRecorder", "free_body_name", "joint_entity", "log_episode", "log_joint_series"]
 
@@ -150,7 +150,7 @@ class RetargetRecorder:
             self.rec, self._owns = target, False
         else:
             self.rec = open_recording("retarget", target, blueprint=make_blueprint(
-                "retarget", joint_names=self.joint_names))
+                "retarget", joint_names=self.joint_names, focus=model_focus(model) if model is not None else None))
             self._owns = True
         self._step = 0
         self._closed = False

@@ -240,17 +240,38 @@ def joint_groups(joint_names: Iterable[str]) -> list[str]:
     return out
 
 
+def _eye(focus) -> rrb.EyeControls3D | None:
+    if focus is None:
+        return None
+    c = np.asarray(focus[0], dtype=np.float64)
+    r = float(focus[1])
+    d = np.asarray(focus[2], dtype=np.float64) if len(focus) > 2 else np.array([-1.0, -1.0, 0.0])
+    if c.shape != (3,) or not np.all(np.isfinite(c)) or not (np.isfinite(r) and r > 0) or d.shape != (3,):
+        raise ConfigError(f"blueprint focus {focus!r}: expected ((x, y, z), radius > 0[, (dx, dy, dz)])")
+    h = np.array([d[0], d[1], 0.0])
+    n = np.linalg.norm(h)
+    h = h / n if n > 1e-9 else np.array([-0.7071, -0.7071, 0.0])
+    # from the given horizontal direction (default front-left in the robot base frame), above
+    pos = c + r * (2.2 * h + np.array([0.0, 0.0, 1.2]))
+    return rrb.EyeControls3D(position=pos, look_target=c, eye_up=[0.0, 0.0, 1.0])
+
+
 def make_blueprint(
     stage: str,
     *,
     joint_names: Sequence[str] | None = None,
     plot_topics: Sequence[str] | None = None,
+    focus: tuple | None = None,
 ) -> rrb.Blueprint:
     """The default layout of a stage's recording.
 
     3D view of ``world`` (left, 55 %); on the right a tab per joint group (commanded vs
     measured, or reference vs optimized) plus a tab per plot topic; the ``events`` text
-    log at the bottom right. The time panel opens on ``episode_time``.
+    log at the bottom right. The time panel opens on ``episode_time``; the blueprint and
+    selection side panels start collapsed. ``focus`` = (centre (3,) [m], radius [m][,
+    direction (3,) from the centre toward the camera, horizontal part used]) points the 3D
+    camera at that region (e.g. :func:`~spider_deploy.viz.scene_log.model_focus`),
+    instead of framing everything (a 2 m floor would dwarf a hand).
     """
     if stage not in STAGES:
         raise ConfigError(f"blueprint stage {stage!r}; valid: {list(STAGES)}")
@@ -277,10 +298,11 @@ def make_blueprint(
     )
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(origin="world", name="3D"),
+            rrb.Spatial3DView(origin="world", name="3D", eye_controls=_eye(focus)),
             right,
             column_shares=[0.55, 0.45],
         ),
-        rrb.TimePanel(timeline=TIMELINE_EPISODE),
-        collapse_panels=False,
+        rrb.TimePanel(timeline=TIMELINE_EPISODE, state="expanded"),
+        rrb.BlueprintPanel(state="collapsed"),  # room for the data; one click reopens them
+        rrb.SelectionPanel(state="collapsed"),
     )

@@ -30,7 +30,7 @@ from spider_deploy.errors import ConfigError, FormatError
 from spider_deploy.viz.quat import quat_wxyz_to_matrix, wxyz_to_xyzw
 from spider_deploy.viz.rr_util import TIMELINE_EPISODE, entity_name, time_column
 
-__all__ = ["SceneLogger", "SceneStats", "vertex_normals"]
+__all__ = ["SceneLogger", "SceneStats", "model_focus", "vertex_normals"]
 
 _GEOM_CHOICES = ("auto", "visual", "collision", "all")
 _DEFAULT_RGBA = np.array([0.5, 0.5, 0.5, 1.0], dtype=np.float32)
@@ -56,6 +56,12 @@ class SceneStats:
 def _name(model: mujoco.MjModel, obj: mujoco.mjtObj, i: int, fallback: str) -> str:
     n = mujoco.mj_id2name(model, obj, i)
     return n if n else f"{fallback}{i}"
+
+
+def model_focus(model: mujoco.MjModel) -> tuple[np.ndarray, float]:
+    """(centre (3,) [m], radius [m]) of a model's bodies at ``qpos0`` (MuJoCo's
+    ``stat.center`` / ``stat.extent``), for :func:`~spider_deploy.viz.rr_util.make_blueprint`."""
+    return np.asarray(model.stat.center, dtype=np.float64).copy(), float(max(model.stat.extent, 0.05)) * 0.6
 
 
 def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
