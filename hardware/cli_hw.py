@@ -254,7 +254,7 @@ def add_play_parser(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
-def play_main(args: argparse.Namespace, input_fn: Any = input) -> int:
+def play_main(args: argparse.Namespace, input_fn: Any = None) -> int:
     from hardware.stream import play
 
     host = _parse_arm(args.arm)
@@ -267,9 +267,10 @@ def play_main(args: argparse.Namespace, input_fn: Any = input) -> int:
     print(f"About to move the Franka at {host} and the Allegro on {iface}:{channel}: homing from the "
           f"measured pose to the episode's start, then {episode.duration / args.speed:.1f} s of playback.")
     if not args.yes:
+        ask = input_fn if input_fn is not None else input
         try:
-            answer = input_fn("Type 'yes' to move the robot: ")
-        except EOFError:
+            answer = ask("Type 'yes' to move the robot: ")
+        except (EOFError, OSError):  # no terminal: not confirmed
             answer = ""
         if answer.strip() != "yes":
             print("not confirmed: nothing moved", file=sys.stderr)
