@@ -45,6 +45,23 @@ frame, or a CAN error from the bus: the driver enters the fault state (zero torq
 period 0, servo off). Temperature throttling (bit 2, default reading) is surfaced in
 :meth:`state` and :meth:`stats` and logged, not a fault.
 
+Usage, lockstep (one thread, the twin's SimClock)::
+
+    twin = HandTwin("hand", clock=SimClock())            # or a firmware device in Twin
+    drv = AllegroDriver(AllegroDriverConfig(channel="hand"), twin.clock, advance=twin.step)
+    with twin, drv:                                      # open(): start-up, then running
+        for k in range(n):
+            drv.set_target(q_ref[k], qd_ref[k])          # (16,) rad, rad/s, CAN order
+            twin.step()                                  # 1 ms of physics + firmware
+            if drv.spin_once() == SpinStatus.FAULT:      # non-blocking
+                drv.raise_if_fault()
+
+Real time::
+
+    with AllegroDriver(AllegroDriverConfig(interface="socketcan", channel="can0"), WallClock()) as drv:
+        drv.start_thread()
+        drv.set_target(q)                                # raises the thread's fault, if any
+
 Every frame sent and received goes to ``can.Logger(config.log_path)`` (.blf/.log/.asc),
 time-stamped with the driver's clock (offset to the epoch at ``begin()``).
 
@@ -92,8 +109,8 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-V4_SCALE = 1200.0
-_PACK_4H = struct.Struct("<4h").pack_into  # gains are given at the v4 scale (1200 PWM = full torque)
+V4_SCALE = float(ALLEGRO_V4_RIGHT.pwm_full_scale["v4"])  # gains and PWM caps are given at the v4 scale
+_PACK_4H = struct.Struct("<4h").pack_into
 _EPS = 1e-9
 
 
@@ -781,7 +798,7 @@ class AllegroDriver:
         info, serial = self._info_msg, self._serial_msg
         assert info is not None and serial is not None
         try:
-            scale = P.pwm_full_scale(info.hw_version)
+            scale = P.pwm_full_scale(info.hw_version, self.spec.pwm_full_scale)
         except Exception as err:
             exc = AllegroFault(FaultReason.INCOMPATIBLE_HAND, f"Allegro device {c.device_id}: {err}", now)
             exc.__cause__ = err

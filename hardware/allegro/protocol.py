@@ -32,12 +32,14 @@ from __future__ import annotations
 
 import enum
 import struct
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Literal
 
 import can
 
 from spider_deploy.errors import FormatError
+from spider_deploy.robots.spec import ALLEGRO_V4_RIGHT
 
 __all__ = [
     "FINGER_MSG_IDS",
@@ -140,23 +142,20 @@ def hw_major(hw_version: int) -> int:
     return (hw_version >> 8) & 0xFF
 
 
-_PWM_FULL_SCALE = {4: 1200, 3: 800}
+def pwm_full_scale(hw_version: int, table: Mapping[str, int] = ALLEGRO_V4_RIGHT.pwm_full_scale) -> int:
+    """PWM counts for normalized torque 1.0 of the hand generation in ``hw_version``.
 
-
-def pwm_full_scale(hw_version: int) -> int:
-    """PWM counts for normalized torque 1.0: 1200 on v4, 800 on v3.
+    ``table`` maps ``"v<generation>"`` to the full scale (the spec's: v4 1200, v3 800).
 
     Raises:
-        FormatError: for a hardware generation other than 3 or 4.
+        FormatError: for a generation not in ``table``.
     """
     major = hw_major(hw_version)
     try:
-        return _PWM_FULL_SCALE[major]
+        return int(table[f"v{major}"])
     except KeyError:
-        raise FormatError(
-            f"hardware version 0x{hw_version:04X} (generation {major}) is unknown; "
-            f"known: v3 (0x03xx) -> 800 PWM, v4 (0x04xx) -> 1200 PWM"
-        ) from None
+        known = ", ".join(f"{k} (0x0{k[1:]}xx) -> {v} PWM" for k, v in sorted(table.items()))
+        raise FormatError(f"hardware version 0x{hw_version:04X} (generation {major}) is unknown; known: {known}") from None
 
 
 # --- messages ---------------------------------------------------------------------------
