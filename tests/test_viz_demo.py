@@ -119,3 +119,22 @@ def test_dexmv_demo_recording(tmp_path, dexmv_path):
     h = np.array(h)[:, 0]
     assert h.max() - h[0] == pytest.approx(0.168, abs=0.01)
     assert s.size_bytes < 600_000  # mesh once + 122 frames
+
+
+def test_default_demo_recording_opens(tmp_path):
+    """The embedded default demo (what ``spider-deploy demo`` runs) becomes a readable recording
+    through the same path ``spider-deploy view`` takes (contact distances from the mesh)."""
+    from spider_deploy.demos.default import write_default_demo
+    from spider_deploy.viz.cli import build_recording
+    from spider_deploy.viz.rrd_read import blueprint_views
+
+    src = write_default_demo(tmp_path / "default.npz")
+    kind, notes = build_recording(src, tmp_path / "default.rrd")
+    assert kind == "demo" and notes == []
+    s = read_rrd(tmp_path / "default.rrd")
+    T = load_demo(src).n_frames
+    assert s.entities["/world/hand/right/keypoints"].rows == T
+    assert s.entities["/plots/contact_distance/thumb"].rows == T
+    _, c = read_column(tmp_path / "default.rrd", "plots/contact/index", "Scalars:scalars", "episode_time")
+    assert 0 < sum(x[0] for x in c) < T  # the box grasp: the index touches for part of the demo
+    assert ("3D", "3D", "world") in blueprint_views(tmp_path / "default.rrd")

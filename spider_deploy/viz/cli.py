@@ -194,7 +194,7 @@ def _print_summary(rrd: Path) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from spider_deploy.viz.rrd_read import read_rrd
+    from spider_deploy.viz.rrd_read import blueprint_views, read_rrd
 
     s = read_rrd(rrd)
     tab = Table(title=f"{rrd} ({s.size_bytes / 1024:.0f} KiB, {s.application_id}, "
@@ -213,6 +213,9 @@ def _print_summary(rrd: Path) -> None:
     if not con.is_terminal:
         con = Console(width=200)  # a pipe or a log file: do not cut entity paths at 80 columns
     con.print(tab)
+    views = blueprint_views(rrd)
+    if views:
+        con.print("blueprint views: " + ", ".join(f"{k} '{n}' ({o})" for k, n, o in views))
 
 
 def _send_rrd(rrd: Path, addr: str) -> None:

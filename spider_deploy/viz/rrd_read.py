@@ -19,7 +19,7 @@ import numpy as np
 
 from spider_deploy.errors import FormatError
 
-__all__ = ["EntitySummary", "RecordingSummary", "read_column", "read_rrd"]
+__all__ = ["EntitySummary", "RecordingSummary", "blueprint_views", "read_column", "read_rrd"]
 
 _ROW_ID = "rerun.controls.RowId"
 
@@ -143,3 +143,27 @@ def read_column(
     t = np.concatenate(times)
     order = np.argsort(t, kind="stable")
     return t[order], [values[i] for i in order]
+
+
+def blueprint_views(path: str | Path) -> list[tuple[str, str, str]]:
+    """The views of the blueprint stored in ``path``: ``(kind, name, origin)`` each, e.g.
+    ``("3D", "3D", "world")``, ``("TimeSeries", "joints: arm", "plots/joints/arm")``,
+    ``("TextLog", "events", "events")``. Empty when the file holds no blueprint."""
+    rd = _reader(path)
+    out: list[tuple[str, str, str]] = []
+    for bp in rd.blueprints():
+        for chunk in rd.stream(store=bp):
+            if not chunk.entity_path.startswith("/view/"):
+                continue
+            rb = chunk.to_record_batch()
+            names = rb.schema.names
+            if "ViewBlueprint:class_identifier" not in names:
+                continue
+
+            def col(k: str, rb=rb, names=names) -> list:
+                return rb.column(k).to_pylist() if k in names else [None] * rb.num_rows
+
+            for kind, name, origin in zip(col("ViewBlueprint:class_identifier"), col("ViewBlueprint:display_name"),
+                                          col("ViewBlueprint:space_origin"), strict=True):
+                out.append(((kind or [""])[0], (name or [""])[0], (origin or [""])[0]))
+    return out
