@@ -18,6 +18,12 @@ worker thread. Measured:
 
 ``--model`` also draws the robot in 3D (forward kinematics of the measured joints at
 30 Hz on the worker), the most expensive worker option.
+
+``--dry-run`` instead runs the REAL streamer on the MuJoCo twin in real time
+(``hardware.stream.dry_run(realtime=True)``, a 2 s franka_allegro episode) twice: with the
+plain execution log, and with :class:`~spider_deploy.viz.exec_log.ExecLogTee` (execution
+log + live Rerun recording incl. the twin scene in 3D), and compares the streamer's own
+tick compute time and period jitter [µs].
 """
 
 from __future__ import annotations
@@ -106,16 +112,77 @@ def run(seconds: float, with_logger: bool, model: bool, out_dir: Path) -> dict:
     return res
 
 
+def _episode(seconds: float):
+    from spider_deploy.formats import Episode, ModelIdentity
+    from spider_deploy.robots.models import model_identity, robot_mjspec
+
+    spec = get_robot_spec("franka_allegro")
+    dt = 0.01
+    t = np.arange(int(round(seconds / dt)) + 1) * dt
+    s = 0.5 * (1 - np.cos(2 * np.pi * t / seconds))
+    amp = np.zeros(spec.n_joints)
+    amp[:7] = 0.2
+    amp[7:] = 0.3
+    lim = spec.limits()
+    q = np.clip(spec.home + s[:, None] * amp, lim["lower"] + 0.03, lim["upper"] - 0.03)
+    ident = model_identity(robot_mjspec("franka_allegro"))
+    tips = spec.fingertip_sites
+    return Episode(dt=dt, times=t, joint_names=spec.joint_names, q=q, qd=np.gradient(q, dt, axis=0),
+                   tau_ff=np.zeros_like(q), object_pose=np.tile([0.55, 0.25, 0.025, 1.0, 0, 0, 0], (t.size, 1)),
+                   tip_names=tips, tip_contact=np.zeros((t.size, len(tips)), dtype=bool), contact_links=(),
+                   contact_wrench=np.zeros((t.size, 0, 6)), robot_name="franka_allegro",
+                   model=ModelIdentity(ident["name"], ident["sha256"]), placement=np.array([0, 0, 0, 1.0, 0, 0, 0]),
+                   table_height=0.0, provenance={"demo_hash": "0" * 64, "tool_version": "bench"})
+
+
+def run_dry(seconds: float, with_rerun: bool, out_dir: Path) -> dict:
+    from hardware.stream import dry_run
+    from hardware.twin.twin import build_twin_model
+    from spider_deploy.formats import execlog as execlog_mod
+    from spider_deploy.viz.exec_log import ExecLogTee
+
+    ep = _episode(seconds)
+    tees = []
+    real = execlog_mod.ExecLogWriter
+    if with_rerun:
+        model = build_twin_model("franka_allegro", object_pose=ep.object_pose[0])
+
+        def factory(path, header, **kw):
+            names = tuple(header.arm_joint_names) + tuple(header.hand_joint_names)
+            tee = ExecLogTee(real(path, header, **kw),
+                             ExecutionRerunLogger(out_dir / "dry.rrd", names, model=model, object_body="object"))
+            tees.append(tee)
+            return tee
+
+        execlog_mod.ExecLogWriter = factory
+    try:
+        res = dry_run(ep, log_path=str(out_dir / f"dry_{with_rerun}.npz"), realtime=True)
+    finally:
+        execlog_mod.ExecLogWriter = real
+    r = res.stream
+    out = {"with_rerun": with_rerun, "stop_reason": r.stop_reason, "ticks": r.ticks, "overruns": r.overruns,
+           "missed_cycles": r.missed_cycles, "compute_us": r.compute_us, "period_jitter_us": r.period_jitter_us}
+    if tees:
+        st = tees[0].rerun_stats
+        out.update(rerun_logged=st.logged, rerun_dropped=st.dropped, worker_busy_s=st.worker_busy_s,
+                   rrd_kib=(out_dir / "dry.rrd").stat().st_size / 1024)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--model", action="store_true", help="also draw the robot in 3D (FK on the worker)")
+    ap.add_argument("--dry-run", action="store_true", help="the real streamer on the twin, in real time")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
-        base = run(args.seconds, False, False, Path(d))
-        logged = run(args.seconds, True, args.model, Path(d))
-    out = {"without_logger": base, "with_logger": logged}
+        if args.dry_run:
+            secs = min(args.seconds, 4.0)
+            out = {"without_rerun": run_dry(secs, False, Path(d)), "with_rerun": run_dry(secs, True, Path(d))}
+        else:
+            out = {"without_logger": run(args.seconds, False, False, Path(d)),
+                   "with_logger": run(args.seconds, True, args.model, Path(d))}
     print(json.dumps(out, indent=2))
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))

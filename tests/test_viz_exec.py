@@ -187,3 +187,54 @@ def test_log_execlog_file(tmp_path):
     _, lv = read_column(path, "events/safety", "TextLog:level", "episode_time")
     assert lv == [["CRITICAL"]]
     assert e["/info/execution"].static
+
+
+def test_tee_with_the_real_streamer_on_the_twin(tmp_path, monkeypatch):
+    """A lockstep dry-run whose streamer log is an ExecLogTee: the .rrd holds every tick the
+    execution log holds, the phase events, and the twin's object pose."""
+    from hardware.stream import dry_run
+    from spider_deploy.formats import Episode, load_execlog
+    from spider_deploy.formats import execlog as execlog_mod
+    from spider_deploy.robots.models import model_identity, robot_mjspec
+    from spider_deploy.robots.spec import get_robot_spec
+    from spider_deploy.viz.exec_log import ExecLogTee
+
+    spec = get_robot_spec("franka_allegro")
+    dt, dur = 0.01, 0.5
+    t = np.arange(int(round(dur / dt)) + 1) * dt
+    s = 0.5 * (1 - np.cos(np.pi * t / dur))
+    amp = np.zeros(spec.n_joints)
+    amp[0] = 0.05
+    q = spec.home + s[:, None] * amp
+    ident = model_identity(robot_mjspec("franka_allegro"))
+    tips = spec.fingertip_sites
+    ep = Episode(dt=dt, times=t, joint_names=spec.joint_names, q=q, qd=np.gradient(q, dt, axis=0),
+                 tau_ff=np.zeros_like(q), object_pose=np.tile([0.55, 0.25, 0.025, 1.0, 0, 0, 0], (t.size, 1)),
+                 tip_names=tips, tip_contact=np.zeros((t.size, len(tips)), dtype=bool), contact_links=(),
+                 contact_wrench=np.zeros((t.size, 0, 6)), robot_name="franka_allegro",
+                 model=ModelIdentity(ident["name"], ident["sha256"]), placement=np.array([0, 0, 0, 1.0, 0, 0, 0]),
+                 table_height=0.0, provenance={"demo_hash": "0" * 64, "tool_version": "test"})
+    rrd = tmp_path / "live.rrd"
+    tees = []
+    real_writer = execlog_mod.ExecLogWriter
+
+    def writer_with_rerun(path, header, **kw):
+        names = tuple(header.arm_joint_names) + tuple(header.hand_joint_names)
+        tee = ExecLogTee(real_writer(path, header, **kw), ExecutionRerunLogger(rrd, names))
+        tees.append(tee)
+        return tee
+
+    monkeypatch.setattr(execlog_mod, "ExecLogWriter", writer_with_rerun)
+    res = dry_run(ep, log_path=str(tmp_path / "log.npz"), settle_s=0.05)
+    assert res.report()["completed"]
+    st = tees[0].rerun_stats
+    log = load_execlog(tmp_path / "log.npz")
+    assert st.pushed == log.n_ticks and st.logged == log.n_ticks and st.dropped == 0
+    e = read_rrd(rrd).entities
+    assert e["/plots/joints/arm/panda_joint1"].rows == log.n_ticks
+    assert e["/plots/joints/thumb/thumb_j3"].rows == log.n_ticks
+    assert e["/world/twin/object"].rows > 0
+    _, txt = read_column(rrd, "events/stream", "TextLog:text", "episode_time")
+    assert any("phase play" in x[0] for x in txt) and any("done: completed" in x[0] for x in txt)
+    _, v = read_column(rrd, "plots/joints/arm/panda_joint1", "Scalars:scalars", "episode_time")
+    np.testing.assert_allclose(np.array(v)[:, 1], log.arm_q_meas[:, 0])

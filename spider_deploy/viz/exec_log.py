@@ -58,7 +58,7 @@ from spider_deploy.viz.rr_util import (
 )
 from spider_deploy.viz.scene_log import SceneLogger, model_focus
 
-__all__ = ["LEVELS", "ExecutionRerunLogger", "LoggerStats", "log_execlog"]
+__all__ = ["LEVELS", "ExecLogTee", "ExecutionRerunLogger", "LoggerStats", "log_execlog"]
 
 LEVELS = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR", "CRITICAL")
 _LEVEL_ALIASES = {"WARNING": "WARN", "FAULT": "CRITICAL", "FATAL": "CRITICAL"}
@@ -331,6 +331,31 @@ class ExecutionRerunLogger:
         self._overrun[i] = overrun
         self._head = h + 1  # publish after the slot is complete
 
+    def push_parts(self, t: float, arm_q_cmd, arm_q_meas, hand_q_cmd, hand_q_meas, *,
+                   wall: float | None = None, object_pose=None, compute_s: float | None = None,
+                   overrun: bool = False) -> None:
+        """:meth:`push` with the arm and hand parts given apart (``joint_names`` = arm names
+        then hand names, as in an execution log). Same cost class: a few array stores."""
+        h = self._head
+        if h % self._decimate:
+            self._head = h + 1
+            return
+        i = h % self._cap
+        na = len(arm_q_cmd)
+        self._t[i] = t
+        self._wall[i] = time.time() if wall is None else wall
+        self._qc[i, :na] = arm_q_cmd
+        self._qc[i, na:] = hand_q_cmd
+        self._qm[i, :na] = arm_q_meas
+        self._qm[i, na:] = hand_q_meas
+        if object_pose is not None:
+            self._obj[i] = object_pose
+        else:
+            self._obj[i, 0] = np.nan
+        self._compute[i] = np.nan if compute_s is None else compute_s
+        self._overrun[i] = overrun
+        self._head = h + 1
+
     def event(self, t: float, level: str, text: str, *, source: str = "", wall: float | None = None) -> None:
         """A text event (safety event, fault, stage message) at episode time ``t`` [s]. Any thread."""
         lv = _level(level)
@@ -458,6 +483,54 @@ class ExecutionRerunLogger:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class ExecLogTee:
+    """The streamer's ``log`` that writes the execution log AND the live Rerun recording.
+
+    Wraps an :class:`~spider_deploy.formats.execlog.ExecLogWriter` (the file of record)
+    and an :class:`ExecutionRerunLogger` built with ``joint_names = arm + hand names``;
+    ``append`` / ``event`` / ``fault`` go to both (the Rerun side is a few array stores,
+    never blocks), everything else (``path``, ``flush``, ``rows_written`` ...) is the
+    writer's. ``close`` closes the writer, then the Rerun logger (its stats in
+    :attr:`rerun_stats`). Use it wherever the streamer takes an ``ExecLogWriter``::
+
+        log = ExecLogTee(ExecLogWriter(path, header), ExecutionRerunLogger(rrd, names, model=twin_model))
+    """
+
+    def __init__(self, writer, rerun_logger: ExecutionRerunLogger) -> None:
+        self.writer = writer
+        self.rerun = rerun_logger
+        self.rerun_stats: LoggerStats | None = None
+
+    def append(self, t: float, arm_q_cmd, arm_q_meas, hand_q_cmd, hand_q_meas, *, compute_s: float = 0.0,
+               overrun: bool = False, object_pose_twin=None) -> None:
+        self.writer.append(t, arm_q_cmd, arm_q_meas, hand_q_cmd, hand_q_meas, compute_s=compute_s,
+                           overrun=overrun, object_pose_twin=object_pose_twin)
+        self.rerun.push_parts(t, arm_q_cmd, arm_q_meas, hand_q_cmd, hand_q_meas, object_pose=object_pose_twin,
+                              compute_s=compute_s, overrun=overrun)
+
+    def event(self, t: float, level: str, source: str, text: str) -> None:
+        self.writer.event(t, level, source, text)
+        self.rerun.event(t, level, text, source=source)
+
+    def fault(self, t: float, source: str, text: str) -> None:
+        self.event(t, "fault", source, text)
+
+    def close(self, exc: BaseException | None = None) -> None:
+        try:
+            self.writer.close(exc)
+        finally:
+            self.rerun_stats = self.rerun.close()
+
+    def __getattr__(self, name: str):
+        return getattr(self.writer, name)
+
+    def __enter__(self) -> ExecLogTee:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close(exc)
 
 
 def log_execlog(rec: rr.RecordingStream, log, *, model=None, object_body: str | None = None,
