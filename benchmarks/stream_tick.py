@@ -68,6 +68,7 @@ class _IdealArm:
         self.state = RobotState(q=q0.copy(), q_d=q0.copy())
         self.fault = None
         self.cycles = 0
+        self.period_ms = 1
 
     def read_idle(self) -> RobotState:
         return self.state

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import operator
 import signal
 import threading
 import time
@@ -115,6 +116,7 @@ class SplineTrack:
 
     def _init_scratch(self) -> None:
         self._W = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 2.0, 0]])
+        self._Ws = self._W.copy()
         self._out = np.zeros((3, self.n))
 
     @staticmethod
@@ -175,6 +177,23 @@ class SplineTrack:
         v[:] = self._out[1]
         a[:] = self._out[2]
 
+    def eval_scaled(self, t: float, s: float) -> list[list[float]]:
+        """``[p, s·v, s²·a]`` at time ``t`` [s] as lists (time scale ``s``): the filter's input."""
+        if t >= self.t_end or t <= self.t0:
+            return [(self.q_last if t >= self.t_end else self.q_first).tolist(), [0.0] * self.n, [0.0] * self.n]
+        i = min(int((t - self.t0) / self.dt), self.nseg - 1)
+        u = t - (self.t0 + i * self.dt)
+        W = self._Ws
+        W[0, 1] = u
+        W[0, 2] = u * u
+        W[0, 3] = u * u * u
+        W[1, 1] = s
+        W[1, 2] = 2.0 * u * s
+        W[1, 3] = 3.0 * u * u * s
+        W[2, 2] = 2.0 * s * s
+        W[2, 3] = 6.0 * u * s * s
+        return np.dot(W, self.coef[i], out=self._out).tolist()
+
     def sample(self, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Vectorized (K, n) position, velocity, acceleration at times ``ts`` (K,)."""
         ts = np.asarray(ts, dtype=float)
@@ -208,6 +227,11 @@ class JointFilter:
 
     Status codes: :data:`FILTER_WORKING`, :data:`FILTER_FINISHED`, :data:`FILTER_ERROR`
     (ruckig refused the input), :data:`FILTER_LIMIT`.
+
+    The per-update work on targets is done on Python floats (ruckig takes and returns
+    lists): for 7 or 16 joints one pass over floats costs a fraction of the dozens of
+    small-array numpy calls it replaces. :attr:`q`, :attr:`dq`, :attr:`ddq` are numpy views
+    of the output, updated in place.
     """
 
     def __init__(self, n: int, dt: float, lower: np.ndarray, upper: np.ndarray, vel: np.ndarray,
@@ -234,13 +258,9 @@ class JointFilter:
         self.q = np.zeros(n)
         self.dq = np.zeros(n)
         self.ddq = np.zeros(n)
-        self._tp, self._tv, self._ta = np.zeros(n), np.zeros(n), np.zeros(n)
-        self._stop = np.zeros(n)
-        self._nvel = np.zeros(n)
-        self._nacc = np.zeros(n)
-        self._inv2a = np.zeros(n)
-        self._mid = 0.5 * (self.lo + self.hi)
-        self._half = 0.5 * (self.hi - self.lo)
+        self._lo, self._hi = self.lo.tolist(), self.hi.tolist()
+        self._lower, self._upper = self.lower.tolist(), self.upper.tolist()
+        self._ql, self._dql = [0.0] * n, [0.0] * n
         self._mode = ""
         self.error = ""
         self.set_fraction(1.0, synchronized=False)
@@ -251,10 +271,10 @@ class JointFilter:
         np.multiply(self._vel0, fraction, out=self.vel)
         np.multiply(self._acc0, fraction, out=self.acc)
         np.multiply(self._jerk0, fraction, out=self.jerk)
-        np.negative(self.acc, out=self._nacc)
-        np.divide(0.5, self.acc, out=self._inv2a)
-        self.inp.max_velocity = self.vel.tolist()
-        self.inp.max_acceleration = self.acc.tolist()
+        self._vl, self._al = self.vel.tolist(), self.acc.tolist()
+        self._inv2a = (0.5 / self.acc).tolist()
+        self.inp.max_velocity = self._vl
+        self.inp.max_acceleration = self._al
         self.inp.max_jerk = self.jerk.tolist()
         self.inp.synchronization = ruckig.Synchronization.Phase if synchronized else ruckig.Synchronization.No
 
@@ -263,65 +283,53 @@ class JointFilter:
         self.q[:] = q
         self.dq[:] = 0.0 if dq is None else dq
         self.ddq[:] = 0.0 if ddq is None else ddq
-        self.inp.current_position = self.q.tolist()
-        self.inp.current_velocity = self.dq.tolist()
+        self._ql, self._dql = self.q.tolist(), self.dq.tolist()
+        self.inp.current_position = self._ql
+        self.inp.current_velocity = self._dql
         self.inp.current_acceleration = self.ddq.tolist()
 
-    def _vel_limits(self) -> np.ndarray:
+    def _vel_limits(self) -> list[float]:
         if self.velocity_fn is not None:
             v = self.velocity_fn(self.q) * self.fraction
             np.minimum(v, self.vel, out=v)
             np.maximum(v, 1e-3, out=v)
-            self.inp.max_velocity = v.tolist()
-            return v
-        return self.vel
+            vl = v.tolist()
+            self.inp.max_velocity = vl
+            return vl
+        return self._vl
 
-    def track(self, p: np.ndarray, v: np.ndarray, a: np.ndarray) -> int:
-        """One update toward the target state (position ``p``, velocity ``v``, acceleration ``a``)."""
-        tp, tv, ta, s = self._tp, self._tv, self._ta, self._stop
+    def track(self, p: np.ndarray | list[float], v: np.ndarray | list[float], a: np.ndarray | list[float]) -> int:
+        """One update toward the target state (position ``p``, velocity ``v``, acceleration ``a``;
+        arrays or lists of n floats)."""
         vel = self._vel_limits()
-        # (np.minimum/np.maximum: several times cheaper than np.clip on small arrays)
-        np.minimum(np.maximum(p, self.lo, out=tp), self.hi, out=tp)
-        np.minimum(v, vel, out=tv)
-        np.maximum(tv, self._neg(vel), out=tv)
-        np.minimum(np.maximum(a, self._nacc, out=ta), self.acc, out=ta)
-        # braking-distance guard: q + v|v| / (2 a_max) must stay in range
-        np.abs(self.dq, out=s)
-        s *= self.dq
-        s *= self._inv2a
-        s += self.q
-        s -= self._mid
-        np.abs(s, out=s)
-        if (s > self._half).any() or (tp != p).any():
-            self._guard(p)
-        if self._mode != "pos":
-            self.inp.control_interface = ruckig.ControlInterface.Position
-            self._mode = "pos"
+        tp = p.tolist() if isinstance(p, np.ndarray) else list(p)
+        tv = v.tolist() if isinstance(v, np.ndarray) else list(v)
+        ta = a.tolist() if isinstance(a, np.ndarray) else list(a)
+        lo, hi, acc, inv2a, q, dq = self._lo, self._hi, self._al, self._inv2a, self._ql, self._dql
+        for i in range(self.n):
+            x = tp[i]
+            d = dq[i]
+            stop = q[i] + d * (d if d > 0 else -d) * inv2a[i]  # braking distance guard
+            if x < lo[i] or stop < lo[i]:
+                tp[i], tv[i], ta[i] = lo[i], 0.0, 0.0
+                continue
+            if x > hi[i] or stop > hi[i]:
+                tp[i], tv[i], ta[i] = hi[i], 0.0, 0.0
+                continue
+            y = tv[i]
+            m = vel[i]
+            tv[i] = m if y > m else (-m if y < -m else y)
+            y = ta[i]
+            m = acc[i]
+            ta[i] = m if y > m else (-m if y < -m else y)
         inp = self.inp
-        inp.target_position = tp.tolist()
-        inp.target_velocity = tv.tolist()
-        inp.target_acceleration = ta.tolist()
+        if self._mode != "pos":
+            inp.control_interface = ruckig.ControlInterface.Position
+            self._mode = "pos"
+        inp.target_position = tp
+        inp.target_velocity = tv
+        inp.target_acceleration = ta
         return self._update()
-
-    def _neg(self, vel: np.ndarray) -> np.ndarray:
-        np.negative(vel, out=self._nvel)
-        return self._nvel
-
-    def _guard(self, p: np.ndarray) -> None:
-        """Zero the target velocity where the target was clamped; retarget joints whose
-        braking distance crosses the range."""
-        tp, tv, ta = self._tp, self._tv, self._ta
-        m = tp != p
-        tv[m] = 0.0
-        ta[m] = 0.0
-        stop = self.q + self.dq * np.abs(self.dq) * self._inv2a
-        over_hi = stop > self.hi
-        over_lo = stop < self.lo
-        tp[over_hi] = self.hi[over_hi]
-        tp[over_lo] = self.lo[over_lo]
-        m = over_hi | over_lo
-        tv[m] = 0.0
-        ta[m] = 0.0
 
     def brake(self) -> int:
         """One update of a stop: velocity interface, target velocity and acceleration zero."""
@@ -344,14 +352,59 @@ class JointFilter:
             return FILTER_ERROR
         out = self.out
         out.pass_to_input(self.inp)
-        self.q[:] = out.new_position
-        self.dq[:] = out.new_velocity
+        ql = out.new_position
+        self._ql = ql
+        self._dql = out.new_velocity
+        self.q[:] = ql
+        self.dq[:] = self._dql
         self.ddq[:] = out.new_acceleration
-        if (self.q < self.lower).any() or (self.q > self.upper).any():
-            i = int(np.argmax(np.maximum(self.lower - self.q, self.q - self.upper)))
-            self.error = f"filter output joint {i} at {self.q[i]:.5f} outside [{self.lower[i]}, {self.upper[i]}]"
-            return FILTER_LIMIT
+        lower, upper = self._lower, self._upper
+        for i in range(self.n):
+            if not lower[i] <= ql[i] <= upper[i]:  # also catches NaN
+                self.error = f"filter output joint {i} at {ql[i]:.5f} outside [{lower[i]}, {upper[i]}]"
+                return FILTER_LIMIT
         return FILTER_FINISHED if r == ruckig.Result.Finished else FILTER_WORKING
+
+
+class _GroupedFilter:
+    """Independent :class:`JointFilter` groups over one joint vector (the hand's 16 joints),
+    so that each group can be updated on its own tick of the hand's period."""
+
+    def __init__(self, groups: list[np.ndarray], dt: float, lower: np.ndarray, upper: np.ndarray,
+                 vel: np.ndarray, acc: np.ndarray, jerk: np.ndarray, margin: float) -> None:
+        self.groups = groups
+        self.filters = [JointFilter(len(g), dt, lower[g], upper[g], vel[g], acc[g], jerk[g], margin=margin)
+                        for g in groups]
+        n = sum(len(g) for g in groups)
+        self.q = np.zeros(n)
+        self.lo = np.asarray(lower, dtype=float) + margin
+        self.hi = np.asarray(upper, dtype=float) - margin
+        self.status = [FILTER_WORKING] * len(groups)
+        self.error = ""
+
+    def reset(self, q: np.ndarray) -> None:
+        self.q[:] = q
+        for f, g in zip(self.filters, self.groups, strict=True):
+            f.reset(self.q[g])
+        self.status = [FILTER_WORKING] * len(self.groups)
+
+    def set_fraction(self, fraction: float, synchronized: bool) -> None:
+        for f in self.filters:
+            f.set_fraction(fraction, synchronized)
+        self.status = [FILTER_WORKING] * len(self.groups)
+
+    def track(self, k: int, p: list[float], v: list[float], a: list[float]) -> int:
+        f = self.filters[k]
+        r = f.track(p, v, a)
+        self.q[self.groups[k]] = f.q
+        self.status[k] = r
+        if r < 0:
+            self.error = f.error
+        return r
+
+    @property
+    def done(self) -> bool:
+        return all(r == FILTER_FINISHED for r in self.status)
 
 
 # --- configuration and result -----------------------------------------------------------
@@ -509,9 +562,19 @@ class Streamer:
         m = config.position_margin_rad
         self.arm_filter = JointFilter(7, ARM_DT, la["lower"], la["upper"], la["vel"], la["acc"], la["jerk"],
                                       margin=m, velocity_fn=vfn)
-        hdt = ARM_DT * config.hand_period_ticks
-        self.hand_filter = JointFilter(16, hdt, lh["lower"], lh["upper"], lh["vel"], lh["acc"], lh["jerk"],
-                                       margin=m)
+        # The hand's joints in groups, one group updated per non-sending tick of its period
+        # (3 ms: ticks 1 and 2 filter 8 joints each, tick 0 talks to the driver).
+        period = config.hand_period_ticks
+        n_groups = max(1, period - 1)
+        groups = [np.asarray(g) for g in np.array_split(np.arange(16), n_groups)]
+        self.hand_filter = _GroupedFilter(groups, ARM_DT * period, lh["lower"], lh["upper"], lh["vel"],
+                                          lh["acc"], lh["jerk"], m)
+        self._hand_group_tracks = [
+            SplineTrack(t0, dt, q_ref[:, ih[g]], None if qd0 is None else np.asarray(qd0)[ih[g]],
+                        None if qd1 is None else np.asarray(qd1)[ih[g]]) for g in groups]
+        # tick phase (tick % period) on which each group is filtered, and its lead to the send
+        self._hand_phases = [(k + 1) % period for k in range(n_groups)]
+        self._hand_leads = [((-ph) % period) * ARM_DT for ph in self._hand_phases]
         self.checker = JointMotionChecker(robot.arm, dt=ARM_DT)
         self.hand_open = np.asarray(robot.home[-16:] if hand_open is None else hand_open, dtype=float)
         # run state
@@ -528,13 +591,16 @@ class Streamer:
         self.faults: list[dict[str, Any]] = []
         self.events: list[dict[str, Any]] = []
         # scratch
-        self._p, self._v, self._a = np.zeros(7), np.zeros(7), np.zeros(7)
-        self._hp, self._hv, self._ha = np.zeros(16), np.zeros(16), np.zeros(16)
+        self._z7 = [0.0] * 7
+        self._z16 = [0.0] * 16
+        self._hand_next = np.zeros(16)
+        self._hand_open_g = [self.hand_open[g].tolist() for g in self.hand_filter.groups]
+        self._hand_start_g = [self.hand_track.q_first[g].tolist() for g in self.hand_filter.groups]
+        self._arm_start = self.arm_track.q_first.tolist()
         self.q_cmd = np.zeros(7)
         self.hand_cmd = np.zeros(16)
         self.hand_meas = np.zeros(16)
         self._nan7 = np.full(7, np.nan)
-        self._z16 = np.zeros(16)
 
     # --- control from other threads / callbacks -------------------------------------------
 
@@ -619,11 +685,14 @@ class Streamer:
         self.hand_filter.reset(np.clip(hq, self.hand_filter.lo, self.hand_filter.hi))
         self.hand_filter.set_fraction(cfg.homing_fraction, synchronized=True)
         self.hand_cmd[:] = self.hand_filter.q
+        self._hand_next[:] = self.hand_filter.q
         arm.write(self.q_cmd)  # first command: exactly q_d
         self.event("info", "stream", f"start: arm q_d {np.round(q_c, 4).tolist()}")
         self._enter(_HOME_HAND_OPEN)
         compute: list[float] = []
         hand_io: list[float] = []
+        self.tick_compute_s = compute  # per tick [s] (benchmarks)
+        self.tick_hand_io_s = hand_io
         now = self._now
         periods: list[float] = []
         arm_err_max = hand_err_max = 0.0
@@ -631,6 +700,7 @@ class Streamer:
         over_n = overruns = 0
         t_prev = None
         period_ticks = cfg.hand_period_ticks
+        hand_phases = self._hand_phases
         ha_lim = cfg.hand_track_err_max_rad
         aa_lim = cfg.arm_track_err_max_rad
         arm_alive = True
@@ -657,7 +727,7 @@ class Streamer:
                 self._fault("hand", f"hand fault: {hfault}", "hand_fault")
             elif hs is not None and int(hs) == 3 and self.phase != _STOP:  # SpinStatus.FAULT
                 self._fault("hand", "hand driver reports FAULT", "hand_fault")
-            e = float(np.max(np.abs(st.q - st.q_d)))
+            e = _max_abs_diff(st.q, st.q_d)
             if e > arm_err_max:
                 arm_err_max = e
             if e > aa_lim:
@@ -685,22 +755,14 @@ class Streamer:
                 s = cfg.speed * self.rate
                 self.t_play += ARM_DT
                 self.t_ep += s * ARM_DT
-                self.arm_track.eval(self.arm_track.t0 + self.t_ep, self._p, self._v, self._a)
-                self._v *= s
-                self._a *= s * s
-                r = af.track(self._p, self._v, self._a)
+                p, v, a = self.arm_track.eval_scaled(self.arm_track.t0 + self.t_ep, s)
+                r = af.track(p, v, a)
             elif ph == _HOME_ARM:
-                self._p[:] = self.arm_track.q_first
-                self._v[:] = 0.0
-                self._a[:] = 0.0
-                r = af.track(self._p, self._v, self._a)
+                r = af.track(self._arm_start, self._z7, self._z7)
             elif ph == _STOP:
                 r = af.brake() if arm_alive else FILTER_FINISHED
             else:  # holding while the hand homes
-                self._p[:] = af.q
-                self._v[:] = 0.0
-                self._a[:] = 0.0
-                r = af.track(self._p, self._v, self._a)
+                r = af.track(af._ql, self._z7, self._z7)
             if r < 0:
                 if ph != _STOP:
                     self._fault("stream", f"arm filter: {af.error}", "filter_error")
@@ -708,22 +770,33 @@ class Streamer:
                 if r < 0:  # even the stop failed: hold the last command (robot will judge)
                     af.reset(self.q_cmd, None, None)
             self.q_cmd[:] = af.q
-            # --- hand command (333 Hz) ----------------------------------------------------
-            if self.tick % period_ticks == 0:
+            # --- hand (333 Hz): the filter runs on one tick of the period, the driver calls on
+            # another, so that no single tick carries both (the target is computed for the
+            # time it is sent)
+            hm = self.tick % period_ticks
+            for k in range(len(hand_phases)):
+                if hm != hand_phases[k]:
+                    continue
                 hf = self.hand_filter
-                hr = FILTER_WORKING
+                g = hf.groups[k]
                 if ph == _HOME_HAND_OPEN or ph == _HOME_ARM:
-                    hr = hf.track(self.hand_open, self._z16, self._z16)
+                    hr = hf.track(k, self._hand_open_g[k], self._z16[: len(g)], self._z16[: len(g)])
                 elif ph == _HOME_HAND:
-                    hr = hf.track(self.hand_track.q_first, self._z16, self._z16)
+                    hr = hf.track(k, self._hand_start_g[k], self._z16[: len(g)], self._z16[: len(g)])
                 elif ph == _PLAY or ph == _FINISH:
                     s = cfg.speed * self.rate
-                    self.hand_track.eval(self.hand_track.t0 + self.t_ep, self._hp, self._hv, self._ha)
-                    self._hv *= s
-                    self._ha *= s * s
-                    hr = hf.track(self._hp, self._hv, self._ha)
+                    tr = self._hand_group_tracks[k]
+                    p, v, a = tr.eval_scaled(tr.t0 + self.t_ep + self._hand_leads[k] * s, s)
+                    hr = hf.track(k, p, v, a)
+                else:
+                    continue
+                if hr < 0 and self.phase != _STOP:
+                    self._fault("stream", f"hand filter: {hf.error}", "filter_error")
+                self._hand_next[g] = hf.filters[k].q
+                self._hand_done = hf.done
+            if hm == 0:
                 if ph != _STOP:
-                    self.hand_cmd[:] = hf.q
+                    self.hand_cmd[:] = self._hand_next
                     if hfault is None:
                         try:
                             t_a = now()
@@ -731,13 +804,12 @@ class Streamer:
                             t_io += now() - t_a
                         except DriverError as err:
                             self._fault("hand", f"hand set_target: {err}", "hand_fault")
-                self._hand_done = hr == FILTER_FINISHED
                 t_a = now()
                 hst = hand.state()
                 t_io += now() - t_a
                 self.hand_meas[:] = _hand_q(hst)
                 if ph >= _HOME_HAND and ph != _STOP:
-                    e = float(np.max(np.abs(self.hand_meas - self.hand_cmd)))
+                    e = _max_abs_diff(self.hand_meas, self.hand_cmd)
                     if e > hand_err_max:
                         hand_err_max = e
                     if e > ha_lim:
@@ -898,6 +970,11 @@ class Streamer:
             self.event("warning", "hand", f"hand {self.config.hand_on_stop} failed: {err}")
 
 
+def _max_abs_diff(a: np.ndarray, b: np.ndarray) -> float:
+    """max |a - b| of two small arrays (cheaper on floats than three numpy calls)."""
+    return max(map(abs, map(operator.sub, a.tolist(), b.tolist())))
+
+
 def _stats_us(xs: list[float]) -> dict[str, float]:
     if not xs:
         return {}
@@ -909,8 +986,10 @@ def _stats_us(xs: list[float]) -> dict[str, float]:
 def _jitter_us(periods: list[float]) -> dict[str, float]:
     if not periods:
         return {}
-    j = np.abs(np.asarray(periods) - ARM_DT) * 1e6
-    return {"p50": float(np.percentile(j, 50)), "p99": float(np.percentile(j, 99)), "max": float(j.max())}
+    p = np.asarray(periods)
+    j = np.abs(p - ARM_DT) * 1e6
+    return {"p50": float(np.percentile(j, 50)), "p99": float(np.percentile(j, 99)), "max": float(j.max()),
+            "period_min_us": float(p.min() * 1e6), "period_p50_us": float(np.percentile(p, 50) * 1e6)}
 
 
 def describe_result(res: StreamResult) -> str:
@@ -1105,7 +1184,7 @@ def dry_run(
         hand_stats = dataclasses.asdict(st) if dataclasses.is_dataclass(st) else dict(st)
         hand_stats = {k: v for k, v in hand_stats.items() if isinstance(v, (int, float, str, bool))}
     srv = {"cycles": server.cycles, "missed_cycles": server.missed_total, "errors": server.errors.active(),
-           "error_detail": getattr(server, "error_detail", "")}
+           "error_detail": getattr(server, "error_detail", ""), "realtime_slip_s": server.realtime_lag_s}
     return DryRunResult(res, err, [float(x) for x in obj], srv, hand_stats, realtime, time.perf_counter() - t_wall)
 
 

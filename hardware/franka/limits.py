@@ -19,6 +19,8 @@ count any violation in what it sent (the dry-run report's ``limit_violations``).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from spider_deploy.robots.spec import ArmSpec
@@ -77,85 +79,91 @@ class JointMotionChecker:
         self.tol = tol
         self.pos_dependent = arm.position_dependent_velocity
         n = len(self.names)
-        self.q_prev = np.zeros(n)
-        # rows: velocity, acceleration, jerk of the last command / the one before (swapped)
-        self._D = np.zeros((3, n))
-        self._Dp = np.zeros((3, n))
-        self._T = np.zeros((3, n))
-        self._L = np.stack([self.vel, self.acc, self.jerk])
-        self._mid = 0.5 * (self.lower + self.upper)
-        self._half = 0.5 * (self.upper - self.lower)
-        self._tmp = np.zeros(n)
+        self.n = n
+        # per-joint state and limits as Python floats: one pass over 7 floats is several
+        # times cheaper than the dozen numpy calls on (7,) arrays it replaces
+        self._qp = [0.0] * n
+        self._v = [0.0] * n
+        self._a = [0.0] * n
+        self._j = [0.0] * n
+        self._lo, self._hi = self.lower.tolist(), self.upper.tolist()
+        self._vl, self._al, self._jl = self.vel.tolist(), self.acc.tolist(), self.jerk.tolist()
         self._vlim = self.vel.copy()
         self.last_q = np.zeros(n)
         self.last_flags = 0
 
     @property
+    def q_prev(self) -> np.ndarray:
+        """The last command [rad] (n,)."""
+        return np.array(self._qp)
+
+    @property
     def dq(self) -> np.ndarray:
         """Backward-difference velocity of the last command [rad/s] (n,)."""
-        return self._D[0]
+        return np.array(self._v)
 
     @property
     def ddq(self) -> np.ndarray:
-        return self._D[1]
+        return np.array(self._a)
 
     @property
     def dddq(self) -> np.ndarray:
-        return self._D[2]
+        return np.array(self._j)
 
     def reset(self, q_c: np.ndarray) -> None:
         """Start a stream from the commanded pose ``q_c`` [rad] (7,), at rest."""
-        self.q_prev[:] = q_c
-        self._D[:] = 0.0
-        self._Dp[:] = 0.0
+        self._qp = np.asarray(q_c, dtype=float).tolist()
+        self._v = [0.0] * self.n
+        self._a = [0.0] * self.n
+        self._j = [0.0] * self.n
         self.last_flags = 0
 
     def resync(self, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray) -> None:
         """Continue from a stream state the robot reports (after missed cycles): last
         command ``q``, its velocity ``dq`` and acceleration ``ddq``."""
-        self.q_prev[:] = q
-        self._D[0] = dq
-        self._D[1] = ddq
-        self._D[2] = 0.0
+        self._qp = np.asarray(q, dtype=float).tolist()
+        self._v = np.asarray(dq, dtype=float).tolist()
+        self._a = np.asarray(ddq, dtype=float).tolist()
+        self._j = [0.0] * self.n
 
     def velocity_limit(self, q: np.ndarray) -> np.ndarray:
         """Velocity limit [rad/s] at ``q`` (scaled, with tolerance)."""
         if self.pos_dependent:
-            np.multiply(self.arm.velocity_limits(q), self.scale * self.tol, out=self._vlim)
+            np.multiply(self.arm.velocity_limits(np.asarray(q, dtype=float)), self.scale * self.tol, out=self._vlim)
         return self._vlim
 
     def check(self, q: np.ndarray) -> int:
         """Check the next command ``q`` [rad] (7,); return a ``CHECK_*`` bit mask."""
-        self._D, self._Dp = self._Dp, self._D
-        D, Dp, T, inv = self._D, self._Dp, self._T, self.inv_dt
-        np.subtract(q, self.q_prev, out=D[0])
-        D[0] *= inv
-        np.subtract(D[0], Dp[0], out=D[1])
-        D[1] *= inv
-        np.subtract(D[1], Dp[1], out=D[2])
-        D[2] *= inv
-        self.q_prev[:] = q
-        if self.pos_dependent:
-            self._L[0] = self.velocity_limit(q)
-        np.abs(D, out=T)
-        np.subtract(q, self._mid, out=self._tmp)
-        np.abs(self._tmp, out=self._tmp)
-        if (T <= self._L).all() and (self._tmp <= self._half).all():
-            self.last_flags = 0
-            return 0  # the common case: 10 array operations
-        self.last_q[:] = q
-        if not np.isfinite(T).all() or not np.isfinite(q).all():
-            self.last_flags = CHECK_NONFINITE
-            return CHECK_NONFINITE
+        ql = q.tolist() if isinstance(q, np.ndarray) else [float(x) for x in q]
+        qp, vp, ap = self._qp, self._v, self._a
+        inv = self.inv_dt
+        lo, hi, al, jl = self._lo, self._hi, self._al, self._jl
+        vl = self.velocity_limit(q).tolist() if self.pos_dependent else self._vl
+        v_new, a_new, j_new = [0.0] * self.n, [0.0] * self.n, [0.0] * self.n
         flags = 0
-        if (self._tmp > self._half).any():
-            flags |= CHECK_POS
-        if (T[0] > self._L[0]).any():
-            flags |= CHECK_VEL
-        if (T[1] > self._L[1]).any():
-            flags |= CHECK_ACC
-        if (T[2] > self._L[2]).any():
-            flags |= CHECK_JERK
+        for i in range(self.n):
+            x = ql[i]
+            v = (x - qp[i]) * inv
+            a = (v - vp[i]) * inv
+            j = (a - ap[i]) * inv
+            v_new[i], a_new[i], j_new[i] = v, a, j
+            # "not (lo <= x <= hi)" is also true for NaN
+            if not lo[i] <= x <= hi[i]:
+                flags |= CHECK_POS
+            m = vl[i]
+            if not -m <= v <= m:
+                flags |= CHECK_VEL
+            m = al[i]
+            if not -m <= a <= m:
+                flags |= CHECK_ACC
+            m = jl[i]
+            if not -m <= j <= m:
+                flags |= CHECK_JERK
+        self._qp, self._v, self._a, self._j = ql, v_new, a_new, j_new
+        if flags:
+            self.last_q[:] = ql
+            if not all(math.isfinite(x) for x in ql):
+                flags = CHECK_NONFINITE
         self.last_flags = flags
         return flags
 
@@ -165,7 +173,7 @@ class JointMotionChecker:
         out: list[dict] = []
         q = self.last_q
         if flags & CHECK_NONFINITE:
-            for i in np.nonzero(~(np.isfinite(self.dddq) & np.isfinite(q)))[0]:
+            for i in np.nonzero(~np.isfinite(q))[0]:
                 out.append(dict(joint=self.names[i], quantity="position (non-finite)",
                                 value=float(q[i]), limit=None, unit="rad",
                                 flag=CHECK_FLAGS[CHECK_NONFINITE][0]))

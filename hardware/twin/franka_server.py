@@ -110,7 +110,7 @@ class TwinFrankaServer:
         self.missed_total = 0
         self._t_base: float | None = None  # real-time pacing origin
         self._t_return: float | None = None  # when the last read returned (real time)
-        self.realtime_lag_s = 0.0  # how far the twin fell behind the wall clock, at most
+        self.realtime_lag_s = 0.0  # total slip of the twin behind the wall clock [s]
         # Fault injection: the next n commands are lost on the "network".
         self.drop_commands = 0
         twin.add_device(self)
@@ -222,28 +222,32 @@ class TwinFrankaServer:
         a read to this call; every full period beyond the first is a cycle the robot ran
         without a command (extrapolated, counted as missed). The twin's own physics time
         is not charged to the host (the robot computes on its own hardware); if the
-        physics cannot keep up, the twin runs slower than real time and
-        :attr:`realtime_lag_s` grows.
+        physics cannot keep up, the schedule slips: the twin runs slower than real time
+        (never faster), and :attr:`realtime_lag_s` sums the slip.
         """
         twin = self.twin
+        wall = twin.wall
         late = 0
-        if twin.wall is not None:
-            clock = twin.wall
-            now = clock.now()
+        if wall is not None:
+            now = wall.now()
             if self._t_return is not None:
                 late = int((now - self._t_return) / twin.dt)  # host response > 1 period
             if self._t_base is None:
                 self._t_base = now - twin.time
-            target = self._t_base + (twin.time + (late + 1) * twin.dt)
-            if now < target:
-                clock.sleep_until(target)
-            else:
-                self.realtime_lag_s = max(self.realtime_lag_s, now - target)
         for _ in range(late):
             self._advance(commanded=False)
         self._advance(commanded=commanded)
-        if twin.wall is not None:
-            self._t_return = twin.wall.now()
+        if wall is not None:
+            # the robot computes during the cycle and sends the state at its boundary:
+            # physics first, then wait for the boundary (a steady period for the host)
+            target = self._t_base + twin.time
+            now = wall.now()
+            if now < target:
+                wall.sleep_until(target)
+            else:  # the twin itself is behind: the schedule slips (no burst of fast cycles)
+                self.realtime_lag_s += now - target
+                self._t_base += now - target
+            self._t_return = wall.now()
 
     def _advance(self, commanded: bool) -> None:
         ctrl = self.control
