@@ -26,6 +26,7 @@ from spider_deploy.errors import ConfigError
 __all__ = [
     "PRESETS",
     "CostWeights",
+    "FeedforwardConfig",
     "GuidanceConfig",
     "NoiseConfig",
     "OptimizerConfig",
@@ -214,6 +215,31 @@ class VariationConfig:
 
 
 @dataclass(frozen=True)
+class FeedforwardConfig:
+    """Servo feed-forward of the nominal controls (:func:`retarget.optimizer.feedforward_controls`).
+
+    Position servos lag: with stiffness k_p and damping k_v a joint trails its target by
+    ≈ (k_v q̇ + τ)/k_p (≈ 2 cm at a Panda palm moving 0.5 m/s). The nominal plan is
+    therefore the target that makes the servo produce the reference motion in free
+    space, from inverse dynamics of the reference (contacts off): u = q + (τ + k_v q̇)/k_p.
+
+    Attributes:
+        enabled: False = the nominal is ``ctrl_ref`` as given (the paper).
+        smoothing: Gaussian σ [steps] applied to the reference before differentiating.
+        max_offset_arm, max_offset_hand: clip of |u − q| [rad or m] per joint group (the
+            hand's demo keypoints are noisy; its servos are weak).
+    """
+
+    enabled: bool = True
+    smoothing: float = 2.0
+    max_offset_arm: float = 0.15
+    max_offset_hand: float = 0.2
+
+    def __post_init__(self) -> None:
+        _nonneg(self, "smoothing", "max_offset_arm", "max_offset_hand")
+
+
+@dataclass(frozen=True)
 class OptimizerConfig:
     """Annealed sampling MPC (receding horizon).
 
@@ -242,6 +268,7 @@ class OptimizerConfig:
     cost: CostWeights = field(default_factory=CostWeights)
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     variations: VariationConfig = field(default_factory=VariationConfig)
+    feedforward: FeedforwardConfig = field(default_factory=FeedforwardConfig)
 
     def __post_init__(self) -> None:
         if self.n_samples < 2:

@@ -41,7 +41,7 @@ import mujoco
 import numpy as np
 
 from retarget.backends.base import COST_TERMS, RolloutBackend
-from retarget.config import NoiseConfig, OptimizerConfig, WeightingConfig
+from retarget.config import FeedforwardConfig, NoiseConfig, OptimizerConfig, WeightingConfig
 from retarget.costs import joint_groups
 from retarget.guidance import curriculum, release_iteration
 from retarget.problem import RetargetProblem, SimState
@@ -55,6 +55,7 @@ __all__ = [
     "anneal_schedule",
     "component_scales",
     "elite_weights",
+    "feedforward_controls",
     "interpolation_matrix",
     "knot_positions",
     "knot_scales",
@@ -175,6 +176,77 @@ def sample_controls(
     np.clip(out, lower, upper, out=out)
     out[0] = mean
     return out
+
+
+def _gaussian_smooth(x: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian smoothing along axis 0 (edges held), σ in rows; σ = 0 returns a copy."""
+    if sigma <= 0 or x.shape[0] < 2:
+        return x.copy()
+    r = max(1, int(3 * sigma + 0.5))
+    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
+    k /= k.sum()
+    xp = np.concatenate([np.repeat(x[:1], r, axis=0), x, np.repeat(x[-1:], r, axis=0)])
+    # (N + 2r, n) -> (N, n): sliding windows times the kernel
+    win = np.lib.stride_tricks.sliding_window_view(xp, 2 * r + 1, axis=0)  # (N, n, 2r+1)
+    return win @ k
+
+
+def feedforward_controls(problem: RetargetProblem, cfg: FeedforwardConfig) -> np.ndarray:
+    """(N, nu) servo targets that make the robot follow ``qpos_robot_ref`` in free space.
+
+    For each position-servo actuator on joint j (gain k_p, bias ``[0, −k_p, −k_v]``):
+    ``u = q + (τ + k_v q̇)/k_p`` where τ is the joint force of the reference motion from
+    ``mj_inverse`` (contacts disabled, object at its reference pose), minus the gravity
+    compensation the actuator already adds. ``q̇``, ``q̈`` are central differences of the
+    Gaussian-smoothed reference. Offsets are clipped per group, the result to ctrlrange.
+    Actuators that are not position servos keep ``ctrl_ref``. Disabled: ``ctrl_ref``.
+    """
+    ctrl = problem.ctrl_ref.copy()
+    if not cfg.enabled:
+        return ctrl
+    m = problem.model.__copy__()
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    d = mujoco.MjData(m)
+    problem.initial_state.apply(m, d)
+    ids = problem.actuator_ids
+    # actuator i drives robot joint i (RetargetProblem's convention) - check it's a servo on it
+    trn = m.actuator_trnid[ids, 0]
+    servo = (
+        (m.actuator_trntype[ids] == int(mujoco.mjtTrn.mjTRN_JOINT))
+        & (trn == problem.joint_ids)
+        & (m.actuator_gaintype[ids] == int(mujoco.mjtGain.mjGAIN_FIXED))
+        & (m.actuator_biastype[ids] == int(mujoco.mjtBias.mjBIAS_AFFINE))
+        & np.isclose(m.actuator_biasprm[ids, 1], -m.actuator_gainprm[ids, 0])
+        & (m.actuator_gainprm[ids, 0] > 0)
+    )
+    if not servo.any():
+        return ctrl
+    kp = m.actuator_gainprm[ids, 0]
+    kv = -m.actuator_biasprm[ids, 2]
+    q = problem.qpos_robot_ref
+    qs = _gaussian_smooth(q, cfg.smoothing)
+    qd = np.gradient(qs, problem.dt, axis=0)
+    qdd = np.gradient(qd, problem.dt, axis=0)
+    dof = problem.dof_adr
+    actgc = m.jnt_actgravcomp[problem.joint_ids] > 0
+    oa = problem.object_qpos_adr
+    tau = np.empty_like(q)
+    for t in range(q.shape[0]):
+        d.qpos[problem.qpos_adr] = q[t]
+        d.qpos[oa : oa + 7] = problem.object_ref[t]
+        d.qvel[:] = 0.0
+        d.qacc[:] = 0.0
+        d.qvel[dof] = qd[t]
+        d.qacc[dof] = qdd[t]
+        mujoco.mj_inverse(m, d)
+        tau[t] = d.qfrc_inverse[dof] - np.where(actgc, d.qfrc_gravcomp[dof], 0.0)
+    off = (tau + kv * qd) / np.where(servo, kp, 1.0)
+    groups = np.array(joint_groups(problem.actuator_names))
+    lim = np.where(groups == "finger", cfg.max_offset_hand, cfg.max_offset_arm)
+    off = np.clip(off, -lim, lim)
+    u = np.where(servo, q + off, ctrl)
+    lo, hi = problem.ctrl_range
+    return np.clip(u, lo, hi)
 
 
 # --- results and progress -------------------------------------------------------------------
@@ -332,7 +404,7 @@ def _optimize(problem, cfg, backend, progress, tail) -> RetargetResult:
     rng = np.random.default_rng(cfg.seed)
     n_steps = problem.n_steps
     n_ticks = -(-n_steps // T)
-    ctrl_ref = problem.ctrl_ref
+    ctrl_ref = feedforward_controls(problem, cfg.feedforward)
 
     def ref_rows(a: int, b: int) -> np.ndarray:
         return ctrl_ref[np.minimum(np.arange(a, b), problem.n_rows - 1)]

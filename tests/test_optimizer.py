@@ -226,7 +226,7 @@ class PointMassBackend:
 def toy_setup(**kw):
     p = pinch_problem(n_rows=241, guidance=False)
     target = p.qpos_robot_ref[0] + np.array([0.03, -0.02, 0.04, 0.02, 0.015])
-    args = dict(n_samples=64, max_iterations=12, min_iterations=3, tolerance=2e-4)
+    args = dict(n_samples=64, max_iterations=12, min_iterations=3, tolerance=2e-4, feedforward={"enabled": False})
     args.update(kw)
     return p, C.replace(preset("cpu"), **args), target
 

@@ -38,3 +38,46 @@ def test_pinch_lift_is_deterministic_guided_and_tracks():
     assert a.variation_set.n == 2
     lo, hi = p.ctrl_range
     assert np.all(a.ctrl >= lo) and np.all(a.ctrl <= hi)
+
+
+def _track(p, ctrl):
+    """Execute ``ctrl`` open loop; mean |palm − palm_ref| [m] (fingers open: no contact)."""
+    import mujoco
+
+    m = p.model
+    d = mujoco.MjData(m)
+    p.initial_state.apply(m, d)
+    sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "palm")
+    err = []
+    for t in range(p.n_steps):
+        d.ctrl[p.actuator_ids] = ctrl[t]
+        mujoco.mj_step(m, d)
+        mujoco.mj_kinematics(m, d)
+        err.append(np.linalg.norm(d.site_xpos[sid] - p.palm_ref[t + 1, :3]))
+    return float(np.mean(err))
+
+
+def test_feedforward_reduces_servo_lag_and_can_be_disabled():
+    from retarget.config import FeedforwardConfig
+    from retarget.optimizer import feedforward_controls
+
+    p = pinch_problem(n_rows=101, start_z=0.3)
+    # a fast sideways swing of the palm high above the box (no contacts)
+    q = p.qpos_robot_ref.copy()
+    t = np.arange(p.n_rows) * p.dt
+    q[:, 0] = 0.1 * np.sin(2 * np.pi * t)
+    q[:, 2] = 0.3
+    q[:, 3:] = 0.0
+    import dataclasses
+
+    p = dataclasses.replace(p, ctrl_ref=q, qpos_robot_ref=q, palm_ref=np.column_stack([q[:, :3], np.tile([1.0, 0, 0, 0], (p.n_rows, 1))]),
+                            initial_state=None)
+    off = feedforward_controls(p, FeedforwardConfig(enabled=False))
+    np.testing.assert_array_equal(off, p.ctrl_ref)
+    ff = feedforward_controls(p, FeedforwardConfig())
+    lag_raw, lag_ff = _track(p, p.ctrl_ref), _track(p, ff)
+    assert lag_ff < 0.3 * lag_raw, (lag_raw, lag_ff)
+    # gravity on the (uncompensated) vertical slide: the target sits above the reference
+    assert np.all(ff[:, 2] > q[:, 2])
+    clipped = feedforward_controls(p, FeedforwardConfig(max_offset_arm=0.001))
+    assert np.abs(clipped - q)[:, :3].max() <= 0.001 + 1e-12
