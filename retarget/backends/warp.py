@@ -76,6 +76,7 @@ __all__ = [
     "WarpBatch",
     "batched_model",
     "buffer_sizes",
+    "consistent_subtree_mass",
     "retarget_batch",
 ]
 
@@ -159,6 +160,23 @@ def buffer_sizes(rm: RolloutModel) -> BufferSizes:
 
 
 # --- batched model ------------------------------------------------------------------------
+
+
+def consistent_subtree_mass(m: mujoco.MjModel) -> mujoco.MjModel:
+    """Recompute ``body_subtreemass`` from ``body_mass`` (in place; returns ``m``).
+
+    A mass variation scales ``body_mass`` without ``mj_setConst``. MuJoCo's CPU dynamics do
+    not depend on ``body_subtreemass`` (it only moves the reference point of the com-based
+    algebra), but MuJoCo Warp's do: with a stale subtree mass its trajectories drift from
+    MuJoCo's (measured: 0.9 % in the returns of a 0.8× box mass over 20 steps of grasp).
+    Only this field is refreshed: ``body_invweight0`` stays as compiled, as on the CPU.
+    """
+    sub = m.body_mass.astype(float).copy()
+    for b in range(m.nbody - 1, 0, -1):
+        sub[m.body_parentid[b]] += sub[b]
+    m.body_subtreemass[:] = sub
+    return m
+
 
 
 def _array_fields(obj) -> dict[str, wp.array]:
@@ -293,9 +311,11 @@ class WarpBatch:
         self._device = wp.get_device(device)
         self._pinned = self._device.is_cuda
         self.timings: dict[str, float] = {}
+        #: times a rollout or nominal execution overflowed and the buffers were grown
+        self.grow_events = 0
         models = [
-            apply_variation(g.rm.model, row, object_body_id=g.rm.object_body_id,
-                            robot_actuator_ids=g.rm.robot_actuator_ids)
+            consistent_subtree_mass(apply_variation(g.rm.model, row, object_body_id=g.rm.object_body_id,
+                                                    robot_actuator_ids=g.rm.robot_actuator_ids))
             for g in self._groups
             for row in self._vset.values
         ]
@@ -531,8 +551,9 @@ class WarpBatch:
         """Roll out ``controls`` (G, S, H, nu) of every demo in all V variations at once.
 
         ``guidance_scale``: (G,) or a scalar in [0, 1]. Returns one
-        :class:`RolloutResult` per demo, costs (S, V). Grows the buffers and re-runs on a
-        contact/constraint overflow (the result's ``overflow`` says it happened).
+        :class:`RolloutResult` per demo, costs (S, V). On a contact/constraint overflow the
+        buffers grow and the rollout runs again (counted in :attr:`grow_events`), so the
+        results never hold dropped contacts (``overflow`` is always False).
         """
         G, S, V, H = self.n_groups, self.n_samples, self.n_variations, self.horizon
         u = np.asarray(controls, dtype=float)
@@ -550,7 +571,6 @@ class WarpBatch:
             np.copyto(self._gscale_h.numpy(), gs, casting="same_kind")
             wp.copy(self._ctrl, self._ctrl_h)
             wp.copy(self._gscale, self._gscale_h)
-            grew = False
             for attempt in range(self._max_grow + 1):
                 wp.capture_launch(self._graph)
                 wp.copy(self._flag_h, self._flag)
@@ -563,12 +583,7 @@ class WarpBatch:
                         f"MuJoCo Warp buffers still overflow (bits {mjw.OverflowType(bits)!r}) at nconmax "
                         f"{self._sizes.nconmax}, njmax {self._sizes.njmax} after {attempt} doublings"
                     )
-                new = self._sizes.grown(bits)
-                self._say(f"MuJoCo Warp overflow {mjw.OverflowType(bits)!r}: growing buffers to nconmax "
-                          f"{new.nconmax}, njmax {new.njmax} and re-running the rollout")
-                self._sizes = new
-                grew = True
-                self._build()
+                self._grow(bits, "rollout")
             wp.copy(self._cost_h, self._cost)
             if terms:
                 wp.copy(self._terms_h, self._terms)
@@ -579,7 +594,8 @@ class WarpBatch:
         out = []
         for g in range(G):
             t = {name: tm[:, g, :, i].copy() for i, name in enumerate(COST_TERMS)} if terms else {}
-            out.append(RolloutResult(costs=cost[:, g, :].copy(), terms=t, overflow=grew))
+            # a rollout that overflowed was re-run with larger buffers: these results are valid
+            out.append(RolloutResult(costs=cost[:, g, :].copy(), terms=t, overflow=False))
         return out
 
     # --- nominal execution -------------------------------------------------------------------
@@ -598,26 +614,50 @@ class WarpBatch:
         h = u.shape[0] if u.ndim == 2 else -1
         if u.ndim != 2 or u.shape[1] != self.nu or not 1 <= h <= self.horizon:
             raise ConfigError(f"controls: expected shape (1..{self.horizon}, {self.nu}), got {u.shape}")
-        rm = self.rm
         world = g * self.n_variations
-        vecs = np.empty((h, self._nsig))
         with self._lock, wp.ScopedDevice(self._device):
             self._check_open()
-            wp.launch(K.tile_groups, dim=self._gv, inputs=[self.n_variations, self._committed],
-                      outputs=[self._state_nom])
-            mjw.set_state(self._m, self._dn, self._state_nom, STATE_SIG, active=self._ones_nom)
-            ctrl = self._nom_ctrl_h.numpy()
-            base = self._committed_h.numpy()[:, self._ctrl_slice()]
-            for i in range(h):
-                ctrl[:] = np.repeat(base, self.n_variations, axis=0)
-                ctrl[:, rm.guide_actuator_ids] = 0.0
-                ctrl[world, rm.robot_actuator_ids] = u[i]
-                wp.copy(self._dn.ctrl, self._nom_ctrl_h)
-                wp.capture_launch(self._graph_nom)
-                wp.copy(self._nom_out_h, self._nom_out)
-                wp.synchronize_device(self._device)
-                vecs[i] = self._nom_out_h.numpy()[world]
+            for attempt in range(self._max_grow + 1):
+                vecs, bits = self._run_nominal(world, u)
+                if not bits:
+                    break
+                if attempt == self._max_grow:
+                    raise SpiderDeployError(
+                        f"MuJoCo Warp buffers still overflow in the nominal execution (bits "
+                        f"{mjw.OverflowType(bits)!r}) at nconmax {self._sizes.nconmax}, njmax {self._sizes.njmax}"
+                    )
+                self._grow(bits, "nominal execution")
         return self._nominal_trajectory(g, u, vecs)
+
+    def _run_nominal(self, world: int, u: np.ndarray) -> tuple[np.ndarray, int]:
+        """Nominal steps from the committed states; (executed state vectors, overflow bits)."""
+        rm, dn = self.rm, self._dn
+        vecs = np.empty((u.shape[0], self._nsig))
+        wp.launch(K.tile_groups, dim=self._gv, inputs=[self.n_variations, self._committed],
+                  outputs=[self._state_nom])
+        mjw.set_state(self._m, dn, self._state_nom, STATE_SIG, active=self._ones_nom)
+        dn.overflow.zero_()
+        ctrl = self._nom_ctrl_h.numpy()
+        base = self._committed_h.numpy()[:, self._ctrl_slice()]
+        for i in range(u.shape[0]):
+            ctrl[:] = np.repeat(base, self.n_variations, axis=0)
+            ctrl[:, rm.guide_actuator_ids] = 0.0
+            ctrl[world, rm.robot_actuator_ids] = u[i]
+            wp.copy(dn.ctrl, self._nom_ctrl_h)
+            wp.capture_launch(self._graph_nom)
+            wp.copy(self._nom_out_h, self._nom_out)
+            wp.synchronize_device(self._device)
+            vecs[i] = self._nom_out_h.numpy()[world]
+        bits = int(dn.overflow.numpy()[world]) & PHYSICS_OVERFLOW
+        return vecs, bits
+
+    def _grow(self, bits: int, what: str) -> None:
+        new = self._sizes.grown(bits)
+        self._say(f"MuJoCo Warp overflow {mjw.OverflowType(bits)!r} in a {what}: growing buffers to "
+                  f"nconmax {new.nconmax}, njmax {new.njmax} and running it again")
+        self._sizes = new
+        self.grow_events += 1
+        self._build()
 
     def _ctrl_slice(self) -> slice:
         """Columns of ctrl in a ``STATE_SIG`` vector."""

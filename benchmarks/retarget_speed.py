@@ -1,0 +1,326 @@
+"""Retargeting speed on MuJoCo Warp: the paper's optimizer settings, end to end, with metrics.
+
+Two steps, because the kinematic stage (IK, Pinocchio) runs on the workstation and the
+physics stage on a bare GPU machine (numpy, mujoco, mujoco_warp, warp only)::
+
+    # 1. workstation: demo -> problem file (scene XML + references + evaluation data)
+    python benchmarks/retarget_speed.py prepare --demo ../shared/demos/dexmv_mustard.npz \\
+        --out bench/dexmv_problem.npz [--placement-shift 0.05]
+
+    # 2. GPU machine: one table row per configuration
+    python benchmarks/retarget_speed.py run --problem bench/dexmv_problem.npz \\
+        --rows paper,paper16,peer16,wide16,batch16 --json out.json
+
+Rows (``--rows``):
+
+``paper``     the ``paper`` preset as is: 1024 samples × 4 variations (4096 worlds), 1.6 s
+              horizon, ≤ 32 iterations per 0.4 s tick with its early stop.
+``paper16``   the same at a fixed 16 iterations per tick (``min_iterations = 16``).
+``peer16``    1024 samples × 1 variation (1024 worlds), 16 iterations: the public code's
+              batch (its 0.51 s/iteration on an H200 is the peer figure).
+``wide16``    2048 samples × 4 variations (8192 worlds), 16 iterations.
+``batch16``   every problem given (``--problem`` repeated) in ONE batch
+              (:func:`retarget.backends.warp.retarget_batch`), 1024 × 4 each, 16 iterations.
+
+Columns: worlds (nworld), iterations run, s/iteration (mean wall time of one batched
+rollout, host transfer included) and optimizer s/iteration (whole wall time / iterations:
+sampling, weighting, nominal execution included), raw MuJoCo Warp steps/s of the same
+scene at the same nworld (``benchmarks/warp_raw.py``: random controls, same buffers),
+optimizer steps/s (physics steps simulated / wall time) and its ratio to the raw rate
+(utilization), output frames per second (frames of the 50 Hz reference processed per
+wall-clock second), real-time factor (demo seconds per wall second), and the tracking
+metrics (:func:`retarget.evaluate.evaluate_tracking`: success rules spider and strict).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import pathlib
+import sys
+import time
+from collections.abc import Sequence
+
+import mujoco
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+__all__ = ["ROWS", "load_problem", "main", "prepare_problem", "run_row", "save_problem"]
+
+OUTPUT_FPS = 50.0  # frames per second of the output reference (the 50 Hz frame clock)
+
+#: row name -> (samples, variations, fixed iterations or None for the preset's early stop, batch)
+ROWS: dict[str, tuple[int, int, int | None, bool]] = {
+    "paper": (1024, 4, None, False),
+    "paper16": (1024, 4, 16, False),
+    "peer16": (1024, 1, 16, False),
+    "wide16": (2048, 4, 16, False),
+    "batch16": (1024, 4, 16, True),
+}
+
+
+# --- problem file ---------------------------------------------------------------------------
+
+
+def save_problem(path: str | os.PathLike, problem, eval_data: dict, meta: dict) -> pathlib.Path:
+    """Write ``problem`` (:class:`retarget.problem.RetargetProblem`) as a self-contained npz:
+    the scene as MJCF (``spec.to_xml()``), every reference array, names, the initial state,
+    and ``eval_data`` (demo times, demo object poses, object vertices) for the metrics."""
+    p = problem
+    st = p.initial_state
+    arrays = {
+        "format": np.array("spider-bench-problem/1"),
+        "scene_xml": np.array(p.spec.to_xml()),
+        "ctrl_ref": p.ctrl_ref, "qpos_robot_ref": p.qpos_robot_ref, "object_ref": p.object_ref,
+        "palm_ref": p.palm_ref, "robot_joint_names": np.array(p.robot_joint_names),
+        "actuator_names": np.array(p.actuator_names), "palm_site_name": np.array(p.palm_site_name),
+        "object_body_name": np.array(p.object_body_name), "object_joint_name": np.array(p.object_joint_name),
+        "tip_site_names": np.array(p.tip_site_names), "dt": np.array(p.dt), "name": np.array(p.name),
+        "state_physics": st.physics, "state_warmstart": st.warmstart, "state_ctrl_history": st.ctrl_history,
+        "meta": np.array(json.dumps(meta, sort_keys=True)),
+    }
+    if p.tip_ref is not None:
+        arrays["tip_ref"] = p.tip_ref
+    if p.contact_flags is not None:
+        arrays["contact_flags"] = p.contact_flags
+        arrays["contact_points_obj"] = p.contact_points_obj
+    for k, v in eval_data.items():
+        arrays[f"eval_{k}"] = np.asarray(v)
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, **arrays)
+    return path
+
+
+def load_problem(path: str | os.PathLike):
+    """(problem, eval_data, meta) from :func:`save_problem`'s file; numpy + mujoco only."""
+    from retarget.problem import RetargetProblem, SimState
+
+    z = np.load(path, allow_pickle=False)
+    if str(z["format"]) != "spider-bench-problem/1":
+        raise ValueError(f"{path}: not a benchmark problem file (format {z['format']})")
+    spec = mujoco.MjSpec.from_string(str(z["scene_xml"]))
+    model = spec.compile()
+    st = SimState(z["state_physics"], z["state_warmstart"], z["state_ctrl_history"])
+    names = lambda k: tuple(str(s) for s in z[k])  # noqa: E731
+    prob = RetargetProblem(
+        model=model, spec=spec, ctrl_ref=z["ctrl_ref"], qpos_robot_ref=z["qpos_robot_ref"],
+        object_ref=z["object_ref"], palm_ref=z["palm_ref"], robot_joint_names=names("robot_joint_names"),
+        palm_site_name=str(z["palm_site_name"]), object_body_name=str(z["object_body_name"]),
+        object_joint_name=str(z["object_joint_name"]), tip_site_names=names("tip_site_names"),
+        tip_ref=z["tip_ref"] if "tip_ref" in z else None,
+        contact_flags=z["contact_flags"] if "contact_flags" in z else None,
+        contact_points_obj=z["contact_points_obj"] if "contact_points_obj" in z else None,
+        initial_state=st, actuator_names=names("actuator_names"), dt=float(z["dt"]), name=str(z["name"]),
+    )
+    ev = {k[5:]: z[k] for k in z.files if k.startswith("eval_")}
+    return prob, ev, json.loads(str(z["meta"]))
+
+
+def prepare_problem(demo_path: str, out: str, *, duration: float | None, shift: float, robot: str) -> None:
+    """Workstation step: contacts, placement, scene and IK (the pipeline's stages 1-4)."""
+    from retarget.pipeline import PipelineConfig, prepare
+    from retarget.placement import Placement
+    from spider_deploy.formats.demo import load_demo
+
+    demo = load_demo(demo_path)
+    cfg = PipelineConfig(robot=robot, duration=duration)
+    t0 = time.perf_counter()
+    prep = prepare(demo, cfg)
+    if shift:  # a second demo for the batch row: the same demo placed ``shift`` further in y
+        pl = prep.placement
+        prep = prepare(demo, cfg, placement=Placement(yaw=pl.yaw, x=pl.x, y=pl.y + shift, table_height=pl.table_height,
+                                                      demo_table_height=pl.demo_table_height, source="manual"))
+    dr = prep.demo_robot
+    ev = {"demo_times": dr.times, "demo_object_pose": dr.object_pose, "object_vertices": dr.object_vertices}
+    meta = {"demo": os.path.basename(demo_path), "robot": robot, "duration": duration,
+            "placement_shift_m": shift, "prepare_s": time.perf_counter() - t0, "timings": prep.timings,
+            "scene_info": {k: v for k, v in prep.scene_info.items() if isinstance(v, (int, float, str))}}
+    path = save_problem(out, prep.problem, ev, meta)
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB): {prep.problem.n_rows} rows, "
+          f"{prep.problem.duration:.2f} s, prepare {meta['prepare_s']:.1f} s")
+
+
+# --- measurements ------------------------------------------------------------------------
+
+
+class _Timed:
+    """Wraps a backend and times its rollouts (the optimizer's view is unchanged)."""
+
+    def __init__(self, be) -> None:
+        self._be = be
+        self.rollout_s: list[float] = []
+
+    def __getattr__(self, name):
+        return getattr(self._be, name)
+
+    def rollout(self, *a, **kw):
+        t0 = time.perf_counter()
+        r = self._be.rollout(*a, **kw)
+        self.rollout_s.append(time.perf_counter() - t0)
+        return r
+
+
+def _cfg(samples: int, variations: int, iters: int | None, **over):
+    import spider_deploy.config as C
+    from retarget.config import preset
+
+    cfg = preset("paper")
+    ch: dict = {"n_samples": samples, "variations": {"n_variations": variations}}
+    if iters is not None:
+        ch.update(max_iterations=iters, min_iterations=iters)
+    ch.update(over)
+    return C.replace(cfg, **ch)
+
+
+def _metrics(res, problem, ev) -> dict:
+    from retarget.evaluate import evaluate_tracking
+
+    t = res.time - res.time[0]
+    m = evaluate_tracking(t, res.object_pose, ev["demo_times"] - ev["demo_times"][0], ev["demo_object_pose"],
+                          vertices=ev.get("object_vertices"))
+    return m.to_dict()
+
+
+def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, quick: bool = False) -> dict:
+    """Run one table row (see the module docstring); returns its record."""
+    import warp as wp
+    import warp_raw
+
+    from retarget.backends.base import build_rollout_model
+    from retarget.backends.warp import WarpBackend, buffer_sizes, retarget_batch
+    from retarget.optimizer import optimize
+
+    S, V, iters, batch = ROWS[name]
+    over = {}
+    if quick:  # CPU smoke run of the code path: tiny batch, short horizon
+        S, iters = 8, 2
+        over = {"horizon": 0.2, "tick": 0.1}
+    cfg = _cfg(S, V, iters, **over)
+    probs = problems if batch else problems[:1]
+    nworld = S * V * len(probs)
+    status = lambda s: print(f"  [{name}] {s}", file=sys.stderr, flush=True)  # noqa: E731
+    rm = build_rollout_model(probs[0], cfg.cost, cfg.guidance)
+    sizes = buffer_sizes(rm)
+    raw = warp_raw.measure_raw_rate(rm.model, nworld, nsteps=raw_steps, steps_per_graph=min(160, raw_steps),
+                                    device=device, nconmax=sizes.nconmax, njmax=sizes.njmax, status=status)
+    rec: dict = {"row": name, "samples": S, "variations": V, "demos": len(probs), "nworld": nworld,
+                 "fixed_iterations": iters, "raw_steps_per_s": raw.steps_per_s, "raw_overflow": raw.overflow,
+                 "device": raw.device, "nconmax": sizes.nconmax, "njmax": sizes.njmax}
+    t0 = time.perf_counter()
+    if batch:
+        results, st = retarget_batch(probs, cfg, device=device, status=status)
+        wall = time.perf_counter() - t0
+        rollout_s = float("nan")
+        rec["launches"] = st["launches"]
+        iters_run = st["launches"]
+        steps = sum(r.rollout_steps for r in results)
+        init_s = float("nan")
+    else:
+        tb = time.perf_counter()
+        be = WarpBackend(probs[0], cfg, device=device, status=status)
+        init_s = time.perf_counter() - tb
+        timed = _Timed(be)
+        try:
+            t0 = time.perf_counter()
+            results = [optimize(probs[0], cfg, backend=timed)]
+            wall = time.perf_counter() - t0
+        finally:
+            be.close()
+        rollout_s = float(np.mean(timed.rollout_s))
+        iters_run = len(timed.rollout_s)
+        steps = results[0].rollout_steps
+        rec["grow_events"] = be.batch.grow_events
+        rec["backend_timings"] = be.batch.timings
+    frames = sum(p.duration * OUTPUT_FPS for p in probs)
+    demo_s = sum(p.duration for p in probs)
+    rec.update(
+        init_s=init_s, wall_s=wall, iterations=iters_run, s_per_iteration=rollout_s,
+        opt_s_per_iteration=wall / max(iters_run, 1), optimizer_steps_per_s=steps / wall,
+        utilization=(steps / wall) / raw.steps_per_s, frames=frames, frames_per_s=frames / wall,
+        realtime_factor=demo_s / wall, ticks=sum(len(r.ticks) for r in results),
+        early_stops=sum(t.early_stop for r in results for t in r.ticks),
+        overflow_iterations=sum(t.overflow_iterations for r in results for t in r.ticks),
+        metrics=[_metrics(r, p, e) for r, p, e in zip(results, probs, evals, strict=False)],
+    )
+    wp.synchronize()
+    return rec
+
+
+def _fmt_table(recs: list[dict]) -> str:
+    hdr = ("| row | worlds | iters | s/iter | opt s/iter | raw steps/s | opt steps/s | util | frames/s | RTF "
+           "| obj err mean [cm] | rot err mean [rad] | lift [cm] | success spider / strict |")
+    sep = "|" + "---|" * 14
+    lines = [hdr, sep]
+    for r in recs:
+        ms = r["metrics"]
+        err = " / ".join(f"{100 * m['object_pos_err_mean_m']:.1f}" if m["object_pos_err_mean_m"] is not None else "nan"
+                         for m in ms)
+        rot = " / ".join(f"{m['object_rot_err_mean_rad']:.2f}" if m["object_rot_err_mean_rad"] is not None else "nan"
+                         for m in ms)
+        lift = " / ".join(f"{100 * (m['lift_m'] or 0):.1f} of {100 * m['demo_lift_m']:.1f}" for m in ms)
+        ok = " / ".join(f"{'yes' if m['success_spider'] else 'NO'} / {'yes' if m['success_strict'] else 'NO'}" for m in ms)
+        spi = "n/a" if not np.isfinite(r["s_per_iteration"]) else f"{r['s_per_iteration']:.3f}"
+        lines.append(
+            f"| {r['row']} | {r['nworld']} | {r['iterations']} | {spi} | {r['opt_s_per_iteration']:.3f} | "
+            f"{r['raw_steps_per_s'] / 1e6:.2f} M | {r['optimizer_steps_per_s'] / 1e6:.2f} M | "
+            f"{100 * r['utilization']:.0f} % | {r['frames_per_s']:.1f} | {r['realtime_factor']:.2f} | {err} | {rot} | "
+            f"{lift} | {ok} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    pp = sub.add_parser("prepare", help="workstation: demo -> problem file")
+    pp.add_argument("--demo", required=True)
+    pp.add_argument("--out", required=True)
+    pp.add_argument("--duration", type=float, default=None)
+    pp.add_argument("--placement-shift", type=float, default=0.0, help="shift the searched placement in y [m]")
+    pp.add_argument("--robot", default="franka_allegro")
+    pr = sub.add_parser("run", help="GPU machine: run the rows")
+    pr.add_argument("--problem", action="append", required=True, help="problem file (repeat for batch16)")
+    pr.add_argument("--rows", default="paper,paper16,peer16,wide16,batch16")
+    pr.add_argument("--device", default=None)
+    pr.add_argument("--raw-steps", type=int, default=320)
+    pr.add_argument("--quick", action="store_true", help="tiny sizes: a smoke run of the code path (CPU)")
+    pr.add_argument("--json", default=None, help="append each row's record to this JSON-lines file")
+    args = ap.parse_args(argv)
+    if args.cmd == "prepare":
+        prepare_problem(args.demo, args.out, duration=args.duration, shift=args.placement_shift, robot=args.robot)
+        return 0
+    loaded = [load_problem(p) for p in args.problem]
+    problems = [x[0] for x in loaded]
+    evals = [x[1] for x in loaded]
+    recs = []
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    for name in args.rows.split(","):
+        if name not in ROWS:
+            raise SystemExit(f"unknown row {name!r}; valid: {sorted(ROWS)}")
+        if ROWS[name][3] and len(problems) < 2:
+            print(f"skipping {name}: give two or more --problem files", file=sys.stderr)
+            continue
+        t0 = time.perf_counter()
+        rec = run_row(name, problems, evals, device=args.device, raw_steps=args.raw_steps, quick=args.quick)
+        rec["date"] = stamp
+        rec["row_wall_s"] = time.perf_counter() - t0
+        recs.append(rec)
+        print(json.dumps(rec), flush=True)
+        if args.json:
+            with open(args.json, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+    print()
+    print(f"device: {recs[0]['device'] if recs else '?'}; date: {stamp}")
+    print(_fmt_table(recs))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
