@@ -144,6 +144,11 @@ def apply_variation(
     ids = ids[is_pos]
     m.actuator_gainprm[ids, 0] *= kp
     m.actuator_biasprm[ids, 1] *= kp
+    if mass != 1.0:
+        # Recompute the mass-derived constants (dof_M0, invweights, subtree masses) as if the
+        # scene had been compiled with this mass: MuJoCo's CPU dynamics use the stale
+        # dof_M0 otherwise, MuJoCo Warp has no such field, and the two would disagree.
+        mujoco.mj_setConst(m, mujoco.MjData(m))
     return m
 
 
