@@ -4,8 +4,8 @@ Three measurements (``python benchmarks/stream_tick.py [--seconds S] [--json OUT
 
 1. ``isolated``: the streamer's loop (spline + ruckig arm/hand filters + the robot's
    limit checks + monitors + execution log) against an ideal arm and hand that answer at
-   once, so only the streamer's own compute is timed (thread CPU time per tick: the
-   time from ``readOnce`` returning to the next ``readOnce``).
+   once, so only the streamer's own compute is timed (wall time per tick, from
+   ``readOnce`` returning to the next ``readOnce``).
 2. ``lockstep``: a dry-run on the twin in lockstep (real Allegro driver on the virtual
    CAN bus + emulated firmware): per-tick compute with and without the hand driver's calls.
 3. ``realtime``: the same dry-run paced by the wall clock at 1 kHz: period jitter
@@ -123,7 +123,7 @@ def bench_isolated(seconds: float, tmp: str) -> dict:
     obj = np.array([0.55, 0.0, 0.025, 1.0, 0.0, 0.0, 0.0])
     with ExecLogWriter(os.path.join(tmp, "iso.npz"), header) as log:
         st = Streamer(spec, arm=arm, hand=hand, config=StreamConfig(install_signal_handlers=False), log=log,
-                      observer=lambda: obj, clock_now=time.thread_time, **episode_streamer_args(ep))
+                      observer=lambda: obj, clock_now=time.perf_counter, **episode_streamer_args(ep))
         res = st.run()
     return {"ticks": res.ticks, "completed": res.completed, "compute_us": res.compute_us,
             "limit_violations": res.limit_violations}

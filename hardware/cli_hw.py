@@ -49,6 +49,8 @@ EXIT_OK, EXIT_STOPPED, EXIT_REFUSED = 0, 1, 2
 def _add_preflight_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("pre-flight")
     g.add_argument("--speed", type=float, default=1.0, help="playback time scale (default 1.0)")
+    g.add_argument("--smoothing", type=float, default=0.01, metavar="SECONDS",
+                   help="Gaussian smoothing (sigma) of the episode's samples before interpolation (default 0.01 s)")
     g.add_argument("--position-margin", type=float, default=0.02, metavar="RAD",
                    help="keep joint targets this far inside their limits (default 0.02 rad)")
     g.add_argument("--limit-fraction", type=float, default=0.9,
@@ -73,14 +75,14 @@ def _add_retarget_args(p: argparse.ArgumentParser) -> bool:
 def _preflight_config(args: argparse.Namespace) -> Any:
     from hardware.safety import PreflightConfig
 
-    return PreflightConfig(speed=args.speed, position_margin_rad=args.position_margin,
+    return PreflightConfig(speed=args.speed, smoothing_s=args.smoothing, position_margin_rad=args.position_margin,
                            limit_fraction=args.limit_fraction, check_model_identity=not args.no_model_check)
 
 
 def _stream_config(args: argparse.Namespace, **kw: Any) -> Any:
     from hardware.stream import StreamConfig
 
-    return StreamConfig(speed=args.speed, limit_fraction=args.limit_fraction,
+    return StreamConfig(speed=args.speed, smoothing_s=args.smoothing, limit_fraction=args.limit_fraction,
                         hand_on_stop=getattr(args, "hand_on_stop", "hold"), **kw)
 
 

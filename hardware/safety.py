@@ -7,8 +7,10 @@ violation (it does not stop at the first):
   (name and sha256), and it names every joint of the robot;
 * ``nonfinite``: no NaN / inf in the joint targets, velocities or object poses;
 * ``position``: every joint target inside its limits with ``position_margin_rad``;
-* ``velocity`` / ``acceleration`` / ``jerk``: the episode interpolated exactly as the
-  streamer does (C² spline, :class:`hardware.stream.SplineTrack`), sampled at 1 kHz (arm)
+* ``smoothing``: the streamer's smoothing of the samples (Gaussian, ``smoothing_s``) moves
+  no target more than the tolerance;
+* ``velocity`` / ``acceleration`` / ``jerk``: the episode smoothed and interpolated exactly
+  as the streamer does (C² spline, :class:`hardware.stream.SplineTrack`), sampled at 1 kHz (arm)
   and 333 Hz (hand) of playback time with the ``speed`` scale, differentiated by backward
   differences, within ``limit_fraction`` of the spec's limits (FR3: position-dependent
   velocity limit);
@@ -28,7 +30,7 @@ streamer so that each ends in a controlled stop:
 ``collision``  an 80 N push on the hand: the robot's collision reflex (arm error)
 ``comm``       the next 25 arm commands are lost: communication_constraints_violation
 ``track``      1.5 × the motor torque against one finger joint: hand tracking error
-``overrun``    every tick from T takes 0.5 ms longer: loop overrun streak
+``overrun``    every tick from T takes 1.5 × the compute budget longer: loop overrun streak
 ``sigint``     SIGINT to this process (as Ctrl-C)       ``sigterm``  SIGTERM
 ``estop``      the e-stop callback fires
 =============  =====================================================================
@@ -72,6 +74,9 @@ class PreflightConfig:
     """Pre-flight limits. Fractions of the spec's limits; distances [m]; angles [rad]."""
 
     speed: float = 1.0  # playback time scale (velocity × s, acceleration × s², jerk × s³)
+    smoothing_s: float = 0.01  # the streamer's smoothing of the samples (Gaussian σ) [s]
+    smoothing_tolerance_arm_rad: float = 0.01  # largest change the smoothing may make
+    smoothing_tolerance_hand_rad: float = 0.05
     position_margin_rad: float = 0.02
     limit_fraction: float = 0.9  # of velocity / acceleration / jerk (the streamer's filter limits)
     tip_clearance_m: float = 0.0  # fingertip sites above the table plane by at least this
@@ -261,8 +266,15 @@ def preflight(
     nh = len(robot.hand.joints)
     groups.append(("hand", slice(q.shape[1] - nh, q.shape[1]), cfg.hand_period_s))
     s = cfg.speed
-    for _, sl, dt_tick in groups:
-        track = SplineTrack(float(times[0]), float(episode.dt), q[:, sl], qd[0, sl], qd[-1, sl])
+    checks.append("smoothing")
+    for part, sl, dt_tick in groups:
+        track = SplineTrack(float(times[0]), float(episode.dt), q[:, sl], qd[0, sl], qd[-1, sl],
+                            smoothing_s=cfg.smoothing_s)
+        tol = cfg.smoothing_tolerance_arm_rad if part == "arm" else cfg.smoothing_tolerance_hand_rad
+        for j in np.nonzero(track.deviation > tol)[0]:
+            V.append(Violation("smoothing", f"joint {jn[sl][j]}", float(track.deviation[j]), tol, "rad", None,
+                               detail=f"the {cfg.smoothing_s * 1000:.0f} ms smoothing moves the target this much; "
+                               "lower --smoothing or fix the episode"))
         k = int(math.floor(track.duration / (s * dt_tick))) + 1
         t_play = np.arange(k) * dt_tick
         t_ep = times[0] + s * t_play
@@ -440,7 +452,7 @@ class FaultInjector:
             torque = -1.0 if to_lo[j] >= to_hi[j] else 1.0
             self.twin.disturb_joint(hand.joint_names[j], torque * hand.max_joint_torque * 1.5)
         elif k == "overrun":
-            self.overrun_s = 5e-4
+            self.overrun_s = 1.5 * streamer.config.compute_budget_s
         elif k in ("sigint", "sigterm"):
             os.kill(os.getpid(), signal.SIGINT if k == "sigint" else signal.SIGTERM)
         elif k == "estop":

@@ -1,6 +1,7 @@
 """The streamer: one clock driving the Franka at 1 kHz and the Allegro at 333 Hz.
 
-An episode (samples at its own ``dt``) is interpolated by a C² cubic spline
+An episode (samples at its own ``dt``) is smoothed (Gaussian, σ = ``smoothing_s``, 10 ms by
+default; the pre-flight checks bound the deviation), interpolated by a C² cubic spline
 (:class:`SplineTrack`) and played open loop through ruckig online filters
 (:class:`JointFilter`): the arm's every 1 ms with the robot's velocity / acceleration /
 jerk limits times a safety fraction (FR3: the position-dependent velocity limit), the
@@ -79,21 +80,56 @@ FILTER_WORKING, FILTER_FINISHED, FILTER_ERROR, FILTER_LIMIT = 0, 1, -1, -2
 # --- reference: C² cubic spline ---------------------------------------------------------
 
 
+def smooth_samples(q: np.ndarray, dt: float, sigma_s: float) -> np.ndarray:
+    """Zero-phase Gaussian smoothing of samples ``q`` (N, n) at period ``dt`` [s] with
+    standard deviation ``sigma_s`` [s] (0: unchanged).
+
+    Near the ends the width tapers to zero (σ_i = σ · min(1, d_i / 3σ), d_i the time to the
+    nearer end), so the kernel never reaches past the data: the first and last samples and
+    the motion at the ends are kept as they are (no padding artefact; the clamped end
+    velocities of the spline stay consistent).
+    """
+    q = np.asarray(q, dtype=float)
+    N = q.shape[0]
+    if sigma_s <= 0 or N < 3:
+        return q.copy()
+    out = q.copy()
+    for i in range(1, N - 1):
+        d = min(i, N - 1 - i)  # samples to the nearer end
+        s_i = min(sigma_s, d * dt / 3.0)
+        if s_i < 0.25 * dt:
+            continue
+        r = min(int(np.ceil(3.0 * s_i / dt)), d)
+        x = np.arange(-r, r + 1) * dt
+        w = np.exp(-0.5 * (x / s_i) ** 2)
+        out[i] = (w / w.sum()) @ q[i - r:i + r + 1]
+    return out
+
+
 class SplineTrack:
     """C² cubic spline through samples ``q`` (N, n) at uniform times ``t0 + k·dt``.
 
     End conditions: clamped to ``qd0``/``qd1`` (n,) [units/s] when given, else natural.
-    Outside ``[t0, t_end]`` the end samples are held with zero velocity. Evaluation is
-    allocation-free (:meth:`eval` writes into caller arrays).
+    ``smoothing_s`` > 0 first smooths the samples (:func:`smooth_samples`, Gaussian σ [s]);
+    :attr:`deviation` is then the largest change per column. Outside ``[t0, t_end]`` the
+    end samples are held with zero velocity. Evaluation allocates nothing but the lists it
+    returns.
     """
 
     def __init__(self, t0: float, dt: float, q: np.ndarray,
-                 qd0: np.ndarray | None = None, qd1: np.ndarray | None = None) -> None:
+                 qd0: np.ndarray | None = None, qd1: np.ndarray | None = None,
+                 smoothing_s: float = 0.0) -> None:
         q = np.asarray(q, dtype=float)
         if q.ndim != 2 or q.shape[0] < 1:
             raise ConfigError(f"SplineTrack: q must be (N, n) with N >= 1, got {q.shape}")
         if not dt > 0:
             raise ConfigError(f"SplineTrack: dt {dt} must be > 0")
+        if smoothing_s > 0:
+            qs = smooth_samples(q, dt, smoothing_s)
+            self.deviation = np.abs(qs - q).max(axis=0)
+            q = qs
+        else:
+            self.deviation = np.zeros(q.shape[1])
         self.t0, self.dt, self.n = float(t0), float(dt), q.shape[1]
         N = q.shape[0]
         self.t_end = self.t0 + (N - 1) * self.dt
@@ -415,6 +451,7 @@ class StreamConfig:
     """Streamer settings. Fractions are of the robot's limits; times [s]; angles [rad]."""
 
     speed: float = 1.0  # time scale of the playback (0.5 = half speed)
+    smoothing_s: float = 0.01  # Gaussian σ [s] applied to the episode's samples before the spline
     limit_fraction: float = 0.9  # of velocity / acceleration / jerk used by the filters
     position_margin_rad: float = 0.01  # kept from the joint limits by the filters
     homing_fraction: float = 0.2  # of the limits during homing
@@ -423,7 +460,8 @@ class StreamConfig:
     arm_track_err_max_rad: float = 0.1  # |q - q_d| bound (measured vs commanded)
     hand_track_err_max_rad: float = 0.4  # |q - target| bound of the hand
     track_err_ticks: int = 20  # consecutive ticks above a bound before the fault
-    compute_budget_s: float = 3e-4  # per tick (libfranka's ≈ 300 µs)
+    compute_budget_s: float = 3e-4  # per tick (libfranka's ≈ 300 µs), wall time
+    lockstep_compute_budget_s: float = 5e-3  # in a lockstep dry-run (no deadline: a shared machine's slack)
     overrun_streak: int = 20  # consecutive ticks over budget → fault
     pause_ramp_s: float = 0.3  # rate ramp of pause / resume
     hand_on_stop: Literal["hold", "release"] = "hold"
@@ -434,6 +472,8 @@ class StreamConfig:
     def __post_init__(self) -> None:
         if not (0 < self.speed <= 2.0):
             raise ConfigError(f"StreamConfig.speed {self.speed} must be in (0, 2]")
+        if not 0 <= self.smoothing_s <= 0.2:
+            raise ConfigError(f"StreamConfig.smoothing_s {self.smoothing_s} must be in [0, 0.2] s")
         for k in ("limit_fraction", "homing_fraction"):
             v = getattr(self, k)
             if not 0 < v <= 1:
@@ -553,10 +593,11 @@ class Streamer:
         q_ref = np.asarray(q_ref, dtype=float)
         if not np.isfinite(q_ref).all():
             raise SafetyError("Streamer: episode targets contain NaN/inf (run the pre-flight checks)")
+        sm = config.smoothing_s
         self.arm_track = SplineTrack(t0, dt, q_ref[:, ia], None if qd0 is None else np.asarray(qd0)[ia],
-                                     None if qd1 is None else np.asarray(qd1)[ia])
+                                     None if qd1 is None else np.asarray(qd1)[ia], smoothing_s=sm)
         self.hand_track = SplineTrack(t0, dt, q_ref[:, ih], None if qd0 is None else np.asarray(qd0)[ih],
-                                      None if qd1 is None else np.asarray(qd1)[ih])
+                                      None if qd1 is None else np.asarray(qd1)[ih], smoothing_s=sm)
         la, lh = robot.arm.as_arrays(), robot.hand.as_arrays()
         vfn = robot.arm.velocity_limits if robot.arm.position_dependent_velocity else None
         m = config.position_margin_rad
@@ -571,7 +612,7 @@ class Streamer:
                                           lh["acc"], lh["jerk"], m)
         self._hand_group_tracks = [
             SplineTrack(t0, dt, q_ref[:, ih[g]], None if qd0 is None else np.asarray(qd0)[ih[g]],
-                        None if qd1 is None else np.asarray(qd1)[ih[g]]) for g in groups]
+                        None if qd1 is None else np.asarray(qd1)[ih[g]], smoothing_s=sm) for g in groups]
         # tick phase (tick % period) on which each group is filtered, and its lead to the send
         self._hand_phases = [(k + 1) % period for k in range(n_groups)]
         self._hand_leads = [((-ph) % period) * ARM_DT for ph in self._hand_phases]
@@ -1067,6 +1108,16 @@ def twin_allegro(twin: Any, *, driver_config: Any = None) -> tuple[Any, Any, Cal
     return driver, firmware, close
 
 
+def episode_object_mass(episode: Any) -> float | None:
+    """The object mass [kg] the episode was retargeted with (``metrics.scene.object_mass_kg``),
+    or None when the episode does not record it."""
+    try:
+        m = episode.metrics_data.get("scene", {}).get("object_mass_kg")
+    except (AttributeError, ValueError):
+        return None
+    return float(m) if isinstance(m, (int, float)) and m > 0 else None
+
+
 @dataclass
 class DryRunResult:
     """A dry-run: the stream's result plus what the twin did with the object."""
@@ -1138,10 +1189,14 @@ def dry_run(
     from spider_deploy.robots.spec import get_robot_spec
 
     robot = get_robot_spec(episode.robot_name)
+    if not realtime:  # nothing waits in lockstep: only a gross overrun is a fault
+        config = dataclasses.replace(config, compute_budget_s=max(config.compute_budget_s,
+                                                                  config.lockstep_compute_budget_s))
     if model is None:
         model = build_twin_model(
             robot.name, table_height=float(episode.table_height), object_pose=np.asarray(episode.object_pose[0]),
-            object_vertices=episode.object_mesh_vertices, object_faces=episode.object_mesh_faces)
+            object_vertices=episode.object_mesh_vertices, object_faces=episode.object_mesh_faces,
+            object_mass=episode_object_mass(episode))
     twin = Twin(model, robot, realtime=realtime, dynamics=dynamics)
     n_arm = len(robot.arm_joints)
     twin.set_state(arm_q=np.asarray(robot.arm.home if start_arm_q is None else start_arm_q, dtype=float),
@@ -1163,7 +1218,7 @@ def dry_run(
         with FrankaArm(server) as arm:
             streamer = Streamer(robot, arm=arm, hand=hand, config=config, log=log, observer=twin.object_pose,
                                 estop=injector.estop, hooks=[injector] if faults else [],
-                                clock_now=time.perf_counter if realtime else time.thread_time,
+                                clock_now=time.perf_counter,
                                 **episode_streamer_args(episode))
             res = streamer.run()
         # let the object come to rest with the arm holding

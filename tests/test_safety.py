@@ -88,9 +88,24 @@ def test_jerk_violation(fk_model):
     acc = 10.0 * np.where((np.arange(n) // 2) % 2 == 0, 1.0, -1.0)
     vel = np.cumsum(acc) * 1e-3
     q[:, 0] += np.cumsum(vel) * 1e-3
-    rep = _check(dataclasses.replace(ep, q=q), fk_model)
+    rep = _check(dataclasses.replace(ep, q=q), fk_model, smoothing_s=0.0)  # as sampled
     assert "jerk" in _kinds(rep, "panda_joint1"), rep.to_text()
     assert "velocity" not in _kinds(rep)
+
+
+def test_smoothing_removes_sample_noise_within_its_tolerance(fk_model):
+    ep = synthetic_episode(duration=1.0)
+    q = np.array(ep.q)
+    # 0.2 mrad of noise away from the ends (the smoothing tapers off over 3σ at the ends)
+    q[5:-5, 2] += 2e-4 * np.random.default_rng(0).standard_normal(q.shape[0] - 10)
+    noisy = dataclasses.replace(ep, q=q)
+    raw = _check(noisy, fk_model, smoothing_s=0.0)
+    assert "jerk" in _kinds(raw, "panda_joint3")  # at 100 Hz, noise is jerk
+    assert _check(noisy, fk_model).ok  # the streamer's 10 ms smoothing removes it
+    q[50, 2] += 0.05  # a 5 cm spike: smoothing it away would move the target too far
+    rep = _check(dataclasses.replace(ep, q=q), fk_model, smoothing_s=0.03)
+    sm = [v for v in rep.violations if v.check == "smoothing"]
+    assert sm and sm[0].subject == "joint panda_joint3" and sm[0].limit == pytest.approx(0.01)
 
 
 def test_hand_limits_checked_at_333_hz(fk_model):

@@ -37,6 +37,7 @@ from spider_deploy.errors import ConfigError, FormatError
 from spider_deploy.robots.spec import RobotSpec
 
 __all__ = [
+    "RETARGET_CONVEX",
     "TWIN_DT",
     "Twin",
     "build_twin_model",
@@ -48,6 +49,10 @@ __all__ = [
 TWIN_DT = 0.001  # [s] physics step = the Franka control period
 
 TWIN_DYNAMICS_FORMAT = "spider-twin-dynamics/1"
+
+# The retargeting pipeline's convex decomposition of the object (retarget.pipeline.ObjectConfig
+# defaults), so that the twin collides with the same pieces the episode was optimized on.
+RETARGET_CONVEX = {"threshold": 0.05, "max_hulls": 8, "max_hull_vertices": 128}
 
 
 @dataclass(frozen=True)
@@ -116,7 +121,8 @@ def build_twin_model(
     object_vertices: np.ndarray | None = None,
     object_faces: np.ndarray | None = None,
     object_mass: float | None = None,
-    object_density: float = 500.0,
+    object_density: float = 1000.0,
+    convex: dict | None = None,
 ) -> mujoco.MjModel:
     """Robot + table + object at 1 kHz, arm and hand torque-driven, for the twin.
 
@@ -125,6 +131,8 @@ def build_twin_model(
     ``table_height`` [m], the object from the episode's mesh (``object_vertices`` (V, 3) [m]
     in the object frame, ``object_faces`` (F, 3)) at ``object_pose`` (7,) (xyz + wxyz, world
     = robot base frame), mass ``object_mass`` [kg] or uniform ``object_density`` [kg/m³].
+    ``convex``: the convex decomposition's settings (default :data:`RETARGET_CONVEX`, those
+    the retargeting pipeline uses, so that both simulate the same collision pieces).
     Without a mesh the object is a 5 cm box. If the scene module is unavailable the same
     scene is assembled here from the robot model.
     """
@@ -139,7 +147,8 @@ def build_twin_model(
         obj = None
         if has_mesh:
             kw = {"mass": object_mass} if object_mass is not None else {"density": object_density}
-            obj = ObjectSpec.from_mesh("object", np.asarray(object_vertices), np.asarray(object_faces), pose, **kw)
+            obj = ObjectSpec.from_mesh("object", np.asarray(object_vertices), np.asarray(object_faces), pose,
+                                       convex=dict(RETARGET_CONVEX if convex is None else convex), **kw)
         scene = build_scene(robot_name, obj, table=TableSpec(height=table_height), arm_actuation="torque",
                             hand_actuation="torque", timestep=TWIN_DT)
         spec = scene.spec
