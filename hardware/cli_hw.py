@@ -20,6 +20,7 @@ first (the ``retarget`` command's options), the episode saved beside it
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import pathlib
 import sys
@@ -52,7 +53,9 @@ def _add_preflight_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--smoothing", type=float, default=0.01, metavar="SECONDS",
                    help="Gaussian smoothing (sigma) of the episode's samples before interpolation (default 0.01 s)")
     g.add_argument("--position-margin", type=float, default=0.02, metavar="RAD",
-                   help="keep joint targets this far inside their limits (default 0.02 rad)")
+                   help="keep arm joint targets this far inside their limits (default 0.02 rad)")
+    g.add_argument("--hand-position-margin", type=float, default=0.0, metavar="RAD",
+                   help="the same for the hand's joints (default 0: the driver clamps to the range)")
     g.add_argument("--limit-fraction", type=float, default=0.9,
                    help="fraction of the velocity/acceleration/jerk limits the episode may use (default 0.9)")
     g.add_argument("--no-model-check", action="store_true",
@@ -76,6 +79,7 @@ def _preflight_config(args: argparse.Namespace) -> Any:
     from hardware.safety import PreflightConfig
 
     return PreflightConfig(speed=args.speed, smoothing_s=args.smoothing, position_margin_rad=args.position_margin,
+                           hand_position_margin_rad=args.hand_position_margin,
                            limit_fraction=args.limit_fraction, check_model_identity=not args.no_model_check)
 
 
@@ -110,12 +114,16 @@ def load_episode_or_demo(path: str | pathlib.Path, args: argparse.Namespace | No
             from retarget import cli_retarget  # type: ignore[attr-defined]
         except ImportError as err:
             raise NotBuiltError(f"{p} is a demo; retargeting it needs the retarget package ({err})") from err
-        fn = getattr(cli_retarget, "retarget_demo_file", None)
+        fn = getattr(cli_retarget, "retarget_demo_to_files", None)
         if fn is None:
-            raise NotBuiltError(f"{p} is a demo, but retarget.cli_retarget has no retarget_demo_file(args, demo, out)")
+            raise NotBuiltError(f"{p} is a demo, but retarget.cli_retarget has no retarget_demo_to_files(demo, episode)")
         out = p.with_name(p.stem + ".episode.npz")
         print(f"{p} is a demo: retargeting it to {out}", file=sys.stderr)
-        return load_episode(fn(args, p, out))
+        # the retarget command's options, passed by the names of the function's parameters
+        params = inspect.signature(fn).parameters
+        kw = {k: v for k, v in vars(args).items() if k in params and k not in ("demo", "episode")} if args else {}
+        fn(p, out, **kw)
+        return load_episode(out)
     raise FormatError(f"{p}: format {fmt!r} is neither an episode ({EPISODE_FORMAT}) nor a demo (hoi-npz/1)")
 
 

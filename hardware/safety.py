@@ -6,7 +6,10 @@ violation (it does not stop at the first):
 * ``model_identity``: the episode was made for the robot model the deployment uses
   (name and sha256), and it names every joint of the robot;
 * ``nonfinite``: no NaN / inf in the joint targets, velocities or object poses;
-* ``position``: every joint target inside its limits with ``position_margin_rad``;
+* ``position``: every joint target inside its limits with a margin (arm
+  ``position_margin_rad``; hand ``hand_position_margin_rad``, 0 by default: the Allegro has no
+  soft limits and its driver clamps targets to the joint range, so a finger target on its
+  stop is harmless — retargeting often puts extended fingers exactly there);
 * ``smoothing``: the streamer's smoothing of the samples (Gaussian, ``smoothing_s``) moves
   no target more than the tolerance;
 * ``velocity`` / ``acceleration`` / ``jerk``: the episode smoothed and interpolated exactly
@@ -77,7 +80,8 @@ class PreflightConfig:
     smoothing_s: float = 0.01  # the streamer's smoothing of the samples (Gaussian σ) [s]
     smoothing_tolerance_arm_rad: float = 0.01  # largest change the smoothing may make
     smoothing_tolerance_hand_rad: float = 0.05
-    position_margin_rad: float = 0.02
+    position_margin_rad: float = 0.02  # arm (and virtual wrist) joints
+    hand_position_margin_rad: float = 0.0
     limit_fraction: float = 0.9  # of velocity / acceleration / jerk (the streamer's filter limits)
     tip_clearance_m: float = 0.0  # fingertip sites above the table plane by at least this
     flange_clearance_m: float = 0.05
@@ -251,8 +255,10 @@ def preflight(
     # positions with margin
     checks.append("position")
     lim = robot.limits()
-    lo = lim["lower"] + cfg.position_margin_rad
-    hi = lim["upper"] - cfg.position_margin_rad
+    margin = np.full(len(jn), cfg.position_margin_rad)
+    margin[len(jn) - len(robot.hand.joints):] = cfg.hand_position_margin_rad
+    lo = lim["lower"] + margin
+    hi = lim["upper"] - margin
     LO, HI = np.broadcast_to(lo, q.shape), np.broadcast_to(hi, q.shape)
     V += _grouped("position", [f"joint {n}" for n in jn], q, np.where(q > HI, HI, LO), (q < LO) | (q > HI), times, "rad")
 

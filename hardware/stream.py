@@ -281,7 +281,7 @@ class JointFilter:
         self.upper = np.asarray(upper, dtype=float).copy()
         self.lo = self.lower + margin
         self.hi = self.upper - margin
-        if (self.lo >= self.hi).any():
+        if (self.lo > self.hi).any():
             raise ConfigError(f"JointFilter: position margin {margin} leaves no range for some joints")
         self._vel0 = np.asarray(vel, dtype=float).copy()
         self._acc0 = np.asarray(acc, dtype=float).copy()
@@ -295,7 +295,9 @@ class JointFilter:
         self.dq = np.zeros(n)
         self.ddq = np.zeros(n)
         self._lo, self._hi = self.lo.tolist(), self.hi.tolist()
-        self._lower, self._upper = self.lower.tolist(), self.upper.tolist()
+        # hard range of the output, with float round-off allowed (ruckig lands on a target at
+        # the limit within ~1e-15)
+        self._lower, self._upper = (self.lower - 1e-9).tolist(), (self.upper + 1e-9).tolist()
         self._ql, self._dql = [0.0] * n, [0.0] * n
         self._mode = ""
         self.error = ""
@@ -453,7 +455,8 @@ class StreamConfig:
     speed: float = 1.0  # time scale of the playback (0.5 = half speed)
     smoothing_s: float = 0.01  # Gaussian σ [s] applied to the episode's samples before the spline
     limit_fraction: float = 0.9  # of velocity / acceleration / jerk used by the filters
-    position_margin_rad: float = 0.01  # kept from the joint limits by the filters
+    position_margin_rad: float = 0.01  # kept from the arm's joint limits by its filter
+    hand_position_margin_rad: float = 0.0  # the hand driver clamps to the joint range itself
     homing_fraction: float = 0.2  # of the limits during homing
     homing_tolerance_rad: float = 1e-3  # below this a homing phase is skipped
     settle_s: float = 0.05  # rest at the end of each homing phase and of the playback
@@ -609,7 +612,7 @@ class Streamer:
         n_groups = max(1, period - 1)
         groups = [np.asarray(g) for g in np.array_split(np.arange(16), n_groups)]
         self.hand_filter = _GroupedFilter(groups, ARM_DT * period, lh["lower"], lh["upper"], lh["vel"],
-                                          lh["acc"], lh["jerk"], m)
+                                          lh["acc"], lh["jerk"], config.hand_position_margin_rad)
         self._hand_group_tracks = [
             SplineTrack(t0, dt, q_ref[:, ih[g]], None if qd0 is None else np.asarray(qd0)[ih[g]],
                         None if qd1 is None else np.asarray(qd1)[ih[g]], smoothing_s=sm) for g in groups]

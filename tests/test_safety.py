@@ -157,3 +157,15 @@ def test_fault_spec_parsing():
     for bad in ("bogus@1", "hand", "hand@x", "hand@-1"):
         with pytest.raises(ConfigError):
             parse_fault_spec(bad)
+
+
+def test_hand_targets_on_their_stop_pass_unless_a_hand_margin_is_asked(fk_model):
+    ep = synthetic_episode(duration=1.0)
+    q = np.array(ep.q)
+    j = ROBOT.index("index_j1")[0]
+    q[:, j] = np.minimum(q[:, j] + 0.0, ROBOT.joints[j].upper)
+    q[40:60, j] = ROBOT.joints[j].lower  # extended finger resting on its stop (held 0.2 s)
+    ep2 = dataclasses.replace(ep, q=q, qd=np.gradient(q, ep.dt, axis=0))
+    assert "position" not in _kinds(_check(ep2, fk_model, smoothing_s=0.0))
+    rep = _check(ep2, fk_model, smoothing_s=0.0, hand_position_margin_rad=0.02)
+    assert any(v.check == "position" and v.subject == "joint index_j1" for v in rep.violations)
