@@ -4,8 +4,9 @@ Three measurements (``python benchmarks/stream_tick.py [--seconds S] [--json OUT
 
 1. ``isolated``: the streamer's loop (spline + ruckig arm/hand filters + the robot's
    limit checks + monitors + execution log) against an ideal arm and hand that answer at
-   once, so only the streamer's own compute is timed (wall time per tick, from
-   ``readOnce`` returning to the next ``readOnce``).
+   once, so only the streamer's own compute is timed, per tick from ``readOnce`` returning
+   to the next ``readOnce``: wall time (``isolated``) and the thread's CPU time
+   (``isolated_cpu``, which leaves out preemption by other processes).
 2. ``lockstep``: a dry-run on the twin in lockstep (real Allegro driver on the virtual
    CAN bus + emulated firmware): per-tick compute with and without the hand driver's calls.
 3. ``realtime``: the same dry-run paced by the wall clock at 1 kHz: period jitter
@@ -113,7 +114,7 @@ def _pct(xs) -> dict[str, float]:
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
-def bench_isolated(seconds: float, tmp: str) -> dict:
+def bench_isolated(seconds: float, tmp: str, clock=time.perf_counter) -> dict:
     spec = get_robot_spec("franka_allegro")
     ep = smooth_episode(spec.name, seconds)
     arm, hand = _IdealArm(np.array(ep.q[0, :7])), _IdealHand(np.array(ep.q[0, 7:]))
@@ -121,9 +122,9 @@ def bench_isolated(seconds: float, tmp: str) -> dict:
                            arm_joint_names=spec.arm.joint_names, hand_joint_names=spec.hand.joint_names,
                            start_wall_time=time.time(), has_object_pose=True)
     obj = np.array([0.55, 0.0, 0.025, 1.0, 0.0, 0.0, 0.0])
-    with ExecLogWriter(os.path.join(tmp, "iso.npz"), header) as log:
+    with ExecLogWriter(os.path.join(tmp, f"iso_{clock.__name__}.npz"), header) as log:
         st = Streamer(spec, arm=arm, hand=hand, config=StreamConfig(install_signal_handlers=False), log=log,
-                      observer=lambda: obj, clock_now=time.perf_counter, **episode_streamer_args(ep))
+                      observer=lambda: obj, clock_now=clock, **episode_streamer_args(ep))
         res = st.run()
     return {"ticks": res.ticks, "completed": res.completed, "compute_us": res.compute_us,
             "limit_violations": res.limit_violations}
@@ -148,6 +149,9 @@ def main(argv: list[str] | None = None) -> int:
     out = {"load_avg_1min_before": os.getloadavg()[0], "cpus": os.cpu_count(), "python": sys.version.split()[0]}
     with tempfile.TemporaryDirectory() as tmp:
         out["isolated"] = bench_isolated(args.seconds, tmp)
+        # CPU time of the thread per tick: what the streamer costs, without the time other
+        # processes of a shared machine take the core away (wall time above includes that)
+        out["isolated_cpu"] = bench_isolated(args.seconds, tmp, clock=time.thread_time)
         out["lockstep"] = bench_twin(args.seconds, tmp, realtime=False)
         if not args.skip_realtime:
             out["realtime"] = bench_twin(args.seconds, tmp, realtime=True)

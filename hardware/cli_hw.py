@@ -213,7 +213,7 @@ def dry_run_main(args: argparse.Namespace) -> int:
                                   "hand_track_err_max_rad": None, "object_pos_err_final_m": None})
         return EXIT_REFUSED
     res = dry_run(episode, log_path=args.log, realtime=args.realtime, config=_stream_config(args),
-                  faults=faults, dynamics=dynamics)
+                  faults=faults, dynamics=dynamics, preflight_config=_preflight_config(args))
     rep = res.report()
     rep["preflight"] = report.to_dict()
     rep["episode"] = str(args.episode)
@@ -288,7 +288,8 @@ def play_main(args: argparse.Namespace, input_fn: Any = None) -> int:
     log_path = args.log or str(pathlib.Path(args.episode).with_suffix(".execlog.npz"))
     t0 = time.time()
     res = play(episode, host=host, can_interface=iface, can_channel=channel, log_path=log_path,
-               config=_stream_config(args), realtime_config=args.realtime_config)
+               config=_stream_config(args), realtime_config=args.realtime_config,
+               preflight_config=_preflight_config(args))
     rep = res.to_dict()
     rep["preflight"] = report.to_dict()
     rep["wall_start"] = t0

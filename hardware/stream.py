@@ -1111,6 +1111,25 @@ def twin_allegro(twin: Any, *, driver_config: Any = None) -> tuple[Any, Any, Cal
     return driver, firmware, close
 
 
+def preflight_config_for(config: StreamConfig, **overrides: Any) -> Any:
+    """The pre-flight settings that match a stream's (speed, smoothing, limit fraction)."""
+    from hardware.safety import PreflightConfig
+
+    kw = dict(speed=config.speed, smoothing_s=config.smoothing_s, limit_fraction=config.limit_fraction,
+              hand_period_s=ARM_DT * config.hand_period_ticks)
+    kw.update(overrides)
+    return PreflightConfig(**kw)
+
+
+def _require_preflight(episode: Any, robot: RobotSpec, config: StreamConfig, preflight_config: Any) -> Any:
+    from hardware.safety import preflight
+
+    rep = preflight(episode, robot, config=preflight_config or preflight_config_for(config))
+    if not rep.ok:
+        raise SafetyError("the episode fails its pre-flight checks; nothing moved.\n" + rep.to_text())
+    return rep
+
+
 def episode_object_mass(episode: Any) -> float | None:
     """The object mass [kg] the episode was retargeted with (``metrics.scene.object_mass_kg``),
     or None when the episode does not record it."""
@@ -1176,6 +1195,8 @@ def dry_run(
     hand_factory: Callable[[Any], tuple[Any, Any, Callable[[], None]]] | None = None,
     settle_s: float = 0.3,
     overwrite_log: bool = True,
+    check: bool = True,
+    preflight_config: Any = None,
 ) -> DryRunResult:
     """Play ``episode`` on the twin through the real drivers (see the module docstring).
 
@@ -1184,6 +1205,8 @@ def dry_run(
     streamer then homes and plays. ``faults``: :class:`hardware.safety.FaultSpec` list.
     ``hand_factory(twin) -> (hand_port, firmware_or_None, close)`` replaces the emulated
     Allegro (tests). ``model``: the scene (default :func:`hardware.twin.twin.build_twin_model`).
+    ``check``: run the pre-flight checks first (``preflight_config``, default the stream's
+    settings) and raise :class:`~spider_deploy.errors.SafetyError` listing every violation.
     """
     from hardware.franka.driver import FrankaArm
     from hardware.safety import FaultInjector
@@ -1192,6 +1215,8 @@ def dry_run(
     from spider_deploy.robots.spec import get_robot_spec
 
     robot = get_robot_spec(episode.robot_name)
+    if check:
+        _require_preflight(episode, robot, config, preflight_config)
     if not realtime:  # nothing waits in lockstep: only a gross overrun is a fault
         config = dataclasses.replace(config, compute_budget_s=max(config.compute_budget_s,
                                                                   config.lockstep_compute_budget_s))
@@ -1257,9 +1282,12 @@ def play(
     realtime_config: str = "enforce",
     arm_config: Any = None,
     hand_config: Any = None,
+    preflight_config: Any = None,
 ) -> StreamResult:
     """Stream ``episode`` to the real robot: Franka at ``host`` (pylibfranka), Allegro on
-    ``can_interface:can_channel``. Run the pre-flight checks and ask first (the CLI does).
+    ``can_interface:can_channel``. The pre-flight checks run first (``preflight_config``,
+    default the stream's settings); a failure raises SafetyError before any connection.
+    Ask the operator before calling this (the CLI does).
 
     Both drivers are context managers: whatever happens, the arm's motion is stopped, the
     hand gets zero torque and servo off, and the execution log is closed.
@@ -1273,6 +1301,7 @@ def play(
     from spider_deploy.robots.spec import get_robot_spec
 
     robot = get_robot_spec(episode.robot_name)
+    _require_preflight(episode, robot, config, preflight_config)
     hcfg = hand_config or AllegroDriverConfig(interface=can_interface, channel=can_channel)
     backend = LibfrankaRobot(host, realtime=realtime_config)
     log = ExecLogWriter(log_path, _log_header(episode, robot, "play", config, False)) if log_path else None

@@ -178,7 +178,7 @@ def test_pause_and_resume(tmp_path):
 
 
 def test_realtime_dry_run_is_paced_by_the_wall_clock(tmp_path):
-    ep = synthetic_episode(duration=0.5, arm_amp=(0.1,) * 7, hand_amp=0.1, model_identity="project")
+    ep = synthetic_episode(duration=0.5, arm_amp=(0.05,) * 7, hand_amp=0.1, model_identity="project")
     cfg = StreamConfig(install_signal_handlers=False, compute_budget_s=2e-3)  # not an RT kernel
     t0 = time.perf_counter()
     res = dry_run(ep, log_path=str(tmp_path / "rt.npz"), realtime=True, config=cfg,
@@ -193,3 +193,12 @@ def test_realtime_dry_run_is_paced_by_the_wall_clock(tmp_path):
     if not rep["completed"]:  # a loaded machine may stall the loop > 20 ms: the robot's verdict
         assert rep["stop_reason"] == "arm_error"
         assert rep["server"]["errors"] == ["communication_constraints_violation"], rep["server"]
+
+
+def test_dry_run_refuses_an_episode_that_fails_preflight():
+    from spider_deploy.errors import SafetyError
+
+    ep = synthetic_episode(duration=0.3, model_identity="project")  # far too fast for 0.3 s
+    with pytest.raises(SafetyError, match="acceleration") as ei:
+        dry_run(ep, log_path=None, config=CFG)
+    assert "nothing moved" in str(ei.value)
