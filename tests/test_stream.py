@@ -202,3 +202,16 @@ def test_dry_run_refuses_an_episode_that_fails_preflight():
     with pytest.raises(SafetyError, match="acceleration") as ei:
         dry_run(ep, log_path=None, config=CFG)
     assert "nothing moved" in str(ei.value)
+
+
+def test_fr3_position_dependent_velocity_limits_in_a_dry_run(tmp_path):
+    ep = synthetic_episode("fr3_allegro", duration=0.8, arm_amp=(0.1, -0.1, 0.1, 0.1, 0.1, -0.1, 0.1),
+                           model_identity=("x", "0" * 64))
+    from hardware.stream import preflight_config_for
+
+    res = dry_run(ep, log_path=str(tmp_path / "fr3.npz"), config=CFG, start_arm_q=np.asarray(ep.q[0, :7]),
+                  settle_s=0.05, preflight_config=preflight_config_for(CFG, check_model_identity=False))
+    rep = res.report()
+    assert rep["completed"] and rep["limit_violations"] == 0, rep["faults"]
+    log = load_execlog(tmp_path / "fr3.npz")
+    assert log.header.arm_joint_names[0] == "fr3_joint1"
