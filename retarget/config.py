@@ -124,6 +124,10 @@ class CostWeights:
     Units: weights on positions per metre, on rotations per radian, on joints per rad.
     ``arm_joint`` / ``finger_joint`` / ``wrist_joint`` weight the robot joint errors by
     group (arm = Franka joints, wrist = the floating hand's 6 virtual joints).
+    ``contact_tip`` [1/m] (not in the paper): while the demo says fingertip k touches the
+    object, the error of the fingertip's position **in the object frame** against the
+    reference's enters the norm, so the fingers stay where the grasp needs them even when
+    the object moves (0 turns it off).
     """
 
     obj_pos: float = 1.0
@@ -134,10 +138,11 @@ class CostWeights:
     arm_joint: float = 0.0
     wrist_joint: float = 0.0
     velocity: float = 1e-4
+    contact_tip: float = 0.0
 
     def __post_init__(self) -> None:
         _nonneg(self, "obj_pos", "obj_rot", "palm_pos", "palm_rot", "finger_joint", "arm_joint",
-                "wrist_joint", "velocity")
+                "wrist_joint", "velocity", "contact_tip")
 
 
 @dataclass(frozen=True)
@@ -145,8 +150,11 @@ class GuidanceConfig:
     """Virtual contact guidance (:mod:`retarget.guidance`).
 
     One spatial tendon per fingertip, from its site to the reference contact point on
-    the object, driven by an affine actuator: force = -(stiffness · length + damping ·
-    length_rate) · u, clipped to [-max_force, 0], with u = contact_flag · curriculum.
+    the object, driven by an affine actuator: force = -(k_p · length + k_d · length_rate)
+    · u, clipped to [-F_max, 0], with u = contact_flag · curriculum. The gains scale with
+    the object so the same config suits a 50 g box and a 600 g bottle:
+    ``F_max = force_weight_ratio · m_obj · g``, ``k_p = F_max / saturation_length``,
+    ``k_d = 2 · damping_ratio · sqrt(k_p · m_obj)``.
 
     Curriculum over the iterations i = 0..N-1 of a tick: ``start`` at i = 0, falling to 0
     at iteration ``round(release_fraction · (N - 1))`` (and 0 from there on), with the
@@ -155,24 +163,45 @@ class GuidanceConfig:
     guidance-free returns.
 
     Attributes:
-        stiffness [N/m], damping [N·s/m], max_force [N] of each tendon.
+        force_weight_ratio: F_max per tendon in object weights (m g) [1].
+        saturation_length: tendon length at which the pull reaches F_max [m].
+        damping_ratio: of the tendon spring on the object's mass [1].
+        stiffness [N/m], damping [N·s/m], max_force [N]: absolute values; 0 (default)
+            means derived from the object's mass as above.
+        rest_length: tendon length [m] at which the pull stops (e.g. the fingertip pad
+            radius when the tip sites are pad centres: the tendon then brings the pad onto
+            the contact point without pressing it in, so the squeeze must come from the
+            servos). The force is ``-k_p (L - rest_length) u``, never pushing.
     """
 
     enabled: bool = True
-    stiffness: float = 400.0
-    damping: float = 10.0
-    max_force: float = 15.0
+    force_weight_ratio: float = 2.5
+    saturation_length: float = 0.02
+    damping_ratio: float = 1.0
+    stiffness: float = 0.0
+    damping: float = 0.0
+    max_force: float = 0.0
+    rest_length: float = 0.0
     start: float = 1.0
     release_fraction: float = 0.5
     shape: Literal["linear", "cosine", "step"] = "linear"
 
     def __post_init__(self) -> None:
-        _nonneg(self, "stiffness", "damping")
-        _positive(self, "max_force")
+        _positive(self, "force_weight_ratio", "saturation_length")
+        _nonneg(self, "damping_ratio", "stiffness", "damping", "max_force", "rest_length")
         if not 0 <= self.start <= 1:
             raise ConfigError(f"GuidanceConfig.start must be in [0, 1], got {self.start}")
         if not 0 <= self.release_fraction <= 1:
             raise ConfigError(f"GuidanceConfig.release_fraction must be in [0, 1], got {self.release_fraction}")
+
+    def gains(self, object_mass: float, gravity: float = 9.81) -> tuple[float, float, float]:
+        """(k_p [N/m], k_d [N·s/m], F_max [N]) for an object of ``object_mass`` [kg]."""
+        if not object_mass > 0:
+            raise ConfigError(f"GuidanceConfig.gains: object mass {object_mass} kg must be > 0")
+        f = self.max_force or self.force_weight_ratio * object_mass * gravity
+        kp = self.stiffness or f / self.saturation_length
+        kd = self.damping or 2.0 * self.damping_ratio * (kp * object_mass) ** 0.5
+        return kp, kd, f
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,10 @@ the window's valid rows (padding past the demo end counts zero), so its unit is 
 one step's error (≈ metres of object error) and the early-stop tolerance is comparable
 across horizons.
 
+Optional (not in the paper, ``CostWeights.contact_tip``): for each fingertip k that the
+demo has in contact at row h, ``w_ct (R_obj⁻¹ (p_tip − p_obj) − p̂_tip,obj)`` joins ``e``
+(fingertip error in the simulated object's frame against the reference's).
+
 Shapes: leading batch dimensions ``(...)`` then ``H`` steps, e.g. ``(B, H, 3)``.
 """
 
@@ -72,7 +76,9 @@ def joint_weights(joint_names: tuple[str, ...], w: CostWeights) -> np.ndarray:
 class StepErrors:
     """Per-step cost and unweighted errors, each of shape (..., H).
 
-    ``obj_pos``/``palm_pos`` [m], ``obj_rot``/``palm_rot`` [rad], ``joint`` RMS [rad].
+    ``obj_pos``/``palm_pos`` [m], ``obj_rot``/``palm_rot`` [rad], ``joint`` RMS [rad],
+    ``tip`` mean object-frame fingertip error over the tips in contact [m] (None when the
+    contact-tip term is off).
     """
 
     cost: np.ndarray
@@ -81,15 +87,19 @@ class StepErrors:
     palm_pos: np.ndarray
     palm_rot: np.ndarray
     joint: np.ndarray
+    tip: np.ndarray | None = None
 
     def terms(self) -> dict[str, np.ndarray]:
-        return {
+        out = {
             "obj_pos": self.obj_pos,
             "obj_rot": self.obj_rot,
             "palm_pos": self.palm_pos,
             "palm_rot": self.palm_rot,
             "joint": self.joint,
         }
+        if self.tip is not None:
+            out["tip"] = self.tip
+        return out
 
 
 def step_costs(
@@ -105,6 +115,7 @@ def step_costs(
     palm_quat: np.ndarray,
     joint_pos: np.ndarray,
     joint_vel: np.ndarray,
+    tip_pos: np.ndarray | None = None,
     rows: slice | np.ndarray = slice(None),
 ) -> StepErrors:
     """Per-step costs of simulated trajectories against ``window``.
@@ -117,6 +128,8 @@ def step_costs(
             frame [rad/s] (MuJoCo free-joint qvel layout).
         palm_pos (..., H, 3), palm_quat (..., H, 4): palm site pose.
         joint_pos, joint_vel: (..., H, n_joints) robot joints.
+        tip_pos: (..., H, n_tips, 3) fingertip site positions (world) for the contact-tip
+            term; None (or ``weights.contact_tip == 0``) leaves it out.
     """
     ref_p = window.object_pos[rows]
     ref_q = window.object_quat[rows]
@@ -132,6 +145,15 @@ def step_costs(
         + weights.palm_rot**2 * np.sum(pr * pr, axis=-1)
         + np.sum((joint_w * dj) ** 2, axis=-1)
     )
+    tip = None
+    if tip_pos is not None and weights.contact_tip > 0 and tip_pos.shape[-2] > 0:
+        gate = window.tip_gate[rows]  # (H, n_tips)
+        local = quat_rotate(quat_conjugate(obj_quat)[..., None, :], tip_pos - obj_pos[..., None, :])
+        dt_ = local - window.tip_pos_obj[rows]
+        d2 = np.sum(dt_ * dt_, axis=-1)  # (..., H, n_tips)
+        sq = sq + weights.contact_tip**2 * np.sum(gate * d2, axis=-1)
+        n_on = np.sum(gate, axis=-1)
+        tip = np.where(n_on > 0, np.sum(gate * np.sqrt(d2), axis=-1) / np.maximum(n_on, 1), 0.0)
     cost = np.sqrt(sq)
     if weights.velocity > 0:
         ref_v = window.object_vel[rows]
@@ -148,6 +170,7 @@ def step_costs(
         palm_pos=np.linalg.norm(pp, axis=-1),
         palm_rot=np.linalg.norm(pr, axis=-1),
         joint=np.sqrt(np.sum(dj * dj, axis=-1) / nj),
+        tip=tip,
     )
 
 

@@ -4,9 +4,11 @@ SPIDER's key idea (+18 % success in the paper; dead code in the public release).
 
 * For each fingertip k, a **spatial tendon** runs from the fingertip site to a new site
   on the object body at ``contact_points_obj[k]`` (object frame).
-* An **affine actuator** drives it: ``force = (−k_p·L − k_d·L̇) · u`` (``gainprm =
-  [0, −k_p, −k_d]``, no bias), clipped to ``[−max_force, 0]``: pure tension, equal and
+* An **affine actuator** drives it: ``force = (−k_p·(L − L_0) − k_d·L̇) · u`` (``gainprm =
+  [k_p·L_0, −k_p, −k_d]``, no bias), clipped to ``[−max_force, 0]``: pure tension, equal and
   opposite on fingertip and object (a virtual grasp that drags the object with the hand).
+  The gains scale with the object's mass (:meth:`GuidanceConfig.gains`): a fixed force
+  cap that suits a heavy bottle flings a light box.
 * Its control ``u ∈ [0, 1]`` is ``contact_flag[k, t] × curriculum(i)``: on only where
   the demo says the fingertip touches the object, strong in the first iterations of a
   tick and zero from the release iteration on. With ``u = 0`` the actuator force is
@@ -59,6 +61,8 @@ def add_guidance(
     object_body_name: str,
     contact_points_obj: np.ndarray,
     cfg: GuidanceConfig,
+    object_mass: float,
+    gravity: float = 9.81,
 ) -> GuidanceElements:
     """Add the guidance tendons and actuators to ``spec`` (in place; pass a copy).
 
@@ -68,7 +72,8 @@ def add_guidance(
         object_body_name: the object's body.
         contact_points_obj: (n_tips, 3) contact point of each fingertip in the object
             body frame [m].
-        cfg: stiffness [N/m], damping [N·s/m], max_force [N].
+        cfg: the guidance config; its gains scale with ``object_mass`` [kg] and
+            ``gravity`` [m/s²] (:meth:`GuidanceConfig.gains`).
 
     Raises:
         ConfigError: unknown site/body names or a bad contact-point array.
@@ -81,6 +86,7 @@ def add_guidance(
     body = spec.body(object_body_name)
     if body is None:
         raise ConfigError(f"guidance: object body {object_body_name!r} not in the scene spec")
+    kp, kd, fmax = cfg.gains(object_mass, gravity)
     acts, tendons, sites = [], [], []
     for k, tip in enumerate(tip_site_names):
         if spec.site(tip) is None:
@@ -95,13 +101,13 @@ def add_guidance(
         a = spec.add_actuator(name=aname, target=tname, trntype=mujoco.mjtTrn.mjTRN_TENDON)
         a.gaintype = mujoco.mjtGain.mjGAIN_AFFINE
         gain = np.zeros(len(a.gainprm))
-        gain[1], gain[2] = -cfg.stiffness, -cfg.damping
+        gain[0], gain[1], gain[2] = kp * cfg.rest_length, -kp, -kd
         a.gainprm = gain
         a.biastype = mujoco.mjtBias.mjBIAS_NONE
         a.ctrllimited = True
         a.ctrlrange = [0.0, 1.0]
         a.forcelimited = True
-        a.forcerange = [-cfg.max_force, 0.0]
+        a.forcerange = [-fmax, 0.0]
         acts.append(aname)
         tendons.append(tname)
         sites.append(sname)

@@ -497,7 +497,8 @@ def _assemble(problem, cfg, backend, trajs, ticks, rollout_steps, wall) -> Retar
     v0 = st0.physics[1 + m.nq : 1 + m.nq + m.nv]
     oa = problem.object_qpos_adr
     cat = np.concatenate
-    terms = {k: cat([t.terms[k] for t in trajs]) for k in COST_TERMS}
+    names = list(COST_TERMS) + [k for k in trajs[0].terms if k not in COST_TERMS]
+    terms = {k: cat([t.terms[k] for t in trajs]) for k in names}
     return RetargetResult(
         ctrl=cat([t.ctrl for t in trajs]),
         qpos=cat([q0[None], *[t.qpos for t in trajs]]),

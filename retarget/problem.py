@@ -31,7 +31,14 @@ import mujoco
 import numpy as np
 
 from spider_deploy.errors import ConfigError
-from spider_deploy.geometry import quat_conjugate, quat_continuous, quat_log, quat_multiply
+from spider_deploy.geometry import (
+    pose_apply,
+    pose_inverse,
+    quat_conjugate,
+    quat_continuous,
+    quat_log,
+    quat_multiply,
+)
 
 __all__ = [
     "STATE_SPEC",
@@ -168,6 +175,10 @@ class TickWindow:
         guidance_gate: (H, n_tips) in [0, 1]: the contact flag of fingertip k during
             step h (scaled by the guidance curriculum at rollout time).
         valid: (H,) 1.0 for rows inside the demo, 0.0 for padding (costs there count 0).
+        tip_pos_obj: (H, n_tips, 3) reference fingertip positions in the reference object
+            frame [m] (zeros without ``tip_ref``).
+        tip_gate: (H, n_tips) 1.0 where fingertip k should touch the object at that row
+            (its contact flag; 0 without ``tip_ref`` or flags): the contact-tip cost term.
     """
 
     start: int
@@ -181,6 +192,16 @@ class TickWindow:
     ctrl_ref: np.ndarray
     guidance_gate: np.ndarray
     valid: np.ndarray
+    tip_pos_obj: np.ndarray | None = None
+    tip_gate: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        H = self.object_pos.shape[0]
+        nt = self.guidance_gate.shape[1] if self.tip_pos_obj is None else self.tip_pos_obj.shape[1]
+        if self.tip_pos_obj is None:
+            object.__setattr__(self, "tip_pos_obj", np.zeros((H, nt, 3)))
+        if self.tip_gate is None:
+            object.__setattr__(self, "tip_gate", np.zeros((H, self.tip_pos_obj.shape[1])))
 
     @property
     def horizon(self) -> int:
@@ -429,6 +450,16 @@ class RetargetProblem:
             gate = self.contact_flags[crow].astype(float)
         else:
             gate = np.zeros((horizon, 0))
+        if self.tip_ref is not None:
+            inv = pose_inverse(obj[rows])
+            tip_obj = pose_apply(inv[:, None], self.tip_ref[rows])
+            tip_gate = (
+                self.contact_flags[rows].astype(float) * valid[:, None]
+                if self.contact_flags is not None
+                else np.zeros((horizon, self.n_tips))
+            )
+        else:
+            tip_obj, tip_gate = np.zeros((horizon, self.n_tips, 3)), np.zeros((horizon, self.n_tips))
         return TickWindow(
             start=start,
             object_pos=obj[rows, :3].copy(),
@@ -441,4 +472,6 @@ class RetargetProblem:
             ctrl_ref=self.ctrl_ref[crow].copy(),
             guidance_gate=gate,
             valid=valid,
+            tip_pos_obj=tip_obj,
+            tip_gate=tip_gate,
         )

@@ -60,6 +60,20 @@ def test_guidance_elements_and_force_law():
     assert L > 0.01
     assert d.actuator_force[a0] == pytest.approx(-500.0 * L, rel=1e-9)  # tension
     assert d.actuator_force[a1] == 0.0
+    # with a rest length the pull is -k_p (L - L0) and never pushes
+    rm0 = build_rollout_model(p, small_cfg().cost, GuidanceConfig(stiffness=500.0, damping=0.0, max_force=1e3,
+                                                                   rest_length=0.01))
+    d0 = mujoco.MjData(rm0.model)
+    p.initial_state.apply(rm0.model, d0)
+    d0.ctrl[rm0.guide_actuator_ids] = 1.0
+    mujoco.mj_forward(rm0.model, d0)
+    assert d0.actuator_force[rm0.guide_actuator_ids[0]] == pytest.approx(-500.0 * (L - 0.01), rel=1e-9)
+    rm1 = build_rollout_model(p, small_cfg().cost, GuidanceConfig(stiffness=500.0, max_force=1e3, rest_length=1.0))
+    d1 = mujoco.MjData(rm1.model)
+    p.initial_state.apply(rm1.model, d1)
+    d1.ctrl[rm1.guide_actuator_ids] = 1.0
+    mujoco.mj_forward(rm1.model, d1)
+    np.testing.assert_array_equal(d1.actuator_force[rm1.guide_actuator_ids], 0.0)  # L < L0: no push
     # the force is clipped to max_force
     rm2 = build_rollout_model(p, small_cfg().cost, GuidanceConfig(stiffness=1e5, max_force=7.0))
     d2 = mujoco.MjData(rm2.model)
@@ -92,3 +106,16 @@ def test_guidance_pulls_fingertip_to_its_contact_point():
             tid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, n) for n in be.rm.guidance.tendon_names]
             dist[g] = d.ten_length[tid].copy()
         assert np.all(dist[1.0] < dist[0.0] - 0.005), dist
+
+
+def test_guidance_gains_scale_with_the_object_mass():
+    cfg = GuidanceConfig(force_weight_ratio=2.0, saturation_length=0.01, damping_ratio=1.0)
+    kp, kd, f = cfg.gains(0.5, 10.0)
+    assert f == pytest.approx(10.0) and kp == pytest.approx(1000.0)
+    assert kd == pytest.approx(2.0 * np.sqrt(1000.0 * 0.5))
+    assert GuidanceConfig(max_force=7.0, stiffness=100.0, damping=3.0).gains(0.5) == (100.0, 3.0, 7.0)
+    with pytest.raises(ConfigError):
+        cfg.gains(0.0)
+    p = pinch_problem()  # 0.1 kg box: F_max = 2.5 · 0.1 · 9.81
+    rm = build_rollout_model(p, small_cfg().cost, GuidanceConfig())
+    np.testing.assert_allclose(rm.model.actuator_forcerange[rm.guide_actuator_ids, 0], -2.5 * 0.1 * 9.81)

@@ -53,7 +53,8 @@ __all__ = [
 
 #: Names of the unweighted per-term diagnostics a backend reports (means over valid rows):
 #: object position error [m], object rotation error [rad], palm position error [m],
-#: palm rotation error [rad], robot joint error (RMS over joints) [rad or m].
+#: palm rotation error [rad], robot joint error (RMS over joints) [rad or m]. With the
+#: contact-tip cost term on, a backend adds ``"tip"`` (object-frame fingertip error [m]).
 COST_TERMS: tuple[str, ...] = ("obj_pos", "obj_rot", "palm_pos", "palm_rot", "joint")
 
 
@@ -237,12 +238,17 @@ def build_rollout_model(problem: RetargetProblem, cost: CostWeights, guidance: G
                         objtype=site, objname=tip)
     elems = None
     if guidance is not None and guidance.enabled and problem.has_guidance_inputs:
+        base_m = problem.model
+        ob0 = mujoco.mj_name2id(base_m, mujoco.mjtObj.mjOBJ_BODY, problem.object_body_name)
+        mass = float(base_m.body_subtreemass[ob0])
         elems = add_guidance(
             spec,
             tip_site_names=problem.tip_site_names,
             object_body_name=problem.object_body_name,
             contact_points_obj=problem.contact_points_obj,
             cfg=guidance,
+            object_mass=mass,
+            gravity=float(np.linalg.norm(base_m.opt.gravity)) or 9.81,
         )
     try:
         m = spec.compile()

@@ -207,6 +207,7 @@ class CpuBackend:
             palm_quat=se[..., qa : qa + 4],
             joint_pos=st[..., rm.qpos_index],
             joint_vel=st[..., rm.qvel_index],
+            tip_pos=np.stack([se[..., a : a + 3] for a in rm.tip_pos_adr], axis=-2) if rm.tip_pos_adr.size else None,
             rows=rows,
         )
 
