@@ -14,6 +14,7 @@ Three measurements (``python benchmarks/stream_tick.py [--seconds S] [--json OUT
 
 Target: p99 of the streamer's compute < 100 µs (libfranka's budget is ≈ 300 µs).
 The machine's load is printed with the figures: on a shared machine every number moves.
+``--rt-priority 50`` runs under SCHED_FIFO, as libfranka does with ``RealtimeConfig.kEnforce``.
 """
 
 from __future__ import annotations
@@ -145,8 +146,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=3.0, help="episode length [s]")
     ap.add_argument("--json", help="write the figures here")
     ap.add_argument("--skip-realtime", action="store_true")
+    ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                    help="run under SCHED_FIFO priority N (as libfranka's RealtimeConfig.kEnforce does; "
+                    "needs the privilege; 0 = normal scheduling)")
     args = ap.parse_args(argv)
-    out = {"load_avg_1min_before": os.getloadavg()[0], "cpus": os.cpu_count(), "python": sys.version.split()[0]}
+    out = {"load_avg_1min_before": os.getloadavg()[0], "cpus": os.cpu_count(), "python": sys.version.split()[0],
+           "scheduler": "normal"}
+    if args.rt_priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
+            out["scheduler"] = f"SCHED_FIFO {args.rt_priority}"
+        except (PermissionError, AttributeError, OSError) as err:
+            out["scheduler"] = f"normal (SCHED_FIFO refused: {err})"
     with tempfile.TemporaryDirectory() as tmp:
         out["isolated"] = bench_isolated(args.seconds, tmp)
         # CPU time of the thread per tick: what the streamer costs, without the time other
