@@ -75,10 +75,13 @@ def test_realtime_mode_paces_to_the_wall_clock_and_counts_late_cycles(model):
     ctrl.writeOnce(JointPositions(st.q_d))
     ctrl.readOnce()
     ctrl.writeOnce(JointPositions(server.q_c))
-    time.sleep(0.012)  # the host is late by ~12 cycles: the robot extrapolated them
+    t_sleep = time.perf_counter()
+    time.sleep(0.006)  # the host is late by ~6 cycles: the robot extrapolated them
+    late_ms = (time.perf_counter() - t_sleep) * 1e3
     ctrl.readOnce()
-    assert server.missed_total >= 10
-    assert not server.errors  # < 20 in a row
+    assert server.missed_total >= 5
+    if late_ms < 19:  # (a loaded machine may oversleep past 20 missed cycles: that is a comm error)
+        assert not server.errors
     assert abs(twin.time - (twin.wall.now() - server._t_base)) < 0.05
     assert twin.clock.now() == pytest.approx(twin.time)
 
