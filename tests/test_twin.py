@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from hardware.franka.types import JointPositions
+from hardware.franka.types import FrankaError, JointPositions
 from hardware.twin.franka_server import TwinFrankaServer
 from hardware.twin.twin import TWIN_DT, Twin, TwinDynamics, build_twin_model, load_twin_dynamics
 from spider_deploy.clock import SimClock, WallClock
@@ -78,10 +78,13 @@ def test_realtime_mode_paces_to_the_wall_clock_and_counts_late_cycles(model):
     t_sleep = time.perf_counter()
     time.sleep(0.006)  # the host is late by ~6 cycles: the robot extrapolated them
     late_ms = (time.perf_counter() - t_sleep) * 1e3
-    ctrl.readOnce()
-    assert server.missed_total >= 5
-    if late_ms < 19:  # (a loaded machine may oversleep past 20 missed cycles: that is a comm error)
+    try:
+        ctrl.readOnce()
+    except FrankaError as err:  # a loaded machine overslept past 20 cycles: the robot's verdict
+        assert late_ms >= 19 and err.errors.active() == ["communication_constraints_violation"]
+    else:
         assert not server.errors
+    assert server.missed_total >= 5
     assert abs(twin.time - (twin.wall.now() - server._t_base)) < 0.05
     assert twin.clock.now() == pytest.approx(twin.time)
 
