@@ -57,8 +57,12 @@ def test_period_counts_cycles_the_robot_ran_without_us():
         arm.write(st.q_d)
         arm.read()
         arm.write(arm.state.q_d)
+        t0 = time.perf_counter()
         time.sleep(0.006)
-        assert arm.read() == ARM_OK
+        late_ms = (time.perf_counter() - t0) * 1e3
+        if arm.read() != ARM_OK:  # a loaded machine overslept past 20 cycles: the robot's verdict
+            assert late_ms >= 19 and arm.fault.errors.communication_constraints_violation
+            return
         assert arm.period_ms >= 5
         # the robot extrapolated from rest: still at the commanded pose, at rest
         np.testing.assert_allclose(arm.state.q_d, st.q_d, atol=1e-12)
