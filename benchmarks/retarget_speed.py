@@ -207,7 +207,7 @@ def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, q
     nworld = S * V * len(probs)
     status = lambda s: print(f"  [{name}] {s}", file=sys.stderr, flush=True)  # noqa: E731
     rm = build_rollout_model(probs[0], cfg.cost, cfg.guidance)
-    sizes = buffer_sizes(rm)
+    sizes = buffer_sizes(rm, probs[0].palm_site_name)
     raw = warp_raw.measure_raw_rate(rm.model, nworld, nsteps=raw_steps, steps_per_graph=min(160, raw_steps),
                                     device=device, nconmax=sizes.nconmax, njmax=sizes.njmax, status=status)
     rec: dict = {"row": name, "samples": S, "variations": V, "demos": len(probs), "nworld": nworld,

@@ -124,8 +124,14 @@ def grip_problem(n_rows: int = 101, lift: float = 0.06, guidance: bool = True, y
     qpos0 = m.qpos0.copy()
     qpos0[:5] = q[0]
     qpos0[5:8] = [0, y0, HALF]
+    d = mujoco.MjData(m)  # reference fingertips: forward kinematics of the reference joints
+    tips = np.empty((n_rows, 2, 3))
+    for i in range(n_rows):
+        d.qpos[:5] = q[i]
+        mujoco.mj_kinematics(m, d)
+        tips[i] = [d.site("left_tip").xpos, d.site("right_tip").xpos]
     return RetargetProblem(
-        model=m, spec=spec, ctrl_ref=q, qpos_robot_ref=q, object_ref=obj, palm_ref=palm,
+        model=m, spec=spec, ctrl_ref=q, qpos_robot_ref=q, object_ref=obj, palm_ref=palm, tip_ref=tips,
         robot_joint_names=JOINTS, palm_site_name="palm", object_body_name="box",
         object_joint_name="box_free", tip_site_names=("left_tip", "right_tip"), contact_flags=flags,
         contact_points_obj=pts, initial_state=SimState.from_qpos(m, qpos0, ctrl=q[0]), name=f"grip{y0:+.2f}",
@@ -142,7 +148,7 @@ VARS = VariationSet(np.array([
 def small_cfg(**kw):
     base = dict(n_samples=6, horizon=0.2, tick=0.1, max_iterations=3, n_threads=1,
                 variations={"n_variations": 3},
-                guidance={"stiffness": 150.0, "damping": 0.0, "max_force": 4.0})
+                guidance={"stiffness": 150.0, "damping_ratio": 0.0, "max_force": 4.0})
     base.update(kw)
     return C.replace(preset("ci"), **base)
 
@@ -227,6 +233,21 @@ def test_rollout_returns_agree_with_cpu_backend(compiled, guidance_scale):
                 np.testing.assert_allclose(a.terms[k], v, rtol=RTOL, atol=ATOL, err_msg=f"{k}, window {start}")
             # not vacuous: samples and variations really differ, by far more than the tolerance
             assert np.ptp(b.costs) > 100 * ATOL
+
+
+def test_contact_tip_cost_term_agrees_with_cpu_backend(compiled):
+    p = grip_problem()
+    cfg = small_cfg(cost={"contact_tip": 3.0})
+    with warp(p, cfg) as wb, cpu(p, cfg) as cb:
+        drive(cb, p, 70, step=10)
+        a, b = _agreement(wb, cb, p, 70, 0.0, seed=7)
+        assert "tip" in a.terms and "tip" in b.terms
+        assert np.all(b.terms["tip"] > 1e-3)  # the term is on: pads sit off their reference points
+        np.testing.assert_allclose(a.terms["tip"], b.terms["tip"], rtol=RTOL, atol=ATOL)
+        np.testing.assert_allclose(a.costs, b.costs, rtol=RTOL, atol=ATOL)
+    with warp(p) as plain:  # weight 0: no term, and the costs do not see it
+        plain.set_tick(p.window(70, plain.horizon))
+        assert "tip" not in plain.rollout(controls(plain, p, 70), terms=True).terms
 
 
 def test_rollouts_through_the_grasp_onset_agree_in_most_samples(compiled):
@@ -359,7 +380,7 @@ def test_overflow_grows_buffers_and_reruns(compiled):
 def test_buffer_sizes_cover_a_closed_grasp():
     p = grip_problem()
     rm = build_rollout_model(p, small_cfg().cost, small_cfg().guidance)
-    sz = buffer_sizes(rm)
+    sz = buffer_sizes(rm, p.palm_site_name)
     m = rm.model
     d = mujoco.MjData(m)
     # a closed grasp on the CPU: fingers squeezed into the box

@@ -76,7 +76,6 @@ __all__ = [
     "WarpBatch",
     "batched_model",
     "buffer_sizes",
-    "consistent_subtree_mass",
     "retarget_batch",
 ]
 
@@ -133,50 +132,45 @@ def _can_collide(m: mujoco.MjModel, g1: int, g2: int) -> bool:
     return True
 
 
-def buffer_sizes(rm: RolloutModel) -> BufferSizes:
-    """Buffers for a closed grasp: every robot geom that can touch the object does, with
-    up to 2 contacts each, the object rests on up to 2 other geoms with 4 contacts each,
-    plus 8 spare contacts; rows = contacts × rows per contact (pyramidal: 2 (condim − 1),
-    elliptic: condim) + every joint limit, tendon limit and equality row.
+def _subtree(m: mujoco.MjModel, root: int) -> set[int]:
+    out = {root}
+    for b in range(root + 1, m.nbody):
+        if int(m.body_parentid[b]) in out:
+            out.add(b)
+    return out
+
+
+def buffer_sizes(rm: RolloutModel, palm_site: str | None = None) -> BufferSizes:
+    """Buffers for a closed grasp.
+
+    Contacts: every hand geom (the geoms below the palm site's body; all robot geoms if no
+    palm is given) that can touch the object does, with 2 contacts each, the object rests
+    on up to 2 other geoms with 4 contacts each, plus 8 spare. Rows per world: contacts ×
+    rows per contact (pyramidal: 2 (condim − 1), elliptic: condim) + every joint limit,
+    tendon limit, equality and friction-loss row. Both are rounded up to a multiple of 16;
+    overflows beyond this grow the buffers at run time.
     """
     m = rm.model
     obj = [int(g) for g in rm.object_geom_ids]
     robot = [int(g) for g in rm.robot_geom_ids]
-    pairs = sum(1 for g in robot for o in obj if _can_collide(m, g, o))
-    others = [g for g in range(m.ngeom) if g not in set(robot) and g not in set(obj)]
-    support = min(2, sum(1 for g in others for o in obj if _can_collide(m, g, o)))
-    ncon = 2 * pairs + 4 * support + 8
-    condim = int(m.geom_condim.max()) if m.ngeom else 3
-    if m.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL:
-        rows = max(1, 2 * (condim - 1))
+    if palm_site is not None:
+        hand_bodies = _subtree(m, int(m.site_bodyid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, palm_site)]))
+        hand = [g for g in robot if int(m.geom_bodyid[g]) in hand_bodies] or robot
     else:
-        rows = condim
+        hand = robot
+    touching = sum(1 for g in hand if any(_can_collide(m, g, o) for o in obj))
+    others = [g for g in range(m.ngeom) if g not in set(robot) and g not in set(obj)]
+    support = min(2, sum(1 for g in others if any(_can_collide(m, g, o) for o in obj)))
+    ncon = 2 * touching + 4 * support + 8
+    condim = int(m.geom_condim.max()) if m.ngeom else 3
+    rows = max(1, 2 * (condim - 1)) if m.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL else condim
     limits = int(np.sum(m.jnt_limited)) + (int(np.sum(m.tendon_limited)) if m.ntendon else 0)
-    eq_rows = 6 * m.neq
-    friction = int(np.sum(m.dof_frictionloss > 0))
-    njmax = ncon * rows + limits + eq_rows + friction
-    njmax = int(-(-njmax // 16) * 16)
-    return BufferSizes(nconmax=int(ncon), njmax=njmax)
+    njmax = ncon * rows + limits + 6 * m.neq + int(np.sum(m.dof_frictionloss > 0))
+    r16 = lambda n: int(-(-n // 16) * 16)  # noqa: E731
+    return BufferSizes(nconmax=r16(ncon), njmax=r16(njmax))
 
 
 # --- batched model ------------------------------------------------------------------------
-
-
-def consistent_subtree_mass(m: mujoco.MjModel) -> mujoco.MjModel:
-    """Recompute ``body_subtreemass`` from ``body_mass`` (in place; returns ``m``).
-
-    A mass variation scales ``body_mass`` without ``mj_setConst``. MuJoCo's CPU dynamics do
-    not depend on ``body_subtreemass`` (it only moves the reference point of the com-based
-    algebra), but MuJoCo Warp's do: with a stale subtree mass its trajectories drift from
-    MuJoCo's (measured: 0.9 % in the returns of a 0.8× box mass over 20 steps of grasp).
-    Only this field is refreshed: ``body_invweight0`` stays as compiled, as on the CPU.
-    """
-    sub = m.body_mass.astype(float).copy()
-    for b in range(m.nbody - 1, 0, -1):
-        sub[m.body_parentid[b]] += sub[b]
-    m.body_subtreemass[:] = sub
-    return m
-
 
 
 def _array_fields(obj) -> dict[str, wp.array]:
@@ -301,7 +295,7 @@ class WarpBatch:
         self._n_hist = max(1, self._vset.max_latency)
         self._latency = self._vset.latency.astype(np.int32)
         self._offsets = self._vset.values[:, 3:5]
-        self._sizes = sizes or buffer_sizes(rm)
+        self._sizes = sizes or buffer_sizes(rm, problems[0].palm_site_name)
         self._max_grow = int(max_grow)
         self._closed = False
         self._lock = threading.RLock()
@@ -314,8 +308,8 @@ class WarpBatch:
         #: times a rollout or nominal execution overflowed and the buffers were grown
         self.grow_events = 0
         models = [
-            consistent_subtree_mass(apply_variation(g.rm.model, row, object_body_id=g.rm.object_body_id,
-                                                    robot_actuator_ids=g.rm.robot_actuator_ids))
+            apply_variation(g.rm.model, row, object_body_id=g.rm.object_body_id,
+                            robot_actuator_ids=g.rm.robot_actuator_ids)
             for g in self._groups
             for row in self._vset.values
         ]
@@ -370,7 +364,14 @@ class WarpBatch:
         self._act_ids = wp.array(rm.robot_actuator_ids.astype(np.int32), dtype=int)
         self._guide_ids = wp.array(rm.guide_actuator_ids.astype(np.int32), dtype=int)
         w = self.cfg.cost
-        self._weights = wp.array([w.obj_pos, w.obj_rot, w.palm_pos, w.palm_rot, w.velocity], dtype=f)
+        self._contact_tip = float(getattr(w, "contact_tip", 0.0))
+        self._weights = wp.array([w.obj_pos, w.obj_rot, w.palm_pos, w.palm_rot, w.velocity, self._contact_tip],
+                                 dtype=f)
+        tips = self._groups[0].problem.tip_site_names
+        self._tip_sites = wp.array(np.array([mujoco.mj_name2id(self._mjm, mujoco.mjtObj.mjOBJ_SITE, t)
+                                             for t in tips], dtype=np.int32), dtype=int)
+        self._obj_body = int(rm.object_body_id)
+        self._term_names = COST_TERMS + (("tip",) if self._contact_tip > 0 and tips else ())
         self._jnt_w = wp.array(rm.joint_weights, dtype=f)
         self._jnt_q = wp.array((rm.qpos_index - 1).astype(np.int32), dtype=int)
         self._jnt_d = wp.array((rm.qvel_index - 1 - self._mjm.nq).astype(np.int32), dtype=int)
@@ -381,6 +382,7 @@ class WarpBatch:
         self._ref_shapes = {
             "object_pos": 3, "object_quat": 4, "object_vel": 6, "palm_pos": 3, "palm_quat": 4,
             "joint_pos": nj, "joint_vel": nj, "guidance_gate": nt,
+            "tip_pos_obj": 3 * len(tips), "tip_gate": len(tips),
         }
         self._ref_h = {k: self._host_array((G, H, n)) for k, n in self._ref_shapes.items()}
         self._ref = {k: wp.zeros((G, H, n), dtype=f) for k, n in self._ref_shapes.items()}
@@ -453,7 +455,8 @@ class WarpBatch:
                       outputs=[d.ctrl])
             mjw.step(m, d)
             wp.launch(K.cost_step, dim=nw,
-                      inputs=[h, gv, V, d.qpos, d.qvel, d.site_xpos, d.site_xmat, self._palm_site,
+                      inputs=[h, gv, V, d.qpos, d.qvel, d.site_xpos, d.site_xmat, d.xpos, d.xquat,
+                              self._palm_site, self._obj_body, self._tip_sites, r["tip_pos_obj"], r["tip_gate"],
                               self._obj_qadr, self._obj_dadr, self._jnt_q, self._jnt_d, self._jnt_w,
                               self._weights, r["object_pos"], r["object_quat"], r["object_vel"],
                               r["palm_pos"], r["palm_quat"], r["joint_pos"], r["joint_vel"],
@@ -461,7 +464,8 @@ class WarpBatch:
                       outputs=[self._pending, self._cost, self._terms])
         mjw.kinematics(m, d)
         wp.launch(K.cost_finish, dim=nw,
-                  inputs=[h_steps - 1, gv, V, d.site_xpos, d.site_xmat, self._palm_site, self._weights,
+                  inputs=[h_steps - 1, gv, V, d.site_xpos, d.site_xmat, d.xpos, d.xquat, self._palm_site,
+                          self._obj_body, self._tip_sites, r["tip_pos_obj"], r["tip_gate"], self._weights,
                           r["palm_pos"], r["palm_quat"], self._valid, self._invn, self._pending,
                           d.overflow, PHYSICS_OVERFLOW],
                   outputs=[self._cost, self._terms, self._flag])
@@ -528,11 +532,11 @@ class WarpBatch:
         with self._lock, wp.ScopedDevice(self._device):
             self._check_open()
             self._groups[g].window = window
-            for k in self._ref_shapes:
-                src = getattr(window, k)
-                if k == "guidance_gate" and src.shape[1] != nt:
-                    src = np.zeros((self.horizon, nt))
-                self._ref_h[k].numpy()[g] = src
+            for k, n in self._ref_shapes.items():
+                src = getattr(window, k, None)
+                if src is None or (k == "guidance_gate" and src.shape[1] != nt):
+                    src = np.zeros((self.horizon, n))
+                self._ref_h[k].numpy()[g] = np.asarray(src).reshape(self.horizon, n)
                 wp.copy(self._ref[k], self._ref_h[k])
             self._valid_h.numpy()[g] = window.valid
             self._invn_h.numpy()[g] = 1.0 / max(float(np.sum(window.valid)), 1.0)
@@ -593,7 +597,7 @@ class WarpBatch:
             tm = self._terms_h.numpy().astype(np.float64).reshape(S, G, V, K.N_TERMS) if terms else None
         out = []
         for g in range(G):
-            t = {name: tm[:, g, :, i].copy() for i, name in enumerate(COST_TERMS)} if terms else {}
+            t = {name: tm[:, g, :, i].copy() for i, name in enumerate(self._term_names)} if terms else {}
             # a rollout that overflowed was re-run with larger buffers: these results are valid
             out.append(RolloutResult(costs=cost[:, g, :].copy(), terms=t, overflow=False))
         return out

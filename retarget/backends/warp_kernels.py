@@ -33,8 +33,9 @@ __all__ = [
 ]
 
 #: Diagnostics accumulated per world, in the order of ``retarget.backends.base.COST_TERMS``:
-#: obj_pos [m], obj_rot [rad], palm_pos [m], palm_rot [rad], joint RMS [rad].
-N_TERMS = 5
+#: obj_pos [m], obj_rot [rad], palm_pos [m], palm_rot [rad], joint RMS [rad], then the
+#: contact-tip error [m] (mean over the fingertips in contact; 0 when none is).
+N_TERMS = 6
 
 
 # --- quaternion helpers (w, x, y, z in a vec4, MuJoCo order) -----------------------------
@@ -213,6 +214,45 @@ def _palm_part(
 
 
 @wp.func
+def _tip_part(
+    w: int,
+    g: int,
+    row: int,
+    site_xpos: wp.array2d[wp.vec3],
+    xpos: wp.array2d[wp.vec3],
+    xquat: wp.array2d[wp.quat],
+    obj_body: int,
+    tip_sites: wp.array[int],
+    tip_pos_obj: wp.array3d[float],
+    tip_gate: wp.array3d[float],
+    w_ct: float,
+    terms: wp.array2d[float],
+    valid_w: float,
+) -> float:
+    """Contact-tip term of ``retarget.costs.step_costs``: fingertip error in the object frame."""
+    nt = tip_sites.shape[0]
+    if w_ct == 0.0 or nt == 0:
+        return 0.0
+    po = xpos[w, obj_body]
+    qx = xquat[w, obj_body]  # mujoco_warp keeps MuJoCo's order (w, x, y, z) in a wp.quat
+    qc = wp.vec4(qx[0], -qx[1], -qx[2], -qx[3])
+    sq = float(0.0)  # noqa: UP018 (typed: mutated in the loop)
+    err = float(0.0)  # noqa: UP018
+    non = float(0.0)  # noqa: UP018
+    for k in range(nt):
+        gk = tip_gate[g, row, k]
+        local = _qrot(qc, site_xpos[w, tip_sites[k]] - po)
+        d = local - wp.vec3(tip_pos_obj[g, row, 3 * k], tip_pos_obj[g, row, 3 * k + 1], tip_pos_obj[g, row, 3 * k + 2])
+        d2 = wp.dot(d, d)
+        sq += gk * d2
+        err += gk * wp.sqrt(d2)
+        non += gk
+    if non > 0.0:
+        terms[w, 5] += valid_w * err / non
+    return w_ct * w_ct * sq
+
+
+@wp.func
 def _finish_row(
     w: int,
     g: int,
@@ -225,6 +265,12 @@ def _finish_row(
     palm_pos: wp.array3d[float],
     palm_quat: wp.array3d[float],
     weights: wp.array[float],
+    xpos: wp.array2d[wp.vec3],
+    xquat: wp.array2d[wp.quat],
+    obj_body: int,
+    tip_sites: wp.array[int],
+    tip_pos_obj: wp.array3d[float],
+    tip_gate: wp.array3d[float],
     pending: wp.array2d[float],
     cost: wp.array[float],
     terms: wp.array2d[float],
@@ -233,6 +279,8 @@ def _finish_row(
     sq = pending[w, 0] + _palm_part(
         w, g, row, site_xpos, site_xmat, palm_site, palm_pos, palm_quat, weights[2], weights[3], terms, vw
     )
+    sq += _tip_part(w, g, row, site_xpos, xpos, xquat, obj_body, tip_sites, tip_pos_obj, tip_gate, weights[5],
+                    terms, vw)
     cost[w] += vw * (wp.sqrt(sq) + weights[4] * wp.sqrt(pending[w, 1]))
 
 
@@ -245,7 +293,13 @@ def cost_step(
     qvel: wp.array2d[float],
     site_xpos: wp.array2d[wp.vec3],
     site_xmat: wp.array2d[wp.mat33],
+    xpos: wp.array2d[wp.vec3],
+    xquat: wp.array2d[wp.quat],
     palm_site: int,
+    obj_body: int,
+    tip_sites: wp.array[int],
+    tip_pos_obj: wp.array3d[float],
+    tip_gate: wp.array3d[float],
     obj_qadr: int,
     obj_dadr: int,
     jnt_qadr: wp.array[int],
@@ -267,8 +321,9 @@ def cost_step(
 ):
     """After step ``h``: finish row h-1 (palm pose now known), start row h (joint state).
 
-    ``weights`` = (w_obj_pos, w_obj_rot, w_palm_pos, w_palm_rot, w_velocity); reference
-    arrays are (G, H, ·); ``valid`` (G, H); ``inv_nvalid`` (G,) = 1 / max(sum valid, 1).
+    ``weights`` = (w_obj_pos, w_obj_rot, w_palm_pos, w_palm_rot, w_velocity, w_contact_tip);
+    reference arrays are (G, H, ·) (``tip_pos_obj`` (G, H, 3 n_tips)); ``valid`` (G, H);
+    ``inv_nvalid`` (G,) = 1 / max(sum valid, 1).
     ``pending[w]`` = (squared weighted object + joint error, squared velocity error) of
     the row waiting for its palm pose.
     """
@@ -276,7 +331,7 @@ def cost_step(
     g = _group(w, gv, nvar)
     if h > 0:
         _finish_row(w, g, h - 1, valid, inv_nvalid, site_xpos, site_xmat, palm_site, palm_pos, palm_quat,
-                    weights, pending, cost, terms)
+                    weights, xpos, xquat, obj_body, tip_sites, tip_pos_obj, tip_gate, pending, cost, terms)
     vw = valid[g, h] * inv_nvalid[g]
     # object pose and twist (free joint: pos, quat; qvel: world linear, local angular)
     p = wp.vec3(qpos[w, obj_qadr], qpos[w, obj_qadr + 1], qpos[w, obj_qadr + 2])
@@ -314,7 +369,13 @@ def cost_finish(
     nvar: int,
     site_xpos: wp.array2d[wp.vec3],
     site_xmat: wp.array2d[wp.mat33],
+    xpos: wp.array2d[wp.vec3],
+    xquat: wp.array2d[wp.quat],
     palm_site: int,
+    obj_body: int,
+    tip_sites: wp.array[int],
+    tip_pos_obj: wp.array3d[float],
+    tip_gate: wp.array3d[float],
     weights: wp.array[float],
     palm_pos: wp.array3d[float],
     palm_quat: wp.array3d[float],
@@ -331,7 +392,7 @@ def cost_finish(
     w = wp.tid()
     g = _group(w, gv, nvar)
     _finish_row(w, g, last, valid, inv_nvalid, site_xpos, site_xmat, palm_site, palm_pos, palm_quat,
-                weights, pending, cost, terms)
+                weights, xpos, xquat, obj_body, tip_sites, tip_pos_obj, tip_gate, pending, cost, terms)
     bits = overflow[w] & overflow_mask
     if bits != 0:
         wp.atomic_or(flag, 0, bits)
