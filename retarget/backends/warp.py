@@ -182,6 +182,9 @@ def _array_fields(obj) -> dict[str, wp.array]:
     return out
 
 
+_UNUSED_PREFIXES = ("key_",)
+
+
 def _batchable(cls, name: str) -> bool:
     for f in dataclasses.fields(cls):
         if f.name == name:
@@ -214,6 +217,8 @@ def batched_model(models: Sequence[mujoco.MjModel]) -> tuple[mjw.Model, tuple[st
             vals = [arr.numpy()] + [_array_fields(o)[name].numpy() for o in objs[1:]]
             if all(v.shape == vals[0].shape and np.array_equal(v, vals[0]) for v in vals[1:]):
                 continue
+            if not scope and name.startswith(_UNUSED_PREFIXES):
+                continue  # keyframes: only for resets, never read by a step
             cls = type(objs[0])
             if not _batchable(cls, name) or vals[0].shape[:1] != (1,):
                 raise ConfigError(
