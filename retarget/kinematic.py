@@ -45,7 +45,7 @@ __all__ = [
     "IKResult",
     "IKTargets",
     "IKSolver",
-    "KinematicReference",
+    "IKReference",
     "ObjectProxy",
     "TargetConfig",
     "build_reference",
@@ -75,13 +75,16 @@ class RobotKinematics:
         q_index: (n_joints,) Pinocchio q index of each spec joint (``spec.joint_names`` order).
         tip_radius: (n_tips,) distance [m] from each fingertip site to the fingertip's pad
             surface (the collision radius around the site).
+        palm_face: (point (3,), outward normal (3,)) of the palm's front face (the side the
+            fingers flex to) in the palm frame, or None.
 
     The configuration vector used everywhere here is in **spec joint order**; the class
     scatters it into Pinocchio's q. Not thread-safe (one ``pinocchio.Data``).
     """
 
     def __init__(self, spec: RobotSpec, model: pin.Model, q_index: np.ndarray,
-                 tip_radius: np.ndarray | float = 0.012) -> None:
+                 tip_radius: np.ndarray | float = 0.012,
+                 palm_face: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         self.spec = spec
         self.model = model
         self.data = model.createData()
@@ -105,6 +108,7 @@ class RobotKinematics:
         self.flange_fid = self._frame(spec.flange_site) if spec.flange_site else -1
         tr = np.broadcast_to(np.asarray(tip_radius, dtype=float), (len(self.tip_names),)).copy()
         self.tip_radius = tr
+        self.palm_face = None if palm_face is None else (np.asarray(palm_face[0], float), np.asarray(palm_face[1], float))
         # Pinocchio joint owning each spec joint (a composite joint owns several), for the
         # joint-origin points and the support masks.
         jid_of_q = {}
@@ -139,7 +143,21 @@ class RobotKinematics:
             if gid < 0 or mj.geom_type[gid] != mujoco.mjtGeom.mjGEOM_SPHERE:
                 raise ConfigError(f"RobotKinematics.for_robot: fingertip geom {gname!r} (a sphere) not in {spec.name}")
             radius.append(float(mj.geom_size[gid, 0]))
-        return cls(spec, pm, qi, np.array(radius))
+        # palm front face: the +x face of the palm box, in the palm frame (= the palm body frame)
+        face = None
+        gid = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_GEOM, "palm_box")
+        sid = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SITE, spec.palm_site)
+        if gid >= 0 and mj.geom_type[gid] == mujoco.mjtGeom.mjGEOM_BOX and sid >= 0 and \
+                mj.geom_bodyid[gid] == mj.site_bodyid[sid]:
+            R = np.empty(9)
+            mujoco.mju_quat2Mat(R, mj.geom_quat[gid])
+            R = R.reshape(3, 3)
+            p_body = mj.geom_pos[gid] + R[:, 0] * mj.geom_size[gid, 0]
+            Rs = np.empty(9)
+            mujoco.mju_quat2Mat(Rs, mj.site_quat[sid])
+            Rs = Rs.reshape(3, 3)
+            face = (Rs.T @ (p_body - mj.site_pos[sid]), Rs.T @ R[:, 0])
+        return cls(spec, pm, qi, np.array(radius), palm_face=face)
 
     def _frame(self, name: str) -> int:
         ops = [i for i, f in enumerate(self.model.frames) if f.name == name and f.type == pin.FrameType.OP_FRAME]
@@ -426,12 +444,7 @@ class IKSolver:
         self.lo_hard = kin.lower + config.hard_margin
         self.hi_hard = kin.upper - config.hard_margin
         self.object_proxy = object_proxy
-        # Table points: every joint origin (fingers: table_margin; arm: 3x) + palm + tips.
         hand = ~arm
-        self.jo_table_margin = np.where(hand, config.table_margin, 3.0 * config.table_margin)
-        # Joints whose origin must stay out of the object: finger joints except each
-        # finger's base (inside the palm) — all hand joints, cheap enough.
-        self.obj_joint_idx = np.nonzero(hand)[0]
         self._vcols = kin.q_index  # nq == nv
         # Support masks (spec joint order): which joints move each point.
         def support(joint_id: int) -> np.ndarray:
@@ -444,8 +457,33 @@ class IKSolver:
         fr = kin.model.frames
         self._pt_mask = np.stack([support(fr[kin.palm_fid].parentJoint)]
                                  + [support(fr[f].parentJoint) for f in kin.tip_fids])
-        self._jo_mask = np.stack([support(j) for j in kin.joint_ids])
-        max_rows = 6 + 4 * len(kin.tip_fids) + 1 + kin.n + len(self.obj_joint_idx)
+        # Body points kept above the table and (hand) out of the object: every joint origin,
+        # and the middle of every finger link (between consecutive joint origins, and
+        # between the last joint and the fingertip centre). (pin joint, local offset).
+        model = kin.model
+        pts: list[tuple[int, np.ndarray, bool]] = []
+        seen = set()
+        for i, jid in enumerate(kin.joint_ids):
+            if jid in seen:
+                continue  # a composite joint (floating wrist) owns several spec joints
+            seen.add(jid)
+            pts.append((jid, np.zeros(3), bool(hand[i])))
+        hand_jids = {kin.joint_ids[i] for i in np.nonzero(hand)[0]}
+        for k in range(1, model.njoints):
+            par = int(model.parents[k])
+            if k in hand_jids and par in hand_jids:
+                pts.append((par, 0.5 * np.array(model.jointPlacements[k].translation), True))
+        for f in kin.tip_fids:
+            fr_ = model.frames[f]
+            if fr_.parentJoint in hand_jids:
+                pts.append((int(fr_.parentJoint), 0.5 * np.array(fr_.placement.translation), True))
+        self._bp_joint = [p_[0] for p_ in pts]
+        self._bp_offset = np.array([p_[1] for p_ in pts])
+        self._bp_hand = np.array([p_[2] for p_ in pts])
+        self._jo_mask = np.stack([support(j) for j in self._bp_joint])
+        self.jo_table_margin = np.where(self._bp_hand, config.table_margin, 3.0 * config.table_margin)
+        self.obj_joint_idx = np.nonzero(self._bp_hand)[0]
+        max_rows = 6 + 4 * len(kin.tip_fids) + 1 + len(self._bp_joint) + len(self.obj_joint_idx)
         self._Jbuf = np.zeros((max_rows, n))
         self._rbuf = np.zeros(max_rows)
         self._P = np.zeros((1 + len(kin.tip_fids), 3))
@@ -525,7 +563,10 @@ class IKSolver:
                 m += 1
             # joint origins: exact once per frame, then linear prediction
             if jo is None:
-                jo = np.array([data.oMi[j].translation for j in kin.joint_ids])
+                jo = np.empty((len(self._bp_joint), 3))
+                for i, (j, off) in enumerate(zip(self._bp_joint, self._bp_offset, strict=True)):
+                    M = data.oMi[j]
+                    jo[i] = M.rotation @ off + M.translation
                 if use_obj:
                     ji = self.obj_joint_idx
                     jo0 = jo[ji].copy()
@@ -565,8 +606,8 @@ class IKSolver:
             if smax > 0.02:
                 jo = None  # large step: read the joint origins exactly next iteration
             else:
-                # predicted joint-origin motion: v = Jlin s_m + (Jang s_m) × p, s_m = mask ∘ step
-                S = self._jo_mask * step  # (n_j, n)
+                # predicted body-point motion: v = Jlin s_m + (Jang s_m) × p, s_m = mask ∘ step
+                S = self._jo_mask * step  # (n_points, n)
                 jo = jo + (S @ Jlin.T) - _cross(jo, S @ Jang.T)
         return q, it
 
@@ -800,22 +841,29 @@ class TargetConfig:
         contact_ramp: blend time into / out of a contact [s] (centred on the onset).
         tip_clearance: free fingertip targets keep this clearance [m] from the object
             (on top of the pad radius).
-        palm_clearance: the palm target keeps this distance from the object surface [m].
+        palm_contact_distance: during a grasp (at least two fingertips in demo contact), a
+            palm whose front face is closer than this to the object [m] is moved onto it
+            (power grasp: the palm is the opposing contact); farther palms are left alone.
+        palm_press: the palm face target sits this far inside the surface [m].
+        palm_clearance: outside grasps, the palm face keeps this distance from the object [m].
         table_clearance: every target keeps this height above the table [m] (tips: on
             top of the pad radius; palm: ``IKConfig.palm_table_margin`` + this).
         finger_scale: override of the robot/human finger-length ratio (None: per finger
             from the demo's bone lengths).
     """
 
-    grip_depth: float = 0.0
+    grip_depth: float = 0.02
     contact_ramp: float = 0.2
     tip_clearance: float = 0.003
-    palm_clearance: float = 0.025
+    palm_contact_distance: float = 0.05
+    palm_press: float = 0.0
+    palm_clearance: float = 0.01
     table_clearance: float = 0.002
     finger_scale: float | None = None
 
     def __post_init__(self) -> None:
-        for k in ("grip_depth", "contact_ramp", "tip_clearance", "palm_clearance", "table_clearance"):
+        for k in ("grip_depth", "contact_ramp", "tip_clearance", "palm_contact_distance", "palm_press",
+                  "palm_clearance", "table_clearance"):
             if not getattr(self, k) >= 0:
                 raise ConfigError(f"TargetConfig.{k} must be >= 0, got {getattr(self, k)}")
         if self.finger_scale is not None and not self.finger_scale > 0:
@@ -823,7 +871,7 @@ class TargetConfig:
 
 
 @dataclass(frozen=True, eq=False)
-class KinematicReference:
+class IKReference:
     """The kinematic reference on the sim clock (N rows at ``dt``), robot base frame.
 
     Attributes:
@@ -862,12 +910,52 @@ class KinematicReference:
         return int(self.q.shape[0])
 
 
-def _ramp(flags: np.ndarray, width: int) -> np.ndarray:
-    """Centred moving average (per column) of 0/1 flags over ``width`` rows: a linear ramp
-    of ``width`` rows around each onset/offset."""
+def _nearest_rows(times: np.ndarray, new_times: np.ndarray) -> np.ndarray:
+    """Index of the nearest frame of ``times`` for each of ``new_times``."""
+    idx = np.clip(np.searchsorted(times, new_times, side="left"), 1, len(times) - 1)
+    return np.where(np.abs(new_times - times[idx - 1]) <= np.abs(times[idx] - new_times), idx - 1, idx)
+
+
+def _hold_points(flags: np.ndarray, pts: np.ndarray, nrm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per column, rows outside contact take the point of the nearest contact row (so the
+    blend ramps move toward the point that is about to be / was just touched)."""
+    pts = pts.copy()
+    nrm = nrm.copy()
+    N = flags.shape[0]
+    for k in range(flags.shape[1]):
+        on = np.nonzero(flags[:, k])[0]
+        if on.size == 0:
+            continue
+        j = np.clip(np.searchsorted(on, np.arange(N)), 0, on.size - 1)
+        jl = np.clip(j - 1, 0, on.size - 1)
+        pick = np.where(np.abs(on[jl] - np.arange(N)) < np.abs(on[j] - np.arange(N)), on[jl], on[j])
+        off = ~flags[:, k]
+        pts[off, k] = pts[pick[off], k]
+        nrm[off, k] = nrm[pick[off], k]
+    return pts, nrm
+
+
+def _squeeze_gate(flags: np.ndarray) -> np.ndarray:
+    """(N, n_tips) 0/1: fingertip k squeezes where it is in contact and every fingertip of
+    its grasp (the stretch with >= 2 fingertips in contact) already touches."""
+    f = np.asarray(flags, bool)
+    out = np.zeros(f.shape)
+    for a, b in _runs_bool(f.sum(axis=1) >= 2):
+        tips = np.nonzero(f[a:b].any(axis=0))[0]
+        all_in = f[a:b][:, tips].all(axis=1)
+        for k in tips:
+            out[a:b, k] = (all_in & f[a:b, k]).astype(float)
+    return out
+
+
+def _ramp(flags: np.ndarray, width: int, causal: bool = False) -> np.ndarray:
+    """Moving average (per column) of 0/1 flags over ``width`` rows: a linear ramp of
+    ``width`` rows around each onset/offset (``causal``: starting at the onset)."""
     f = np.asarray(flags, float)
     if width <= 1:
         return f
+    if causal:
+        f = np.concatenate([np.repeat(f[:1], width // 2, axis=0), f[: len(f) - width // 2]], axis=0)
     k = np.ones(width) / width
     pad = width // 2
     out = np.empty_like(f)
@@ -875,6 +963,40 @@ def _ramp(flags: np.ndarray, width: int) -> np.ndarray:
         x = np.concatenate([np.full(pad, f[0, j]), f[:, j], np.full(width - 1 - pad, f[-1, j])])
         out[:, j] = np.convolve(x, k, mode="valid")
     return out
+
+
+def _palm_onto_object(palm_t: np.ndarray, obj: np.ndarray, inv: np.ndarray, sdf, palm_face, flags: np.ndarray,
+                      dt: float, tc: TargetConfig) -> np.ndarray:
+    """Palm targets moved so the palm's front face touches the object during grasps (when
+    it is within ``palm_contact_distance``) and clears it by ``palm_clearance`` otherwise.
+
+    The shift is along the object's surface normal at the face's closest point, ramped in
+    and out with the contact blend, so the fingers wrap around an object pressed to the palm
+    (a power grasp) instead of pushing it away from a palm that floats next to it.
+    """
+    face_p, _face_n = palm_face
+    out = palm_t.copy()
+    w = geo.pose_apply(palm_t, np.broadcast_to(face_p, (len(palm_t), 3)))  # face centre, world
+    loc = geo.pose_apply(inv, w)
+    r = sdf.query(loc)
+    n_w = geo.quat_rotate(obj[:, 3:], r.normal)  # outward object normal, world
+    grasp = (np.asarray(flags).sum(axis=1) >= 2).astype(float)
+    near = np.zeros(len(palm_t))
+    # a grasp pulls the palm on only if its face comes near the object during that grasp
+    for a, b in _runs_bool(grasp > 0):
+        if r.distance[a:b].min() < tc.palm_contact_distance:
+            near[a:b] = 1.0
+    beta = _ramp(near[:, None], int(round(tc.contact_ramp / dt)))[:, 0]
+    # inside a grasp: bring the face to -palm_press; elsewhere: push out to +palm_clearance
+    target = beta * (-tc.palm_press) + (1.0 - beta) * tc.palm_clearance
+    shift = np.where(beta > 0, r.distance - target, np.minimum(r.distance - target, 0.0))
+    out[:, :3] = palm_t[:, :3] - n_w * shift[:, None]
+    return out
+
+
+def _runs_bool(x: np.ndarray) -> list[tuple[int, int]]:
+    d = np.diff(np.concatenate([[0], x.astype(np.int8), [0]]))
+    return list(zip(np.nonzero(d == 1)[0].tolist(), np.nonzero(d == -1)[0].tolist(), strict=True))
 
 
 def human_palm_length(demo) -> np.ndarray | float:
@@ -899,7 +1021,7 @@ def human_finger_lengths(demo) -> np.ndarray:
 def build_reference(demo, kin: RobotKinematics, *, dt: float, contacts=None, sdf=None,
                     object_proxy: ObjectProxy | None = None, ik_config: IKConfig | None = None,
                     target_config: TargetConfig | None = None, q_nominal: np.ndarray | None = None,
-                    q_init: np.ndarray | None = None) -> KinematicReference:
+                    q_init: np.ndarray | None = None) -> IKReference:
     """The kinematic reference of ``demo`` (already in the robot base frame) on the sim clock.
 
     Args:
@@ -907,12 +1029,11 @@ def build_reference(demo, kin: RobotKinematics, *, dt: float, contacts=None, sdf
             (:func:`retarget.placement.transform_demo`), palm-frame wrist poses.
         kin: the robot's :class:`RobotKinematics`.
         dt: sim step [s]; the reference has a row every ``dt`` from 0 to the last frame.
-        contacts: :class:`retarget.contacts.HumanContacts` of the demo (None: no contacts).
+        contacts: :class:`retarget.contacts.RobotContacts` of the demo for this robot's
+            fingertips (:func:`retarget.contacts.robot_grasps`; None: no contacts).
         sdf: :class:`retarget.mesh.MeshSDF` of the object (projects targets out of it).
         object_proxy: convex pieces for the IK's hand-object non-penetration.
     """
-    from retarget.contacts import flags_on_clock, robot_contacts
-
     ik_config = IKConfig() if ik_config is None else ik_config
     tc = TargetConfig() if target_config is None else target_config
     if demo.wrist_frame != "palm":
@@ -934,24 +1055,23 @@ def build_reference(demo, kin: RobotKinematics, *, dt: float, contacts=None, sdf
     if demo.right_keypoints is not None:
         knuck = geo.interpolate_linear(t_demo, demo.right_keypoints[:, list(_HUMAN_KNUCKLE)], times)
     nt = len(kin.tip_names)
+    grip = np.zeros((N, nt))
     if contacts is not None:
-        flags_d, pts, nrm = robot_contacts(contacts, kin.tip_names)
-        flags = flags_on_clock(t_demo, flags_d, times)
+        if tuple(contacts.tip_names) != tuple(kin.tip_names):
+            raise ConfigError(f"build_reference: contacts are for tips {list(contacts.tip_names)}, the robot has "
+                              f"{list(kin.tip_names)}")
+        idx = _nearest_rows(t_demo, times)
+        flags = contacts.flags[idx]
         blend = _ramp(flags, int(round(tc.contact_ramp / dt)))
-        # per-segment contact points (a regrasp gets its own point)
-        from retarget.kinematic import HUMAN_FINGER_OF_TIP as _H
-        seg_pts = np.repeat(pts[None], N, axis=0)
-        seg_nrm = np.repeat(nrm[None], N, axis=0)
-        for seg in contacts.segments:
-            for k, tname in enumerate(kin.tip_names):
-                if contacts.fingers[_H[tname]] == seg.finger:
-                    t0_, t1_ = t_demo[seg.start], t_demo[seg.stop - 1]
-                    # the segment's point holds from its (ramped) start to its end
-                    rows = (times >= t0_ - tc.contact_ramp) & (times <= t1_ + tc.contact_ramp)
-                    seg_pts[rows, k] = seg.point_obj
-                    seg_nrm[rows, k] = seg.normal_obj
-        off = (kin.tip_radius[None, :, None] - tc.grip_depth) * seg_nrm
-        contact_tgt = geo.pose_apply(obj[:, None], seg_pts + off)
+        pts_t = contacts.points_obj[idx]
+        nrm_t = contacts.normals_obj[idx]
+        # hold each contact point through the ramps around its contact
+        pts_t, nrm_t = _hold_points(flags, pts_t, nrm_t)
+        # squeeze only once every fingertip of the grasp touches (no finger pushes alone)
+        grip = _ramp(_squeeze_gate(flags), int(round(tc.contact_ramp / dt)), causal=True) * tc.grip_depth
+        off = (kin.tip_radius[None, :] - grip)[..., None] * nrm_t
+        contact_tgt = geo.pose_apply(obj[:, None], pts_t + off)
+        pts, nrm = contacts.point_obj, contacts.normal_obj
     else:
         flags = np.zeros((N, nt), bool)
         blend = np.zeros((N, nt))
@@ -965,23 +1085,20 @@ def build_reference(demo, kin: RobotKinematics, *, dt: float, contacts=None, sdf
         inv = geo.pose_inverse(obj)
         # fingertips: out of the object by the pad radius (+ clearance when free)
         loc = geo.pose_apply(inv[:, None], tip_t).reshape(-1, 3)
-        need = (kin.tip_radius[None, :] + (1.0 - blend) * tc.tip_clearance - blend * tc.grip_depth).reshape(-1)
+        need = (kin.tip_radius[None, :] + (1.0 - blend) * tc.tip_clearance - grip).reshape(-1)
         r = sdf.query(loc)
         m = r.distance < need
         loc[m] = r.closest[m] + r.normal[m] * need[m, None]
         tip_t = geo.pose_apply(obj[:, None], loc.reshape(N, nt, 3))
-        locp = geo.pose_apply(inv, palm_t[:, :3])
-        r = sdf.query(locp)
-        m = r.distance < tc.palm_clearance
-        locp[m] = r.closest[m] + r.normal[m] * tc.palm_clearance
-        palm_t[:, :3] = geo.pose_apply(obj, locp)
+        if kin.palm_face is not None:
+            palm_t = _palm_onto_object(palm_t, obj, inv, sdf, kin.palm_face, flags, dt, tc)
     table = float(demo.table_height)
     tip_t[..., 2] = np.maximum(tip_t[..., 2], table + kin.tip_radius[None, :] + ik_config.table_margin + tc.table_clearance)
     palm_t[:, 2] = np.maximum(palm_t[:, 2], table + ik_config.palm_table_margin + tc.table_clearance)
     targets = IKTargets(palm=palm_t, tips=tip_t, contact=blend, table_height=table, object_pose=obj)
     solver = IKSolver(kin, ik_config, q_nominal=q_nominal, object_proxy=object_proxy)
     res = solver.solve(targets, q_init=q_init)
-    return KinematicReference(times=times, dt=float(dt), joint_names=kin.names, q=res.q, palm=res.palm,
+    return IKReference(times=times, dt=float(dt), joint_names=kin.names, q=res.q, palm=res.palm,
                               tips=res.tips, palm_target=palm_t, tip_target=tip_t, object_pose=obj,
                               contact_flags=flags.astype(bool), contact_blend=blend,
                               contact_points_obj=pts, contact_normals_obj=nrm,

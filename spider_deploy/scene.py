@@ -24,6 +24,7 @@ import numpy as np
 from spider_deploy.errors import ConfigError
 
 __all__ = [
+    "SCENE_INTEGRATOR",
     "OBJECT_BODY",
     "OBJECT_JOINT",
     "OBJECT_VISUAL_GEOM",
@@ -141,8 +142,17 @@ def _mat_quat(R: np.ndarray) -> np.ndarray:
     return q
 
 
+#: Integrator of scenes with an object. ``implicitfast`` omits the gyroscopic derivative:
+#: a light, anisotropic free object (0.15 kg bottle, inertia 1e-4..4e-4 kg m²) set
+#: spinning by a squeezing grasp diverged with it at dt = 0.01 s (angular velocity 5.7 rad/s
+#: after two steps, then NaN); ``implicit`` stays bounded and costs ~10 % more per step in
+#: batched rollouts (measured on the DexMV mustard scene).
+SCENE_INTEGRATOR = "implicit"
+
+
 def build_scene(robot: str, obj: ObjectSpec | None = None, *, table: TableSpec | None = None,
-                robot_spec: mujoco.MjSpec | None = None, **robot_kw) -> Scene:
+                robot_spec: mujoco.MjSpec | None = None, integrator: str | None = SCENE_INTEGRATOR,
+                **robot_kw) -> Scene:
     """Robot + table (+ object) as one ``MjSpec``.
 
     Args:
@@ -151,6 +161,8 @@ def build_scene(robot: str, obj: ObjectSpec | None = None, *, table: TableSpec |
         table: the table (default: top at z = 0, in front of the robot).
         robot_spec: a robot spec to build on (default: ``robot_mjspec(robot, **robot_kw)``);
             it is modified in place.
+        integrator: ``"implicit"``, ``"implicitfast"``, ``"euler"`` or ``"rk4"`` for a
+            scene with an object (:data:`SCENE_INTEGRATOR`); None keeps the robot model's.
         robot_kw: ``mount``, ``hand_actuation``, ``arm_actuation``, ``timestep``, ``source``.
     """
     from spider_deploy.robots.models import robot_mjspec
@@ -158,6 +170,13 @@ def build_scene(robot: str, obj: ObjectSpec | None = None, *, table: TableSpec |
     table = TableSpec() if table is None else table
     spec = robot_spec if robot_spec is not None else robot_mjspec(robot, **robot_kw)
     spec.modelname = f"{robot}_scene"
+    if obj is not None and integrator is not None:
+        table_ = {"implicit": mujoco.mjtIntegrator.mjINT_IMPLICIT,
+                  "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
+                  "euler": mujoco.mjtIntegrator.mjINT_EULER, "rk4": mujoco.mjtIntegrator.mjINT_RK4}
+        if integrator not in table_:
+            raise ConfigError(f"build_scene: integrator {integrator!r} is not one of {sorted(table_)}")
+        spec.option.integrator = table_[integrator]
     wb = spec.worldbody
     root = _arm_root(spec)
     hx, hy, hz = table.half_size

@@ -1,0 +1,580 @@
+"""Demo → episode: the whole retargeting pipeline, as a library call.
+
+Stages (each reported to the ``progress`` callback as ``("stage", name)``):
+
+1. ``contacts``: human fingertip contacts with the object mesh (:mod:`retarget.contacts`).
+2. ``placement``: the demo's pose on the table in the robot base frame — given, or searched
+   (:mod:`retarget.placement`).
+3. ``scene``: robot + table + object (convex pieces, cached) (:mod:`spider_deploy.scene`).
+4. ``ik``: the kinematic reference on the sim clock (:mod:`retarget.kinematic`); cached as
+   a kinematic-reference file (:mod:`spider_deploy.formats.kinref`) when a path is given.
+5. ``ik_only``: the IK-only baseline — the reference controls executed open loop.
+6. ``optimize``: SPIDER's annealed sampling MPC (:mod:`retarget.optimizer`); its progress
+   events are passed on as ``("optimizer", event)``.
+7. ``feasibility``: replay of the committed controls, checks, and (``refine``) one
+   re-optimization, with stronger contact guidance, from the first stretch where the
+   simulated contacts or the object diverge from the demo; kept only if it is better.
+8. ``export``: the :class:`~spider_deploy.formats.episode.Episode` at the control rate (one
+   row per sim step) with feed-forward torques (Pinocchio RNEA with contact loads) and per-link
+   contact wrenches, and the report dict (:func:`report_keys` lists the required keys).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import pathlib
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from retarget.contacts import (
+    ContactConfig,
+    GraspConfig,
+    HumanContacts,
+    RobotContacts,
+    extract_contacts,
+    robot_grasps,
+)
+from retarget.evaluate import TrackingMetrics, evaluate_tracking
+from retarget.feasibility import (
+    FeasibilityConfig,
+    FeasibilityReport,
+    Replay,
+    check_feasibility,
+    inverse_dynamics,
+    replay,
+)
+from retarget.kinematic import (
+    HandGeometry,
+    IKConfig,
+    IKReference,
+    ObjectProxy,
+    RobotKinematics,
+    TargetConfig,
+    build_reference,
+    hand_targets,
+    human_finger_lengths,
+    human_hand_frames,
+    human_palm_length,
+)
+from retarget.mesh import MeshSDF, convex_decomposition
+from retarget.placement import (
+    Placement,
+    PlacementConfig,
+    auto_placement,
+    load_placement,
+    transform_demo,
+)
+from retarget.problem import RetargetProblem, SimState
+from spider_deploy import __version__
+from spider_deploy import geometry as geo
+from spider_deploy.config import replace as cfg_replace
+from spider_deploy.errors import ConfigError, FormatError
+from spider_deploy.robots.spec import get_robot_spec
+
+__all__ = [
+    "ObjectConfig",
+    "PipelineConfig",
+    "RetargetOutput",
+    "build_problem",
+    "report_keys",
+    "retarget",
+    "truncate_demo",
+]
+
+ProgressFn = Callable[[str, object], None]
+
+#: Keys every report has (the metrics ones also inside ``report["ik_only"]``).
+METRIC_KEYS = ("success_spider", "success_strict", "object_pos_err_mean_m", "object_rot_err_mean_rad",
+               "object_pos_err_final_m", "lift_ratio")
+
+
+def report_keys() -> tuple[str, ...]:
+    """Top-level keys a retarget report always has."""
+    return METRIC_KEYS + ("ik_only", "wall_s", "frames", "frames_per_s", "sim_steps", "sim_steps_per_s",
+                          "backend", "robot", "preset")
+
+
+@dataclass(frozen=True)
+class ObjectConfig:
+    """The demo object in the scene: ``density`` [kg/m³] or total ``mass`` [kg] (mass wins),
+    friction (sliding, torsional, rolling) and the convex decomposition settings."""
+
+    density: float = 1000.0
+    mass: float | None = None
+    friction: tuple[float, float, float] = (1.0, 0.005, 0.0001)
+    convex_threshold: float = 0.05
+    max_hulls: int = 8
+    max_hull_vertices: int = 128
+
+    def __post_init__(self) -> None:
+        if not self.density > 0:
+            raise ConfigError(f"ObjectConfig.density {self.density} kg/m^3 must be > 0")
+        if self.mass is not None and not self.mass > 0:
+            raise ConfigError(f"ObjectConfig.mass {self.mass} kg must be > 0")
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Everything the pipeline needs besides the demo.
+
+    Attributes:
+        robot: robot name; backend: rollout backend name; preset: optimizer preset name;
+        seed: optimizer (and variation) seed; dt: sim step [s].
+        optimizer_overrides: top-level overrides of the preset (e.g. ``{"n_samples": 32}``).
+        duration: only the first ``duration`` seconds of the demo (None: all).
+        refine: re-optimize the first divergent stretch with stronger guidance.
+        refine_guidance: factor on the guidance stiffness and force for the refinement.
+        refine_budget_s: skip the refinement when the run already took longer [s].
+        optimize: False runs only the IK-only baseline (the episode then holds it).
+    """
+
+    robot: str = "franka_allegro"
+    backend: str = "cpu"
+    preset: str = "cpu"
+    seed: int = 0
+    dt: float = 0.01
+    optimizer_overrides: dict = field(default_factory=dict)
+    duration: float | None = None
+    object: ObjectConfig = field(default_factory=ObjectConfig)
+    contacts: ContactConfig = field(default_factory=ContactConfig)
+    grasp: GraspConfig = field(default_factory=GraspConfig)
+    ik: IKConfig = field(default_factory=IKConfig)
+    targets: TargetConfig = field(default_factory=TargetConfig)
+    placement: PlacementConfig = field(default_factory=PlacementConfig)
+    feasibility: FeasibilityConfig = field(default_factory=FeasibilityConfig)
+    refine: bool = True
+    refine_guidance: float = 2.0
+    refine_budget_s: float = 600.0
+    optimize: bool = True
+
+    def __post_init__(self) -> None:
+        get_robot_spec(self.robot)
+        if not self.dt > 0:
+            raise ConfigError(f"PipelineConfig.dt {self.dt} s must be > 0")
+        if self.duration is not None and not self.duration > 0:
+            raise ConfigError(f"PipelineConfig.duration {self.duration} s must be > 0")
+        if self.seed < 0:
+            raise ConfigError(f"PipelineConfig.seed {self.seed} must be >= 0")
+
+    def optimizer_config(self):
+        """The optimizer config: the preset with the seed and overrides applied."""
+        from retarget.config import preset
+
+        cfg = preset(self.preset)
+        changes = dict(self.optimizer_overrides)
+        changes.setdefault("seed", self.seed)
+        cfg = cfg_replace(cfg, **changes)
+        var = cfg_replace(cfg.variations, seed=self.seed)
+        return cfg_replace(cfg, variations=var)
+
+
+@dataclass(frozen=True, eq=False)
+class Prepared:
+    """Everything before the physics optimization (also the IK-only baseline)."""
+
+    demo: object  # Demo in the demo frame (possibly truncated)
+    demo_robot: object  # the same demo in the robot base frame
+    placement: Placement
+    contacts: HumanContacts
+    robot_contacts: RobotContacts
+    kin: RobotKinematics
+    reference: IKReference
+    problem: RetargetProblem
+    scene_info: dict
+    timings: dict
+
+
+@dataclass(frozen=True, eq=False)
+class RetargetOutput:
+    """What :func:`retarget` returns: the episode, the report, and the intermediate records."""
+
+    episode: object  # spider_deploy.formats.episode.Episode
+    report: dict
+    kinref: object  # spider_deploy.formats.kinref.KinematicReference
+    prepared: Prepared
+    result: object | None  # retarget.optimizer.RetargetResult
+    ik_only: Replay
+    final: Replay
+    ik_only_metrics: TrackingMetrics
+    metrics: TrackingMetrics
+    feasibility: FeasibilityReport
+
+
+def truncate_demo(demo, duration: float):
+    """The first ``duration`` seconds of ``demo`` (at least 2 frames)."""
+    n = max(2, min(demo.n_frames, int(math.floor(duration * demo.fps + 1e-9)) + 1))
+    if n == demo.n_frames:
+        return demo
+    kp = None if demo.right_keypoints is None else demo.right_keypoints[:n]
+    return dataclasses.replace(demo, wrist_pose=demo.wrist_pose[:n], fingertips=demo.fingertips[:n],
+                               object_pose=demo.object_pose[:n], right_keypoints=kp)
+
+
+def _stage(progress: ProgressFn | None, name: str, detail: object = None) -> None:
+    if progress is not None:
+        progress("stage", (name, detail))
+
+
+def _site_pose(m: mujoco.MjModel, d: mujoco.MjData, sid: int) -> np.ndarray:
+    q = np.empty(4)
+    mujoco.mju_mat2Quat(q, d.site_xmat[sid])
+    return np.concatenate([d.site_xpos[sid], q])
+
+
+def build_problem(scene_model: mujoco.MjModel, spec: mujoco.MjSpec, ref: IKReference, kin: RobotKinematics,
+                  *, object_body: str, object_joint: str, contact_points_obj: np.ndarray | None,
+                  contact_flags: np.ndarray | None, name: str = "", rows: slice = slice(None),
+                  initial_state: SimState | None = None) -> RetargetProblem:
+    """The :class:`RetargetProblem` of an IK reference (rows ``rows`` of it).
+
+    ``ctrl_ref`` is the IK solution clipped to the actuators' ctrlrange; palm and fingertip
+    references are the reference's forward kinematics (Pinocchio, identical to MuJoCo's).
+    """
+    m = scene_model
+    names = kin.names
+    aid = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in names])
+    if (aid < 0).any():
+        raise ConfigError(f"build_problem: actuators {[n for n, a in zip(names, aid, strict=True) if a < 0]} not in the scene")
+    lo = m.actuator_ctrlrange[aid, 0]
+    hi = m.actuator_ctrlrange[aid, 1]
+    q = ref.q[rows]
+    ctrl = np.clip(q, lo, hi)
+    flags = None if contact_flags is None else np.asarray(contact_flags)[rows]
+    return RetargetProblem(
+        model=m, spec=spec, ctrl_ref=ctrl, qpos_robot_ref=q, object_ref=ref.object_pose[rows],
+        palm_ref=ref.palm[rows], robot_joint_names=names, palm_site_name=kin.spec.palm_site,
+        object_body_name=object_body, object_joint_name=object_joint, tip_site_names=kin.tip_names,
+        tip_ref=ref.tips[rows], contact_flags=flags,
+        contact_points_obj=None if flags is None else contact_points_obj, initial_state=initial_state,
+        dt=float(m.opt.timestep), name=name,
+    )
+
+
+def _kinref_record(ref: IKReference, robot: str, placement: Placement, demo_hash: str, provenance: dict):
+    from spider_deploy.formats import ModelIdentity
+    from spider_deploy.formats.kinref import KinematicReference
+    from spider_deploy.robots.models import model_identity, robot_mjspec
+
+    ident = model_identity(robot_mjspec(robot))
+    res_names = ("palm_pos", "palm_rot") + tuple(f"{t}_pos" for t in ref.tip_names)
+    res = np.concatenate([ref.ik.palm_pos_err[:, None], ref.ik.palm_rot_err[:, None], ref.ik.tip_err], axis=1)
+    return KinematicReference(robot_name=robot, model=ModelIdentity(ident["name"], ident["sha256"]),
+                              joint_names=ref.joint_names, times=ref.times, qpos=ref.q, placement=placement.pose,
+                              demo_hash=demo_hash, residual_names=res_names, ik_residuals=res,
+                              object_pose=ref.object_pose, provenance=json.dumps(provenance, sort_keys=True))
+
+
+def prepare(demo, config: PipelineConfig, *, placement: Placement | str | pathlib.Path | None = None,
+            progress: ProgressFn | None = None) -> Prepared:
+    """Stages 1–4: contacts, placement, scene, IK reference and the problem."""
+    from spider_deploy.scene import OBJECT_BODY, OBJECT_JOINT, ObjectSpec, TableSpec, build_scene
+
+    timings = {}
+    if not demo.has_mesh:
+        raise FormatError("retarget: the demo has no object mesh; the scene needs one")
+    if config.duration is not None:
+        demo = truncate_demo(demo, config.duration)
+    t0 = time.perf_counter()
+    _stage(progress, "contacts")
+    sdf = MeshSDF(demo.object_vertices, demo.object_faces)
+    contacts = extract_contacts(demo, sdf, config.contacts)
+    timings["contacts_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    _stage(progress, "placement")
+    kin = RobotKinematics.for_robot(config.robot)
+    if isinstance(placement, (str, pathlib.Path)):
+        placement = load_placement(placement)
+    if placement is None:
+        geom = HandGeometry.from_kinematics(kin)
+        hf = human_hand_frames(demo.wrist_pose, human_palm_length(demo))
+        knuck = None if demo.right_keypoints is None else demo.right_keypoints[:, [1, 5, 9, 13, 17]]
+        palm_demo, _ = hand_targets(hf, demo.fingertips, geom, knuckles_h=knuck,
+                                    finger_length_h=human_finger_lengths(demo))
+        placement = auto_placement(demo, kin, palm_demo, config.placement)
+    dr = transform_demo(demo, placement)
+    timings["placement_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    _stage(progress, "scene")
+    oc = config.object
+    pieces = convex_decomposition(demo.object_vertices, demo.object_faces, threshold=oc.convex_threshold,
+                                  max_hulls=oc.max_hulls, max_hull_vertices=oc.max_hull_vertices)
+    pose0 = np.array(dr.object_pose[0], float)
+    # never start inside the table: lift the start pose by the collision pieces' penetration
+    low = min(float(geo.pose_apply(pose0, pc.vertices)[:, 2].min()) for pc in pieces)
+    if low < dr.table_height:
+        pose0[2] += dr.table_height - low
+    obj = ObjectSpec.from_mesh(demo.object_name, demo.object_vertices, demo.object_faces, pose0,
+                               density=None if oc.mass is not None else oc.density, mass=oc.mass, pieces=pieces,
+                               friction=tuple(oc.friction))
+    scene = build_scene(config.robot, obj, table=TableSpec(height=float(dr.table_height)), timestep=config.dt)
+    model = scene.compile()
+    timings["scene_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    _stage(progress, "grasp")
+    rc = robot_grasps(demo, contacts, kin.tip_names, sdf, config.grasp, com=obj.com)
+    timings["grasp_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    _stage(progress, "ik")
+    proxy = ObjectProxy.from_pieces(pieces)
+    ref = build_reference(dr, kin, dt=config.dt, contacts=rc, sdf=sdf, object_proxy=proxy,
+                          ik_config=config.ik, target_config=config.targets)
+    timings["ik_s"] = time.perf_counter() - t0
+    # guidance target: where the fingertip site sits when its pad presses the surface
+    pts_site = rc.point_obj + rc.normal_obj * (kin.tip_radius[:, None] - config.targets.grip_depth)
+    st0 = None
+    if low < dr.table_height:
+        q0 = model.qpos0.copy()
+        q0[[model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in kin.names]] = ref.q[0]
+        oa = model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, OBJECT_JOINT)]
+        q0[oa:oa + 7] = pose0
+        st0 = SimState.from_qpos(model, q0, ctrl=np.clip(ref.q[0], *_ctrlrange(model, kin.names)))
+    problem = build_problem(model, scene.spec, ref, kin, object_body=OBJECT_BODY, object_joint=OBJECT_JOINT,
+                            contact_points_obj=pts_site, contact_flags=ref.contact_flags, name=demo.object_name,
+                            initial_state=st0)
+    info = dict(scene.info, n_pieces=len(pieces), start_lift_m=max(0.0, dr.table_height - low))
+    return Prepared(demo=demo, demo_robot=dr, placement=placement, contacts=contacts, robot_contacts=rc, kin=kin,
+                    reference=ref,
+                    problem=problem, scene_info=info, timings=timings)
+
+
+def _ctrlrange(m: mujoco.MjModel, names) -> tuple[np.ndarray, np.ndarray]:
+    aid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in names]
+    return m.actuator_ctrlrange[aid, 0], m.actuator_ctrlrange[aid, 1]
+
+
+def _evaluate(rep: Replay, prep: Prepared) -> TrackingMetrics:
+    dr = prep.demo_robot
+    return evaluate_tracking(rep.times - rep.times[0], rep.object_pose, dr.times, dr.object_pose,
+                             vertices=dr.object_vertices)
+
+
+def _obj_err_sim_clock(rep: Replay, problem: RetargetProblem) -> np.ndarray:
+    return np.linalg.norm(rep.object_pose[:, :3] - problem.object_ref[:, :3], axis=1)
+
+
+def _sub_problem(problem: RetargetProblem, a: int, state: SimState) -> RetargetProblem:
+    rows = slice(a, None)
+    return RetargetProblem(
+        model=problem.model, spec=problem.spec, ctrl_ref=problem.ctrl_ref[rows],
+        qpos_robot_ref=problem.qpos_robot_ref[rows], object_ref=problem.object_ref[rows],
+        palm_ref=problem.palm_ref[rows], robot_joint_names=problem.robot_joint_names,
+        palm_site_name=problem.palm_site_name, object_body_name=problem.object_body_name,
+        object_joint_name=problem.object_joint_name, tip_site_names=problem.tip_site_names,
+        tip_ref=None if problem.tip_ref is None else problem.tip_ref[rows],
+        contact_flags=None if problem.contact_flags is None else problem.contact_flags[rows],
+        contact_points_obj=problem.contact_points_obj, initial_state=state, actuator_names=problem.actuator_names,
+        dt=problem.dt, name=problem.name + f"[{a}:]",
+    )
+
+
+def _state_at(rep: Replay, problem: RetargetProblem, row: int) -> SimState:
+    m = problem.model
+    ctrl = rep.ctrl[row - 1] if row > 0 else problem.ctrl_ref[0]
+    return SimState.from_qpos(m, rep.qpos[row], rep.qvel[row], ctrl=ctrl)
+
+
+def _run_optimizer(problem: RetargetProblem, cfg, backend: str, progress: ProgressFn | None):
+    from retarget.backends import make_backend
+    from retarget.optimizer import optimize
+
+    cb = None if progress is None else (lambda ev: progress("optimizer", ev))
+    with make_backend(backend, problem, cfg) as be:
+        return optimize(problem, cfg, backend=be, progress=cb)
+
+
+def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement | str | pathlib.Path | None = None,
+             kinref_path: str | pathlib.Path | None = None, progress: ProgressFn | None = None,
+             command: str = "") -> RetargetOutput:
+    """Retarget ``demo`` (:class:`spider_deploy.formats.demo.Demo`) to the robot; see the
+    module docstring for the stages. Deterministic for a given config (seed included).
+
+    Args:
+        placement: a :class:`Placement`, a placement file, or None (searched).
+        kinref_path: where to write the kinematic-reference file (None: not written).
+        progress: ``progress(kind, payload)`` with kind ``"stage"`` (payload (name, detail))
+            or ``"optimizer"`` (a :class:`retarget.optimizer.ProgressEvent`).
+        command: the command line, for the provenance record.
+    """
+    from spider_deploy.formats.episode import Episode
+    from spider_deploy.formats.kinref import save_kinref
+    from spider_deploy.robots.models import model_identity, robot_mjspec
+
+    config = PipelineConfig() if config is None else config
+    t_start = time.perf_counter()
+    prep = prepare(demo, config, placement=placement, progress=progress)
+    problem = prep.problem
+    timings = dict(prep.timings)
+    opt_cfg = config.optimizer_config()
+    provenance = {"demo_hash": demo.content_hash, "tool_version": __version__, "preset": config.preset,
+                  "backend": config.backend, "robot": config.robot, "seed": config.seed, "command": command,
+                  "dt": config.dt, "duration": config.duration}
+    kinref = _kinref_record(prep.reference, config.robot, prep.placement, demo.content_hash,
+                            dict(provenance, stage="ik", ik=dataclasses.asdict(config.ik),
+                                 targets=dataclasses.asdict(config.targets)))
+    if kinref_path is not None:
+        save_kinref(kinref, kinref_path)
+
+    t0 = time.perf_counter()
+    _stage(progress, "ik_only")
+    ik_rep = replay(problem, problem.ctrl_ref[:-1])
+    ik_metrics = _evaluate(ik_rep, prep)
+    timings["ik_only_s"] = time.perf_counter() - t0
+
+    result = None
+    sim_steps = 0
+    t_opt = 0.0
+    refinement = {"attempted": False}
+    final_rep, final_metrics = ik_rep, ik_metrics
+    variations = {"names": [], "values": []}
+    if config.optimize:
+        t0 = time.perf_counter()
+        _stage(progress, "optimize")
+        result = _run_optimizer(problem, opt_cfg, config.backend, progress)
+        sim_steps += int(result.rollout_steps)
+        t_opt += time.perf_counter() - t0
+        variations = result.variation_set.to_dict()
+        _stage(progress, "feasibility")
+        final_rep = replay(problem, result.ctrl)
+        final_metrics = _evaluate(final_rep, prep)
+        replay_dev = float(np.abs(final_rep.object_pose[:, :3] - result.object_pose[:, :3]).max())
+        refinement["replay_object_deviation_m"] = replay_dev
+        feas = check_feasibility(final_rep, problem, _torque_limits(prep), _obj_err_sim_clock(final_rep, problem),
+                                 config.feasibility)
+        elapsed = time.perf_counter() - t_start
+        if config.refine and feas.divergent_segments and elapsed < config.refine_budget_s:
+            a_s, b_s = feas.divergent_segments[0]
+            tick_rows = opt_cfg.tick_steps(problem.dt)
+            a = max(0, int(round(a_s / problem.dt)) - tick_rows)
+            if a < problem.n_rows - 2:
+                refinement.update(attempted=True, from_row=a, segment_s=[a_s, b_s])
+                g = opt_cfg.guidance
+                strong = cfg_replace(g, stiffness=g.stiffness * config.refine_guidance,
+                                     max_force=g.max_force * config.refine_guidance,
+                                     release_fraction=min(1.0, g.release_fraction + 0.25))
+                rcfg = cfg_replace(opt_cfg, guidance=strong)
+                t0 = time.perf_counter()
+                _stage(progress, "refine", (a_s, b_s))
+                sub = _sub_problem(problem, a, _state_at(final_rep, problem, a))
+                res2 = _run_optimizer(sub, rcfg, config.backend, progress)
+                sim_steps += int(res2.rollout_steps)
+                t_opt += time.perf_counter() - t0
+                ctrl2 = np.concatenate([result.ctrl[:a], res2.ctrl])
+                rep2 = replay(problem, ctrl2)
+                m2 = _evaluate(rep2, prep)
+                better = _score(m2) < _score(final_metrics)
+                refinement.update(kept=bool(better), before=final_metrics.to_dict(), after=m2.to_dict())
+                if better:
+                    final_rep, final_metrics = rep2, m2
+                    feas = check_feasibility(final_rep, problem, _torque_limits(prep),
+                                             _obj_err_sim_clock(final_rep, problem), config.feasibility)
+        timings["optimize_s"] = t_opt
+    t0 = time.perf_counter()
+    _stage(progress, "export")
+    tau = inverse_dynamics(prep.kin, final_rep.q, final_rep.qd, final_rep.qdd, final_rep.link_forces)
+    feas = check_feasibility(final_rep, problem, _torque_limits(prep), _obj_err_sim_clock(final_rep, problem),
+                             config.feasibility, tau_rnea=tau)
+    wall = time.perf_counter() - t_start
+    report = _report(prep, config, final_metrics, ik_metrics, feas, result, refinement, timings, wall, sim_steps,
+                     t_opt)
+    ident = model_identity(robot_mjspec(config.robot))
+    from spider_deploy.formats import ModelIdentity
+
+    q_t = np.concatenate([final_rep.ctrl, final_rep.ctrl[-1:]])
+    qd_t = np.gradient(q_t, problem.dt, axis=0) if len(q_t) > 1 else np.zeros_like(q_t)
+    dr = prep.demo_robot
+    episode = Episode(
+        dt=problem.dt, times=final_rep.times - final_rep.times[0], joint_names=prep.kin.names, q=q_t, qd=qd_t,
+        tau_ff=tau, object_pose=final_rep.object_pose, tip_names=problem.tip_site_names,
+        tip_contact=final_rep.tip_contact, contact_links=final_rep.contact_links,
+        contact_wrench=final_rep.contact_wrench, robot_name=config.robot,
+        model=ModelIdentity(ident["name"], ident["sha256"]), placement=prep.placement.pose,
+        table_height=float(dr.table_height), provenance=provenance, variations=variations,
+        seeds=np.array(sorted({opt_cfg.seed, opt_cfg.variations.seed}), dtype=np.int64),
+        metrics=_json_safe(report), object_mesh_vertices=dr.object_vertices, object_mesh_faces=dr.object_faces,
+    )
+    timings["export_s"] = time.perf_counter() - t0
+    return RetargetOutput(episode=episode, report=report, kinref=kinref, prepared=prep, result=result,
+                          ik_only=ik_rep, final=final_rep, ik_only_metrics=ik_metrics, metrics=final_metrics,
+                          feasibility=feas)
+
+
+def _score(m: TrackingMetrics) -> float:
+    """Lower is better: the strict rule's quantities, NaN worst."""
+    v = m.object_pos_err_mean_m + 0.1 * m.object_rot_err_mean_rad + 0.5 * m.object_pos_err_final_m
+    return v if math.isfinite(v) else math.inf
+
+
+def _torque_limits(prep: Prepared) -> np.ndarray:
+    return prep.kin.spec.limits()["torque"]
+
+
+def _json_safe(obj):
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        f = float(obj)
+        return f if math.isfinite(f) else None
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.ndarray):
+        return _json_safe(obj.tolist())
+    return obj
+
+
+def _report(prep: Prepared, config: PipelineConfig, metrics: TrackingMetrics, ik: TrackingMetrics,
+            feas: FeasibilityReport, result, refinement: dict, timings: dict, wall: float, sim_steps: int,
+            t_opt: float) -> dict:
+    frames = int(prep.demo.n_frames)
+    ref = prep.reference
+    rep = {
+        **metrics.to_dict(),
+        "ik_only": ik.to_dict(),
+        "wall_s": wall,
+        "frames": frames,
+        "frames_per_s": frames / wall if wall > 0 else None,
+        "sim_steps": int(sim_steps),
+        "sim_steps_per_s": sim_steps / t_opt if t_opt > 0 else None,
+        "backend": config.backend,
+        "robot": config.robot,
+        "preset": config.preset,
+        "seed": config.seed,
+        "optimized": bool(config.optimize),
+        "demo": {"object": prep.demo.object_name, "fps": prep.demo.fps, "duration_s": prep.demo.n_frames / prep.demo.fps,
+                 "hash": prep.demo.content_hash},
+        "placement": prep.placement.to_dict(),
+        "scene": prep.scene_info,
+        "contacts": prep.contacts.summary(),
+        "grasps": list(prep.robot_contacts.grasps),
+        "ik": {
+            "rows": int(ref.n_rows), "frames_per_s": ref.ik.frames_per_s,
+            "palm_pos_err_mean_m": float(ref.ik.palm_pos_err.mean()),
+            "palm_rot_err_mean_rad": float(ref.ik.palm_rot_err.mean()),
+            "tip_err_mean_m": {t: float(v) for t, v in zip(ref.tip_names, ref.ik.tip_err.mean(axis=0), strict=True)},
+            "min_limit_margin_rad": float(ref.ik.min_limit_margin.min()),
+        },
+        "feasibility": feas.to_dict(),
+        "refinement": refinement,
+        "timings_s": timings,
+    }
+    if result is not None:
+        rep["optimizer"] = {
+            "ticks": len(result.ticks),
+            "iterations": int(sum(t.iterations for t in result.ticks)),
+            "early_stops": int(sum(t.early_stop for t in result.ticks)),
+            "overflow_iterations": int(sum(t.overflow_iterations for t in result.ticks)),
+            "config": dataclasses.asdict(result.config),
+        }
+    return _json_safe(rep)
