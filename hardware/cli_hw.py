@@ -191,9 +191,43 @@ def add_dry_run_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--twin-calibration", default=None, metavar="FILE",
                    help="twin dynamics parameters (JSON, spider-twin-dynamics/1)")
     p.add_argument("--hand-on-stop", choices=("hold", "release"), default="hold")
+    p.add_argument("--rrd", default=None, metavar="FILE",
+                   help="Rerun recording of the execution (default: the log's name with .rrd)")
+    p.add_argument("--no-rrd", action="store_true", help="write no Rerun recording")
     _add_preflight_args(p)
     _add_retarget_args(p)
     return p
+
+
+def _execution_views(args: argparse.Namespace, episode: Any, rep: dict) -> None:
+    """The PNG figure next to the report and the Rerun recording of the execution log."""
+    from spider_deploy.formats import load_execlog
+    from spider_deploy.viz.reports import execlog_figure
+
+    log_path = rep.get("log_path")
+    if not log_path or not pathlib.Path(log_path).exists():
+        return
+    log = load_execlog(log_path)
+    png = execlog_figure(pathlib.Path(args.report).with_suffix(".png"), log, episode)
+    rep["figure_path"] = str(png)
+    if not args.no_rrd:
+        from spider_deploy.viz.exec_log import log_execlog
+        from spider_deploy.viz.rr_util import (
+            RecordingTarget,
+            close_recording,
+            make_blueprint,
+            open_recording,
+        )
+
+        rrd = pathlib.Path(args.rrd) if args.rrd else pathlib.Path(log_path).with_suffix(".rrd")
+        names = tuple(log.header.arm_joint_names) + tuple(log.header.hand_joint_names)
+        rec = open_recording("execution", RecordingTarget(path=rrd),
+                             blueprint=make_blueprint("execution", joint_names=names))
+        try:
+            log_execlog(rec, log, episode=episode)
+        finally:
+            close_recording(rec)
+        rep["recording_path"] = str(rrd)
 
 
 def dry_run_main(args: argparse.Namespace) -> int:
@@ -217,6 +251,7 @@ def dry_run_main(args: argparse.Namespace) -> int:
     rep = res.report()
     rep["preflight"] = report.to_dict()
     rep["episode"] = str(args.episode)
+    _execution_views(args, episode, rep)
     _write_json(args.report, rep)
     print(f"dry-run ({'real time' if args.realtime else 'lockstep'}): {rep['stop_reason']}, "
           f"{rep['ticks']} ticks, limit violations {rep['limit_violations']}, "

@@ -58,6 +58,14 @@ def test_dry_run_writes_report_and_log(good, tmp_path, capsys):
     assert rep["log_path"] == str(log) and load_execlog(log).n_ticks == rep["ticks"]
     assert rep["preflight"]["ok"]
     assert "dry-run (lockstep): completed" in capsys.readouterr().out
+    # the PNG next to the report and the Rerun recording beside the log
+    assert rep["figure_path"] == str(report.with_suffix(".png")) and report.with_suffix(".png").stat().st_size > 10_000
+    from spider_deploy.viz.rrd_read import read_rrd
+
+    summary = read_rrd(log.with_suffix(".rrd"))
+    assert rep["recording_path"] == str(log.with_suffix(".rrd"))
+    assert {"episode_time", "wall_clock"} <= summary.timelines and summary.has_blueprint
+    assert summary.under("plots"), sorted(summary.entities)[:20]
 
 
 def test_dry_run_refused_by_preflight(bad, tmp_path):
