@@ -123,14 +123,21 @@ def load_problem(path: str | os.PathLike):
     return prob, ev, json.loads(str(z["meta"]))
 
 
-def prepare_problem(demo_path: str, out: str, *, duration: float | None, shift: float, robot: str) -> None:
+def prepare_problem(demo_path: str, out: str, *, duration: float | None, shift: float, robot: str,
+                    max_hulls: int | None = None, max_hull_vertices: int | None = None) -> None:
     """Workstation step: contacts, placement, scene and IK (the pipeline's stages 1-4)."""
-    from retarget.pipeline import PipelineConfig, prepare
+    import spider_deploy.config as C
+    from retarget.pipeline import ObjectConfig, PipelineConfig, prepare
     from retarget.placement import Placement
     from spider_deploy.formats.demo import load_demo
 
     demo = load_demo(demo_path)
-    cfg = PipelineConfig(robot=robot, duration=duration)
+    obj = ObjectConfig()
+    if max_hulls is not None:
+        obj = C.replace(obj, max_hulls=max_hulls)
+    if max_hull_vertices is not None:
+        obj = C.replace(obj, max_hull_vertices=max_hull_vertices)
+    cfg = PipelineConfig(robot=robot, duration=duration, object=obj)
     t0 = time.perf_counter()
     prep = prepare(demo, cfg)
     if shift:  # a second demo for the batch row: the same demo placed ``shift`` further in y
@@ -140,6 +147,7 @@ def prepare_problem(demo_path: str, out: str, *, duration: float | None, shift: 
     dr = prep.demo_robot
     ev = {"demo_times": dr.times, "demo_object_pose": dr.object_pose, "object_vertices": dr.object_vertices}
     meta = {"demo": os.path.basename(demo_path), "robot": robot, "duration": duration,
+            "max_hulls": obj.max_hulls, "max_hull_vertices": obj.max_hull_vertices,
             "placement_shift_m": shift, "prepare_s": time.perf_counter() - t0, "timings": prep.timings,
             "scene_info": {k: v for k, v in prep.scene_info.items() if isinstance(v, (int, float, str))}}
     path = save_problem(out, prep.problem, ev, meta)
@@ -253,6 +261,31 @@ def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, q
     return rec
 
 
+def _raw_sweep(paths: list[str], nworlds: list[int], device: str | None) -> None:
+    """Raw steps/s of each problem's rollout scene (same buffers as the backend)."""
+    import warp_raw
+
+    from retarget.backends.base import build_rollout_model
+    from retarget.backends.warp import buffer_sizes
+    from retarget.config import preset
+
+    cfg = preset("paper")
+    print("| problem | object pieces (vertices) | worlds | raw steps/s | contacts/world |")
+    print("|---|---|---|---|---|")
+    for path in paths:
+        prob, _, meta = load_problem(path)
+        rm = build_rollout_model(prob, cfg.cost, cfg.guidance)
+        sz = buffer_sizes(rm, prob.palm_site_name)
+        m = rm.model
+        pieces = [int(m.mesh_vertnum[m.geom_dataid[g]]) for g in rm.object_geom_ids
+                  if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and (m.geom_contype[g] or m.geom_conaffinity[g])]
+        for nw in nworlds:
+            r = warp_raw.measure_raw_rate(m, nw, nsteps=320, steps_per_graph=160, device=device,
+                                          nconmax=sz.nconmax, njmax=sz.njmax)
+            print(f"| {os.path.basename(path)} | {len(pieces)} ({'/'.join(map(str, pieces))}) | {nw} | "
+                  f"{r.steps_per_s / 1e6:.2f} M | {r.max_nacon / nw:.1f} |", flush=True)
+
+
 def _fmt_table(recs: list[dict]) -> str:
     hdr = ("| row | worlds | iters | s/iter | opt s/iter | raw steps/s | opt steps/s | util | frames/s | RTF "
            "| obj err mean [cm] | rot err mean [rad] | lift [cm] | success spider / strict |")
@@ -285,6 +318,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     pp.add_argument("--duration", type=float, default=None)
     pp.add_argument("--placement-shift", type=float, default=0.0, help="shift the searched placement in y [m]")
     pp.add_argument("--robot", default="franka_allegro")
+    pp.add_argument("--max-hulls", type=int, default=None, help="object convex pieces (pipeline default 8)")
+    pp.add_argument("--max-hull-vertices", type=int, default=None, help="vertices per piece (default 128)")
+    pw = sub.add_parser("raw", help="GPU machine: raw MuJoCo Warp steps/s of each problem's scene")
+    pw.add_argument("--problem", action="append", required=True)
+    pw.add_argument("--nworld", type=int, nargs="+", default=[1024, 4096])
+    pw.add_argument("--device", default=None)
     pr = sub.add_parser("run", help="GPU machine: run the rows")
     pr.add_argument("--problem", action="append", required=True, help="problem file (repeat for batch16)")
     pr.add_argument("--rows", default="paper,paper16,peer16,wide16,batch16")
@@ -294,7 +333,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     pr.add_argument("--json", default=None, help="append each row's record to this JSON-lines file")
     args = ap.parse_args(argv)
     if args.cmd == "prepare":
-        prepare_problem(args.demo, args.out, duration=args.duration, shift=args.placement_shift, robot=args.robot)
+        prepare_problem(args.demo, args.out, duration=args.duration, shift=args.placement_shift, robot=args.robot,
+                        max_hulls=args.max_hulls, max_hull_vertices=args.max_hull_vertices)
+        return 0
+    if args.cmd == "raw":
+        _raw_sweep(args.problem, args.nworld, args.device)
         return 0
     loaded = [load_problem(p) for p in args.problem]
     problems = [x[0] for x in loaded]
