@@ -4,6 +4,7 @@ Usage::
 
     python benchmarks/cpu_rollout.py [--samples 64 128 256] [--steps 160] [--threads 2]
                                      [--variations 1] [--repeat 3]
+                                     [--cone pyramidal|elliptic] [--impratio 1]
 
 Scene: the project's own ``franka_allegro`` model (primitive collision geometry) at the
 arm's home pose, a table plane and a free 6×6×10 cm box next to the hand, dt 0.01 s.
@@ -30,8 +31,11 @@ from spider_deploy.robots.models import robot_mjspec
 from spider_deploy.robots.spec import get_robot_spec
 
 
-def scene(robot: str = "franka_allegro") -> tuple[mujoco.MjSpec, mujoco.MjModel, np.ndarray]:
+def scene(robot: str = "franka_allegro", cone: str = "pyramidal", impratio: float = 1.0
+          ) -> tuple[mujoco.MjSpec, mujoco.MjModel, np.ndarray]:
     spec = robot_mjspec(robot, timestep=0.01)
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC if cone == "elliptic" else mujoco.mjtCone.mjCONE_PYRAMIDAL
+    spec.option.impratio = impratio
     w = spec.worldbody
     w.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2, 2, 0.1])
     o = w.add_body(name="object", pos=[0.45, 0.0, 0.05])
@@ -41,8 +45,8 @@ def scene(robot: str = "franka_allegro") -> tuple[mujoco.MjSpec, mujoco.MjModel,
     return spec, m, get_robot_spec(robot).home
 
 
-def problem(n_rows: int) -> RetargetProblem:
-    spec, m, home = scene()
+def problem(n_rows: int, cone: str = "pyramidal", impratio: float = 1.0) -> RetargetProblem:
+    spec, m, home = scene(cone=cone, impratio=impratio)
     rs = get_robot_spec("franka_allegro")
     d = mujoco.MjData(m)
     q = np.tile(home, (n_rows, 1))
@@ -100,15 +104,17 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--variations", type=int, default=1)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--cone", choices=["pyramidal", "elliptic"], default="pyramidal")
+    ap.add_argument("--impratio", type=float, default=1.0)
     args = ap.parse_args()
     H = args.steps
-    p = problem(H + 2)
+    p = problem(H + 2, args.cone, args.impratio)
     m = p.model
     state = p.initial_state.physics
     rng = np.random.default_rng(0)
     rs = get_robot_spec("franka_allegro")
     print(f"franka_allegro + box: nq {m.nq}, nv {m.nv}, nu {m.nu}, ngeom {m.ngeom}, dt {m.opt.timestep} s, "
-          f"{args.threads} threads, {H} steps, MuJoCo {mujoco.__version__}")
+          f"{args.threads} threads, {H} steps, {args.cone} cone, impratio {args.impratio}, MuJoCo {mujoco.__version__}")
     print(f"{'samples':>8} {'worlds':>7} {'raw steps/s':>12} {'backend steps/s':>16} {'guided':>10} {'cost share':>11}")
     for S in args.samples:
         u = np.clip(rs.home + 0.05 * rng.standard_normal((S, H, len(rs.joint_names))), *p.ctrl_range)
