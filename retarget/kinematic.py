@@ -338,6 +338,9 @@ class IKConfig:
             (per phase and start, see :meth:`IKSolver.solve_first`); ``first_starts``
             starts for frame 0 (1: only the given one).
         tolerance: stop when the step norm falls below this [rad].
+        body_points: which body points the table/object terms watch: ``"all"`` (every
+            joint origin and finger-link midpoint) or ``"arm"`` (arm joint origins only;
+            for the placement search, which ignores the fingers).
     """
 
     palm_pos_weight: float = 1.0
@@ -355,7 +358,7 @@ class IKConfig:
     hard_margin: float = 0.01
     table_margin: float = 0.01
     palm_table_margin: float = 0.03
-    table_weight: float = 10.0
+    table_weight: float = 30.0
     object_margin: float = 0.012
     object_weight: float = 3.0
     damping: float = 1e-4
@@ -363,6 +366,7 @@ class IKConfig:
     first_iterations: int = 300
     first_starts: int = 4
     tolerance: float = 1e-5
+    body_points: str = "all"
 
     def __post_init__(self) -> None:
         for k, v in self.__dict__.items():
@@ -370,6 +374,8 @@ class IKConfig:
                 raise ConfigError(f"IKConfig.{k} must be >= 0, got {v}")
         if self.iterations < 1 or self.first_iterations < 1:
             raise ConfigError("IKConfig.iterations and first_iterations must be >= 1")
+        if self.body_points not in ("all", "arm"):
+            raise ConfigError(f"IKConfig.body_points {self.body_points!r} must be 'all' or 'arm'")
 
 
 @dataclass(frozen=True, eq=False)
@@ -464,11 +470,11 @@ class IKSolver:
         pts: list[tuple[int, np.ndarray, bool]] = []
         seen = set()
         for i, jid in enumerate(kin.joint_ids):
-            if jid in seen:
+            if jid in seen or (config.body_points == "arm" and hand[i]):
                 continue  # a composite joint (floating wrist) owns several spec joints
             seen.add(jid)
             pts.append((jid, np.zeros(3), bool(hand[i])))
-        hand_jids = {kin.joint_ids[i] for i in np.nonzero(hand)[0]}
+        hand_jids = {kin.joint_ids[i] for i in np.nonzero(hand)[0]} if config.body_points == "all" else set()
         for k in range(1, model.njoints):
             par = int(model.parents[k])
             if k in hand_jids and par in hand_jids:
@@ -481,6 +487,7 @@ class IKSolver:
         self._bp_offset = np.array([p_[1] for p_ in pts])
         self._bp_hand = np.array([p_[2] for p_ in pts])
         self._jo_mask = np.stack([support(j) for j in self._bp_joint])
+        self.max_step = 0.3  # [rad] trust region of one iteration
         self.jo_table_margin = np.where(self._bp_hand, config.table_margin, 3.0 * config.table_margin)
         self.obj_joint_idx = np.nonzero(self._bp_hand)[0]
         max_rows = 6 + 4 * len(kin.tip_fids) + 1 + len(self._bp_joint) + len(self.obj_joint_idx)
@@ -552,16 +559,7 @@ class IKSolver:
                 Jbuf[m:m + 3] = w_tips[k] * JP[1 + k]
                 rbuf[m:m + 3] = w_tips[k] * (P[1 + k] - tips[k])
                 m += 3
-            # table: tips (pad radius + margin), palm
-            for k in np.nonzero(P[1:, 2] < zmin_tip)[0]:
-                Jbuf[m] = wt * JP[1 + k, 2]
-                rbuf[m] = wt * (P[1 + k, 2] - zmin_tip[k])
-                m += 1
-            if P[0, 2] < zmin_palm:
-                Jbuf[m] = wt * JP[0, 2]
-                rbuf[m] = wt * (P[0, 2] - zmin_palm)
-                m += 1
-            # joint origins: exact once per frame, then linear prediction
+            # joint origins and link points: exact once per frame, then linear prediction
             if jo is None:
                 jo = np.empty((len(self._bp_joint), 3))
                 for i, (j, off) in enumerate(zip(self._bp_joint, self._bp_offset, strict=True)):
@@ -572,11 +570,6 @@ class IKSolver:
                     jo0 = jo[ji].copy()
                     d0, nrm = self.object_proxy.distance((jo0 - p_o) @ R_o)
                     nw = nrm @ R_o.T  # world-frame normals
-            for i in np.nonzero(jo[:, 2] < zmin_jo)[0]:
-                # z row of Jlin − [p]× Jang: Jlin_z + p_y Jang_x − p_x Jang_y
-                Jbuf[m] = wt * (Jlin[2] + jo[i, 1] * Jang[0] - jo[i, 0] * Jang[1]) * self._jo_mask[i]
-                rbuf[m] = wt * (jo[i, 2] - zmin_jo[i])
-                m += 1
             if use_obj:
                 d = d0 + np.einsum("ij,ij->i", nw, jo[ji] - jo0)  # linearised half-space distance
                 for m_ in np.nonzero(d < cfg.object_margin)[0]:
@@ -596,7 +589,28 @@ class IKSolver:
             above = q > hi_soft
             H[di] += diag0 + wl * (below | above)
             g += wl * (np.minimum(q - lo_soft, 0.0) + np.maximum(q - hi_soft, 0.0))
-            dq = np.linalg.solve(H, -g)
+            # table: every watched point above its limit (palm, pads, joint origins, links).
+            # Active set: rows for the points below their limit, then for those the step
+            # would push below it, re-solving until the linearised step respects all.
+            Z = np.concatenate([P[:, 2], jo[:, 2]])
+            zlim = np.concatenate([[zmin_palm], zmin_tip, zmin_jo])
+            Jz = np.concatenate([JP[:, 2], (Jlin[2][None] + jo[:, 1, None] * Jang[0][None]
+                                            - jo[:, 0, None] * Jang[1][None]) * self._jo_mask])
+            active = Z < zlim
+            Ht, gt = H, g
+            for _pass in range(3):
+                if active.any():
+                    A = wt * Jz[active]
+                    Ht = H + A.T @ A
+                    gt = g + A.T @ (wt * (Z[active] - zlim[active]))
+                dq = np.linalg.solve(Ht, -gt)
+                new = (Z + Jz @ dq < zlim - 1e-4) & ~active
+                if not new.any():
+                    break
+                active |= new
+            smax_ = float(np.abs(dq).max())
+            if smax_ > self.max_step:  # trust region
+                dq *= self.max_step / smax_
             q_new = np.clip(q + dq, self.lo_hard, self.hi_hard)
             step = q_new - q
             q = q_new

@@ -146,9 +146,12 @@ class PlacementConfig:
         distance: (min, max) distance of the object's start from the base axis [m].
         bearing: (min, max) bearing of the object's start, from the base's +x [rad].
         n_distance, n_bearing, n_yaw: grid sizes (yaw covers the full circle).
-        n_frames: palm-path frames scored per candidate (evenly subsampled).
+        n_frames: palm-path frames scored per candidate in the refinement (evenly
+            subsampled); ``n_frames_coarse`` on the grid.
         margin_target: joint-limit margin [rad] below which a candidate is penalised.
         w_pos [1/m], w_rot [1/rad], w_margin [1/rad], w_manip: score weights.
+        w_center: tie-breaker toward the object straight in front of the robot at
+            ``nominal_distance`` [m] (many placements are equally reachable).
         refine_steps: rounds of local refinement (each halves the steps).
     """
 
@@ -156,14 +159,17 @@ class PlacementConfig:
     distance: tuple[float, float] = (0.40, 0.70)
     bearing: tuple[float, float] = (-0.8, 0.8)
     n_distance: int = 3
-    n_bearing: int = 5
+    n_bearing: int = 3
     n_yaw: int = 8
     n_frames: int = 10
+    n_frames_coarse: int = 5
     margin_target: float = 0.3
     w_pos: float = 20.0
     w_rot: float = 2.0
     w_margin: float = 3.0
     w_manip: float = 5.0
+    w_center: float = 0.05
+    nominal_distance: float = 0.55
     refine_steps: int = 2
 
 
@@ -198,20 +204,26 @@ def auto_placement(demo, kin, palm_targets_demo: np.ndarray, config: PlacementCo
                          demo_table_height=float(demo.table_height), source="auto",
                          score={"note": "floating hand: identity placement"})
     T = palm_targets_demo.shape[0]
-    idx = np.unique(np.linspace(0, T - 1, min(config.n_frames, T)).round().astype(int))
-    path = np.asarray(palm_targets_demo, float)[idx]
+    full = np.asarray(palm_targets_demo, float)
+
+    def frames(n: int) -> np.ndarray:
+        return full[np.unique(np.linspace(0, T - 1, min(n, T)).round().astype(int))]
+
+    coarse_path, fine_path = frames(config.n_frames_coarse), frames(config.n_frames)
     icfg = ik_config or IKConfig(tip_weight=0.0, tip_weight_contact=0.0, smooth_weight=0.0,
-                                 iterations=15, first_iterations=60, first_starts=2, object_weight=0.0)
+                                 iterations=12, first_iterations=40, first_starts=2, object_weight=0.0,
+                                 tolerance=1e-4, body_points="arm")
     solver = IKSolver(kin, icfg)
     arm = kin.arm_mask
     lo, hi = kin.lower[arm], kin.upper[arm]
     pfid = kin.palm_fid
     import pinocchio as pin
 
-    def score(pl: Placement) -> tuple[float, dict]:
+    def score(pl: Placement, path: np.ndarray | None = None, r: float = 0.0, phi: float = 0.0) -> tuple[float, dict]:
+        path = fine_path if path is None else path
         palm = pl.apply_poses(path)
         tips = np.repeat(palm[:, None, :3], len(kin.tip_fids), axis=1)
-        tg = IKTargets(palm=palm, tips=tips, contact=np.zeros((len(idx), len(kin.tip_fids))),
+        tg = IKTargets(palm=palm, tips=tips, contact=np.zeros((len(path), len(kin.tip_fids))),
                        table_height=pl.table_height)
         res = solver.solve(tg)
         margin = float(np.min(np.minimum(res.q[:, arm] - lo, hi - res.q[:, arm])))
@@ -223,7 +235,8 @@ def auto_placement(demo, kin, palm_targets_demo: np.ndarray, config: PlacementCo
         pe, re = float(res.palm_pos_err.max()), float(res.palm_rot_err.max())
         c = config
         s = (c.w_pos * pe + c.w_rot * re + c.w_margin * max(0.0, c.margin_target - margin)
-             - c.w_manip * min(manip, 0.1))
+             - c.w_manip * min(manip, 0.1)
+             + c.w_center * (((r - c.nominal_distance) / 0.1) ** 2 + (phi / max(abs(c.bearing[0]), abs(c.bearing[1]), 1e-3)) ** 2))
         return s, {"palm_pos_err_max_m": pe, "palm_rot_err_max_rad": re, "min_limit_margin_rad": margin,
                    "min_manipulability": manip, "score": s}
 
@@ -237,10 +250,13 @@ def auto_placement(demo, kin, palm_targets_demo: np.ndarray, config: PlacementCo
         for p in ps:
             for y in ys:
                 pl = _candidate_placement(demo, float(r), float(p), float(y), c)
-                s, info = score(pl)
+                s, info = score(pl, coarse_path, float(r), float(p))
                 evaluated += 1
                 if best is None or s < best[0] - 1e-12:
                     best = (s, (float(r), float(p), float(y)), info)
+    # the grid winner, rescored on the finer path, starts the local refinement
+    s, info = score(_candidate_placement(demo, *best[1], c), None, best[1][0], best[1][1])
+    best = (s, best[1], info)
     steps = np.array([
         (rs[1] - rs[0]) / 2 if len(rs) > 1 else 0.05,
         (ps[1] - ps[0]) / 2 if len(ps) > 1 else 0.1,
@@ -258,7 +274,7 @@ def auto_placement(demo, kin, palm_targets_demo: np.ndarray, config: PlacementCo
                     cand[0] = float(np.clip(cand[0], *c.distance))
                     cand[1] = float(np.clip(cand[1], *c.bearing))
                     pl = _candidate_placement(demo, *map(float, cand), c)
-                    s, info = score(pl)
+                    s, info = score(pl, None, float(cand[0]), float(cand[1]))
                     evaluated += 1
                     if s < best[0] - 1e-9:
                         best = (s, tuple(map(float, cand)), info)

@@ -1,0 +1,264 @@
+"""``spider-deploy retarget``: demo → episode, with a progress bar and a summary table.
+
+::
+
+    spider-deploy retarget DEMO -o EPISODE.npz --report REPORT.json \\
+        [--robot franka_allegro|allegro_floating] [--backend cpu|warp] [--preset NAME] [--seed N]
+
+``DEMO`` is a demo file (HOI-npz v1) or ``default`` (the embedded default demo). Besides the
+episode it writes the kinematic-reference file (``--kinref``, default ``EPISODE.kinref.npz``),
+the JSON report (``--report``) and, next to the report, a PNG figure. The placement of the
+demo on the table is searched unless ``--placement FILE`` gives one; the chosen placement is
+written to ``EPISODE.placement.json``.
+
+Exit code: 0 when the retargeted trajectory meets SPIDER's success rule, 1 when it was
+written but does not, 2 when the input was refused (bad file, bad option).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+from dataclasses import dataclass, field
+
+__all__ = ["RetargetFiles", "add_retarget_parser", "retarget_demo_to_files", "retarget_main"]
+
+
+@dataclass
+class RetargetFiles:
+    """What :func:`retarget_demo_to_files` wrote: artifacts by name, and the report."""
+
+    artifacts: dict[str, pathlib.Path] = field(default_factory=dict)
+    report: dict = field(default_factory=dict)
+    output: object | None = None  # retarget.pipeline.RetargetOutput
+
+
+def add_retarget_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the ``retarget`` command to ``subparsers`` and return its parser."""
+    from retarget.config import PRESETS
+    from spider_deploy.robots.spec import robot_names
+
+    p = subparsers.add_parser(
+        "retarget", help="demo -> physically feasible episode (SPIDER)",
+        description="Retarget a human demo to the robot: placement, IK reference (the IK-only "
+        "baseline), SPIDER's annealed sampling with contact guidance and dynamics variations, "
+        "feasibility checks, episode export. Exit 0 when SPIDER's success rule holds, 1 when not.")
+    p.add_argument("demo", help="demo file (HOI-npz v1), or 'default' for the embedded default demo")
+    p.add_argument("-o", "--output", required=True, type=pathlib.Path, help="episode file to write (.npz)")
+    p.add_argument("--report", type=pathlib.Path, help="JSON report to write (a PNG figure goes next to it)")
+    p.add_argument("--robot", default="franka_allegro", choices=[r for r in robot_names()], help="robot (default %(default)s)")
+    p.add_argument("--backend", default="cpu", choices=["cpu", "warp"], help="rollout backend (default %(default)s)")
+    p.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="optimizer preset (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="optimizer and variation seed (default %(default)s)")
+    p.add_argument("--placement", type=pathlib.Path, help="placement file (JSON) instead of the automatic search")
+    p.add_argument("--kinref", type=pathlib.Path, help="kinematic-reference file to write (default EPISODE.kinref.npz)")
+    p.add_argument("--object-density", type=float, help="object density [kg/m^3] (default 1000)")
+    p.add_argument("--object-mass", type=float, help="object mass [kg] (overrides the density)")
+    p.add_argument("--duration", type=float, help="retarget only the first DURATION seconds of the demo")
+    p.add_argument("--ik-only", action="store_true", help="skip the physics optimization (episode = IK-only baseline)")
+    p.add_argument("--no-refine", action="store_true", help="skip the re-optimization of divergent stretches")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
+                   help="pipeline config override, e.g. --set targets.grip_depth=0.015 (repeatable)")
+    p.add_argument("--recording", type=pathlib.Path, help="also write a Rerun recording of the episode (.rrd)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _overrides(items: list[str]) -> dict:
+    from spider_deploy.errors import ConfigError
+
+    out: dict = {}
+    for it in items:
+        if "=" not in it:
+            raise ConfigError(f"--set {it!r}: expected KEY=JSON (e.g. targets.grip_depth=0.015)")
+        key, val = it.split("=", 1)
+        try:
+            v = json.loads(val)
+        except json.JSONDecodeError:
+            v = val
+        d = out
+        parts = key.split(".")
+        for p in parts[:-1]:
+            d = d.setdefault(p, {})
+        d[parts[-1]] = v
+    return out
+
+
+def _load_demo(arg: str, seed: int):
+    if arg == "default":
+        from spider_deploy.demos import make_default_demo
+
+        return make_default_demo(seed=seed)
+    from spider_deploy.formats import load_demo
+
+    return load_demo(arg)
+
+
+class _Progress:
+    """Rich progress bar: stage, tick, iteration and the current best cost."""
+
+    def __init__(self, console) -> None:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self.bar = Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+                            TimeElapsedColumn(), console=console, transient=False)
+        self.task = self.bar.add_task("starting", total=1.0)
+        self.stage = ""
+
+    def __enter__(self):
+        self.bar.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        self.bar.__exit__(*exc)
+
+    def __call__(self, kind: str, payload) -> None:
+        if kind == "stage":
+            name, detail = payload
+            self.stage = name
+            self.bar.update(self.task, description=f"[bold]{name}[/bold]")
+        elif kind == "optimizer":
+            ev = payload
+            frac = (ev.step + (0 if ev.tick_done else (ev.iteration + 1) / max(ev.n_iterations, 1)
+                               * min(ev.n_steps - ev.step, ev.n_steps / ev.n_ticks))) / max(ev.n_steps, 1)
+            self.bar.update(self.task, total=1.0, completed=min(frac, 1.0),
+                            description=f"[bold]{self.stage}[/bold] tick {ev.tick + 1}/{ev.n_ticks} "
+                            f"it {ev.iteration + 1}/{ev.n_iterations} cost {ev.best_score:.4f}"
+                            + (f" guidance {ev.guidance:.2f}" if ev.guidance > 0 else ""))
+
+
+def _summary_table(report: dict):
+    from rich.table import Table
+
+    t = Table(title="retarget summary")
+    t.add_column("metric")
+    t.add_column("optimized", justify="right")
+    t.add_column("IK-only", justify="right")
+    ik = report.get("ik_only", {})
+
+    def fmt(v, unit=""):
+        if v is None:
+            return "-"
+        if isinstance(v, bool):
+            return "yes" if v else "no"
+        return f"{v:.3f}{unit}"
+
+    rows = [("object position error mean", "object_pos_err_mean_m", " m"),
+            ("object position error final", "object_pos_err_final_m", " m"),
+            ("object position error max", "object_pos_err_max_m", " m"),
+            ("object rotation error mean", "object_rot_err_mean_rad", " rad"),
+            ("lift ratio", "lift_ratio", ""),
+            ("success (SPIDER rule)", "success_spider", ""),
+            ("success (strict rule)", "success_strict", "")]
+    for label, key, unit in rows:
+        t.add_row(label, fmt(report.get(key), unit), fmt(ik.get(key), unit))
+    t.add_row("wall time", fmt(report.get("wall_s"), " s"), "")
+    t.add_row("demo frames / s", fmt(report.get("frames_per_s")), "")
+    t.add_row("sim steps / s", fmt(report.get("sim_steps_per_s")), "")
+    feas = report.get("feasibility", {})
+    t.add_row("feasibility checks", "ok" if feas.get("ok") else "see report", "")
+    return t
+
+
+def retarget_demo_to_files(demo: str | pathlib.Path, episode: str | pathlib.Path, *, report: str | pathlib.Path | None = None,
+                           robot: str = "franka_allegro", backend: str = "cpu", preset: str = "cpu", seed: int = 0,
+                           placement: str | pathlib.Path | None = None, kinref: str | pathlib.Path | None = None,
+                           overrides: dict | None = None, recording: str | pathlib.Path | None = None,
+                           progress=None, command: str = "") -> RetargetFiles:
+    """Retarget the demo file ``demo`` (or ``"default"``) and write every artifact.
+
+    Writes the episode, the kinematic-reference file, the placement JSON and (with
+    ``report``) the JSON report and its PNG figure; with ``recording`` a Rerun recording.
+    Returns the artifact paths and the report.
+    """
+    from retarget.pipeline import PipelineConfig, retarget
+    from retarget.placement import save_placement
+    from spider_deploy.config import from_dict
+    from spider_deploy.formats.episode import save_episode
+    from spider_deploy.formats.kinref import save_kinref
+
+    episode = pathlib.Path(episode)
+    cfg_data = {"robot": robot, "backend": backend, "preset": preset, "seed": seed, **(overrides or {})}
+    cfg = from_dict(PipelineConfig, cfg_data)
+    d = _load_demo(str(demo), seed)
+    out = retarget(d, cfg, placement=placement, progress=progress, command=command)
+    files = RetargetFiles(report=out.report, output=out)
+    episode.parent.mkdir(parents=True, exist_ok=True)
+    files.artifacts["episode"] = save_episode(out.episode, episode)
+    kp = pathlib.Path(kinref) if kinref is not None else episode.with_name(episode.stem + ".kinref.npz")
+    files.artifacts["kinematic reference"] = save_kinref(out.kinref, kp)
+    files.artifacts["placement"] = save_placement(out.prepared.placement, episode.with_name(episode.stem + ".placement.json"))
+    if report is not None:
+        rp = pathlib.Path(report)
+        rp.parent.mkdir(parents=True, exist_ok=True)
+        rp.write_text(json.dumps(out.report, indent=2, sort_keys=True))
+        files.artifacts["report"] = rp
+        try:
+            files.artifacts["report figure"] = _figure(out, rp.with_suffix(".png"))
+        except ImportError:  # matplotlib missing: the JSON report is the record
+            pass
+    if recording is not None:
+        from spider_deploy.viz.cli import build_recording
+
+        build_recording(files.artifacts["episode"], pathlib.Path(recording), kind="episode")
+        files.artifacts["recording"] = pathlib.Path(recording)
+    return files
+
+
+def _figure(out, path: pathlib.Path) -> pathlib.Path:
+    import numpy as np
+
+    from spider_deploy import geometry as geo
+    from spider_deploy.viz.reports import retarget_figure
+
+    rep = out.final
+    dr = out.prepared.demo_robot
+    t = rep.times - rep.times[0]
+    ref = geo.interpolate_poses(dr.times, dr.object_pose, t, extrapolate="clamp")
+    pe = np.linalg.norm(rep.object_pose[:, :3] - ref[:, :3], axis=1)
+    re = geo.quat_angle(rep.object_pose[:, 3:], ref[:, 3:])
+    r = out.report
+    ik = r["ik_only"]
+    abl = {"IK-only": {k: ik[k] for k in ("object_pos_err_mean_m", "object_rot_err_mean_rad") if ik.get(k) is not None},
+           "optimized": {k: r[k] for k in ("object_pos_err_mean_m", "object_rot_err_mean_rad") if r.get(k) is not None}}
+    return retarget_figure(path, times=t, object_pos_err=pe, object_rot_err=re, joint_names=out.episode.joint_names,
+                           q_opt=out.episode.q, q_ref=out.prepared.reference.q, ref_times=out.prepared.reference.times,
+                           ablation=abl, title=f"retarget {out.prepared.demo.object_name} -> {r['robot']} "
+                           f"({r['backend']}, {r['preset']})")
+
+
+def retarget_main(args: argparse.Namespace) -> int:
+    """Run the ``retarget`` command; returns the exit code (see the module docstring)."""
+    from rich.console import Console
+
+    overrides = _overrides(args.set)
+    if args.object_density is not None:
+        overrides.setdefault("object", {})["density"] = args.object_density
+    if args.object_mass is not None:
+        overrides.setdefault("object", {})["mass"] = args.object_mass
+    if args.duration is not None:
+        overrides["duration"] = args.duration
+    if args.ik_only:
+        overrides["optimize"] = False
+    if args.no_refine:
+        overrides["refine"] = False
+    console = Console(stderr=True)
+    command = "spider-deploy retarget " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "spider-deploy retarget"
+    t0 = time.perf_counter()
+    kw = dict(report=args.report, robot=args.robot, backend=args.backend, preset=args.preset, seed=args.seed,
+              placement=args.placement, kinref=args.kinref, overrides=overrides, recording=args.recording,
+              command=command)
+    if args.quiet:
+        files = retarget_demo_to_files(args.demo, args.output, **kw)
+    else:
+        with _Progress(console) as prog:
+            files = retarget_demo_to_files(args.demo, args.output, progress=prog, **kw)
+    out = Console()
+    out.print(_summary_table(files.report))
+    for name, path in files.artifacts.items():
+        out.print(f"{name}: {path}")
+    out.print(f"done in {time.perf_counter() - t0:.1f} s")
+    return 0 if files.report.get("success_spider") else 1

@@ -1,0 +1,172 @@
+"""Kinematic reference: Pinocchio kinematics vs MuJoCo, IK accuracy, limits, table, placement."""
+
+from __future__ import annotations
+
+import json
+
+import mujoco
+import numpy as np
+import pytest
+
+from retarget.kinematic import (
+    HandGeometry,
+    IKConfig,
+    IKSolver,
+    IKTargets,
+    RobotKinematics,
+    hand_targets,
+    human_finger_lengths,
+    human_hand_frames,
+    human_palm_length,
+)
+from retarget.placement import (
+    Placement,
+    PlacementConfig,
+    auto_placement,
+    load_placement,
+    save_placement,
+    transform_demo,
+)
+from spider_deploy import geometry as geo
+from spider_deploy.demos.default import make_default_demo
+from spider_deploy.errors import FormatError
+from spider_deploy.robots import models
+
+
+@pytest.fixture(scope="module")
+def kin():
+    return RobotKinematics.for_robot("franka_allegro")
+
+
+@pytest.fixture(scope="module")
+def demo():
+    return make_default_demo(seed=0)
+
+
+def _mj_sites(robot: str, q: np.ndarray, names) -> dict:
+    m = models.load_model(robot)
+    d = mujoco.MjData(m)
+    spec = models.get_robot_spec(robot)
+    for i, n in enumerate(spec.joint_names):
+        d.qpos[m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)]] = q[i]
+    mujoco.mj_forward(m, d)
+    out = {}
+    for n in names:
+        s = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n)
+        quat = np.empty(4)
+        mujoco.mju_mat2Quat(quat, d.site_xmat[s])
+        out[n] = np.concatenate([d.site_xpos[s], quat])
+    return out
+
+
+@pytest.mark.parametrize("robot", ["franka_allegro", "allegro_floating"])
+def test_pinocchio_kinematics_match_mujoco(robot):
+    k = RobotKinematics.for_robot(robot)
+    rng = np.random.default_rng(3)
+    names = (k.spec.palm_site,) + k.tip_names
+    for _ in range(3):
+        q = rng.uniform(k.lower, k.upper)
+        mj = _mj_sites(robot, q, names)
+        palm = k.palm_pose(q)
+        np.testing.assert_allclose(palm[:3], mj[names[0]][:3], atol=1e-6)
+        assert geo.quat_angle(palm[3:], mj[names[0]][3:]) < 1e-5
+        np.testing.assert_allclose(k.tip_positions(q), np.array([mj[n][:3] for n in k.tip_names]), atol=1e-6)
+    assert np.all(k.tip_radius > 0.005)
+    if robot == "franka_allegro":
+        assert k.palm_face is not None and k.palm_face[1] @ np.array([1.0, 0, 0]) > 0.99  # +x out of the palm
+
+
+def test_ik_recovers_reachable_targets(kin):
+    rng = np.random.default_rng(0)
+    solver = IKSolver(kin, IKConfig(table_weight=0.0, object_weight=0.0, first_iterations=400))
+    n_ok = 0
+    for _ in range(4):
+        q_true = kin.clip(kin.spec.home + rng.normal(0, 0.3, kin.n), 0.3)
+        q_true[7:] = kin.clip(rng.uniform(kin.lower, kin.upper), 0.2)[7:]
+        palm = kin.palm_pose(q_true)
+        tips = kin.tip_positions(q_true)
+        tg = IKTargets(palm=palm[None], tips=tips[None], contact=np.zeros((1, 4)), table_height=-1.0)
+        res = solver.solve(tg)
+        assert np.all(res.q >= kin.lower - 1e-9) and np.all(res.q <= kin.upper + 1e-9)
+        if res.palm_pos_err[0] < 1e-3 and res.palm_rot_err[0] < 0.01 and res.tip_err.max() < 3e-3:
+            n_ok += 1
+    assert n_ok >= 3  # cold starts may land in another branch; most must converge
+
+
+def test_ik_tracks_a_smooth_path_with_limits_and_table(kin):
+    """A palm path dipping under the table: the solution stays above it and within limits."""
+    q0 = kin.clip(np.array(kin.spec.home, float), 0.2)
+    palm0 = kin.palm_pose(q0)
+    tips0 = kin.tip_positions(q0)
+    T = 60
+    s = np.linspace(0, 1, T)
+    dz = -0.12 * np.sin(np.pi * s)
+    palm = np.repeat(palm0[None], T, axis=0)
+    palm[:, 0] += 0.10 * s
+    palm[:, 2] += dz
+    tips = tips0[None] + (palm[:, None, :3] - palm0[None, None, :3])
+    low0 = min(tips0[:, 2].min(), palm0[2])
+    table = float(low0 - 0.08)  # the lowest target dives 4 cm under the table at mid-path
+    tg = IKTargets(palm=palm, tips=tips, contact=np.zeros((T, 4)), table_height=table)
+    res = IKSolver(kin).solve(tg)
+    assert np.all(res.q >= kin.lower + 0.01 - 1e-9) and np.all(res.q <= kin.upper - 0.01 + 1e-9)
+    above = low0 + dz > table + 0.05
+    assert above.sum() >= 10
+    assert res.palm_pos_err[above].max() < 5e-3  # accurate where the targets are reachable
+    # fingertip pads above the table everywhere (radius + margin, small tolerance)
+    assert (res.tips[..., 2] - table).min() > kin.tip_radius.max() + 0.005
+    # smooth arm: no jumps between consecutive frames (fingers may curl fast to clear the table)
+    assert np.abs(np.diff(res.q[:, kin.arm_mask], axis=0)).max() < 0.1
+
+
+def test_hand_mapping_and_reference(kin, demo):
+    geom = HandGeometry.from_kinematics(kin)
+    assert geom.finger_length.min() > 0.08  # Allegro fingers are long
+    hf = human_hand_frames(demo.wrist_pose, human_palm_length(demo))
+    np.testing.assert_allclose(hf[:, :3], demo.right_keypoints[:, 9], atol=1e-9)  # origin at middle MCP
+    # hand frame: +y toward the index MCP (from the pinky), +z along the fingers
+    R = geo.quat_to_matrix(hf[0, 3:])
+    spread = demo.right_keypoints[0, 5] - demo.right_keypoints[0, 17]
+    assert R[:, 1] @ spread > 0
+    lengths = human_finger_lengths(demo)
+    palm, tips = hand_targets(hf, demo.fingertips, geom, knuckles_h=demo.right_keypoints[:, [1, 5, 9, 13, 17]],
+                              finger_length_h=lengths)
+    assert palm.shape == (demo.n_frames, 7) and tips.shape == (demo.n_frames, 4, 3)
+    # scaled: robot fingertip targets are farther from the palm than the human's
+    d_h = np.linalg.norm(demo.fingertips[:, 2] - demo.right_keypoints[:, 9], axis=1).mean()
+    d_r = np.linalg.norm(tips[:, 1] - hf[:, :3], axis=1).mean()
+    assert d_r > 1.2 * d_h
+
+
+def test_placement_search_is_deterministic_and_reachable(kin, demo):
+    geom = HandGeometry.from_kinematics(kin)
+    hf = human_hand_frames(demo.wrist_pose, human_palm_length(demo))
+    palm, _ = hand_targets(hf, demo.fingertips, geom, knuckles_h=demo.right_keypoints[:, [1, 5, 9, 13, 17]],
+                           finger_length_h=human_finger_lengths(demo))
+    cfg = PlacementConfig(n_distance=2, n_bearing=2, n_yaw=4, refine_steps=1)
+    p1 = auto_placement(demo, kin, palm, cfg)
+    p2 = auto_placement(demo, kin, palm, cfg)
+    assert p1 == p2
+    sc = p1.score
+    assert sc["palm_pos_err_max_m"] < 0.01 and sc["min_limit_margin_rad"] > 0.1
+    start = p1.apply_points(demo.object_pose[0, :3])
+    assert cfg.distance[0] - 1e-9 <= np.hypot(*start[:2]) <= cfg.distance[1] + 1e-9
+    assert start[2] == pytest.approx(demo.object_pose[0, 2] - demo.table_height + cfg.table_height)
+    dr = transform_demo(demo, p1)
+    np.testing.assert_allclose(dr.object_pose[0, :3], start)
+    assert geo.quat_angle(dr.wrist_pose[:, 3:], p1.apply_poses(demo.wrist_pose)[:, 3:]).max() < 1e-9
+
+
+def test_placement_file_round_trip(tmp_path):
+    p = Placement(yaw=0.3, x=0.5, y=-0.1, table_height=0.02)
+    path = save_placement(p, tmp_path / "placement.json")
+    q = load_placement(path)
+    assert (q.yaw, q.x, q.y, q.table_height) == (p.yaw, p.x, p.y, p.table_height)
+    assert q.source == "manual"
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"format": "spider-deploy/placement/1", "yaw": 0.0, "x": 0, "y": 0, "z": 1}))
+    with pytest.raises(FormatError, match="unknown key"):
+        load_placement(bad)
+    bad.write_text(json.dumps({"yaw": 0.0}))
+    with pytest.raises(FormatError, match="format"):
+        load_placement(bad)

@@ -1,0 +1,126 @@
+"""End to end: a short retarget of the default demo (ci preset), determinism, the CLI, feasibility."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import mujoco
+import numpy as np
+import pytest
+
+from retarget.feasibility import FeasibilityConfig, divergent_segments, inverse_dynamics, replay
+from retarget.pipeline import PipelineConfig, report_keys, retarget, truncate_demo
+from spider_deploy.demos.default import make_default_demo
+from spider_deploy.formats import load_episode, load_kinref, save_episode
+
+
+@pytest.fixture(scope="module")
+def demo():
+    return make_default_demo(seed=0)
+
+
+@pytest.fixture(scope="module")
+def short_run(demo):
+    """~1 s of the default demo (rest and approach) with the ci preset."""
+    cfg = PipelineConfig(preset="ci", duration=1.0, seed=3, refine=False)
+    return retarget(demo, cfg, command="test")
+
+
+def test_short_retarget_writes_a_valid_episode_and_report(short_run, tmp_path):
+    out = short_run
+    r = out.report
+    for k in report_keys():
+        assert k in r, k
+    for k in ("success_spider", "success_strict", "object_pos_err_mean_m", "object_rot_err_mean_rad",
+              "object_pos_err_final_m", "lift_ratio"):
+        assert k in r["ik_only"], k
+    assert r["robot"] == "franka_allegro" and r["backend"] == "cpu" and r["preset"] == "ci"
+    assert r["frames"] == 31 and r["sim_steps"] > 0 and r["wall_s"] > 0
+    # the object rests during the first second: both trajectories keep it in place
+    assert r["object_pos_err_mean_m"] < 0.01 and r["ik_only"]["object_pos_err_mean_m"] < 0.01
+    ep = out.episode
+    assert ep.dt == pytest.approx(0.01)
+    assert ep.q.shape == (101, 23) and ep.joint_names == out.prepared.kin.names
+    assert np.all(np.isfinite(ep.tau_ff))
+    lim = out.prepared.kin.spec.limits()
+    assert np.all(ep.q >= lim["lower"] - 1e-9) and np.all(ep.q <= lim["upper"] + 1e-9)
+    path = save_episode(ep, tmp_path / "ep.npz")
+    back = load_episode(path)
+    np.testing.assert_array_equal(back.q, ep.q)
+    assert json.loads(back.metrics)["frames"] == 31
+    prov = json.loads(back.provenance)
+    assert prov["demo_hash"] == make_default_demo(0).content_hash and prov["command"] == "test"
+    assert truncate_demo(make_default_demo(0), 1.0).n_frames == 31
+    kr = out.kinref
+    assert kr.qpos.shape == (101, 23) and kr.residual_names[:2] == ("palm_pos", "palm_rot")
+    assert kr.residual("palm_pos").max() < 0.02  # the IK follows the human palm during the approach
+
+
+def test_same_seed_same_episode(short_run, demo):
+    cfg = PipelineConfig(preset="ci", duration=1.0, seed=3, refine=False)
+    again = retarget(demo, cfg, placement=short_run.prepared.placement)
+    np.testing.assert_array_equal(again.episode.q, short_run.episode.q)
+    np.testing.assert_array_equal(again.final.object_pose, short_run.final.object_pose)
+
+
+def test_feasibility_replay_wrenches_and_inverse_dynamics(short_run):
+    prep = short_run.prepared
+    pb = prep.problem
+    rep = replay(pb, pb.ctrl_ref[:-1])
+    np.testing.assert_allclose(rep.object_pose, short_run.ik_only.object_pose)  # replay is deterministic
+    assert rep.contact_wrench.shape[0] == pb.n_rows and rep.tip_contact.shape == (pb.n_rows, 4)
+    # at rest (row 0, zero velocity and acceleration) the inverse dynamics is the gravity load:
+    # compare with MuJoCo's bias force of the robot alone (no gravity compensation)
+    from spider_deploy.robots import models
+
+    m = models.load_model("franka_allegro")
+    m.body_gravcomp[:] = 0.0
+    d = mujoco.MjData(m)
+    q = pb.qpos_robot_ref[0]
+    for i, n in enumerate(prep.kin.names):
+        d.qpos[m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)]] = q[i]
+    mujoco.mj_forward(m, d)
+    dofs = [m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in prep.kin.names]
+    tau = inverse_dynamics(prep.kin, q[None], np.zeros((1, 23)), np.zeros((1, 23)))[0]
+    np.testing.assert_allclose(tau, d.qfrc_bias[dofs], atol=1e-3)
+    feas = short_run.feasibility
+    assert feas.penetration_ok and feas.max_penetration_m["robot_object"] < 0.006
+
+
+def test_divergent_segments():
+    N = 100
+    demo = np.zeros((N, 2), bool)
+    demo[20:80] = True
+    sim = demo.copy()
+    sim[40:70, :] = False  # both tips lose the object for 0.3 s
+    err = np.zeros(N)
+    segs = divergent_segments(sim, demo, err, 0.01, FeasibilityConfig(window=0.1, min_segment=0.1))
+    assert len(segs) == 1 and 35 <= segs[0][0] <= 45 and 65 <= segs[0][1] <= 75
+    err[90:] = 0.05  # the object drifts away at the end
+    segs = divergent_segments(demo, demo, err, 0.01, FeasibilityConfig(min_segment=0.05))
+    assert segs == [(90, 100)]
+
+
+def test_cli_writes_every_artifact(tmp_path, short_run):
+    from retarget.cli_retarget import add_retarget_parser, retarget_main
+    from retarget.placement import save_placement
+
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers(dest="command")
+    add_retarget_parser(sub)
+    pl = save_placement(short_run.prepared.placement, tmp_path / "pl.json")
+    ep = tmp_path / "out" / "episode.npz"
+    rp = tmp_path / "out" / "report.json"
+    args = parser.parse_args(["retarget", "default", "-o", str(ep), "--report", str(rp), "--preset", "ci",
+                              "--duration", "0.5", "--placement", str(pl), "--no-refine", "--quiet",
+                              "--set", "targets.grip_depth=0.015"])
+    code = retarget_main(args)
+    rep = json.loads(rp.read_text())
+    assert code == (0 if rep["success_spider"] else 1)
+    assert ep.is_file() and (tmp_path / "out" / "episode.kinref.npz").is_file()
+    assert (tmp_path / "out" / "episode.placement.json").is_file() and rp.with_suffix(".png").is_file()
+    assert load_kinref(tmp_path / "out" / "episode.kinref.npz").robot_name == "franka_allegro"
+    assert rep["frames"] == 16 and rep["preset"] == "ci"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["retarget", "default", "-o", str(ep), "--robot", "nope"])
