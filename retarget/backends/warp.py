@@ -240,11 +240,19 @@ def batched_model(models: Sequence[mujoco.MjModel]) -> tuple[mjw.Model, tuple[st
 
 @dataclasses.dataclass
 class _Group:
+    """One demo of a batch. ``host`` is its own MjData for host-side work (state
+    conversion, contacts and sensors of the nominal execution): demos run in their own
+    threads in :func:`retarget_batch`, and an MjData must never be shared between threads."""
+
     problem: RetargetProblem
     rm: RolloutModel
     committed: SimState | None = None
     window: TickWindow | None = None
     object_free: bool = True
+    host: mujoco.MjData | None = None
+
+    def __post_init__(self) -> None:
+        self.host = mujoco.MjData(self.rm.model)
 
 
 class WarpBatch:
@@ -305,7 +313,6 @@ class WarpBatch:
         self._closed = False
         self._lock = threading.RLock()
         self._mjm = rm.model
-        self._host = mujoco.MjData(self._mjm)
         self._nsig = int(mujoco.mj_stateSize(self._mjm, STATE_SIG))
         self._device = wp.get_device(device)
         self._pinned = self._device.is_cuda
@@ -484,7 +491,7 @@ class WarpBatch:
 
     def _reset(self, g: int, state: SimState) -> None:
         grp = self._groups[g]
-        m, d = self._mjm, self._host
+        m, d = grp.rm.model, grp.host
         state.apply(m, d)
         hist = np.asarray(state.ctrl_history, dtype=float)
         if hist.shape[1] != self.nu:
@@ -682,7 +689,7 @@ class WarpBatch:
 
     def _nominal_trajectory(self, g: int, u: np.ndarray, vecs: np.ndarray) -> NominalTrajectory:
         grp = self._groups[g]
-        rm, m, d = self.rm, self._mjm, self._host
+        rm, m, d = grp.rm, grp.rm.model, grp.host
         h = u.shape[0]
         ns = rm.nstate
         states = np.empty((h, ns))
