@@ -6,8 +6,10 @@
         [--robot franka_allegro|allegro_floating] [--backend cpu|warp] [--preset NAME] [--seed N]
 
 ``DEMO`` is a demo file (HOI-npz v1) or ``default`` (the embedded default demo). Besides the
-episode it writes the kinematic-reference file (``--kinref``, default ``EPISODE.kinref.npz``),
-the JSON report (``--report``) and, next to the report, a PNG figure. The placement of the
+episode it writes the kinematic-reference file (``--kinref``, default ``EPISODE.kinref.npz``);
+when that file already exists and fits the run (same demo, robot model, clock and IK
+settings) it is reused and the IK is skipped. It writes the JSON report (``--report``) and,
+next to the report, a PNG figure. The placement of the
 demo on the table is searched unless ``--placement FILE`` gives one; the chosen placement is
 written to ``EPISODE.placement.json``.
 
@@ -54,7 +56,8 @@ def add_retarget_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="optimizer preset (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="optimizer and variation seed (default %(default)s)")
     p.add_argument("--placement", type=pathlib.Path, help="placement file (JSON) instead of the automatic search")
-    p.add_argument("--kinref", type=pathlib.Path, help="kinematic-reference file to write (default EPISODE.kinref.npz)")
+    p.add_argument("--kinref", type=pathlib.Path,
+                   help="kinematic-reference file: reused when it exists and fits, else written (default EPISODE.kinref.npz)")
     p.add_argument("--object-density", type=float, help="object density [kg/m^3] (default 1000)")
     p.add_argument("--object-mass", type=float, help="object mass [kg] (overrides the density)")
     p.add_argument("--duration", type=float, help="retarget only the first DURATION seconds of the demo")
@@ -174,22 +177,36 @@ def retarget_demo_to_files(demo: str | pathlib.Path, episode: str | pathlib.Path
     ``report``) the JSON report and its PNG figure; with ``recording`` a Rerun recording.
     Returns the artifact paths and the report.
     """
-    from retarget.pipeline import PipelineConfig, retarget
+    from retarget.pipeline import PipelineConfig, kinref_matches, retarget
     from retarget.placement import save_placement
     from spider_deploy.config import from_dict
+    from spider_deploy.errors import FormatError
     from spider_deploy.formats.episode import save_episode
-    from spider_deploy.formats.kinref import save_kinref
+    from spider_deploy.formats.kinref import load_kinref, save_kinref
 
     episode = pathlib.Path(episode)
     cfg_data = {"robot": robot, "backend": backend, "preset": preset, "seed": seed, **(overrides or {})}
     cfg = from_dict(PipelineConfig, cfg_data)
     d = _load_demo(str(demo), seed)
-    out = retarget(d, cfg, placement=placement, progress=progress, command=command)
+    kp = pathlib.Path(kinref) if kinref is not None else episode.with_name(episode.stem + ".kinref.npz")
+    cached = None
+    notes = []
+    if kp.is_file():  # a cached kinematic reference: reuse it when it fits this run
+        try:
+            cached = load_kinref(kp)
+            why = kinref_matches(cached, d, cfg)
+        except FormatError as err:
+            why = str(err)
+        if why is not None:
+            notes.append(f"kinematic reference {kp} not reused: {why}")
+            cached = None
+    out = retarget(d, cfg, placement=None if cached is not None else placement, progress=progress,
+                   command=command, kinref=cached)
     files = RetargetFiles(report=out.report, output=out)
+    files.report["notes"] = notes
     episode.parent.mkdir(parents=True, exist_ok=True)
     files.artifacts["episode"] = save_episode(out.episode, episode)
-    kp = pathlib.Path(kinref) if kinref is not None else episode.with_name(episode.stem + ".kinref.npz")
-    files.artifacts["kinematic reference"] = save_kinref(out.kinref, kp)
+    files.artifacts["kinematic reference"] = kp if cached is not None else save_kinref(out.kinref, kp)
     files.artifacts["placement"] = save_placement(out.prepared.placement, episode.with_name(episode.stem + ".placement.json"))
     if report is not None:
         rp = pathlib.Path(report)
@@ -201,11 +218,33 @@ def retarget_demo_to_files(demo: str | pathlib.Path, episode: str | pathlib.Path
         except ImportError:  # matplotlib missing: the JSON report is the record
             pass
     if recording is not None:
-        from spider_deploy.viz.cli import build_recording
-
-        build_recording(files.artifacts["episode"], pathlib.Path(recording), kind="episode")
-        files.artifacts["recording"] = pathlib.Path(recording)
+        files.artifacts["recording"] = write_retarget_recording(out, pathlib.Path(recording))
     return files
+
+
+def write_retarget_recording(out, path: pathlib.Path) -> pathlib.Path:
+    """Rerun recording of a retargeting run: the scene (static geometry, then body poses),
+    the IK reference vs the optimized joints, the object against the demo, contacts, the
+    cost per step and per iteration / tick (best and mean), and the variations used."""
+    import numpy as np
+
+    from spider_deploy.viz.retarget_log import RetargetRecorder
+
+    ep = out.episode
+    prob = out.prepared.problem
+    ref = out.prepared.reference
+    with RetargetRecorder(path, joint_names=ep.joint_names, model=prob.model, tip_names=ep.tip_names) as rec:
+        rec.log_trajectory(np.asarray(ref.times), np.asarray(ref.q), kind="reference")
+        if out.result is not None:
+            rec.log_result(out.result, target_pose=np.asarray(prob.object_ref))
+            vs = getattr(out.result, "variation_set", None)
+            if vs is not None and getattr(vs, "n", 0):
+                rec.log_variations([{"variation": i, **{k: float(vs.column(k)[i]) for k in vs.names}}
+                                    for i in range(vs.n)])
+        else:
+            rec.log_trajectory(np.asarray(ep.times), np.asarray(ep.q), kind="optimized")
+        rec.log_contact_flags(np.asarray(ep.times), np.asarray(ep.tip_contact), ep.tip_names)
+    return path
 
 
 def _figure(out, path: pathlib.Path) -> pathlib.Path:

@@ -54,6 +54,14 @@ def test_demo_job_writes_every_artifact(tmp_path, monkeypatch):
     assert run.stages[0][1] == "ok"
     for key in ("demo", "demo recording", "episode", "kinematic reference", "pre-flight report"):
         assert run.artifacts[key].is_file(), key
+    # the retargeting recording has the scene, IK vs optimized joints and the optimizer history
+    from spider_deploy.viz.rrd_read import read_rrd
+
+    rr_sum = read_rrd(run.artifacts["recording"])
+    assert {"episode_time", "opt_step", "tick"} <= rr_sum.timelines
+    for ent in ("plots/optimizer/best", "plots/optimizer/mean", "plots/cost/total", "info/variations"):
+        assert rr_sum.under(ent), ent
+    assert rr_sum.under("world/scene") and rr_sum.under("plots/joints")
     rep = json.loads(run.artifacts["pre-flight report"].read_text())
     assert "ok" in rep
     # a failed check stops before the twin; a passed one must lead to a dry-run with a log
