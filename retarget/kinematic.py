@@ -304,7 +304,8 @@ class ObjectProxy:
     def distance(self, points_obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Approximate signed distance (K,) of points (K, 3) (object frame) to the union of
         the pieces, and the outward normal (K, 3) of the closest piece's binding plane."""
-        s = np.einsum("pfi,ki->kpf", self.normals, points_obj) - self.offsets[None]
+        P, F = self.offsets.shape
+        s = (points_obj @ self.normals.reshape(-1, 3).T - self.offsets.reshape(-1)).reshape(-1, P, F)
         j = np.argmax(s, axis=2)  # binding plane per piece
         sp = np.take_along_axis(s, j[..., None], axis=2)[..., 0]  # (K, P)
         p = np.argmin(sp, axis=1)
@@ -572,13 +573,15 @@ class IKSolver:
                     nw = nrm @ R_o.T  # world-frame normals
             if use_obj:
                 d = d0 + np.einsum("ij,ij->i", nw, jo[ji] - jo0)  # linearised half-space distance
-                for m_ in np.nonzero(d < cfg.object_margin)[0]:
-                    i = ji[m_]
-                    nv_ = nw[m_]
+                act = np.nonzero(d < cfg.object_margin)[0]
+                if act.size:
+                    i = ji[act]
+                    nv_ = nw[act]
+                    k_ = act.size
                     # nᵀ (Jlin − [p]× Jang) = nᵀ Jlin − (n × p)ᵀ Jang
-                    Jbuf[m] = cfg.object_weight * (nv_ @ Jlin - _cross(nv_, jo[i]) @ Jang) * self._jo_mask[i]
-                    rbuf[m] = cfg.object_weight * (d[m_] - cfg.object_margin)
-                    m += 1
+                    Jbuf[m:m + k_] = cfg.object_weight * (nv_ @ Jlin - _cross(nv_, jo[i]) @ Jang) * self._jo_mask[i]
+                    rbuf[m:m + k_] = cfg.object_weight * (d[act] - cfg.object_margin)
+                    m += k_
             J = Jbuf[:m]
             r = rbuf[:m]
             H = J.T @ J
@@ -617,8 +620,8 @@ class IKSolver:
             smax = float(np.abs(step).max())
             if smax < cfg.tolerance:
                 break
-            if smax > 0.02:
-                jo = None  # large step: read the joint origins exactly next iteration
+            if smax > 0.05:
+                jo = None  # large step: read the body points exactly next iteration
             else:
                 # predicted body-point motion: v = Jlin s_m + (Jang s_m) × p, s_m = mask ∘ step
                 S = self._jo_mask * step  # (n_points, n)
@@ -1035,7 +1038,7 @@ def human_finger_lengths(demo) -> np.ndarray:
 def build_reference(demo, kin: RobotKinematics, *, dt: float, contacts=None, sdf=None,
                     object_proxy: ObjectProxy | None = None, ik_config: IKConfig | None = None,
                     target_config: TargetConfig | None = None, q_nominal: np.ndarray | None = None,
-                    q_init: np.ndarray | None = None) -> IKReference:
+                    q_init: np.ndarray | None = None, q_override: np.ndarray | None = None) -> IKReference:
     """The kinematic reference of ``demo`` (already in the robot base frame) on the sim clock.
 
     Args:
@@ -1047,6 +1050,8 @@ def build_reference(demo, kin: RobotKinematics, *, dt: float, contacts=None, sdf
             fingertips (:func:`retarget.contacts.robot_grasps`; None: no contacts).
         sdf: :class:`retarget.mesh.MeshSDF` of the object (projects targets out of it).
         object_proxy: convex pieces for the IK's hand-object non-penetration.
+        q_override: (N, n) a cached solution (a kinematic-reference file) used instead of
+            solving; the targets are still built, the diagnostics are of this solution.
     """
     ik_config = IKConfig() if ik_config is None else ik_config
     tc = TargetConfig() if target_config is None else target_config
@@ -1111,7 +1116,12 @@ def build_reference(demo, kin: RobotKinematics, *, dt: float, contacts=None, sdf
     palm_t[:, 2] = np.maximum(palm_t[:, 2], table + ik_config.palm_table_margin + tc.table_clearance)
     targets = IKTargets(palm=palm_t, tips=tip_t, contact=blend, table_height=table, object_pose=obj)
     solver = IKSolver(kin, ik_config, q_nominal=q_nominal, object_proxy=object_proxy)
-    res = solver.solve(targets, q_init=q_init)
+    if q_override is not None:
+        if q_override.shape != (N, kin.n):
+            raise ConfigError(f"build_reference: q_override has shape {q_override.shape}, expected ({N}, {kin.n})")
+        res = solver.evaluate(q_override, targets)
+    else:
+        res = solver.solve(targets, q_init=q_init)
     return IKReference(times=times, dt=float(dt), joint_names=kin.names, q=res.q, palm=res.palm,
                               tips=res.tips, palm_target=palm_t, tip_target=tip_t, object_pose=obj,
                               contact_flags=flags.astype(bool), contact_blend=blend,

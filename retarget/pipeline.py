@@ -84,6 +84,7 @@ __all__ = [
     "build_problem",
     "report_keys",
     "retarget",
+    "kinref_matches",
     "truncate_demo",
 ]
 
@@ -271,8 +272,13 @@ def _kinref_record(ref: IKReference, robot: str, placement: Placement, demo_hash
 
 
 def prepare(demo, config: PipelineConfig, *, placement: Placement | str | pathlib.Path | None = None,
-            progress: ProgressFn | None = None) -> Prepared:
-    """Stages 1–4: contacts, placement, scene, IK reference and the problem."""
+            progress: ProgressFn | None = None, kinref=None) -> Prepared:
+    """Stages 1–4: contacts, placement, scene, IK reference and the problem.
+
+    ``kinref``: a cached :class:`spider_deploy.formats.kinref.KinematicReference` of this demo
+    and robot (checked by :func:`kinref_matches`); its joint trajectory and placement replace
+    the IK solve and the placement search.
+    """
     from spider_deploy.scene import OBJECT_BODY, OBJECT_JOINT, ObjectSpec, TableSpec, build_scene
 
     timings = {}
@@ -291,6 +297,8 @@ def prepare(demo, config: PipelineConfig, *, placement: Placement | str | pathli
     kin = RobotKinematics.for_robot(config.robot)
     if isinstance(placement, (str, pathlib.Path)):
         placement = load_placement(placement)
+    if kinref is not None:
+        placement = _placement_of_kinref(kinref, demo)
     if placement is None:
         geom = HandGeometry.from_kinematics(kin)
         hf = human_hand_frames(demo.wrist_pose, human_palm_length(demo))
@@ -326,7 +334,8 @@ def prepare(demo, config: PipelineConfig, *, placement: Placement | str | pathli
     _stage(progress, "ik")
     proxy = ObjectProxy.from_pieces(pieces)
     ref = build_reference(dr, kin, dt=config.dt, contacts=rc, sdf=sdf, object_proxy=proxy,
-                          ik_config=config.ik, target_config=config.targets)
+                          ik_config=config.ik, target_config=config.targets, q_override=None if kinref is None
+                          else np.asarray(kinref.qpos, float))
     timings["ik_s"] = time.perf_counter() - t0
     # guidance target: where the fingertip site sits when its pad presses the surface
     pts_site = rc.point_obj + rc.normal_obj * (kin.tip_radius[:, None] - config.targets.grip_depth)
@@ -344,6 +353,45 @@ def prepare(demo, config: PipelineConfig, *, placement: Placement | str | pathli
     return Prepared(demo=demo, demo_robot=dr, placement=placement, contacts=contacts, robot_contacts=rc, kin=kin,
                     reference=ref,
                     problem=problem, scene_info=info, timings=timings)
+
+
+def kinref_matches(kinref, demo, config: PipelineConfig) -> str | None:
+    """None when the cached kinematic reference fits ``demo`` and ``config`` (same demo
+    hash, robot, model and sim clock); otherwise the reason it does not."""
+    from spider_deploy.robots.models import model_identity, robot_mjspec
+
+    d = truncate_demo(demo, config.duration) if config.duration is not None else demo
+    if kinref.demo_hash != demo.content_hash:
+        return f"demo hash {kinref.demo_hash[:12]} is not this demo's ({demo.content_hash[:12]})"
+    if kinref.robot_name != config.robot:
+        return f"robot {kinref.robot_name!r} is not {config.robot!r}"
+    ident = model_identity(robot_mjspec(config.robot))
+    if kinref.model.sha256 != ident["sha256"]:
+        return f"robot model sha256 {kinref.model.sha256[:12]} is not the current model's ({ident['sha256'][:12]})"
+    times = geo.resample_times(0.0, float(d.times[-1]), config.dt)
+    if kinref.n_frames != times.size or np.abs(kinref.times - times).max() > 1e-9:
+        return f"clock of {kinref.n_frames} rows does not match the {times.size}-row sim clock at dt {config.dt}"
+    try:
+        prov = json.loads(kinref.provenance)
+    except json.JSONDecodeError:
+        return "provenance is not JSON"
+    if prov.get("ik") != dataclasses.asdict(config.ik) or prov.get("targets") != dataclasses.asdict(config.targets):
+        return "IK or target settings differ"
+    return None
+
+
+def _placement_of_kinref(kinref, demo) -> Placement:
+    pl = np.asarray(kinref.placement, float)
+    yaw = 2.0 * math.atan2(pl[6], pl[3])
+    if abs(pl[4]) > 1e-9 or abs(pl[5]) > 1e-9:
+        raise FormatError("kinematic reference: its placement is not a rotation about +z")
+    try:
+        prov = json.loads(kinref.provenance)
+        table = float(prov["placement"]["table_height"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+        table = float(pl[2] + demo.table_height)
+    return Placement(yaw=yaw, x=float(pl[0]), y=float(pl[1]), table_height=table,
+                     demo_table_height=float(demo.table_height), source="file")
 
 
 def _ctrlrange(m: mujoco.MjModel, names) -> tuple[np.ndarray, np.ndarray]:
@@ -393,13 +441,15 @@ def _run_optimizer(problem: RetargetProblem, cfg, backend: str, progress: Progre
 
 def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement | str | pathlib.Path | None = None,
              kinref_path: str | pathlib.Path | None = None, progress: ProgressFn | None = None,
-             command: str = "") -> RetargetOutput:
+             command: str = "", kinref=None) -> RetargetOutput:
     """Retarget ``demo`` (:class:`spider_deploy.formats.demo.Demo`) to the robot; see the
     module docstring for the stages. Deterministic for a given config (seed included).
 
     Args:
         placement: a :class:`Placement`, a placement file, or None (searched).
         kinref_path: where to write the kinematic-reference file (None: not written).
+        kinref: a cached kinematic reference to reuse instead of the IK (must match, see
+            :func:`kinref_matches`; :class:`ConfigError` otherwise).
         progress: ``progress(kind, payload)`` with kind ``"stage"`` (payload (name, detail))
             or ``"optimizer"`` (a :class:`retarget.optimizer.ProgressEvent`).
         command: the command line, for the provenance record.
@@ -410,16 +460,22 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
 
     config = PipelineConfig() if config is None else config
     t_start = time.perf_counter()
-    prep = prepare(demo, config, placement=placement, progress=progress)
+    if kinref is not None:
+        why = kinref_matches(kinref, demo, config)
+        if why is not None:
+            raise ConfigError(f"the kinematic reference does not fit this run: {why}")
+    prep = prepare(demo, config, placement=placement, progress=progress, kinref=kinref)
     problem = prep.problem
     timings = dict(prep.timings)
     opt_cfg = config.optimizer_config()
     provenance = {"demo_hash": demo.content_hash, "tool_version": __version__, "preset": config.preset,
                   "backend": config.backend, "robot": config.robot, "seed": config.seed, "command": command,
                   "dt": config.dt, "duration": config.duration}
+    cached = kinref is not None
     kinref = _kinref_record(prep.reference, config.robot, prep.placement, demo.content_hash,
                             dict(provenance, stage="ik", ik=dataclasses.asdict(config.ik),
-                                 targets=dataclasses.asdict(config.targets)))
+                                 targets=dataclasses.asdict(config.targets), placement=prep.placement.to_dict()))
+    timings["ik_cached"] = cached
     if kinref_path is not None:
         save_kinref(kinref, kinref_path)
 

@@ -113,7 +113,7 @@ def test_cli_writes_every_artifact(tmp_path, short_run):
     ep = tmp_path / "out" / "episode.npz"
     rp = tmp_path / "out" / "report.json"
     args = parser.parse_args(["retarget", "default", "-o", str(ep), "--report", str(rp), "--preset", "ci",
-                              "--duration", "0.5", "--placement", str(pl), "--no-refine", "--quiet",
+                              "--duration", "0.3", "--placement", str(pl), "--no-refine", "--quiet",
                               "--set", "targets.grip_depth=0.015"])
     code = retarget_main(args)
     rep = json.loads(rp.read_text())
@@ -121,6 +121,13 @@ def test_cli_writes_every_artifact(tmp_path, short_run):
     assert ep.is_file() and (tmp_path / "out" / "episode.kinref.npz").is_file()
     assert (tmp_path / "out" / "episode.placement.json").is_file() and rp.with_suffix(".png").is_file()
     assert load_kinref(tmp_path / "out" / "episode.kinref.npz").robot_name == "franka_allegro"
-    assert rep["frames"] == 16 and rep["preset"] == "ci"
+    assert rep["frames"] == 10 and rep["preset"] == "ci"
+    assert rep["timings_s"]["ik_cached"] is False
+    # a second run reuses the cached kinematic reference (same demo, model, clock, settings)
+    q1 = load_episode(ep).q
+    code2 = retarget_main(args)
+    rep2 = json.loads(rp.read_text())
+    assert rep2["timings_s"]["ik_cached"] is True and code2 == code
+    np.testing.assert_allclose(load_episode(ep).q, q1, atol=1e-12)  # the same episode from the cache
     with pytest.raises(SystemExit):
         parser.parse_args(["retarget", "default", "-o", str(ep), "--robot", "nope"])
