@@ -26,7 +26,10 @@ Per iteration ``i`` of a tick (``N`` = ``max_iterations``):
 
 The committed plan is the best guidance-free candidate of the tick: per guidance-free
 iteration the candidate is the mean (sample 0) unless a sample beats it by at least
-``tolerance`` (then that sample). Preferring the evaluated mean keeps the executed
+``tolerance`` (then that sample). In guidance-free iterations the last sample slot holds
+the incumbent (the best guidance-free plan so far; at first the tick's incoming plan),
+so the commitment is never worse than the incoming plan even when the guided iterations
+led the mean astray. Preferring the evaluated mean keeps the executed
 controls free of single-sample noise; evaluating every candidate guidance-free keeps
 the commitment honest (never worse than the incoming plan under guidance-free physics).
 """
@@ -422,7 +425,7 @@ def _optimize(problem, cfg, backend, progress, tail) -> RetargetResult:
         window = problem.window(start, H)
         backend.set_tick(window)
         mean = np.clip(plan, lo, hi)
-        best_u, best_score, best_terms = mean.copy(), np.inf, {}
+        best_u, best_score, best_terms = mean.copy(), np.inf, {}  # best_u: incumbent
         mean_hist, best_hist, g_hist = [], [], []
         early = False
         it = 0
@@ -431,6 +434,10 @@ def _optimize(problem, cfg, backend, progress, tail) -> RetargetResult:
             g = curriculum(cfg.guidance, it, N_iter) if guided else 0.0
             sigma = sk[:, None] * cj[None, :] * gi[it]
             U = sample_controls(rng, mean, sigma, interp, S, n_exp, cfg.noise.exploit_scale, lo, hi)
+            if g == 0.0 and S >= 3:
+                # incumbent: the best guidance-free plan so far (at first: the incoming plan,
+                # which guided iterations never scored without guidance) takes the last slot
+                U[-1] = best_u
             res = backend.rollout(U, guidance_scale=g, terms=(g == 0.0))
             rollout_steps += S * V * H
             n_overflow += int(res.overflow)
