@@ -158,14 +158,14 @@ def test_object_array_is_refused_and_never_executed(dexmv_entries, tmp_path):
     entries = dict(dexmv_entries)
     entries["fps"] = np.array([_Evil(str(marker))], dtype=object)
     path = tmp_path / "dexmv.npz"
-    np.savez(path, allow_pickle=True, **entries)
+    np.savez(path, **entries)  # numpy pickles object arrays when writing (its default)
     with pytest.raises(FormatError, match=r"dexmv\.npz: field 'fps' is an object array"):
         load_demo(path)
     assert not marker.exists()
     # an object array under an unknown key is ignored (never loaded), not executed
     entries = dict(dexmv_entries)
     entries["future_field"] = np.array([_Evil(str(marker))], dtype=object)
-    np.savez(path, allow_pickle=True, **entries)
+    np.savez(path, **entries)  # numpy pickles object arrays when writing (its default)
     d = load_demo(path)
     assert d.n_frames == 122
     assert not marker.exists()
