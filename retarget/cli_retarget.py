@@ -58,7 +58,7 @@ def add_retarget_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--placement", type=pathlib.Path, help="placement file (JSON) instead of the automatic search")
     p.add_argument("--kinref", type=pathlib.Path,
                    help="kinematic-reference file: reused when it exists and fits, else written (default EPISODE.kinref.npz)")
-    p.add_argument("--object-density", type=float, help="object density [kg/m^3] (default 1000)")
+    p.add_argument("--object-density", type=float, help="object density [kg/m^3] (default 500)")
     p.add_argument("--object-mass", type=float, help="object mass [kg] (overrides the density)")
     p.add_argument("--duration", type=float, help="retarget only the first DURATION seconds of the demo")
     p.add_argument("--ik-only", action="store_true", help="skip the physics optimization (episode = IK-only baseline)")

@@ -104,9 +104,16 @@ def report_keys() -> tuple[str, ...]:
 @dataclass(frozen=True)
 class ObjectConfig:
     """The demo object in the scene: ``density`` [kg/m³] or total ``mass`` [kg] (mass wins),
-    friction (sliding, torsional, rolling) and the convex decomposition settings."""
+    friction (sliding, torsional, rolling) and the convex decomposition settings.
 
-    density: float = 1000.0
+    Demo files carry no mass. The default density, 500 kg/m³ (a half-full container: the
+    DexMV mustard bottle 0.31 kg, the default demo's box 0.15 kg), is chosen for the hand:
+    with the public driver's PWM caps the modelled Allegro presses 1.5–3 N per fingertip, and
+    a full YCB bottle (1000 kg/m³, 0.61 kg) then slips out of a fingertip grasp in most
+    rollouts. Give ``mass`` when the real object's mass is known.
+    """
+
+    density: float = 500.0
     mass: float | None = None
     friction: tuple[float, float, float] = (1.0, 0.005, 0.0001)
     convex_threshold: float = 0.05
