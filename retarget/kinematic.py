@@ -1116,6 +1116,14 @@ def build_reference(demo, kin: RobotKinematics, *, dt: float, contacts=None, sdf
     palm_t[:, 2] = np.maximum(palm_t[:, 2], table + ik_config.palm_table_margin + tc.table_clearance)
     targets = IKTargets(palm=palm_t, tips=tip_t, contact=blend, table_height=table, object_pose=obj)
     solver = IKSolver(kin, ik_config, q_nominal=q_nominal, object_proxy=object_proxy)
+    if q_init is None and kin.spec.wrist_joints:
+        # floating hand: the virtual wrist coordinates of the first palm target, analytically
+        from spider_deploy.robots.models import palm_pose_to_wrist_qpos
+
+        q_init = kin.clip(np.asarray(kin.spec.home, float))
+        wi = kin.index([j.name for j in kin.spec.wrist_joints])
+        q_init[wi] = palm_pose_to_wrist_qpos(palm_t[0, :3], palm_t[0, 3:], reference=q_init[wi])
+        q_init = kin.clip(q_init, ik_config.hard_margin)
     if q_override is not None:
         if q_override.shape != (N, kin.n):
             raise ConfigError(f"build_reference: q_override has shape {q_override.shape}, expected ({N}, {kin.n})")

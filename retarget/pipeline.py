@@ -12,7 +12,7 @@ Stages (each reported to the ``progress`` callback as ``("stage", name)``):
 6. ``optimize``: SPIDER's annealed sampling MPC (:mod:`retarget.optimizer`); its progress
    events are passed on as ``("optimizer", event)``.
 7. ``feasibility``: replay of the committed controls, checks, and (``refine``) one
-   re-optimization, with stronger contact guidance, from the first stretch where the
+   re-optimization, with stronger contact guidance, of the first stretch where the
    simulated contacts or the object diverge from the demo; kept only if it is better.
 8. ``export``: the :class:`~spider_deploy.formats.episode.Episode` at the control rate (one
    row per sim step) with feed-forward torques (Pinocchio RNEA with contact loads) and per-link
@@ -136,9 +136,13 @@ class PipelineConfig:
         seed: optimizer (and variation) seed; dt: sim step [s].
         optimizer_overrides: top-level overrides of the preset (e.g. ``{"n_samples": 32}``).
         duration: only the first ``duration`` seconds of the demo (None: all).
-        refine: re-optimize the first divergent stretch with stronger guidance.
-        refine_guidance: factor on the guidance stiffness and force for the refinement.
-        refine_budget_s: skip the refinement when the run already took longer [s].
+        refine: re-optimize the first divergent stretch (from one tick before it to two
+            ticks after it) with stronger guidance; kept only when the whole trajectory
+            then evaluates better.
+        refine_guidance: factor on the guidance force (and stiffness) for the refinement;
+            its release also comes a quarter of the iterations later.
+        refine_budget_s: skip the refinement when the run so far plus its estimated cost
+            would exceed this [s].
         optimize: False runs only the IK-only baseline (the episode then holds it).
     """
 
@@ -158,7 +162,7 @@ class PipelineConfig:
     feasibility: FeasibilityConfig = field(default_factory=FeasibilityConfig)
     refine: bool = True
     refine_guidance: float = 2.0
-    refine_budget_s: float = 600.0
+    refine_budget_s: float = 240.0
     optimize: bool = True
 
     def __post_init__(self) -> None:
@@ -416,8 +420,9 @@ def _obj_err_sim_clock(rep: Replay, problem: RetargetProblem) -> np.ndarray:
     return np.linalg.norm(rep.object_pose[:, :3] - problem.object_ref[:, :3], axis=1)
 
 
-def _sub_problem(problem: RetargetProblem, a: int, state: SimState) -> RetargetProblem:
-    rows = slice(a, None)
+def _sub_problem(problem: RetargetProblem, a: int, e: int, state: SimState) -> RetargetProblem:
+    """Rows ``a .. e - 1`` of ``problem``, starting from ``state``."""
+    rows = slice(a, e)
     return RetargetProblem(
         model=problem.model, spec=problem.spec, ctrl_ref=problem.ctrl_ref[rows],
         qpos_robot_ref=problem.qpos_robot_ref[rows], object_ref=problem.object_ref[rows],
@@ -427,7 +432,7 @@ def _sub_problem(problem: RetargetProblem, a: int, state: SimState) -> RetargetP
         tip_ref=None if problem.tip_ref is None else problem.tip_ref[rows],
         contact_flags=None if problem.contact_flags is None else problem.contact_flags[rows],
         contact_points_obj=problem.contact_points_obj, initial_state=state, actuator_names=problem.actuator_names,
-        dt=problem.dt, name=problem.name + f"[{a}:]",
+        dt=problem.dt, name=problem.name + f"[{a}:{e}]",
     )
 
 
@@ -513,32 +518,36 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
         feas = check_feasibility(final_rep, problem, _torque_limits(prep), _obj_err_sim_clock(final_rep, problem),
                                  config.feasibility)
         elapsed = time.perf_counter() - t_start
-        if config.refine and feas.divergent_segments and elapsed < config.refine_budget_s:
+        if config.refine and feas.divergent_segments:
             a_s, b_s = feas.divergent_segments[0]
             tick_rows = opt_cfg.tick_steps(problem.dt)
             a = max(0, int(round(a_s / problem.dt)) - tick_rows)
-            if a < problem.n_rows - 2:
-                refinement.update(attempted=True, from_row=a, segment_s=[a_s, b_s])
+            e = min(problem.n_rows, int(round(b_s / problem.dt)) + 2 * tick_rows)
+            # the refinement costs about its share of the first optimization
+            estimate = t_opt * (e - a) / max(problem.n_rows, 1)
+            refinement.update(segment_s=[a_s, b_s], rows=[a, e], estimate_s=estimate)
+            if a < e - 2 and elapsed + estimate <= config.refine_budget_s:
+                refinement.update(attempted=True)
                 g = opt_cfg.guidance
-                strong = cfg_replace(g, stiffness=g.stiffness * config.refine_guidance,
-                                     max_force=g.max_force * config.refine_guidance,
-                                     release_fraction=min(1.0, g.release_fraction + 0.25))
+                k = config.refine_guidance
+                strong = cfg_replace(g, force_weight_ratio=g.force_weight_ratio * k, stiffness=g.stiffness * k,
+                                     max_force=g.max_force * k, release_fraction=min(1.0, g.release_fraction + 0.25))
                 rcfg = cfg_replace(opt_cfg, guidance=strong)
                 t0 = time.perf_counter()
                 _stage(progress, "refine", (a_s, b_s))
-                sub = _sub_problem(problem, a, _state_at(final_rep, problem, a))
+                sub = _sub_problem(problem, a, e, _state_at(final_rep, problem, a))
                 res2 = _run_optimizer(sub, rcfg, config.backend, progress)
                 sim_steps += int(res2.rollout_steps)
                 t_opt += time.perf_counter() - t0
-                ctrl2 = np.concatenate([result.ctrl[:a], res2.ctrl])
+                # splice: the first plan up to the segment, the refined one, the first plan after it
+                ctrl2 = np.concatenate([result.ctrl[:a], res2.ctrl, result.ctrl[a + len(res2.ctrl):]])
                 rep2 = replay(problem, ctrl2)
                 m2 = _evaluate(rep2, prep)
                 better = _score(m2) < _score(final_metrics)
-                refinement.update(kept=bool(better), before=final_metrics.to_dict(), after=m2.to_dict())
+                refinement.update(kept=bool(better), before=final_metrics.to_dict(), after=m2.to_dict(),
+                                  wall_s=time.perf_counter() - t0)
                 if better:
                     final_rep, final_metrics = rep2, m2
-                    feas = check_feasibility(final_rep, problem, _torque_limits(prep),
-                                             _obj_err_sim_clock(final_rep, problem), config.feasibility)
         timings["optimize_s"] = t_opt
     t0 = time.perf_counter()
     _stage(progress, "export")

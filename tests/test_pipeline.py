@@ -131,3 +131,23 @@ def test_cli_writes_every_artifact(tmp_path, short_run):
     np.testing.assert_allclose(load_episode(ep).q, q1, atol=1e-12)  # the same episode from the cache
     with pytest.raises(SystemExit):
         parser.parse_args(["retarget", "default", "-o", str(ep), "--robot", "nope"])
+
+
+def test_cached_kinref_must_fit(short_run, demo):
+    import dataclasses
+
+    from retarget.pipeline import kinref_matches
+    from spider_deploy.errors import ConfigError
+
+    cfg = PipelineConfig(preset="ci", duration=1.0, seed=3, refine=False)
+    kr = short_run.kinref
+    assert kinref_matches(kr, demo, cfg) is None
+    assert "clock" in kinref_matches(kr, demo, dataclasses.replace(cfg, duration=0.5))
+    other = make_default_demo(seed=1)
+    assert "demo hash" in kinref_matches(kr, other, cfg)
+    assert "robot" in kinref_matches(kr, demo, dataclasses.replace(cfg, robot="allegro_floating"))
+    from retarget.kinematic import IKConfig
+
+    assert "settings" in kinref_matches(kr, demo, dataclasses.replace(cfg, ik=IKConfig(iterations=9)))
+    with pytest.raises(ConfigError, match="does not fit"):
+        retarget(other, cfg, kinref=kr)
