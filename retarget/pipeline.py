@@ -15,8 +15,10 @@ Stages (each reported to the ``progress`` callback as ``("stage", name)``):
    re-optimization, with stronger contact guidance, of the first stretch where the
    simulated contacts or the object diverge from the demo; kept only if it is better.
 8. ``export``: the :class:`~spider_deploy.formats.episode.Episode` at the control rate (one
-   row per sim step) with feed-forward torques (Pinocchio RNEA with contact loads) and per-link
-   contact wrenches, and the report dict (:func:`report_keys` lists the required keys).
+   row per sim step): joint targets (the committed controls), their velocities, feed-forward
+   torques (Pinocchio RNEA along the smoothed simulated motion, with the contact loads of
+   the object on the links), the object track, fingertip contacts and per-link contact
+   wrenches from the final replay; and the report dict (:func:`report_keys`).
 """
 
 from __future__ import annotations
@@ -551,7 +553,7 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
         timings["optimize_s"] = t_opt
     t0 = time.perf_counter()
     _stage(progress, "export")
-    tau = inverse_dynamics(prep.kin, final_rep.q, final_rep.qd, final_rep.qdd, final_rep.link_forces)
+    tau = inverse_dynamics(prep.kin, *_smooth_derivatives(final_rep.q, problem.dt), final_rep.link_forces)
     feas = check_feasibility(final_rep, problem, _torque_limits(prep), _obj_err_sim_clock(final_rep, problem),
                              config.feasibility, tau_rnea=tau)
     wall = time.perf_counter() - t_start
@@ -577,6 +579,20 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     return RetargetOutput(episode=episode, report=report, kinref=kinref, prepared=prep, result=result,
                           ik_only=ik_rep, final=final_rep, ik_only_metrics=ik_metrics, metrics=final_metrics,
                           feasibility=feas)
+
+
+def _smooth_derivatives(q: np.ndarray, dt: float, sigma: float = 2.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gaussian-smoothed (``sigma`` steps) joint trajectory and its central-difference
+    velocity and acceleration: the feed-forward is computed on the motion, not on the
+    contact impulses in the simulated accelerations."""
+    r = int(np.ceil(3 * sigma))
+    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
+    k /= k.sum()
+    pad = np.concatenate([np.repeat(q[:1], r, axis=0), q, np.repeat(q[-1:], r, axis=0)])
+    qs = np.stack([np.convolve(pad[:, j], k, mode="valid") for j in range(q.shape[1])], axis=1)
+    qd = np.gradient(qs, dt, axis=0)
+    qdd = np.gradient(qd, dt, axis=0)
+    return qs, qd, qdd
 
 
 def _score(m: TrackingMetrics) -> float:
