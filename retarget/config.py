@@ -11,7 +11,11 @@ Presets:
 
 * ``paper``: the paper's optimizer (1024 samples, 1.6 s horizon, ≤ 32 iterations per
   0.4 s tick, 4 dynamics variations); meant for the GPU backend.
-* ``cpu``: sized for a 2-core machine (64 samples, ≤ 8 iterations, 2 variations).
+* ``cpu``: sized for a 2-core machine (64 samples, ≤ 8 iterations, nominal world only,
+  guidance off): the 4.07 s DexMV demo with franka_allegro in ≈ 2-3 min. On that demo
+  (one seed each, the pipeline's reference) both a 2-world variation set and the
+  guidance curriculum made the result worse at this budget, so they are opt-in here
+  (``variations={"n_variations": 2}``, ``guidance={"enabled": True}``).
 * ``ci``: tiny, for tests and smoke runs (16 samples, short horizon, 3 iterations).
 """
 
@@ -252,6 +256,10 @@ class FeedforwardConfig:
     therefore the target that makes the servo produce the reference motion in free
     space, from inverse dynamics of the reference (contacts off): u = q + (τ + k_v q̇)/k_p.
 
+    Off by default (the paper's nominal): in free space it cuts the Panda palm's lag from
+    13 mm to 1.6 mm mean on the DexMV reference, but in full DexMV runs it did not improve
+    object tracking (the grasp timing of the reference assumes the plain servo lag).
+
     Attributes:
         enabled: False = the nominal is ``ctrl_ref`` as given (the paper).
         smoothing: Gaussian σ [steps] applied to the reference before differentiating.
@@ -259,7 +267,7 @@ class FeedforwardConfig:
             hand's demo keypoints are noisy; its servos are weak).
     """
 
-    enabled: bool = True
+    enabled: bool = False
     smoothing: float = 2.0
     max_offset_arm: float = 0.15
     max_offset_hand: float = 0.2
@@ -337,7 +345,8 @@ PRESETS: dict[str, OptimizerConfig] = {
         n_samples=64,
         max_iterations=8,
         min_iterations=4,
-        variations=VariationConfig(n_variations=2),
+        guidance=GuidanceConfig(enabled=False),
+        variations=VariationConfig(n_variations=1),
     ),
     "ci": OptimizerConfig(
         n_samples=16,

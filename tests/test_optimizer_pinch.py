@@ -74,10 +74,10 @@ def test_feedforward_reduces_servo_lag_and_can_be_disabled():
                             initial_state=None)
     off = feedforward_controls(p, FeedforwardConfig(enabled=False))
     np.testing.assert_array_equal(off, p.ctrl_ref)
-    ff = feedforward_controls(p, FeedforwardConfig())
+    ff = feedforward_controls(p, FeedforwardConfig(enabled=True))
     lag_raw, lag_ff = _track(p, p.ctrl_ref), _track(p, ff)
     assert lag_ff < 0.3 * lag_raw, (lag_raw, lag_ff)
     # gravity on the (uncompensated) vertical slide: the target sits above the reference
     assert np.all(ff[:, 2] > q[:, 2])
-    clipped = feedforward_controls(p, FeedforwardConfig(max_offset_arm=0.001))
+    clipped = feedforward_controls(p, FeedforwardConfig(enabled=True, max_offset_arm=0.001))
     assert np.abs(clipped - q)[:, :3].max() <= 0.001 + 1e-12
