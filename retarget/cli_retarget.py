@@ -63,6 +63,8 @@ def add_retarget_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="retarget only the first DURATION seconds of the demo")
     p.add_argument("--ik-only", action="store_true", help="skip the physics optimization (episode = IK-only baseline)")
     p.add_argument("--no-refine", action="store_true", help="skip the re-optimization of divergent stretches")
+    p.add_argument("--refine-budget", type=float, metavar="S",
+                   help="refine only if the run plus the refinement's estimated cost stays within S seconds (default 240)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
                    help="pipeline config override, e.g. --set targets.grip_depth=0.015 (repeatable)")
     p.add_argument("--recording", type=pathlib.Path, help="also write a Rerun recording of the episode (.rrd)")
@@ -284,6 +286,8 @@ def retarget_main(args: argparse.Namespace) -> int:
         overrides["optimize"] = False
     if args.no_refine:
         overrides["refine"] = False
+    if args.refine_budget is not None:
+        overrides["refine_budget_s"] = args.refine_budget
     console = Console(stderr=True)
     command = "spider-deploy retarget " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "spider-deploy retarget"
     t0 = time.perf_counter()
