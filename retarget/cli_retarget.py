@@ -64,7 +64,8 @@ def add_retarget_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--ik-only", action="store_true", help="skip the physics optimization (episode = IK-only baseline)")
     p.add_argument("--no-refine", action="store_true", help="skip the re-optimization of divergent stretches")
     p.add_argument("--refine-budget", type=float, metavar="S",
-                   help="refine only if the run plus the refinement's estimated cost stays within S seconds (default 240)")
+                   help="refine only if the run plus the refinement's estimated cost stays within S seconds "
+                   "(default: always; a budget makes the result depend on the machine's speed)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
                    help="pipeline config override, e.g. --set targets.grip_depth=0.015 (repeatable)")
     p.add_argument("--recording", type=pathlib.Path, help="also write a Rerun recording of the episode (.rrd)")

@@ -144,7 +144,8 @@ class PipelineConfig:
         refine_guidance: factor on the guidance force (and stiffness) for the refinement;
             its release also comes a quarter of the iterations later.
         refine_budget_s: skip the refinement when the run so far plus its estimated cost
-            would exceed this [s].
+            would exceed this [s]. None (default): always refine a divergent stretch, so the
+            result never depends on the machine's speed (determinism by seed).
         optimize: False runs only the IK-only baseline (the episode then holds it).
     """
 
@@ -164,7 +165,7 @@ class PipelineConfig:
     feasibility: FeasibilityConfig = field(default_factory=FeasibilityConfig)
     refine: bool = True
     refine_guidance: float = 2.0
-    refine_budget_s: float = 240.0
+    refine_budget_s: float | None = None
     optimize: bool = True
 
     def __post_init__(self) -> None:
@@ -528,7 +529,8 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
             # the refinement costs about its share of the first optimization
             estimate = t_opt * (e - a) / max(problem.n_rows, 1)
             refinement.update(segment_s=[a_s, b_s], rows=[a, e], estimate_s=estimate)
-            if a < e - 2 and elapsed + estimate <= config.refine_budget_s:
+            budget_ok = config.refine_budget_s is None or elapsed + estimate <= config.refine_budget_s
+            if a < e - 2 and budget_ok:
                 refinement.update(attempted=True)
                 g = opt_cfg.guidance
                 k = config.refine_guidance
