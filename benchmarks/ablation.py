@@ -12,7 +12,9 @@ Variants (each the full pipeline; the placement is searched once per demo and re
   no contact guidance, nominal world only;
 * ``annealing``: + annealed noise (the preset's schedule);
 * ``guidance``: + virtual contact guidance (the curriculum);
-* ``variations``: + dynamics variations (the preset's set, worst case) — the full method.
+* ``variations``: + dynamics variations (at least 2 worlds, worst case);
+* ``full``: the preset exactly as configured, plus the pipeline's refinement of the first
+  divergent stretch (what ``spider-deploy retarget`` runs).
 
 Prints, per demo and variant: SPIDER / strict success, object position error mean / final
 [cm], rotation error mean [rad], lift ratio and wall time; ``--json`` also writes them.
@@ -32,14 +34,19 @@ def _variants(preset: str) -> dict[str, dict]:
     from retarget.config import preset as get
 
     base = get(preset)
+    n_var = max(2, base.variations.n_variations)
+    off = {"enabled": False}
+    on = {"enabled": True}
+    one = {"n_variations": 1}
     return {
         "ik_only": {"optimize": False},
-        "sampling": {"optimizer_overrides": {"noise": {"final_scale": 1.0}, "guidance": {"enabled": False},
-                                             "variations": {"n_variations": 1}}, "refine": False},
-        "annealing": {"optimizer_overrides": {"guidance": {"enabled": False}, "variations": {"n_variations": 1}},
-                      "refine": False},
-        "guidance": {"optimizer_overrides": {"variations": {"n_variations": 1}}, "refine": False},
-        "variations": {"optimizer_overrides": {"variations": {"n_variations": base.variations.n_variations}}},
+        "sampling": {"optimizer_overrides": {"noise": {"final_scale": 1.0}, "guidance": off, "variations": one},
+                     "refine": False},
+        "annealing": {"optimizer_overrides": {"guidance": off, "variations": one}, "refine": False},
+        "guidance": {"optimizer_overrides": {"guidance": on, "variations": one}, "refine": False},
+        "variations": {"optimizer_overrides": {"guidance": on, "variations": {"n_variations": n_var}},
+                       "refine": False},
+        "full": {},  # the preset as it is, with the pipeline's refinement
     }
 
 
