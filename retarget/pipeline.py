@@ -649,7 +649,8 @@ def _report(prep: Prepared, config: PipelineConfig, metrics: TrackingMetrics, ik
         "contacts": prep.contacts.summary(),
         "grasps": list(prep.robot_contacts.grasps),
         "ik": {
-            "rows": int(ref.n_rows), "frames_per_s": ref.ik.frames_per_s,
+            "rows": int(ref.n_rows), "cached": bool(timings.get("ik_cached", False)),
+            "frames_per_s": None if timings.get("ik_cached") else ref.ik.frames_per_s,
             "palm_pos_err_mean_m": float(ref.ik.palm_pos_err.mean()),
             "palm_rot_err_mean_rad": float(ref.ik.palm_rot_err.mean()),
             "tip_err_mean_m": {t: float(v) for t, v in zip(ref.tip_names, ref.ik.tip_err.mean(axis=0), strict=True)},
