@@ -42,8 +42,8 @@ def idx(*names: str) -> list[int]:
 
 @contextlib.contextmanager
 def rig(*, firmware: FirmwareConfig | None = None, faults: FaultInjection | None = None,
-        gravity: bool = False, sniff: bool = False, start: bool = True, model=None, **cfg):
-    name = f"t-{uuid.uuid4().hex[:8]}"
+        gravity: bool = False, sniff: bool = False, start: bool = True, model=None, name=None, **cfg):
+    name = name or f"t-{uuid.uuid4().hex[:8]}"
     clock = SimClock()
     twin = HandTwin(name, clock=clock, firmware=firmware or FirmwareConfig(), faults=faults or FaultInjection(), model=model)
     sniffer = can.Bus(interface="virtual", channel=name) if sniff else None
@@ -355,10 +355,12 @@ def test_unseen_fault_raised_on_close_and_seen_fault_not_twice():
 
 # --- CAN log ------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("suffix", [".blf", ".log"])
-def test_can_log_records_every_frame(tmp_path, suffix):
+@pytest.mark.parametrize("suffix,digits", [(".blf", "1"), (".blf", "99999999"), (".log", "99999999")])
+def test_can_log_records_every_frame(tmp_path, suffix, digits):
+    # BLF keeps a 16-bit channel number from the name's trailing digits: a bus name whose
+    # digits overflow it must still be logged, frame for frame
     path = tmp_path / f"hand{suffix}"
-    with rig(log_path=str(path)) as r:
+    with rig(log_path=str(path), name=f"t-{uuid.uuid4().hex[:6]}-{digits}") as r:
         run(r, 0.1)
         r.drv.close()
         s = r.drv.stats()

@@ -263,6 +263,19 @@ class DriverStats:
     bits_per_period: float  # nominal bits per position period since running
 
 
+def log_channel(channel: Any) -> Any:
+    """The channel to write into a CAN log for frames of ``channel``.
+
+    BLF stores the channel as a 16-bit number taken from the name's trailing digits; a name
+    whose digits do not fit (a generated virtual-bus name such as ``t-15a83355``) would make
+    the writer raise mid-run, so such frames are logged without a channel instead.
+    """
+    if isinstance(channel, int):
+        return channel if 0 <= channel < 0xFFFF else None
+    n = can.util.channel2int(channel) if channel is not None else None
+    return channel if n is None or 0 <= n < 0xFFFF else None
+
+
 def open_bus(config: AllegroDriverConfig) -> can.BusABC:
     """Open the python-can bus named by ``config`` (``bitrate`` for every interface but virtual).
 
@@ -333,6 +346,7 @@ class AllegroDriver:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._logger: can.io.generic.MessageWriter | None = None
+        self._log_channel: Any = None
         self.phase = DriverPhase.NEW
         self._fault: DriverError | None = None
         self._fault_raised = False
@@ -407,6 +421,7 @@ class AllegroDriver:
             self._bus = open_bus(self.config)
         if self.config.log_path:
             self._logger = can.Logger(self.config.log_path)
+            self._log_channel = log_channel(self.config.channel)
         now = self.clock.now()
         self._epoch = time.time() - now
         self.phase = DriverPhase.LISTENING
@@ -516,6 +531,7 @@ class AllegroDriver:
         self._count_bits(msg)
         if self._logger is not None:
             msg.timestamp = self._epoch + now
+            msg.channel = self._log_channel
             self._logger.on_message_received(msg)
         m = P.decode(msg, self.config.status_bit2)
         cls = type(m)
@@ -681,6 +697,7 @@ class AllegroDriver:
         if self._logger is not None:
             msg.timestamp = self._epoch + self.clock.now()
             msg.is_rx = False
+            msg.channel = self._log_channel
             self._logger.on_message_received(msg)
 
     def _on_status(self, m: P.Status, now: float) -> None:
@@ -1048,6 +1065,7 @@ def read_hand_info(config: AllegroDriverConfig, clock: Clock, *, bus: can.BusABC
     c = config
     bus = open_bus(c) if bus is None else bus
     logger = can.Logger(c.log_path) if c.log_path else None
+    chan = log_channel(c.channel)
     epoch = time.time() - clock.now()
     dev = c.device_id
     wanted = [P.MsgId.INFO, P.MsgId.SERIAL, P.MsgId.STATUS] + [P.MsgId.TEMPERATURE_0 + f for f in range(4)]
@@ -1061,6 +1079,7 @@ def read_hand_info(config: AllegroDriverConfig, clock: Clock, *, bus: can.BusABC
             if msg is not None:
                 if logger is not None:
                     msg.timestamp = epoch + now
+                    msg.channel = chan
                     logger.on_message_received(msg)
                 m = P.decode(msg, c.status_bit2)
                 if getattr(m, "device_id", None) == dev:
@@ -1087,6 +1106,7 @@ def read_hand_info(config: AllegroDriverConfig, clock: Clock, *, bus: can.BusABC
                     if logger is not None:
                         out.timestamp = epoch + clock.now()
                         out.is_rx = False
+                        out.channel = chan
                         logger.on_message_received(out)
             pump(clock.now() + c.reply_timeout_s)
             if all(w in got for w in wanted):
