@@ -68,9 +68,12 @@ class NoiseConfig:
 
     Knots: ``n_knots`` knots at the centres of ``n_knots`` equal segments of the horizon
     (for 160 steps and 4 knots: steps 20, 60, 100, 140), linearly interpolated between
-    them and held constant before the first / after the last one. With the paper's
-    horizon (4 ticks) each knot owns one tick of motion; the first executed tick is fully
-    steerable (no knot pinned to zero at step 0).
+    them and held constant after the last one. With the paper's horizon (4 ticks) each
+    knot owns one tick of motion. Before the first knot the noise ramps from zero at the
+    last executed control (``anchor_start``): the executed controls stay continuous across
+    ticks (a held near-knot noise jumps 0.015 rad on an arm joint and 0.075 rad on a finger
+    at every tick start: acceleration spikes of ~100 rad/s² no robot can follow), while
+    the first tick stays steerable from its 20th step on.
 
     Attributes:
         n_knots: K.
@@ -82,6 +85,8 @@ class NoiseConfig:
         final_scale: g at the end of the schedule: β = final_scale^(1/N_iter), g_i = β^i.
         exploit_fraction: share of samples with tiny noise (at least one).
         exploit_scale: their σ relative to the full σ.
+        anchor_start: ramp the noise from zero at step −1 instead of holding it before
+            the first knot (False: the paper's interpolation).
     """
 
     n_knots: int = 4
@@ -94,6 +99,7 @@ class NoiseConfig:
     final_scale: float = 0.1
     exploit_fraction: float = 0.01
     exploit_scale: float = 0.05
+    anchor_start: bool = True
 
     def __post_init__(self) -> None:
         if self.n_knots < 1:

@@ -12,8 +12,9 @@ Per iteration ``i`` of a tick (``N`` = ``max_iterations``):
    ``near_scale`` (k = 0) to ``far_scale`` (k = K−1), ``c_j`` per control component
    (arm joints, wrist translation/rotation, fingers) and ``g_i = β^i``, ``β =
    final_scale^(1/N)``. Knots sit at the centres of K equal segments of the horizon
-   (:func:`knot_positions`), the noise is held constant before the first and after the
-   last knot. Sample 0 is the mean itself; ``max(1, round(exploit_fraction · S))``
+   (:func:`knot_positions`); before the first knot the noise ramps from 0 at the last
+   executed control (``anchor_start``, so plans continue the executed controls without a
+   jump), after the last knot it is held. Sample 0 is the mean itself; ``max(1, round(exploit_fraction · S))``
    exploit samples get ``exploit_scale`` × σ; the rest full σ. Controls are clipped to
    the actuators' ctrlrange.
 2. **Rollout** of all S samples in all V variations (one backend call), guidance scale
@@ -81,20 +82,30 @@ def knot_positions(horizon: int, n_knots: int) -> np.ndarray:
     return (np.arange(n_knots) + 0.5) * horizon / n_knots - 0.5
 
 
-def interpolation_matrix(horizon: int, n_knots: int) -> np.ndarray:
+def interpolation_matrix(horizon: int, n_knots: int, anchor_start: bool = False) -> np.ndarray:
     """(H, K) weights: dense[h] = Σ_k W[h, k] · knot[k]; linear between knots, constant
-    outside; each row sums to 1."""
+    after the last one.
+
+    Before the first knot the noise is held constant (rows sum to 1), or with
+    ``anchor_start`` it ramps linearly from 0 at step −1 (the last executed control) to the
+    first knot, so every sample continues the executed controls without a jump: a jump of
+    the near-knot noise (σ = 0.015 rad on an arm joint) at each 0.4 s tick start is a
+    velocity step of 1.5 rad/s at dt = 0.01 s, which no robot can follow.
+    """
     pos = knot_positions(horizon, n_knots)
     h = np.arange(horizon, dtype=float)
     W = np.zeros((horizon, n_knots))
     if n_knots == 1:
         W[:, 0] = 1.0
-        return W
-    x = np.clip(h, pos[0], pos[-1])
-    k = np.clip(np.searchsorted(pos, x, side="right") - 1, 0, n_knots - 2)
-    a = (x - pos[k]) / (pos[k + 1] - pos[k])
-    W[np.arange(horizon), k] = 1.0 - a
-    W[np.arange(horizon), k + 1] += a
+    else:
+        x = np.clip(h, pos[0], pos[-1])
+        k = np.clip(np.searchsorted(pos, x, side="right") - 1, 0, n_knots - 2)
+        a = (x - pos[k]) / (pos[k + 1] - pos[k])
+        W[np.arange(horizon), k] = 1.0 - a
+        W[np.arange(horizon), k + 1] += a
+    if anchor_start:
+        before = h < pos[0]
+        W[before, 0] = (h[before] + 1.0) / (pos[0] + 1.0)
     return W
 
 
@@ -397,7 +408,7 @@ def _optimize(problem, cfg, backend, progress, tail) -> RetargetResult:
             f"the config needs S={S}, H={H}, nu={problem.nu}"
         )
     lo, hi = problem.ctrl_range
-    interp = interpolation_matrix(H, cfg.noise.n_knots)
+    interp = interpolation_matrix(H, cfg.noise.n_knots, cfg.noise.anchor_start)
     sk = knot_scales(cfg.noise)
     cj = component_scales(problem.actuator_names, cfg.noise)
     gi = anneal_schedule(cfg.noise, N_iter)

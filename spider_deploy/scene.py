@@ -24,6 +24,8 @@ import numpy as np
 from spider_deploy.errors import ConfigError
 
 __all__ = [
+    "SCENE_CONE",
+    "SCENE_IMPRATIO",
     "SCENE_INTEGRATOR",
     "OBJECT_BODY",
     "OBJECT_JOINT",
@@ -149,9 +151,18 @@ def _mat_quat(R: np.ndarray) -> np.ndarray:
 #: batched rollouts (measured on the DexMV mustard scene).
 SCENE_INTEGRATOR = "implicit"
 
+#: Friction cone and impedance ratio of scenes with an object. With MuJoCo's default
+#: pyramidal cone and ``impratio = 1`` the soft friction of four fingertip pads let a
+#: 0.1 kg box slide out of a closed grasp; an elliptic cone with ``impratio = 10`` (friction
+#: rows stiffer than the normal ones, as MuJoCo's documentation recommends for grasping)
+#: held a 0.6 kg object in the same grasp (measured on the default demo's box).
+SCENE_CONE = "elliptic"
+SCENE_IMPRATIO = 10.0
+
 
 def build_scene(robot: str, obj: ObjectSpec | None = None, *, table: TableSpec | None = None,
                 robot_spec: mujoco.MjSpec | None = None, integrator: str | None = SCENE_INTEGRATOR,
+                cone: str | None = SCENE_CONE, impratio: float | None = SCENE_IMPRATIO,
                 **robot_kw) -> Scene:
     """Robot + table (+ object) as one ``MjSpec``.
 
@@ -163,6 +174,9 @@ def build_scene(robot: str, obj: ObjectSpec | None = None, *, table: TableSpec |
             it is modified in place.
         integrator: ``"implicit"``, ``"implicitfast"``, ``"euler"`` or ``"rk4"`` for a
             scene with an object (:data:`SCENE_INTEGRATOR`); None keeps the robot model's.
+        cone, impratio: ``"elliptic"`` or ``"pyramidal"`` and the friction-to-normal impedance
+            ratio (> 0) for a scene with an object (:data:`SCENE_CONE`,
+            :data:`SCENE_IMPRATIO`); None keeps the robot model's.
         robot_kw: ``mount``, ``hand_actuation``, ``arm_actuation``, ``timestep``, ``source``.
     """
     from spider_deploy.robots.models import robot_mjspec
@@ -177,6 +191,15 @@ def build_scene(robot: str, obj: ObjectSpec | None = None, *, table: TableSpec |
         if integrator not in table_:
             raise ConfigError(f"build_scene: integrator {integrator!r} is not one of {sorted(table_)}")
         spec.option.integrator = table_[integrator]
+    if obj is not None and cone is not None:
+        cones = {"elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC, "pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL}
+        if cone not in cones:
+            raise ConfigError(f"build_scene: cone {cone!r} is not one of {sorted(cones)}")
+        spec.option.cone = cones[cone]
+    if obj is not None and impratio is not None:
+        if not (np.isfinite(impratio) and impratio > 0):
+            raise ConfigError(f"build_scene: impratio {impratio!r} must be a finite value > 0")
+        spec.option.impratio = float(impratio)
     wb = spec.worldbody
     root = _arm_root(spec)
     hx, hy, hz = table.half_size

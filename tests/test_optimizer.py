@@ -77,6 +77,21 @@ def test_knots_interpolate_linearly_and_hold_at_the_ends():
     np.testing.assert_allclose(interpolation_matrix(10, 1), 1.0)
 
 
+def test_anchored_knots_continue_the_executed_controls():
+    # with anchor_start the noise ramps from 0 at step -1: no jump at the tick start
+    H, K = 160, 4
+    pos = knot_positions(H, K)
+    W = interpolation_matrix(H, K, anchor_start=True)
+    knots = np.array([1.0, -2.0, 3.0, 0.5])
+    dense = W @ knots
+    h = np.arange(H)
+    np.testing.assert_allclose(dense, np.interp(h, np.r_[-1.0, pos], np.r_[0.0, knots]))
+    assert abs(dense[0]) == pytest.approx(1.0 / 20.5)
+    assert np.abs(np.diff(np.r_[0.0, dense])).max() <= np.abs(np.diff(knots)).max() / 40 + 1e-12
+    np.testing.assert_allclose(W[pos[0] <= h].sum(axis=1), 1.0)  # unchanged from the first knot on
+    np.testing.assert_allclose(W[pos[0] <= h], interpolation_matrix(H, K)[pos[0] <= h])
+
+
 def test_noise_scales_and_annealing():
     cfg = NoiseConfig()
     np.testing.assert_allclose(knot_scales(cfg), [0.5, 2 / 3, 5 / 6, 1.0])
