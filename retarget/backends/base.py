@@ -45,10 +45,12 @@ from spider_deploy.errors import ConfigError
 __all__ = [
     "COST_TERMS",
     "NominalTrajectory",
+    "ObjectContacts",
     "RolloutBackend",
     "RolloutModel",
     "RolloutResult",
     "build_rollout_model",
+    "object_contacts",
 ]
 
 #: Names of the unweighted per-term diagnostics a backend reports (means over valid rows):
@@ -310,3 +312,49 @@ def build_rollout_model(problem: RetargetProblem, cost: CostWeights, guidance: G
         joint_weights=joint_weights(problem.robot_joint_names, cost),
         guidance=elems,
     )
+
+
+@dataclass(frozen=True)
+class ObjectContacts:
+    """Robot-object contacts of one MuJoCo state (see :func:`object_contacts`).
+
+    Attributes:
+        n_pairs: number of contacts between a robot geom and an object geom.
+        normal_force: sum of their normal forces [N] (0 when not asked for).
+        tip_contact: (n_tips,) bool, fingertip k (any of ``rm.tip_geom_ids[k]``) touches
+            the object.
+    """
+
+    n_pairs: int
+    normal_force: float
+    tip_contact: np.ndarray
+
+
+def object_contacts(rm: RolloutModel, d: mujoco.MjData, *, force: bool = True) -> ObjectContacts:
+    """Robot-object contacts in the contact list of ``d`` (valid after ``mj_forward`` or
+    ``mj_step`` of ``rm.model``): the one extraction both backends use for
+    :class:`NominalTrajectory` (``tip_contact``, ``object_contact_force``).
+
+    Args:
+        rm: the rollout model ``d`` belongs to.
+        d: the data, its contacts computed.
+        force: also sum the contacts' normal forces (``mujoco.mj_contactForce``).
+    """
+    ntip = len(rm.tip_geom_ids)
+    if d.ncon == 0:
+        return ObjectContacts(0, 0.0, np.zeros(ntip, dtype=bool))
+    g = d.contact.geom[: d.ncon]
+    obj = np.isin(g, rm.object_geom_ids)
+    rob = np.isin(g, rm.robot_geom_ids)
+    pair = np.flatnonzero((obj[:, 0] & rob[:, 1]) | (obj[:, 1] & rob[:, 0]))
+    total = 0.0
+    if force and pair.size:
+        f6 = np.zeros(6)
+        for c in pair:
+            mujoco.mj_contactForce(rm.model, d, int(c), f6)
+            total += abs(f6[0])
+    tips = np.zeros(ntip, dtype=bool)
+    for k, tg in enumerate(rm.tip_geom_ids):
+        tip = np.isin(g, tg)
+        tips[k] = bool(np.any((obj[:, 0] & tip[:, 1]) | (obj[:, 1] & tip[:, 0])))
+    return ObjectContacts(int(pair.size), float(total), tips)

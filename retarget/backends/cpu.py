@@ -32,6 +32,7 @@ from retarget.backends.base import (
     RolloutModel,
     RolloutResult,
     build_rollout_model,
+    object_contacts,
 )
 from retarget.config import OptimizerConfig
 from retarget.costs import step_costs, window_cost
@@ -279,7 +280,6 @@ class CpuBackend:
         sens = np.empty((h + 1, m.nsensordata))
         tip_contact = np.zeros((h, len(rm.tip_geom_ids)), dtype=bool)
         force = np.zeros(h)
-        f6 = np.zeros(6)
         d.ctrl[:] = 0.0
         t0 = float(d.time)
         nominal_overflow = self._overflow_count([d])
@@ -290,17 +290,8 @@ class CpuBackend:
             # derived quantities (sensors, contacts) of the new state; state is untouched
             mujoco.mj_forward(m, d)
             sens[i + 1] = d.sensordata
-            if d.ncon:
-                g = d.contact.geom[: d.ncon]
-                obj = np.isin(g, rm.object_geom_ids)
-                rob = np.isin(g, rm.robot_geom_ids)
-                pair = (obj[:, 0] & rob[:, 1]) | (obj[:, 1] & rob[:, 0])
-                for c in np.flatnonzero(pair):
-                    mujoco.mj_contactForce(m, d, int(c), f6)
-                    force[i] += abs(f6[0])
-                for k, tg in enumerate(rm.tip_geom_ids):
-                    tip = np.isin(g, tg)
-                    tip_contact[i, k] = bool(np.any((obj[:, 0] & tip[:, 1]) | (obj[:, 1] & tip[:, 0])))
+            oc = object_contacts(rm, d)
+            force[i], tip_contact[i] = oc.normal_force, oc.tip_contact
         states[h] = states[h - 1]
         final_hist = np.concatenate([self._state0.ctrl_history, u])[-self._n_hist :]
         final = SimState.from_data(m, d, final_hist)

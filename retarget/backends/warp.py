@@ -61,6 +61,7 @@ from retarget.backends.base import (
     RolloutModel,
     RolloutResult,
     build_rollout_model,
+    object_contacts,
 )
 from retarget.config import OptimizerConfig
 from retarget.costs import step_costs
@@ -514,12 +515,7 @@ class WarpBatch:
         wp.copy(self._offon, self._offon_h)
 
     def _robot_touches_object(self, d: mujoco.MjData) -> bool:
-        if d.ncon == 0:
-            return False
-        g = d.contact.geom[: d.ncon]
-        obj = np.isin(g, self.rm.object_geom_ids)
-        rob = np.isin(g, self.rm.robot_geom_ids)
-        return bool(np.any((obj[:, 0] & rob[:, 1]) | (obj[:, 1] & rob[:, 0])))
+        return object_contacts(self.rm, d, force=False).n_pairs > 0
 
     def reset(self, g: int, state: SimState) -> None:
         """Make ``state`` demo g's committed state (every world of g, warm-start included)."""
@@ -696,24 +692,14 @@ class WarpBatch:
         sens = np.empty((h, m.nsensordata))
         tip_contact = np.zeros((h, len(rm.tip_geom_ids)), dtype=bool)
         force = np.zeros(h)
-        f6 = np.zeros(6)
         t0 = float(grp.committed.physics[0])
         for i in range(h):
             mujoco.mj_setState(m, d, vecs[i], STATE_SIG)
             mujoco.mj_forward(m, d)
             mujoco.mj_getState(m, d, states[i], mujoco.mjtState.mjSTATE_FULLPHYSICS)
             sens[i] = d.sensordata
-            if d.ncon:
-                gg = d.contact.geom[: d.ncon]
-                obj = np.isin(gg, rm.object_geom_ids)
-                rob = np.isin(gg, rm.robot_geom_ids)
-                pair = (obj[:, 0] & rob[:, 1]) | (obj[:, 1] & rob[:, 0])
-                for c in np.flatnonzero(pair):
-                    mujoco.mj_contactForce(m, d, int(c), f6)
-                    force[i] += abs(f6[0])
-                for k, tg in enumerate(rm.tip_geom_ids):
-                    tip = np.isin(gg, tg)
-                    tip_contact[i, k] = bool(np.any((obj[:, 0] & tip[:, 1]) | (obj[:, 1] & tip[:, 0])))
+            oc = object_contacts(rm, d)
+            force[i], tip_contact[i] = oc.normal_force, oc.tip_contact
         if not np.all(np.isfinite(vecs)):
             raise ConfigError(
                 f"nominal execution diverged between t={t0:.3f} s and t={t0 + h * grp.problem.dt:.3f} s: "
