@@ -144,12 +144,21 @@ def _mat_quat(R: np.ndarray) -> np.ndarray:
     return q
 
 
-#: Integrator of scenes with an object. ``implicitfast`` omits the gyroscopic derivative:
-#: a light, anisotropic free object (0.15 kg bottle, inertia 1e-4..4e-4 kg m²) set
-#: spinning by a squeezing grasp diverged with it at dt = 0.01 s (angular velocity 5.7 rad/s
-#: after two steps, then NaN); ``implicit`` stays bounded and costs ~10 % more per step in
-#: batched rollouts (measured on the DexMV mustard scene).
-SCENE_INTEGRATOR = "implicit"
+#: Integrator of scenes with an object. ``implicitfast``: MuJoCo 4 (4.0.1 here) integrates
+#: the gyroscopic term of a standalone free body (the object) implicitly in both
+#: ``implicit`` and ``implicitfast`` (a free anisotropic body spinning at 20 rad/s follows
+#: the same trajectory to 1e-14 with either), so the two differ only in the robot's
+#: Coriolis derivatives. On the DexMV mustard scene (elliptic cone, impratio 10, dt 0.01 s)
+#: at 1, 0.5 and 0.25 × the default density (0.31 / 0.15 / 0.08 kg), the IK reference, the
+#: same with guidance at full strength, a squeeze (finger flexion targets +0.5 rad once
+#: all four tips touch) and 48 noisy squeezes each: no divergence with either integrator,
+#: the same peak angular speeds (≤ 45 rad/s), the grasp holds and lifts (peak lift 13-21 cm
+#: of the demo's 16.8) — ``benchmarks/integrator_stability.py``. ``implicit`` costs 42 more
+#: MuJoCo Warp kernel launches per step (147 vs 105 outside the solver loop) and ~1.8× the
+#: Warp CPU-device step time. An earlier report of a 0.15 kg bottle diverging with
+#: ``implicitfast`` is not reproduced on this scene with MuJoCo 4.0.1, with the elliptic
+#: cone or with the pyramidal cone and impratio 1.
+SCENE_INTEGRATOR = "implicitfast"
 
 #: Friction cone and impedance ratio of scenes with an object. With MuJoCo's default
 #: pyramidal cone and ``impratio = 1`` the soft friction of four fingertip pads let a

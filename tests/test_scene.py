@@ -31,7 +31,7 @@ def test_scene_has_table_object_and_robot():
     obj = _box_object()
     sc = build_scene("franka_allegro", obj, table=TableSpec(height=0.0))
     m = sc.compile()
-    assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICIT
+    assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST  # scene.SCENE_INTEGRATOR
     assert m.opt.timestep == pytest.approx(0.01)
     gid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, TABLE_GEOM)
     assert m.geom_pos[gid, 2] + m.geom_size[gid, 2] == pytest.approx(0.0)  # table top at z = 0
