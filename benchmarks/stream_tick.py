@@ -7,10 +7,16 @@ Three measurements (``python benchmarks/stream_tick.py [--seconds S] [--json OUT
    once, so only the streamer's own compute is timed, per tick from ``readOnce`` returning
    to the next ``readOnce``: wall time (``isolated``) and the thread's CPU time
    (``isolated_cpu``, which leaves out preemption by other processes).
+   ``isolated_rerun`` / ``isolated_rerun_cpu``: the same with the live Rerun recording
+   (:class:`~spider_deploy.viz.exec_log.ExecLogTee`: execution log + ``.rrd`` written by
+   a worker thread while the loop runs), with the recording's counters (dropped ticks).
 2. ``lockstep``: a dry-run on the twin in lockstep (real Allegro driver on the virtual
    CAN bus + emulated firmware): per-tick compute with and without the hand driver's calls.
 3. ``realtime``: the same dry-run paced by the wall clock at 1 kHz: period jitter
-   (``|period - 1 ms|``) and compute (wall time) per tick.
+   (``|period - 1 ms|``) and compute (wall time) per tick; ``realtime_rerun``: the same
+   with the live recording.
+
+Every figure carries the 1-minute load average measured just before it (``load_avg``).
 
 Target: p99 of the streamer's compute < 100 µs (libfranka's budget is ≈ 300 µs).
 The machine's load is printed with the figures: on a shared machine every number moves.
@@ -20,6 +26,7 @@ The machine's load is printed with the figures: on a shared machine every number
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -115,7 +122,8 @@ def _pct(xs) -> dict[str, float]:
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
-def bench_isolated(seconds: float, tmp: str, clock=time.perf_counter) -> dict:
+def bench_isolated(seconds: float, tmp: str, clock=time.perf_counter, rerun: bool = False) -> dict:
+    load = os.getloadavg()[0]
     spec = get_robot_spec("franka_allegro")
     ep = smooth_episode(spec.name, seconds)
     arm, hand = _IdealArm(np.array(ep.q[0, :7])), _IdealHand(np.array(ep.q[0, 7:]))
@@ -123,22 +131,42 @@ def bench_isolated(seconds: float, tmp: str, clock=time.perf_counter) -> dict:
                            arm_joint_names=spec.arm.joint_names, hand_joint_names=spec.hand.joint_names,
                            start_wall_time=time.time(), has_object_pose=True)
     obj = np.array([0.55, 0.0, 0.025, 1.0, 0.0, 0.0, 0.0])
-    with ExecLogWriter(os.path.join(tmp, f"iso_{clock.__name__}.npz"), header) as log:
+    name = os.path.join(tmp, f"iso_{clock.__name__}_{'rerun' if rerun else 'plain'}")
+    log = ExecLogWriter(name + ".npz", header, overwrite=True)
+    if rerun:
+        from spider_deploy.viz.exec_log import ExecLogTee, ExecutionRerunLogger
+
+        log = ExecLogTee(log, ExecutionRerunLogger(name + ".rrd", spec.arm.joint_names + spec.hand.joint_names))
+    with log:
         st = Streamer(spec, arm=arm, hand=hand, config=StreamConfig(install_signal_handlers=False), log=log,
                       observer=lambda: obj, clock_now=clock, **episode_streamer_args(ep))
         res = st.run()
-    return {"ticks": res.ticks, "completed": res.completed, "compute_us": res.compute_us,
-            "limit_violations": res.limit_violations}
+    out = {"load_avg": load, "ticks": res.ticks, "completed": res.completed, "compute_us": res.compute_us,
+           "limit_violations": res.limit_violations}
+    if rerun:
+        out["rerun"] = _rerun_counters(log.rerun_stats)
+    return out
 
 
-def bench_twin(seconds: float, tmp: str, realtime: bool) -> dict:
+def _rerun_counters(st) -> dict:
+    d = dataclasses.asdict(st) if dataclasses.is_dataclass(st) else dict(st or {})
+    keep = ("pushed", "logged", "dropped", "batches", "worker_busy_s", "max_batch_s", "flushes", "sink_errors")
+    return {k: d[k] for k in keep if k in d}
+
+
+def bench_twin(seconds: float, tmp: str, realtime: bool, rerun: bool = False) -> dict:
+    load = os.getloadavg()[0]
     ep = smooth_episode("franka_allegro", seconds)
-    r = dry_run(ep, log_path=os.path.join(tmp, f"twin_{realtime}.npz"), realtime=realtime,
-                config=StreamConfig(install_signal_handlers=False))
+    name = os.path.join(tmp, f"twin_{realtime}_{rerun}")
+    r = dry_run(ep, log_path=name + ".npz", realtime=realtime, config=StreamConfig(install_signal_handlers=False),
+                rerun=name + ".rrd" if rerun else None)
     rep = r.report()
-    keep = ("completed", "stop_reason", "ticks", "overruns", "limit_violations", "compute_us",
+    keep = ("completed", "stop_reason", "ticks", "overruns", "missed_cycles", "limit_violations", "compute_us",
             "stream_compute_us", "hand_io_us", "period_jitter_us", "wall_s")
-    return {k: rep[k] for k in keep}
+    out = {"load_avg": load, **{k: rep[k] for k in keep}}
+    if rerun:
+        out["rerun"] = _rerun_counters(rep["rerun"])
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -146,6 +174,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=3.0, help="episode length [s]")
     ap.add_argument("--json", help="write the figures here")
     ap.add_argument("--skip-realtime", action="store_true")
+    ap.add_argument("--skip-twin", action="store_true", help="only the isolated figures")
+    ap.add_argument("--no-rerun", action="store_true", help="leave out the runs with the live Rerun recording")
     ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
                     help="run under SCHED_FIFO priority N (as libfranka's RealtimeConfig.kEnforce does; "
                     "needs the privilege; 0 = normal scheduling)")
@@ -158,14 +188,21 @@ def main(argv: list[str] | None = None) -> int:
             out["scheduler"] = f"SCHED_FIFO {args.rt_priority}"
         except (PermissionError, AttributeError, OSError) as err:
             out["scheduler"] = f"normal (SCHED_FIFO refused: {err})"
+    variants = (False,) if args.no_rerun else (False, True)
     with tempfile.TemporaryDirectory() as tmp:
-        out["isolated"] = bench_isolated(args.seconds, tmp)
-        # CPU time of the thread per tick: what the streamer costs, without the time other
-        # processes of a shared machine take the core away (wall time above includes that)
-        out["isolated_cpu"] = bench_isolated(args.seconds, tmp, clock=time.thread_time)
-        out["lockstep"] = bench_twin(args.seconds, tmp, realtime=False)
-        if not args.skip_realtime:
-            out["realtime"] = bench_twin(args.seconds, tmp, realtime=True)
+        bench_isolated(min(args.seconds, 0.5), tmp)  # warm-up (imports, first calls)
+        for rr_on in variants:
+            sfx = "_rerun" if rr_on else ""
+            out["isolated" + sfx] = bench_isolated(args.seconds, tmp, rerun=rr_on)
+            # CPU time of the thread per tick: what the streamer costs, without the time other
+            # processes of a shared machine take the core away (wall time above includes that)
+            out["isolated" + sfx + "_cpu"] = bench_isolated(args.seconds, tmp, clock=time.thread_time, rerun=rr_on)
+        if not args.skip_twin:
+            for rr_on in variants:
+                sfx = "_rerun" if rr_on else ""
+                out["lockstep" + sfx] = bench_twin(args.seconds, tmp, realtime=False, rerun=rr_on)
+                if not args.skip_realtime:
+                    out["realtime" + sfx] = bench_twin(args.seconds, tmp, realtime=True, rerun=rr_on)
     out["load_avg_1min_after"] = os.getloadavg()[0]
     text = json.dumps(out, indent=2)
     print(text)

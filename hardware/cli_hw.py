@@ -15,6 +15,10 @@
 ``dry-run`` and ``play`` also take a demo (HOI-npz) instead of an episode: it is retargeted
 first (the ``retarget`` command's options), the episode saved beside it
 (``<demo>.episode.npz``), and the run goes on with it.
+
+Both record the run to Rerun WHILE it goes on (:class:`spider_deploy.viz.exec_log.ExecLogTee`,
+off the control thread): by default to ``<log>.rrd`` (``--rrd FILE``, ``--no-rrd``), and
+to a live viewer with ``--rerun-connect HOST:PORT`` or ``--rerun-spawn``.
 """
 
 from __future__ import annotations
@@ -191,16 +195,41 @@ def add_dry_run_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--twin-calibration", default=None, metavar="FILE",
                    help="twin dynamics parameters (JSON, spider-twin-dynamics/1)")
     p.add_argument("--hand-on-stop", choices=("hold", "release"), default="hold")
-    p.add_argument("--rrd", default=None, metavar="FILE",
-                   help="Rerun recording of the execution (default: the log's name with .rrd)")
-    p.add_argument("--no-rrd", action="store_true", help="write no Rerun recording")
+    _add_rerun_args(p)
+    p.add_argument("--rerun-scene", action="store_true",
+                   help="also draw the twin (robot at the measured joints, object) in 3D in the recording")
     _add_preflight_args(p)
     _add_retarget_args(p)
     return p
 
 
+def _add_rerun_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("Rerun recording (written while the run goes on)")
+    g.add_argument("--rrd", default=None, metavar="FILE",
+                   help="Rerun recording of the execution (default: the log's name with .rrd)")
+    g.add_argument("--no-rrd", action="store_true", help="write no .rrd file")
+    g.add_argument("--rerun-connect", default=None, metavar="ADDR",
+                   help="also stream to a running Rerun viewer at HOST:PORT (or rerun+http://HOST:PORT/proxy)")
+    g.add_argument("--rerun-spawn", action="store_true", help="also start a local Rerun viewer and stream to it")
+
+
+def _rerun_target(args: argparse.Namespace, log_path: str | None) -> Any:
+    """The recording target of ``--rrd/--no-rrd/--rerun-connect/--rerun-spawn`` (None: none)."""
+    from spider_deploy.viz.rr_util import RecordingTarget
+
+    path = None
+    if not args.no_rrd and log_path:
+        path = pathlib.Path(args.rrd) if args.rrd else pathlib.Path(log_path).with_suffix(".rrd")
+    if path is None and args.rerun_connect is None and not args.rerun_spawn:
+        return None
+    if not log_path:
+        raise ConfigError("a Rerun recording is made alongside the execution log: give --log")
+    return RecordingTarget(path=path, connect=args.rerun_connect, spawn=bool(args.rerun_spawn))
+
+
 def _execution_views(args: argparse.Namespace, episode: Any, rep: dict) -> None:
-    """The PNG figure next to the report and the Rerun recording of the execution log."""
+    """The PNG figure of the execution log next to the report (the Rerun recording was
+    written during the run)."""
     from spider_deploy.formats import load_execlog
     from spider_deploy.viz.reports import execlog_figure
 
@@ -210,24 +239,6 @@ def _execution_views(args: argparse.Namespace, episode: Any, rep: dict) -> None:
     log = load_execlog(log_path)
     png = execlog_figure(pathlib.Path(args.report).with_suffix(".png"), log, episode)
     rep["figure_path"] = str(png)
-    if not args.no_rrd:
-        from spider_deploy.viz.exec_log import log_execlog
-        from spider_deploy.viz.rr_util import (
-            RecordingTarget,
-            close_recording,
-            make_blueprint,
-            open_recording,
-        )
-
-        rrd = pathlib.Path(args.rrd) if args.rrd else pathlib.Path(log_path).with_suffix(".rrd")
-        names = tuple(log.header.arm_joint_names) + tuple(log.header.hand_joint_names)
-        rec = open_recording("execution", RecordingTarget(path=rrd),
-                             blueprint=make_blueprint("execution", joint_names=names))
-        try:
-            log_execlog(rec, log, episode=episode)
-        finally:
-            close_recording(rec)
-        rep["recording_path"] = str(rrd)
 
 
 def dry_run_main(args: argparse.Namespace) -> int:
@@ -247,7 +258,8 @@ def dry_run_main(args: argparse.Namespace) -> int:
                                   "hand_track_err_max_rad": None, "object_pos_err_final_m": None})
         return EXIT_REFUSED
     res = dry_run(episode, log_path=args.log, realtime=args.realtime, config=_stream_config(args),
-                  faults=faults, dynamics=dynamics, preflight_config=_preflight_config(args))
+                  faults=faults, dynamics=dynamics, preflight_config=_preflight_config(args),
+                  rerun=_rerun_target(args, args.log), rerun_scene=args.rerun_scene)
     rep = res.report()
     rep["preflight"] = report.to_dict()
     rep["episode"] = str(args.episode)
@@ -258,9 +270,19 @@ def dry_run_main(args: argparse.Namespace) -> int:
           f"arm tracking error max {rep['arm_track_err_max_rad']:.4f} rad, "
           f"hand {rep['hand_track_err_max_rad']:.3f} rad, final object error {rep['object_pos_err_final_m'] * 1000:.1f} mm; "
           f"log {rep['log_path']}, report {args.report}")
+    _print_rerun(rep)
     for f in rep["faults"]:
         print(f"  fault at t={f['t']:.3f} s [{f['source']}]: {f['text']}")
     return EXIT_OK if rep["completed"] else EXIT_STOPPED
+
+
+def _print_rerun(rep: dict) -> None:
+    st = rep.get("rerun") or {}
+    if st:
+        where = rep.get("recording_path") or "the viewer"
+        print(f"rerun: {st.get('logged', 0)} of {st.get('pushed', 0)} ticks recorded to {where}"
+              + (f", {st['dropped']} DROPPED (the recording fell behind; the execution log has every tick)"
+                 if st.get("dropped") else ""))
 
 
 # --- play ---------------------------------------------------------------------------------
@@ -294,6 +316,7 @@ def add_play_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--realtime-config", choices=("enforce", "ignore"), default="enforce",
                    help="libfranka real-time check (default enforce: needs a PREEMPT_RT kernel)")
     p.add_argument("--hand-on-stop", choices=("hold", "release"), default="hold")
+    _add_rerun_args(p)
     _add_preflight_args(p)
     _add_retarget_args(p)
     return p
@@ -321,15 +344,18 @@ def play_main(args: argparse.Namespace, input_fn: Any = None) -> int:
             print("not confirmed: nothing moved", file=sys.stderr)
             return EXIT_REFUSED
     log_path = args.log or str(pathlib.Path(args.episode).with_suffix(".execlog.npz"))
+    target = _rerun_target(args, log_path)
     t0 = time.time()
     res = play(episode, host=host, can_interface=iface, can_channel=channel, log_path=log_path,
                config=_stream_config(args), realtime_config=args.realtime_config,
-               preflight_config=_preflight_config(args))
+               preflight_config=_preflight_config(args), rerun=target)
     rep = res.to_dict()
     rep["preflight"] = report.to_dict()
     rep["wall_start"] = t0
+    rep["recording_path"] = str(target.path) if target is not None and target.path is not None else None
     _write_json(args.report, rep)
     print(f"play: {res.stop_reason}, {res.ticks} ticks, limit violations {res.limit_violations}; log {log_path}")
+    _print_rerun(rep)
     for f in res.faults:
         print(f"  fault at t={f['t']:.3f} s [{f['source']}]: {f['text']}")
     return EXIT_OK if res.completed else EXIT_STOPPED

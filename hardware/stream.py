@@ -75,6 +75,8 @@ __all__ = [
 
 ARM_DT = 0.001  # [s] Franka cycle
 FILTER_WORKING, FILTER_FINISHED, FILTER_ERROR, FILTER_LIMIT = 0, 1, -1, -2
+_WORKING, _FINISHED = ruckig.Result.Working, ruckig.Result.Finished
+_le = operator.le
 
 
 # --- reference: C² cubic spline ---------------------------------------------------------
@@ -154,6 +156,7 @@ class SplineTrack:
         self._W = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 2.0, 0]])
         self._Ws = self._W.copy()
         self._out = np.zeros((3, self.n))
+        self._segs = list(self.coef)  # (4, n) views, one per segment: no view made per call
 
     @staticmethod
     def _second_derivatives(q: np.ndarray, h: float, qd0: np.ndarray | None, qd1: np.ndarray | None) -> np.ndarray:
@@ -214,21 +217,26 @@ class SplineTrack:
         a[:] = self._out[2]
 
     def eval_scaled(self, t: float, s: float) -> list[list[float]]:
-        """``[p, s·v, s²·a]`` at time ``t`` [s] as lists (time scale ``s``): the filter's input."""
-        if t >= self.t_end or t <= self.t0:
+        """``[p, s·v, s²·a]`` at time ``t`` [s] as fresh lists (time scale ``s``): the filter's input."""
+        t0 = self.t0
+        if t >= self.t_end or t <= t0:
             return [(self.q_last if t >= self.t_end else self.q_first).tolist(), [0.0] * self.n, [0.0] * self.n]
-        i = min(int((t - self.t0) / self.dt), self.nseg - 1)
-        u = t - (self.t0 + i * self.dt)
+        i = int((t - t0) / self.dt)
+        if i >= self.nseg:
+            i = self.nseg - 1
+        u = t - (t0 + i * self.dt)
+        uu = u * u
+        ss = s * s
         W = self._Ws
         W[0, 1] = u
-        W[0, 2] = u * u
-        W[0, 3] = u * u * u
+        W[0, 2] = uu
+        W[0, 3] = uu * u
         W[1, 1] = s
         W[1, 2] = 2.0 * u * s
-        W[1, 3] = 3.0 * u * u * s
-        W[2, 2] = 2.0 * s * s
-        W[2, 3] = 6.0 * u * s * s
-        return np.dot(W, self.coef[i], out=self._out).tolist()
+        W[1, 3] = 3.0 * uu * s
+        W[2, 2] = 2.0 * ss
+        W[2, 3] = 6.0 * u * ss
+        return np.dot(W, self._segs[i], out=self._out).tolist()
 
     def sample(self, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Vectorized (K, n) position, velocity, acceleration at times ``ts`` (K,)."""
@@ -266,8 +274,8 @@ class JointFilter:
 
     The per-update work on targets is done on Python floats (ruckig takes and returns
     lists): for 7 or 16 joints one pass over floats costs a fraction of the dozens of
-    small-array numpy calls it replaces. :attr:`q`, :attr:`dq`, :attr:`ddq` are numpy views
-    of the output, updated in place.
+    small-array numpy calls it replaces. The state is kept as lists (:attr:`q_list`);
+    :attr:`q`, :attr:`dq`, :attr:`ddq` are numpy copies of it, made on access.
     """
 
     def __init__(self, n: int, dt: float, lower: np.ndarray, upper: np.ndarray, vel: np.ndarray,
@@ -291,14 +299,12 @@ class JointFilter:
         self.vel = self._vel0.copy()
         self.acc = self._acc0.copy()
         self.jerk = self._jerk0.copy()
-        self.q = np.zeros(n)
-        self.dq = np.zeros(n)
-        self.ddq = np.zeros(n)
         self._lo, self._hi = self.lo.tolist(), self.hi.tolist()
         # hard range of the output, with float round-off allowed (ruckig lands on a target at
         # the limit within ~1e-15)
         self._lower, self._upper = (self.lower - 1e-9).tolist(), (self.upper + 1e-9).tolist()
-        self._ql, self._dql = [0.0] * n, [0.0] * n
+        self._ql, self._dql, self._ddql = [0.0] * n, [0.0] * n, [0.0] * n
+        self._ddq_out = False  # the acceleration is out.new_acceleration (read when asked)
         self._mode = ""
         self.error = ""
         self.set_fraction(1.0, synchronized=False)
@@ -310,6 +316,7 @@ class JointFilter:
         np.multiply(self._acc0, fraction, out=self.acc)
         np.multiply(self._jerk0, fraction, out=self.jerk)
         self._vl, self._al = self.vel.tolist(), self.acc.tolist()
+        self._nvl, self._nal = (-self.vel).tolist(), (-self.acc).tolist()
         self._inv2a = (0.5 / self.acc).tolist()
         self.inp.max_velocity = self._vl
         self.inp.max_acceleration = self._al
@@ -318,48 +325,86 @@ class JointFilter:
 
     def reset(self, q: np.ndarray, dq: np.ndarray | None = None, ddq: np.ndarray | None = None) -> None:
         """Set the filter state (the state the robot is commanded at)."""
-        self.q[:] = q
-        self.dq[:] = 0.0 if dq is None else dq
-        self.ddq[:] = 0.0 if ddq is None else ddq
-        self._ql, self._dql = self.q.tolist(), self.dq.tolist()
+        n = self.n
+
+        def as_list(x: Any) -> list[float]:
+            return [0.0] * n if x is None else np.broadcast_to(np.asarray(x, dtype=float), (n,)).tolist()
+
+        self._ql, self._dql, self._ddql = as_list(q), as_list(dq), as_list(ddq)
+        self._ddq_out = False
         self.inp.current_position = self._ql
         self.inp.current_velocity = self._dql
-        self.inp.current_acceleration = self.ddq.tolist()
+        self.inp.current_acceleration = self._ddql
 
-    def _vel_limits(self) -> list[float]:
+    @property
+    def q_list(self) -> list[float]:
+        """The filter's position [rad] (n floats; do not modify)."""
+        return self._ql
+
+    @property
+    def q(self) -> np.ndarray:
+        """Position [rad] (n,), a copy."""
+        return np.array(self._ql)
+
+    @property
+    def dq(self) -> np.ndarray:
+        """Velocity [rad/s] (n,), a copy."""
+        return np.array(self._dql)
+
+    @property
+    def ddq(self) -> np.ndarray:
+        """Acceleration [rad/s²] (n,), a copy."""
+        return np.array(self.out.new_acceleration if self._ddq_out else self._ddql)
+
+    def _vel_limits(self) -> tuple[list[float], list[float]]:
+        """Velocity limits (upper, negated) of this update."""
         if self.velocity_fn is not None:
-            v = self.velocity_fn(self.q) * self.fraction
+            v = self.velocity_fn(np.array(self._ql)) * self.fraction
             np.minimum(v, self.vel, out=v)
             np.maximum(v, 1e-3, out=v)
             vl = v.tolist()
             self.inp.max_velocity = vl
-            return vl
-        return self._vl
+            return vl, [-x for x in vl]
+        return self._vl, self._nvl
 
     def track(self, p: np.ndarray | list[float], v: np.ndarray | list[float], a: np.ndarray | list[float]) -> int:
         """One update toward the target state (position ``p``, velocity ``v``, acceleration ``a``;
         arrays or lists of n floats)."""
-        vel = self._vel_limits()
-        tp = p.tolist() if isinstance(p, np.ndarray) else list(p)
-        tv = v.tolist() if isinstance(v, np.ndarray) else list(v)
-        ta = a.tolist() if isinstance(a, np.ndarray) else list(a)
-        lo, hi, acc, inv2a, q, dq = self._lo, self._hi, self._al, self._inv2a, self._ql, self._dql
+        return self.track_lists(p.tolist() if isinstance(p, np.ndarray) else list(p),
+                                v.tolist() if isinstance(v, np.ndarray) else list(v),
+                                a.tolist() if isinstance(a, np.ndarray) else list(a))
+
+    def track_lists(self, tp: list[float], tv: list[float], ta: list[float]) -> int:
+        """:meth:`track` on fresh lists of n floats, which it clamps in place (the hot path:
+        no copies)."""
+        vel, nvel = self._vel_limits()
+        lo, hi, acc, nacc, inv2a, q, dq = self._lo, self._hi, self._al, self._nal, self._inv2a, self._ql, self._dql
         for i in range(self.n):
             x = tp[i]
             d = dq[i]
-            stop = q[i] + d * (d if d > 0 else -d) * inv2a[i]  # braking distance guard
-            if x < lo[i] or stop < lo[i]:
-                tp[i], tv[i], ta[i] = lo[i], 0.0, 0.0
+            l_ = lo[i]
+            h_ = hi[i]
+            stop = q[i] + d * abs(d) * inv2a[i]  # braking distance guard
+            if l_ <= x <= h_ and l_ <= stop <= h_:  # the usual case: clamp velocity, acceleration
+                y = tv[i]
+                if y > vel[i]:
+                    tv[i] = vel[i]
+                elif y < nvel[i]:
+                    tv[i] = nvel[i]
+                y = ta[i]
+                if y > acc[i]:
+                    ta[i] = acc[i]
+                elif y < nacc[i]:
+                    ta[i] = nacc[i]
                 continue
-            if x > hi[i] or stop > hi[i]:
-                tp[i], tv[i], ta[i] = hi[i], 0.0, 0.0
+            if x < l_ or stop < l_:
+                tp[i] = l_
+            elif x > h_ or stop > h_:
+                tp[i] = h_
+            else:  # NaN (target or state): left as it is, for ruckig to refuse
                 continue
-            y = tv[i]
-            m = vel[i]
-            tv[i] = m if y > m else (-m if y < -m else y)
-            y = ta[i]
-            m = acc[i]
-            ta[i] = m if y > m else (-m if y < -m else y)
+            tv[i] = 0.0
+            ta[i] = 0.0
         inp = self.inp
         if self._mode != "pos":
             inp.control_interface = ruckig.ControlInterface.Position
@@ -382,10 +427,10 @@ class JointFilter:
     def _update(self) -> int:
         try:
             r = self.otg.update(self.inp, self.out)
-        except RuntimeError as err:  # ruckig.RuckigError: input refused
+        except (ruckig.RuckigError, RuntimeError) as err:  # input refused
             self.error = str(err).strip()
             return FILTER_ERROR
-        if r != ruckig.Result.Working and r != ruckig.Result.Finished:
+        if r is not _WORKING and r is not _FINISHED:
             self.error = f"ruckig returned {r}"
             return FILTER_ERROR
         out = self.out
@@ -393,24 +438,28 @@ class JointFilter:
         ql = out.new_position
         self._ql = ql
         self._dql = out.new_velocity
-        self.q[:] = ql
-        self.dq[:] = self._dql
-        self.ddq[:] = out.new_acceleration
+        self._ddq_out = True
         lower, upper = self._lower, self._upper
-        for i in range(self.n):
-            if not lower[i] <= ql[i] <= upper[i]:  # also catches NaN
-                self.error = f"filter output joint {i} at {ql[i]:.5f} outside [{lower[i]}, {upper[i]}]"
-                return FILTER_LIMIT
-        return FILTER_FINISHED if r == ruckig.Result.Finished else FILTER_WORKING
+        if not (all(map(_le, lower, ql)) and all(map(_le, ql, upper))):  # also catches NaN
+            for i in range(self.n):
+                if not lower[i] <= ql[i] <= upper[i]:
+                    self.error = f"filter output joint {i} at {ql[i]:.5f} outside [{lower[i]}, {upper[i]}]"
+                    break
+            return FILTER_LIMIT
+        return FILTER_FINISHED if r is _FINISHED else FILTER_WORKING
 
 
 class _GroupedFilter:
     """Independent :class:`JointFilter` groups over one joint vector (the hand's 16 joints),
-    so that each group can be updated on its own tick of the hand's period."""
+    so that each group can be updated on its own tick of the hand's period. A group made
+    of consecutive joints is written to :attr:`q` through a slice (cheaper per tick)."""
 
     def __init__(self, groups: list[np.ndarray], dt: float, lower: np.ndarray, upper: np.ndarray,
                  vel: np.ndarray, acc: np.ndarray, jerk: np.ndarray, margin: float) -> None:
         self.groups = groups
+        self._dest: list[slice | np.ndarray] = [
+            slice(int(g[0]), int(g[-1]) + 1) if len(g) and np.array_equal(g, np.arange(g[0], g[-1] + 1)) else g
+            for g in groups]
         self.filters = [JointFilter(len(g), dt, lower[g], upper[g], vel[g], acc[g], jerk[g], margin=margin)
                         for g in groups]
         n = sum(len(g) for g in groups)
@@ -432,9 +481,17 @@ class _GroupedFilter:
         self.status = [FILTER_WORKING] * len(self.groups)
 
     def track(self, k: int, p: list[float], v: list[float], a: list[float]) -> int:
+        """Group ``k`` toward (p, v, a) (its joints; arrays or lists, not modified)."""
         f = self.filters[k]
-        r = f.track(p, v, a)
-        self.q[self.groups[k]] = f.q
+        return self._done_update(k, f, f.track(p, v, a))
+
+    def track_lists(self, k: int, p: list[float], v: list[float], a: list[float]) -> int:
+        """:meth:`track` on fresh lists, clamped in place (:meth:`JointFilter.track_lists`)."""
+        f = self.filters[k]
+        return self._done_update(k, f, f.track_lists(p, v, a))
+
+    def _done_update(self, k: int, f: JointFilter, r: int) -> int:
+        self.q[self._dest[k]] = f._ql
         self.status[k] = r
         if r < 0:
             self.error = f.error
@@ -442,7 +499,8 @@ class _GroupedFilter:
 
     @property
     def done(self) -> bool:
-        return all(r == FILTER_FINISHED for r in self.status)
+        st = self.status
+        return st.count(FILTER_FINISHED) == len(st)
 
 
 # --- configuration and result -----------------------------------------------------------
@@ -509,6 +567,7 @@ class StreamResult:
     log_path: str | None = None
     arm_q_final: list[float] = field(default_factory=list)
     hand_q_final: list[float] = field(default_factory=list)
+    rerun: dict[str, Any] = field(default_factory=dict)  # live Rerun recording's counters (play)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -637,7 +696,6 @@ class Streamer:
         # scratch
         self._z7 = [0.0] * 7
         self._z16 = [0.0] * 16
-        self._hand_next = np.zeros(16)
         self._hand_open_g = [self.hand_open[g].tolist() for g in self.hand_filter.groups]
         self._hand_start_g = [self.hand_track.q_first[g].tolist() for g in self.hand_filter.groups]
         self._arm_start = self.arm_track.q_first.tolist()
@@ -729,7 +787,6 @@ class Streamer:
         self.hand_filter.reset(np.clip(hq, self.hand_filter.lo, self.hand_filter.hi))
         self.hand_filter.set_fraction(cfg.homing_fraction, synchronized=True)
         self.hand_cmd[:] = self.hand_filter.q
-        self._hand_next[:] = self.hand_filter.q
         arm.write(self.q_cmd)  # first command: exactly q_d
         self.event("info", "stream", f"start: arm q_d {np.round(q_c, 4).tolist()}")
         self._enter(_HOME_HAND_OPEN)
@@ -743,25 +800,41 @@ class Streamer:
         arm_err_n = hand_err_n = 0
         over_n = overruns = 0
         t_prev = None
+        # everything the tick uses, bound once (a local is cheaper than an attribute lookup)
         period_ticks = cfg.hand_period_ticks
-        hand_phases = self._hand_phases
+        hand_slots = [(k, ph, len(g)) for k, (ph, g) in enumerate(zip(self._hand_phases,
+                                                                           self.hand_filter.groups, strict=True))]
+        hand_leads = self._hand_leads
+        hand_tracks = self._hand_group_tracks
+        hand_open_g, hand_start_g, z16 = self._hand_open_g, self._hand_start_g, self._z16
         ha_lim = cfg.hand_track_err_max_rad
         aa_lim = cfg.arm_track_err_max_rad
+        err_ticks = cfg.track_err_ticks
+        budget, streak = cfg.compute_budget_s, cfg.overrun_streak
+        speed, ramp = cfg.speed, ARM_DT / cfg.pause_ramp_s
+        af, hf = self.arm_filter, self.hand_filter
+        arm_track = self.arm_track
+        arm_t0, arm_dur = arm_track.t0, arm_track.duration
+        arm_eval = arm_track.eval_scaled
+        arm_start, z7 = self._arm_start, self._z7
+        q_cmd, hand_cmd, hand_meas = self.q_cmd, self.hand_cmd, self.hand_meas
+        check = self.checker.check
+        estop, hooks = self.estop, self.hooks
+        log, observer = self.log, self.observer
+        log_append = log.append if log is not None else None
         arm_alive = True
-        log = self.log
-        observer = self.observer
         while self.phase != _DONE:
             if arm.read() != ARM_OK:
                 arm_alive = False
                 self._fault("arm", f"arm error: {arm.fault}", "arm_error")
                 break
-            t0 = self._now()
+            t0 = now()
             if arm.period_ms > 1:
                 self._resync(arm.state, arm.period_ms - 1)
             if t_prev is not None:
                 periods.append(t0 - t_prev)
             t_prev = t0
-            self.tick += 1
+            tick = self.tick = self.tick + 1
             st = arm.state
             # --- hand I/O and monitors --------------------------------------------------
             hs = hand.spin_once()
@@ -776,7 +849,7 @@ class Streamer:
                 arm_err_max = e
             if e > aa_lim:
                 arm_err_n += 1
-                if arm_err_n >= cfg.track_err_ticks and self.phase != _STOP:
+                if arm_err_n >= err_ticks and self.phase != _STOP:
                     self._fault("stream", f"arm tracking error {e:.4f} rad exceeds {aa_lim} rad "
                                 f"for {arm_err_n} ticks", "tracking_error")
             else:
@@ -784,88 +857,86 @@ class Streamer:
             if self._stop_request is not None and self.phase != _STOP:
                 reason = self._stop_request
                 self._fault("stream" if not reason.startswith("signal") else "signal", f"stop requested: {reason}", reason)
-            if self.estop is not None and self.phase != _STOP and self.estop():
+            if estop is not None and self.phase != _STOP and estop():
                 self._fault("estop", "e-stop callback fired", "estop")
-            for h in self.hooks:
+            for h in hooks:
                 h(self, self.t_play)
             # --- arm command -------------------------------------------------------------
             ph = self.phase
-            af = self.arm_filter
             if ph == _PLAY or ph == _FINISH:
-                if not self._paused and self.rate < 1.0:
-                    self.rate = min(1.0, self.rate + ARM_DT / cfg.pause_ramp_s)
-                elif self._paused and self.rate > 0.0:
-                    self.rate = max(0.0, self.rate - ARM_DT / cfg.pause_ramp_s)
-                s = cfg.speed * self.rate
+                rate = self.rate
+                if self._paused:
+                    if rate > 0.0:
+                        rate = self.rate = max(0.0, rate - ramp)
+                elif rate < 1.0:
+                    rate = self.rate = min(1.0, rate + ramp)
+                s = speed * rate
                 self.t_play += ARM_DT
-                self.t_ep += s * ARM_DT
-                p, v, a = self.arm_track.eval_scaled(self.arm_track.t0 + self.t_ep, s)
-                r = af.track(p, v, a)
+                t_ep = self.t_ep = self.t_ep + s * ARM_DT
+                p, v, a = arm_eval(arm_t0 + t_ep, s)
+                r = af.track_lists(p, v, a)
             elif ph == _HOME_ARM:
-                r = af.track(self._arm_start, self._z7, self._z7)
+                r = af.track(arm_start, z7, z7)
             elif ph == _STOP:
                 r = af.brake() if arm_alive else FILTER_FINISHED
             else:  # holding while the hand homes
-                r = af.track(af._ql, self._z7, self._z7)
+                r = af.track(af.q_list, z7, z7)
             if r < 0:
                 if ph != _STOP:
                     self._fault("stream", f"arm filter: {af.error}", "filter_error")
                     r = af.brake()
                 if r < 0:  # even the stop failed: hold the last command (robot will judge)
-                    af.reset(self.q_cmd, None, None)
-            self.q_cmd[:] = af.q
+                    af.reset(q_cmd, None, None)
+            q_cmd[:] = af.q_list
             # --- hand (333 Hz): the filter runs on one tick of the period, the driver calls on
             # another, so that no single tick carries both (the target is computed for the
             # time it is sent)
-            hm = self.tick % period_ticks
-            for k in range(len(hand_phases)):
-                if hm != hand_phases[k]:
+            hm = tick % period_ticks
+            for k, hph, ng in hand_slots:
+                if hm != hph:
                     continue
-                hf = self.hand_filter
-                g = hf.groups[k]
-                if ph == _HOME_HAND_OPEN or ph == _HOME_ARM:
-                    hr = hf.track(k, self._hand_open_g[k], self._z16[: len(g)], self._z16[: len(g)])
+                if ph == _PLAY or ph == _FINISH:
+                    s = speed * self.rate
+                    tr = hand_tracks[k]
+                    p, v, a = tr.eval_scaled(tr.t0 + self.t_ep + hand_leads[k] * s, s)
+                    hr = hf.track_lists(k, p, v, a)
+                elif ph == _HOME_HAND_OPEN or ph == _HOME_ARM:
+                    hr = hf.track(k, hand_open_g[k], z16[:ng], z16[:ng])
                 elif ph == _HOME_HAND:
-                    hr = hf.track(k, self._hand_start_g[k], self._z16[: len(g)], self._z16[: len(g)])
-                elif ph == _PLAY or ph == _FINISH:
-                    s = cfg.speed * self.rate
-                    tr = self._hand_group_tracks[k]
-                    p, v, a = tr.eval_scaled(tr.t0 + self.t_ep + self._hand_leads[k] * s, s)
-                    hr = hf.track(k, p, v, a)
+                    hr = hf.track(k, hand_start_g[k], z16[:ng], z16[:ng])
                 else:
                     continue
                 if hr < 0 and self.phase != _STOP:
                     self._fault("stream", f"hand filter: {hf.error}", "filter_error")
-                self._hand_next[g] = hf.filters[k].q
                 self._hand_done = hf.done
             if hm == 0:
                 if ph != _STOP:
-                    self.hand_cmd[:] = self._hand_next
+                    hand_cmd[:] = hf.q
                     if hfault is None:
                         try:
                             t_a = now()
-                            hand.set_target(self.hand_cmd)
+                            hand.set_target(hand_cmd)
                             t_io += now() - t_a
                         except DriverError as err:
                             self._fault("hand", f"hand set_target: {err}", "hand_fault")
                 t_a = now()
                 hst = hand.state()
                 t_io += now() - t_a
-                self.hand_meas[:] = _hand_q(hst)
+                hand_meas[:] = _hand_q(hst)
                 if ph >= _HOME_HAND and ph != _STOP:
-                    e = _max_abs_diff(self.hand_meas, self.hand_cmd)
+                    e = _max_abs_diff(hand_meas, hand_cmd)
                     if e > hand_err_max:
                         hand_err_max = e
                     if e > ha_lim:
                         hand_err_n += period_ticks
-                        if hand_err_n >= cfg.track_err_ticks and self.phase != _STOP:
-                            j = int(np.argmax(np.abs(self.hand_meas - self.hand_cmd)))
+                        if hand_err_n >= err_ticks and self.phase != _STOP:
+                            j = int(np.argmax(np.abs(hand_meas - hand_cmd)))
                             self._fault("stream", f"hand tracking error {e:.3f} rad on "
                                         f"{self.robot.hand.joint_names[j]} exceeds {ha_lim} rad", "tracking_error")
                     else:
                         hand_err_n = 0
             # --- robot's own check of what we send, then send --------------------------------
-            flags = self.checker.check(self.q_cmd)
+            flags = check(q_cmd)
             if flags:
                 self.violations += 1
                 if self.violations <= 10:
@@ -874,37 +945,37 @@ class Streamer:
             ph = self.phase
             if ph == _STOP and (r == FILTER_FINISHED or not arm_alive):
                 finished = True
-            elif ph == _FINISH and r == FILTER_FINISHED and getattr(self, "_hand_done", True) \
+            elif ph == _FINISH and r == FILTER_FINISHED and self._hand_done \
                     and self.t_play - self._t_finish >= cfg.settle_s:
                 finished = True
-            if arm_alive and arm.write(self.q_cmd, finished=finished) != ARM_OK:
+            if arm_alive and arm.write(q_cmd, finished=finished) != ARM_OK:
                 arm_alive = False
                 self._fault("arm", f"arm error on write: {arm.fault}", "arm_error")
                 finished = True
             # --- phase transitions -------------------------------------------------------------
             if finished:
                 self._enter(_DONE)
-            elif ph in (_HOME_HAND_OPEN, _HOME_ARM, _HOME_HAND):
+            elif ph == _HOME_HAND_OPEN or ph == _HOME_ARM or ph == _HOME_HAND:
                 self._homing_step(ph, r)
-            elif ph == _PLAY and self.t_ep >= self.arm_track.duration:
+            elif ph == _PLAY and self.t_ep >= arm_dur:
                 self._t_finish = self.t_play
                 self._enter(_FINISH)
             # --- log -----------------------------------------------------------------------
-            c = self._now() - t0
-            over = c > cfg.compute_budget_s
-            if over:
+            c = now() - t0
+            if c > budget:
+                over = True
                 overruns += 1
                 over_n += 1
-                if over_n >= cfg.overrun_streak and self.phase not in (_STOP, _DONE):
+                if over_n >= streak and self.phase != _STOP and self.phase != _DONE:
                     self._fault("stream", f"{over_n} consecutive ticks over the compute budget "
-                                f"{cfg.compute_budget_s * 1e6:.0f} us (last {c * 1e6:.0f} us)", "overrun")
+                                f"{budget * 1e6:.0f} us (last {c * 1e6:.0f} us)", "overrun")
             else:
+                over = False
                 over_n = 0
             compute.append(c)
             hand_io.append(t_io)
-            if log is not None:
-                log.append(self.tick * ARM_DT, self.q_cmd, st.q, self.hand_cmd, self.hand_meas,
-                           compute_s=c, overrun=over,
+            if log_append is not None:
+                log_append(tick * ARM_DT, q_cmd, st.q, hand_cmd, hand_meas, compute_s=c, overrun=over,
                            object_pose_twin=observer() if observer is not None else None)
         # --- wrap up ---------------------------------------------------------------------------
         completed = self._stop_reason == "completed"
@@ -1062,6 +1133,41 @@ def _log_header(episode: Any, robot: RobotSpec, mode: str, config: StreamConfig,
     )
 
 
+def _open_log(log_path: str, header: Any, *, overwrite: bool, rerun: Any, rerun_options: dict[str, Any],
+              episode: Any = None) -> Any:
+    """The streamer's log: an :class:`~spider_deploy.formats.execlog.ExecLogWriter` at
+    ``log_path``; with ``rerun`` (a :class:`~spider_deploy.viz.rr_util.RecordingTarget`,
+    or an ``.rrd`` path) an :class:`~spider_deploy.viz.exec_log.ExecLogTee` that also
+    records the run to Rerun while it goes on (off the control thread). The recording is
+    opened first: when it cannot be opened, nothing else is."""
+    from spider_deploy.formats.execlog import ExecLogWriter
+
+    if rerun is None:
+        return ExecLogWriter(log_path, header, overwrite=overwrite)
+    from spider_deploy.viz.exec_log import ExecLogTee, ExecutionRerunLogger
+
+    names = tuple(header.arm_joint_names) + tuple(header.hand_joint_names)
+    rl = ExecutionRerunLogger(rerun, names, **rerun_options)
+    try:
+        if episode is not None:
+            rl.set_reference(np.asarray(episode.times), np.asarray(episode.object_pose))
+        writer = ExecLogWriter(log_path, header, overwrite=overwrite)
+    except BaseException:
+        rl.close()
+        raise
+    return ExecLogTee(writer, rl)
+
+
+def _close_log(log: Any, exc: BaseException | None) -> dict[str, Any]:
+    """Close the streamer's log (``exc``: the exception that ended the run); the Rerun
+    logger's counters when the log was a tee ({} otherwise)."""
+    if log is None:
+        return {}
+    log.close(exc)
+    st = getattr(log, "rerun_stats", None)
+    return dataclasses.asdict(st) if st is not None else {}
+
+
 class _FirmwareDevice:
     """Runs the emulated Allegro firmware inside each twin step (before mj_step)."""
 
@@ -1151,6 +1257,8 @@ class DryRunResult:
     hand: dict[str, Any]
     realtime: bool
     wall_s: float
+    rerun: dict[str, Any] = field(default_factory=dict)  # live recording: counters (pushed, dropped ...)
+    recording_path: str | None = None
 
     def report(self) -> dict[str, Any]:
         """The dry-run report (JSON-ready)."""
@@ -1179,6 +1287,8 @@ class DryRunResult:
             "events": s.events,
             "server": self.server,
             "hand": self.hand,
+            "recording_path": self.recording_path,
+            "rerun": self.rerun,
         }
 
 
@@ -1197,6 +1307,9 @@ def dry_run(
     overwrite_log: bool = True,
     check: bool = True,
     preflight_config: Any = None,
+    rerun: Any = None,
+    rerun_scene: bool = False,
+    rerun_options: dict[str, Any] | None = None,
 ) -> DryRunResult:
     """Play ``episode`` on the twin through the real drivers (see the module docstring).
 
@@ -1207,6 +1320,17 @@ def dry_run(
     Allegro (tests). ``model``: the scene (default :func:`hardware.twin.twin.build_twin_model`).
     ``check``: run the pre-flight checks first (``preflight_config``, default the stream's
     settings) and raise :class:`~spider_deploy.errors.SafetyError` listing every violation.
+
+    ``rerun``: a :class:`~spider_deploy.viz.rr_util.RecordingTarget` (``.rrd`` file, live
+    viewer) or an ``.rrd`` path: the run is recorded to Rerun WHILE it goes on (needs
+    ``log_path``; :class:`~spider_deploy.viz.exec_log.ExecLogTee`): the control thread only
+    copies each tick into a ring buffer, a worker thread writes batches and flushes the
+    file every second, so a crash leaves a readable ``.rrd`` up to about then; ticks the
+    worker could not keep up with are dropped from the recording (never from the
+    execution log) and counted (``report()["rerun"]["dropped"]``). ``rerun_scene`` also
+    draws the twin (robot at the measured joints, object) in 3D, at 30 Hz;
+    ``rerun_options``: more :class:`~spider_deploy.viz.exec_log.ExecutionRerunLogger`
+    arguments.
     """
     from hardware.franka.driver import FrankaArm
     from hardware.safety import FaultInjector
@@ -1215,6 +1339,8 @@ def dry_run(
     from spider_deploy.robots.spec import get_robot_spec
 
     robot = get_robot_spec(episode.robot_name)
+    if rerun is not None and log_path is None:
+        raise ConfigError("dry_run: a Rerun recording (rerun=...) is made alongside the execution log: give log_path")
     if check:
         _require_preflight(episode, robot, config, preflight_config)
     if not realtime:  # nothing waits in lockstep: only a gross overrun is a fault
@@ -1232,6 +1358,8 @@ def dry_run(
     server = TwinFrankaServer(twin, flange_site=robot.flange_site)
     hand, firmware, close_hand = (hand_factory or twin_allegro)(twin)
     log = None
+    exc: BaseException | None = None
+    rerun_stats: dict[str, Any] = {}
     t_wall = time.perf_counter()
     try:
         for _ in range(int(round(settle_s / ARM_DT))):
@@ -1239,10 +1367,12 @@ def dry_run(
         injector = FaultInjector(list(faults), twin=twin, server=server, firmware=firmware,
                                  push_body=robot.palm_site if robot.palm_site else None)
         if log_path is not None:
-            from spider_deploy.formats.execlog import ExecLogWriter
-
-            log = ExecLogWriter(log_path, _log_header(episode, robot, "dry-run", config, True),
-                                overwrite=overwrite_log)
+            ro = dict(rerun_options or {})
+            if rerun_scene:
+                ro.setdefault("model", model)
+                ro.setdefault("object_body", "object")
+            log = _open_log(log_path, _log_header(episode, robot, "dry-run", config, True), overwrite=overwrite_log,
+                            rerun=rerun, rerun_options=ro, episode=episode)
         with FrankaArm(server) as arm:
             streamer = Streamer(robot, arm=arm, hand=hand, config=config, log=log, observer=twin.object_pose,
                                 estop=injector.estop, hooks=[injector] if faults else [],
@@ -1252,12 +1382,14 @@ def dry_run(
         # let the object come to rest with the arm holding
         for _ in range(int(round(settle_s / ARM_DT))):
             server.read_once()
+    except BaseException as err:
+        exc = err
+        raise
     finally:
         try:
             close_hand()
         finally:
-            if log is not None:
-                log.close()
+            rerun_stats = _close_log(log, exc)
     obj = twin.object_pose()
     err = float(np.linalg.norm(obj[:3] - np.asarray(episode.object_pose[-1, :3])))
     hand_stats: dict[str, Any] = {}
@@ -1268,7 +1400,15 @@ def dry_run(
         hand_stats = {k: v for k, v in hand_stats.items() if isinstance(v, (int, float, str, bool))}
     srv = {"cycles": server.cycles, "missed_cycles": server.missed_total, "errors": server.errors.active(),
            "error_detail": getattr(server, "error_detail", ""), "realtime_slip_s": server.realtime_lag_s}
-    return DryRunResult(res, err, [float(x) for x in obj], srv, hand_stats, realtime, time.perf_counter() - t_wall)
+    return DryRunResult(res, err, [float(x) for x in obj], srv, hand_stats, realtime, time.perf_counter() - t_wall,
+                        rerun=rerun_stats, recording_path=_recording_path(rerun))
+
+
+def _recording_path(rerun: Any) -> str | None:
+    if rerun is None:
+        return None
+    p = getattr(rerun, "path", rerun)
+    return None if p is None else str(p)
 
 
 def play(
@@ -1283,6 +1423,8 @@ def play(
     arm_config: Any = None,
     hand_config: Any = None,
     preflight_config: Any = None,
+    rerun: Any = None,
+    rerun_options: dict[str, Any] | None = None,
 ) -> StreamResult:
     """Stream ``episode`` to the real robot: Franka at ``host`` (pylibfranka), Allegro on
     ``can_interface:can_channel``. The pre-flight checks run first (``preflight_config``,
@@ -1290,30 +1432,40 @@ def play(
     Ask the operator before calling this (the CLI does).
 
     Both drivers are context managers: whatever happens, the arm's motion is stopped, the
-    hand gets zero torque and servo off, and the execution log is closed.
+    hand gets zero torque and servo off, and the execution log is closed. ``rerun``: a
+    live Rerun recording of the run, as in :func:`dry_run` (needs ``log_path``); its
+    counters go to the result's ``rerun`` attribute.
     """
     from hardware.allegro.config import AllegroDriverConfig
     from hardware.allegro.driver import AllegroDriver
     from hardware.franka.driver import FrankaArm, FrankaArmConfig
     from hardware.franka.libfranka_backend import LibfrankaRobot
     from spider_deploy.clock import WallClock
-    from spider_deploy.formats.execlog import ExecLogWriter
     from spider_deploy.robots.spec import get_robot_spec
 
     robot = get_robot_spec(episode.robot_name)
+    if rerun is not None and not log_path:
+        raise ConfigError("play: a Rerun recording (rerun=...) is made alongside the execution log: give log_path")
     _require_preflight(episode, robot, config, preflight_config)
     hcfg = hand_config or AllegroDriverConfig(interface=can_interface, channel=can_channel)
     backend = LibfrankaRobot(host, realtime=realtime_config)
-    log = ExecLogWriter(log_path, _log_header(episode, robot, "play", config, False)) if log_path else None
-    hand = AllegroDriver(hcfg, WallClock())
+    log = _open_log(log_path, _log_header(episode, robot, "play", config, False), overwrite=False,
+                    rerun=rerun, rerun_options=dict(rerun_options or {}), episode=None) if log_path else None
+    exc: BaseException | None = None
+    res: StreamResult | None = None
     try:
+        hand = AllegroDriver(hcfg, WallClock())
         with FrankaArm(backend, arm_config or FrankaArmConfig()) as arm:
             try:
                 streamer = Streamer(robot, arm=arm, hand=hand, config=config, log=log,
                                     clock_now=time.perf_counter, **episode_streamer_args(episode))
-                return streamer.run()
+                res = streamer.run()
             finally:
                 hand.close(raise_fault=False)
+    except BaseException as err:
+        exc = err
+        raise
     finally:
-        if log is not None:
-            log.close()
+        stats = _close_log(log, exc)
+    res.rerun = stats
+    return res

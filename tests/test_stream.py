@@ -10,6 +10,7 @@ from test_stream_standins import synthetic_episode
 
 from hardware.franka.limits import JointMotionChecker
 from hardware.stream import (
+    FILTER_ERROR,
     FILTER_FINISHED,
     FILTER_LIMIT,
     JointFilter,
@@ -105,6 +106,48 @@ def test_filter_reports_an_output_outside_the_range():
     f.reset(q0, dq=np.r_[0, 0, 0, 2.0, 0, 0, 0])  # too fast to stop before the limit
     codes = {f.brake() for _ in range(50)}
     assert FILTER_LIMIT in codes
+
+
+def test_filter_refuses_a_nan_target_instead_of_clamping_it():
+    f = _panda_filter()
+    q0 = np.array(PANDA.home)
+    f.reset(q0)
+    target = q0.copy()
+    target[2] = np.nan
+    assert f.track(target, np.zeros(7), np.zeros(7)) == FILTER_ERROR
+    assert "nan" in f.error.lower()
+
+
+def test_filter_track_leaves_its_inputs_alone_and_matches_track_lists():
+    a, b = _panda_filter(), _panda_filter()
+    q0 = np.array(PANDA.home)
+    a.reset(q0)
+    b.reset(q0)
+    p = (q0 + np.r_[10.0, 0, 0, 0, 0, 0, 0]).tolist()  # beyond the range: clamped
+    v = [5.0] * 7  # beyond the velocity limit: clamped
+    acc = [0.0] * 7
+    keep = (list(p), list(v), list(acc))
+    for _ in range(20):
+        ra = a.track(p, v, acc)
+        rb = b.track_lists(list(p), list(v), list(acc))
+        assert ra == rb >= 0
+        assert a.q_list == b.q_list
+    assert (p, v, acc) == keep
+    np.testing.assert_array_equal(a.q, np.array(a.q_list))
+    assert a.q[0] <= PANDA.joints[0].upper - 0.01 + 1e-9
+
+
+def test_eval_scaled_matches_sample():
+    rng = np.random.default_rng(3)
+    q = np.cumsum(rng.normal(size=(30, 4)) * 0.01, axis=0)
+    s = SplineTrack(0.2, 0.01, q, smoothing_s=0.01)
+    ts = np.linspace(0.19, 0.5, 41)
+    P, V, A = s.sample(ts)
+    for k, t in enumerate(ts):
+        p, v, a = s.eval_scaled(float(t), 0.7)
+        np.testing.assert_allclose(p, P[k], atol=1e-12)
+        np.testing.assert_allclose(v, 0.7 * V[k], atol=1e-9)
+        np.testing.assert_allclose(a, 0.49 * A[k], atol=1e-6)
 
 
 # --- whole runs on the twin ----------------------------------------------------------------

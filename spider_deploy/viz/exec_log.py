@@ -48,7 +48,6 @@ from spider_deploy.viz.rr_util import (
     TIMELINE_EPISODE,
     TIMELINE_WALL,
     RecordingTarget,
-    close_recording,
     entity_name,
     joint_group,
     joint_groups,
@@ -85,6 +84,9 @@ class LoggerStats:
     batches: int
     worker_busy_s: float  # total time the worker spent writing [s]
     max_batch_s: float  # longest single batch write [s]
+    flushes: int = 0  # sink flushes by the worker (crash safety)
+    sink_errors: int = 0  # flushes / the final close that a sink failed (e.g. a viewer not reachable)
+    sink_error: str = ""  # the first such failure
 
 
 class _Writer:
@@ -233,6 +235,9 @@ class ExecutionRerunLogger:
         model: MuJoCo scene to show the robot (FK of the measured joints) in 3D.
         object_body: the scene body that carries the object (its free joint takes the twin pose).
         pose_rate_hz: rate of the 3D poses (FK is the worker's most expensive part).
+        flush_every_s: the worker flushes the recording's sinks at least this often [s], so
+            that a process that dies (crash, kill) leaves an ``.rrd`` that reads back up to
+            about that long before (None: only at :meth:`close`).
     """
 
     def __init__(
@@ -249,6 +254,7 @@ class ExecutionRerunLogger:
         nominal_rate_hz: float = 1000.0,
         event_capacity: int = 4096,
         can_capacity: int = 16384,
+        flush_every_s: float | None = 1.0,
     ) -> None:
         self.joint_names = tuple(joint_names)
         J = len(self.joint_names)
@@ -260,6 +266,8 @@ class ExecutionRerunLogger:
             raise ConfigError(f"ExecutionRerunLogger period_s {period_s}: must be > 0")
         if decimate < 1:
             raise ConfigError(f"ExecutionRerunLogger decimate {decimate}: must be >= 1")
+        if flush_every_s is not None and not flush_every_s > 0:
+            raise ConfigError(f"ExecutionRerunLogger flush_every_s {flush_every_s}: must be > 0 (or None)")
         if isinstance(target, rr.RecordingStream):
             self.rec, self._owns = target, False
         else:
@@ -295,6 +303,12 @@ class ExecutionRerunLogger:
         self._batches = 0
         self._busy = 0.0
         self._max_batch = 0.0
+        self._flush_s = flush_every_s
+        self._next_flush = time.monotonic() + (flush_every_s or 0.0)
+        self._flushes = 0
+        self._sink_errors = 0
+        self._sink_error = ""
+        self._na = -1  # arm joints in push_parts (known at the first call)
         self._last_t = 0.0
         self._last_wall = time.time()
         self._stop = threading.Event()
@@ -341,7 +355,9 @@ class ExecutionRerunLogger:
             self._head = h + 1
             return
         i = h % self._cap
-        na = len(arm_q_cmd)
+        na = self._na
+        if na < 0:
+            na = self._na = len(arm_q_cmd)
         self._t[i] = t
         self._wall[i] = time.time() if wall is None else wall
         self._qc[i, :na] = arm_q_cmd
@@ -418,11 +434,37 @@ class ExecutionRerunLogger:
             can.append(self._can.popleft())
         if can:
             self._writer.write_can(can, max(c[0] for c in can), self._last_wall)
+        wrote = b is not None or ev or can
+        if wrote and self._flush_s is not None and time.monotonic() >= self._next_flush:
+            # to the file now: what a crash would leave readable. A viewer that cannot be
+            # reached makes the flush fail or time out; the file sink is written all the same
+            self._flush_sinks(max(0.25, self._flush_s))
+            self._flushes += 1
+            self._next_flush = time.monotonic() + self._flush_s
         dt = time.perf_counter() - t0
-        if b is not None or ev or can:
+        if wrote:
             self._batches += 1
             self._busy += dt
             self._max_batch = max(self._max_batch, dt)
+
+    def _flush_sinks(self, timeout: float) -> None:
+        try:
+            self.rec.flush(timeout_sec=timeout)
+        except RuntimeError as err:  # rerun: "gRPC has been unable to connect", "Flush timed out"
+            self._sink_failed(err)
+
+    def _sink_failed(self, err: BaseException) -> None:
+        self._sink_errors += 1
+        if not self._sink_error:
+            self._sink_error = str(err).strip().splitlines()[0][:300]
+
+    def _close_sinks(self) -> None:
+        """Flush (bounded) and disconnect the owned recording; a failing sink is counted."""
+        self._flush_sinks(5.0)
+        try:
+            self.rec.disconnect()
+        except RuntimeError as err:
+            self._sink_failed(err)
 
     def _run(self) -> None:
         try:
@@ -441,7 +483,8 @@ class ExecutionRerunLogger:
         return LoggerStats(pushed=written, logged=self._logged, dropped=self._dropped,
                            decimated=written - kept, events=self._events_logged,
                            events_dropped=self._events_dropped,
-                           batches=self._batches, worker_busy_s=self._busy, max_batch_s=self._max_batch)
+                           batches=self._batches, worker_busy_s=self._busy, max_batch_s=self._max_batch,
+                           flushes=self._flushes, sink_errors=self._sink_errors, sink_error=self._sink_error)
 
     def close(self, timeout: float = 30.0) -> LoggerStats:
         """Drain everything still queued, stop the worker, close the recording (if owned).
@@ -469,14 +512,14 @@ class ExecutionRerunLogger:
                 self.rec.reset_time()
             finally:
                 if self._owns:
-                    close_recording(self.rec)
+                    self._close_sinks()
                 else:
-                    self.rec.flush()
+                    self._flush_sinks(5.0)
         elif self._owns:
-            close_recording(self.rec)
+            self._close_sinks()
         if self._error is not None:
             raise SpiderDeployError(f"execution logger worker failed: {self._error!r}") from self._error
-        return st
+        return self.stats()
 
     def __enter__(self) -> ExecutionRerunLogger:
         return self
@@ -492,8 +535,11 @@ class ExecLogTee:
     and an :class:`ExecutionRerunLogger` built with ``joint_names = arm + hand names``;
     ``append`` / ``event`` / ``fault`` go to both (the Rerun side is a few array stores,
     never blocks), everything else (``path``, ``flush``, ``rows_written`` ...) is the
-    writer's. ``close`` closes the writer, then the Rerun logger (its stats in
-    :attr:`rerun_stats`). Use it wherever the streamer takes an ``ExecLogWriter``::
+    writer's. ``close`` closes the writer (the file of record) first, then the Rerun
+    logger (its stats in :attr:`rerun_stats`); an exception that ended the run (``exc``)
+    is an ``ERROR`` event in both. The writer's header (when it has one) becomes the
+    recording's ``info/execution`` document. Use it wherever the streamer takes an
+    ``ExecLogWriter``::
 
         log = ExecLogTee(ExecLogWriter(path, header), ExecutionRerunLogger(rrd, names, model=twin_model))
     """
@@ -502,6 +548,11 @@ class ExecLogTee:
         self.writer = writer
         self.rerun = rerun_logger
         self.rerun_stats: LoggerStats | None = None
+        self._t_last = 0.0
+        h = getattr(writer, "header", None)
+        if h is not None and hasattr(h, "robot_name"):
+            rerun_logger.rec.log("info/execution", rr.TextDocument(_info_markdown(h, live=True),
+                                                                    media_type=rr.MediaType.MARKDOWN), static=True)
 
     def append(self, t: float, arm_q_cmd, arm_q_meas, hand_q_cmd, hand_q_meas, *, compute_s: float = 0.0,
                overrun: bool = False, object_pose_twin=None) -> None:
@@ -509,6 +560,7 @@ class ExecLogTee:
                            overrun=overrun, object_pose_twin=object_pose_twin)
         self.rerun.push_parts(t, arm_q_cmd, arm_q_meas, hand_q_cmd, hand_q_meas, object_pose=object_pose_twin,
                               compute_s=compute_s, overrun=overrun)
+        self._t_last = t
 
     def event(self, t: float, level: str, source: str, text: str) -> None:
         self.writer.event(t, level, source, text)
@@ -518,10 +570,17 @@ class ExecLogTee:
         self.event(t, "fault", source, text)
 
     def close(self, exc: BaseException | None = None) -> None:
+        """Close the execution log (``exc``: what ended the run), then the recording."""
         try:
-            self.writer.close(exc)
+            if exc is not None and self.rerun_stats is None:
+                self.rerun.event(self._t_last, "ERROR", f"closed by exception: {type(exc).__name__}: {exc}",
+                                 source="execlog")
         finally:
-            self.rerun_stats = self.rerun.close()
+            try:
+                self.writer.close(exc)
+            finally:
+                if self.rerun_stats is None:
+                    self.rerun_stats = self.rerun.close()
 
     def __getattr__(self, name: str):
         return getattr(self.writer, name)
@@ -568,8 +627,14 @@ def log_execlog(rec: rr.RecordingStream, log, *, model=None, object_body: str | 
             for et, lv, src, text in log.events]
     if rows:
         w.write_events(rows)
-    info = (f"# Execution log: {h.mode} of {h.robot_name}\n\n{log.n_ticks} ticks at {rate:g} Hz, "
-            f"{t[-1] - t[0]:.2f} s, complete: {log.complete}\n\nepisode {h.episode_hash[:12]}, "
-            f"model {h.model.name} ({h.model.sha256[:12]})\n\n```json\n{h.config}\n```\n")
+    info = _info_markdown(h, ticks=f"{log.n_ticks} ticks at {rate:g} Hz, {t[-1] - t[0]:.2f} s, "
+                          f"complete: {log.complete}")
     rec.log("info/execution", rr.TextDocument(info, media_type=rr.MediaType.MARKDOWN), static=True)
     return int(t.shape[0])
+
+
+def _info_markdown(h, *, ticks: str = "", live: bool = False) -> str:
+    """The ``info/execution`` document of an execution log header ``h``."""
+    first = ticks or ("recorded live, tick by tick, while the run went on" if live else "")
+    return (f"# Execution log: {h.mode} of {h.robot_name}\n\n{first}\n\nepisode {h.episode_hash[:12]}, "
+            f"model {h.model.name} ({h.model.sha256[:12]})\n\n```json\n{h.config}\n```\n")
