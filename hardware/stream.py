@@ -32,7 +32,12 @@ After an arm error the robot has already stopped itself; only the hand is handle
 Execution log: every tick goes to :class:`~spider_deploy.formats.execlog.ExecLogWriter`
 (commanded / measured arm and hand joints, twin object pose when an ``observer`` is given,
 compute time, overrun); phases, faults and the stop reason are events. The writer hands
-blocks to its I/O thread every 0.5 s and is always closed.
+blocks to its I/O thread every 0.5 s and is always closed. :func:`dry_run` and :func:`play`
+can also record the run to Rerun while it goes on (``rerun=``: an ``.rrd`` file and/or a
+live viewer): an :class:`~spider_deploy.viz.exec_log.ExecLogTee` copies each tick into a
+ring buffer (a few µs on the control thread) and a worker thread writes batches, flushing
+the file every second; what the worker cannot keep up with is dropped from the recording
+and counted, never from the execution log.
 
 The hot loop uses status codes and preallocated arrays; exceptions are caught only at the
 driver boundary. Threading: :meth:`Streamer.run` on one thread (the main thread when

@@ -173,3 +173,35 @@ def test_cli_dry_run_streams_to_a_live_viewer_and_the_file(episode, tmp_path, ca
     assert e["/" + JOINT].rows == rep["ticks"]
     assert any(k.startswith("/world/scene/") and v.rows > 0 for k, v in e.items())
     assert f"{rep['ticks']} of {rep['ticks']} ticks recorded" in capsys.readouterr().out
+
+
+def test_play_records_live_to_rerun(episode, tmp_path, monkeypatch):
+    """``play`` wired to the twin in place of pylibfranka and the CAN bus: the execution
+    log and the live recording both hold every tick; the counters come back in the result."""
+    from hardware.allegro import driver as allegro_driver
+    from hardware.franka import libfranka_backend
+    from hardware.stream import play, twin_allegro
+    from hardware.twin.franka_server import TwinFrankaServer
+    from hardware.twin.twin import Twin, build_twin_model
+    from spider_deploy.robots.spec import get_robot_spec
+
+    robot = get_robot_spec(episode.robot_name)
+    twin = Twin(build_twin_model(robot.name, object_pose=np.asarray(episode.object_pose[0])), robot)
+    twin.set_state(arm_q=np.asarray(episode.q[0, :7]), hand_q=robot.home[7:],
+                   object_pose=np.asarray(episode.object_pose[0]))
+    server = TwinFrankaServer(twin, flange_site=robot.flange_site)
+    hand, _fw, close_hand = twin_allegro(twin)
+    monkeypatch.setattr(libfranka_backend, "LibfrankaRobot", lambda host, realtime: server)
+    monkeypatch.setattr(allegro_driver, "AllegroDriver", lambda cfg, clock: hand)
+    log, rrd = tmp_path / "p.npz", tmp_path / "p.rrd"
+    try:
+        res = play(episode, host="twin", can_interface="virtual", can_channel="x", log_path=str(log), config=CFG,
+                   rerun=RecordingTarget(path=rrd))
+    finally:
+        close_hand()
+    assert res.completed and res.limit_violations == 0
+    L = load_execlog(log)
+    assert L.complete and L.n_ticks == res.ticks
+    assert res.rerun["pushed"] == res.rerun["logged"] == res.ticks and res.rerun["dropped"] == 0
+    t, _ = _ep_time(rrd)
+    np.testing.assert_allclose(t, L.t, atol=1e-9)
