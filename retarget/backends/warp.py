@@ -25,6 +25,9 @@ The same rollout interface as :class:`retarget.backends.cpu.CpuBackend`
   device after every rollout, and on a physics overflow the buffers are doubled, the
   graphs re-captured and the rollout re-run (up to ``max_grow`` times), so no wrong
   physics is ever returned.
+* **No device sensors.** MuJoCo Warp's sensor stage is disabled on the device model
+  (``DisableBit.SENSOR``): the cost kernels read the poses directly, and the nominal
+  execution evaluates the cost sensors on the host.
 * **Nominal execution** (:meth:`WarpBackend.step_nominal`) runs on MuJoCo Warp too (a
   small ``G·V``-world data whose world ``g·V`` is demo g's nominal world), so the committed
   trajectory is the physics the optimizer planned with; contacts, sensors and forces of
@@ -330,6 +333,11 @@ class WarpBatch:
             t0 = time.perf_counter()
             self._m, self.batched_fields = batched_model(models)
             self._m.opt.warn_overflow = 0  # the flags are read back instead of printed
+            # The device path reads poses straight from site_xpos / site_xmat / xpos (cost
+            # kernels) and states through get_state; the cost sensors are evaluated on the
+            # host (nominal execution). Sensors never act on the dynamics, so skipping them
+            # on the device changes no physics and saves 8 kernel launches per step.
+            self._m.opt.disableflags |= int(mjw.DisableBit.SENSOR)
             self.timings["put_model_s"] = time.perf_counter() - t0
             self._alloc_static()
             for g, grp in enumerate(self._groups):
