@@ -296,6 +296,12 @@ class OptimizerConfig:
             guidance-free iterations.
         seed: noise seed (same seed → same result).
         n_threads: worker threads of the CPU backend.
+        commit_limit_fraction, commit_cutoff_hz: the tick's committed controls are
+            smoothed to within this fraction of the joints' velocity / acceleration / jerk
+            limits (continuing the controls already executed; smoothing spline with this
+            cutoff [Hz]) before the nominal world executes them, so each tick plans from
+            the state the robot can really reach. Needs the limits (``optimize(...,
+            limits=)``); 0 commits the sampled controls as they are (the paper).
     """
 
     n_samples: int = 1024
@@ -312,8 +318,14 @@ class OptimizerConfig:
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     variations: VariationConfig = field(default_factory=VariationConfig)
     feedforward: FeedforwardConfig = field(default_factory=FeedforwardConfig)
+    commit_limit_fraction: float = 0.8
+    commit_cutoff_hz: float = 8.0
 
     def __post_init__(self) -> None:
+        if not 0 <= self.commit_limit_fraction <= 1:
+            raise ConfigError(f"OptimizerConfig.commit_limit_fraction {self.commit_limit_fraction} must be in [0, 1]")
+        if not self.commit_cutoff_hz > 0:
+            raise ConfigError(f"OptimizerConfig.commit_cutoff_hz {self.commit_cutoff_hz} must be > 0")
         if self.n_samples < 2:
             raise ConfigError(f"OptimizerConfig.n_samples must be >= 2, got {self.n_samples}")
         _positive(self, "horizon", "tick")

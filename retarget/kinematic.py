@@ -29,6 +29,7 @@ Units: m, rad; poses ``(x, y, z, qw, qx, qy, qz)``.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -342,6 +343,12 @@ class IKConfig:
         body_points: which body points the table/object terms watch: ``"all"`` (every
             joint origin and finger-link midpoint) or ``"arm"`` (arm joint origins only;
             for the placement search, which ignores the fingers).
+        limit_fraction, limit_cutoff_hz, limit_rest_s: the solution, smoothed to within
+            this fraction of the joints' velocity / acceleration / jerk limits
+            (:func:`spider_deploy.trajectory.smooth_within_limits`: smoothing spline with
+            this cutoff [Hz], starting and ending at rest for ``limit_rest_s`` [s]), is the
+            reference; 0 keeps the per-frame solution as solved (human motion and mocap
+            jitter then ask the robot for several times its limits).
     """
 
     palm_pos_weight: float = 1.0
@@ -368,11 +375,18 @@ class IKConfig:
     first_starts: int = 4
     tolerance: float = 1e-5
     body_points: str = "all"
+    limit_fraction: float = 0.8
+    limit_cutoff_hz: float = 5.0
+    limit_rest_s: float = 0.1
 
     def __post_init__(self) -> None:
         for k, v in self.__dict__.items():
             if isinstance(v, float) and not v >= 0:
                 raise ConfigError(f"IKConfig.{k} must be >= 0, got {v}")
+        if self.limit_fraction > 1:
+            raise ConfigError(f"IKConfig.limit_fraction must be <= 1, got {self.limit_fraction}")
+        if self.limit_fraction > 0 and not self.limit_cutoff_hz > 0:
+            raise ConfigError(f"IKConfig.limit_cutoff_hz must be > 0, got {self.limit_cutoff_hz}")
         if self.iterations < 1 or self.first_iterations < 1:
             raise ConfigError("IKConfig.iterations and first_iterations must be >= 1")
         if self.body_points not in ("all", "arm"):
@@ -1130,6 +1144,18 @@ def build_reference(demo, kin: RobotKinematics, *, dt: float, contacts=None, sdf
         res = solver.evaluate(q_override, targets)
     else:
         res = solver.solve(targets, q_init=q_init)
+        if ik_config.limit_fraction > 0:
+            # what the robot can follow: human motion (and mocap jitter) asks joints for
+            # several times their velocity / acceleration limits; smooth within the limits
+            # and re-evaluate the diagnostics of the smoothed solution
+            from spider_deploy.trajectory import smooth_within_limits
+
+            lim = kin.spec.limits()  # spec joint order, as q
+            qs, rep = smooth_within_limits(
+                res.q, dt, lower=lim["lower"], upper=lim["upper"], vel=lim["vel"], acc=lim["acc"], jerk=lim["jerk"],
+                fraction=ik_config.limit_fraction, cutoff_hz=ik_config.limit_cutoff_hz, rest_s=ik_config.limit_rest_s)
+            ev = solver.evaluate(kin.clip(qs), targets, res.iterations, res.wall_s)
+            res = dataclasses.replace(ev, stats=dict(res.stats, limits=rep.to_dict(kin.names)))
     return IKReference(times=times, dt=float(dt), joint_names=kin.names, q=res.q, palm=res.palm,
                               tips=res.tips, palm_target=palm_t, tip_target=tip_t, object_pose=obj,
                               contact_flags=flags.astype(bool), contact_blend=blend,

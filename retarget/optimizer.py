@@ -51,6 +51,7 @@ from retarget.guidance import curriculum, release_iteration
 from retarget.problem import RetargetProblem, SimState
 from retarget.robust import VariationSet, aggregate
 from spider_deploy.errors import ConfigError
+from spider_deploy.trajectory import gaussian_smooth
 
 __all__ = [
     "ProgressEvent",
@@ -192,19 +193,6 @@ def sample_controls(
     return out
 
 
-def _gaussian_smooth(x: np.ndarray, sigma: float) -> np.ndarray:
-    """Gaussian smoothing along axis 0 (edges held), σ in rows; σ = 0 returns a copy."""
-    if sigma <= 0 or x.shape[0] < 2:
-        return x.copy()
-    r = max(1, int(3 * sigma + 0.5))
-    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
-    k /= k.sum()
-    xp = np.concatenate([np.repeat(x[:1], r, axis=0), x, np.repeat(x[-1:], r, axis=0)])
-    # (N + 2r, n) -> (N, n): sliding windows times the kernel
-    win = np.lib.stride_tricks.sliding_window_view(xp, 2 * r + 1, axis=0)  # (N, n, 2r+1)
-    return win @ k
-
-
 def feedforward_controls(problem: RetargetProblem, cfg: FeedforwardConfig) -> np.ndarray:
     """(N, nu) servo targets that make the robot follow ``qpos_robot_ref`` in free space.
 
@@ -238,7 +226,7 @@ def feedforward_controls(problem: RetargetProblem, cfg: FeedforwardConfig) -> np
     kp = m.actuator_gainprm[ids, 0]
     kv = -m.actuator_biasprm[ids, 2]
     q = problem.qpos_robot_ref
-    qs = _gaussian_smooth(q, cfg.smoothing)
+    qs = gaussian_smooth(q, cfg.smoothing)
     qd = np.gradient(qs, problem.dt, axis=0)
     qdd = np.gradient(qd, problem.dt, axis=0)
     dof = problem.dof_adr
@@ -362,6 +350,7 @@ def optimize(
     backend: RolloutBackend | None = None,
     progress: Callable[[ProgressEvent], None] | None = None,
     tail: str = "residual",
+    limits: dict | None = None,
 ) -> RetargetResult:
     """Retarget ``problem`` with annealed sampling MPC; see the module docstring.
 
@@ -376,6 +365,9 @@ def optimize(
             reference controls (the paper); ``"residual"`` appends the reference plus the
             committed plan's last offset from its reference (no jump at the horizon end
             when the plan compensates, e.g., servo sag or grip squeeze).
+        limits: joint limits in the problem's control order (``lower``, ``upper``, ``vel``,
+            ``acc``, ``jerk``: arrays (nu,)) for the committed-control smoothing
+            (``cfg.commit_limit_fraction``); None commits the sampled controls as they are.
 
     Returns:
         :class:`RetargetResult`. Deterministic: same problem, config and seed → the same
@@ -389,13 +381,30 @@ def optimize(
 
         backend = CpuBackend(problem, cfg)
     try:
-        return _optimize(problem, cfg, backend, progress, tail)
+        return _optimize(problem, cfg, backend, progress, tail, limits)
     finally:
         if own_backend:
             backend.close()
 
 
-def _optimize(problem, cfg, backend, progress, tail) -> RetargetResult:
+_HISTORY_ROWS = 20  # executed controls the committed smoothing continues (0.2 s at 10 ms)
+
+
+def _commit_smooth(executed: np.ndarray, plan: np.ndarray, dt: float, cfg: OptimizerConfig,
+                   limits: dict) -> np.ndarray:
+    """``plan`` (H, nu) smoothed within the limits as the continuation of the last rows
+    of ``executed`` (k, nu), which are kept."""
+    from spider_deploy.trajectory import smooth_within_limits
+
+    hist = executed[-_HISTORY_ROWS:]
+    seq = np.concatenate([hist, plan])
+    xs, _ = smooth_within_limits(seq, dt, lower=limits["lower"], upper=limits["upper"], vel=limits["vel"],
+                                 acc=limits["acc"], jerk=limits["jerk"], fraction=cfg.commit_limit_fraction,
+                                 cutoff_hz=cfg.commit_cutoff_hz, pin_rows=len(hist), max_rounds=12)
+    return xs[len(hist):]
+
+
+def _optimize(problem, cfg, backend, progress, tail, limits=None) -> RetargetResult:
     t_start = time.perf_counter()
     dt = problem.dt
     H = cfg.horizon_steps(dt)
@@ -425,6 +434,7 @@ def _optimize(problem, cfg, backend, progress, tail) -> RetargetResult:
 
     backend.reset(problem.initial_state)
     plan = ref_rows(0, H).copy()
+    executed = np.asarray(problem.initial_state.ctrl_history, float)[-1:].copy()  # the control held at t = 0
     ticks: list[TickStats] = []
     trajs = []
     rollout_steps = 0
@@ -477,6 +487,9 @@ def _optimize(problem, cfg, backend, progress, tail) -> RetargetResult:
         if not np.isfinite(best_score):
             # every guidance-free sample diverged: fall back to the incoming mean
             best_u = np.clip(plan, lo, hi)
+        if limits is not None and cfg.commit_limit_fraction > 0:
+            best_u = _commit_smooth(executed, best_u, dt, cfg, limits)
+        executed = np.concatenate([executed, best_u[:h_exec]])[-_HISTORY_ROWS:]
         traj = backend.step_nominal(best_u[:h_exec])
         trajs.append(traj)
         ticks.append(

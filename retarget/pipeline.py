@@ -147,6 +147,14 @@ class PipelineConfig:
             would exceed this [s]. None (default): always refine a divergent stretch, so the
             result never depends on the machine's speed (determinism by seed).
         optimize: False runs only the IK-only baseline (the episode then holds it).
+        export_limit_fraction, export_cutoff_hz: the optimized controls are what the
+            robot is sent, and sampled controls are noisy: before export they are smoothed
+            to within this fraction of the joint velocity / acceleration / jerk limits
+            (:func:`spider_deploy.trajectory.smooth_within_limits`, cutoff in Hz) and
+            simulated again; the episode and every reported metric are of that smoothed,
+            re-simulated trajectory (the report's ``export`` entry gives the metrics before
+            it). 0 exports the controls as optimized. ``export_rest_s``: the episode starts
+            and ends at rest (its first and last samples held that long).
     """
 
     robot: str = "franka_allegro"
@@ -167,6 +175,9 @@ class PipelineConfig:
     refine_guidance: float = 2.0
     refine_budget_s: float | None = None
     optimize: bool = True
+    export_limit_fraction: float = 0.8
+    export_cutoff_hz: float = 8.0
+    export_rest_s: float = 0.1
 
     def __post_init__(self) -> None:
         get_robot_spec(self.robot)
@@ -176,6 +187,12 @@ class PipelineConfig:
             raise ConfigError(f"PipelineConfig.duration {self.duration} s must be > 0")
         if self.seed < 0:
             raise ConfigError(f"PipelineConfig.seed {self.seed} must be >= 0")
+        if not 0 <= self.export_limit_fraction <= 1:
+            raise ConfigError(f"PipelineConfig.export_limit_fraction {self.export_limit_fraction} must be in [0, 1]")
+        if not self.export_rest_s >= 0:
+            raise ConfigError(f"PipelineConfig.export_rest_s {self.export_rest_s} must be >= 0")
+        if not self.export_cutoff_hz > 0:
+            raise ConfigError(f"PipelineConfig.export_cutoff_hz {self.export_cutoff_hz} must be > 0")
 
     def optimizer_config(self):
         """The optimizer config: the preset with the seed and overrides applied."""
@@ -445,13 +462,14 @@ def _state_at(rep: Replay, problem: RetargetProblem, row: int) -> SimState:
     return SimState.from_qpos(m, rep.qpos[row], rep.qvel[row], ctrl=ctrl)
 
 
-def _run_optimizer(problem: RetargetProblem, cfg, backend: str, progress: ProgressFn | None):
+def _run_optimizer(problem: RetargetProblem, cfg, backend: str, progress: ProgressFn | None,
+                   limits: dict | None = None):
     from retarget.backends import make_backend
     from retarget.optimizer import optimize
 
     cb = None if progress is None else (lambda ev: progress("optimizer", ev))
     with make_backend(backend, problem, cfg) as be:
-        return optimize(problem, cfg, backend=be, progress=cb)
+        return optimize(problem, cfg, backend=be, progress=cb, limits=limits)
 
 
 def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement | str | pathlib.Path | None = None,
@@ -509,7 +527,8 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     if config.optimize:
         t0 = time.perf_counter()
         _stage(progress, "optimize")
-        result = _run_optimizer(problem, opt_cfg, config.backend, progress)
+        limits = _control_limits(prep)
+        result = _run_optimizer(problem, opt_cfg, config.backend, progress, limits)
         sim_steps += int(result.rollout_steps)
         t_opt += time.perf_counter() - t0
         variations = result.variation_set.to_dict()
@@ -540,7 +559,7 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
                 t0 = time.perf_counter()
                 _stage(progress, "refine", (a_s, b_s))
                 sub = _sub_problem(problem, a, e, _state_at(final_rep, problem, a))
-                res2 = _run_optimizer(sub, rcfg, config.backend, progress)
+                res2 = _run_optimizer(sub, rcfg, config.backend, progress, limits)
                 sim_steps += int(res2.rollout_steps)
                 t_opt += time.perf_counter() - t0
                 # splice: the first plan up to the segment, the refined one, the first plan after it
@@ -555,12 +574,21 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
         timings["optimize_s"] = t_opt
     t0 = time.perf_counter()
     _stage(progress, "export")
+    export = {"smoothed": False}
+    if config.optimize and config.export_limit_fraction > 0:
+        ctrl_s, srep = _limit_controls(final_rep.ctrl, prep, config)
+        rep_s = replay(problem, ctrl_s)
+        m_s = _evaluate(rep_s, prep)
+        export = {"smoothed": True, "before": final_metrics.to_dict(), "after": m_s.to_dict(),
+                  "smoothing": srep.to_dict(prep.kin.names)}
+        final_rep, final_metrics = rep_s, m_s
     tau = inverse_dynamics(prep.kin, *_smooth_derivatives(final_rep.q, problem.dt), final_rep.link_forces)
     feas = check_feasibility(final_rep, problem, _torque_limits(prep), _obj_err_sim_clock(final_rep, problem),
                              config.feasibility, tau_rnea=tau)
     wall = time.perf_counter() - t_start
     report = _report(prep, config, final_metrics, ik_metrics, feas, result, refinement, timings, wall, sim_steps,
                      t_opt)
+    report["export"] = _json_safe(export)
     ident = model_identity(robot_mjspec(config.robot))
     from spider_deploy.formats import ModelIdentity
 
@@ -583,15 +611,33 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
                           feasibility=feas)
 
 
+def _control_limits(prep: Prepared) -> dict:
+    """Joint limits in the problem's control order (the spec's joint order), the position
+    range narrowed to the actuators' ctrlrange."""
+    kin = prep.kin
+    if tuple(kin.names) != tuple(kin.spec.joint_names):
+        raise ConfigError(f"control order {kin.names} is not the spec's joint order {kin.spec.joint_names}")
+    lim = kin.spec.limits()
+    lo, hi = _ctrlrange(prep.problem.model, kin.names)
+    return {"lower": np.maximum(lim["lower"], lo), "upper": np.minimum(lim["upper"], hi), "vel": lim["vel"],
+            "acc": lim["acc"], "jerk": lim["jerk"]}
+
+
+def _limit_controls(ctrl: np.ndarray, prep: Prepared, config: PipelineConfig):
+    """The optimized controls (rows, nu) smoothed to within the joint limits' fraction."""
+    from spider_deploy.trajectory import smooth_within_limits
+
+    return smooth_within_limits(ctrl, prep.problem.dt, **_control_limits(prep), fraction=config.export_limit_fraction,
+                                cutoff_hz=config.export_cutoff_hz, rest_s=config.export_rest_s)
+
+
 def _smooth_derivatives(q: np.ndarray, dt: float, sigma: float = 2.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Gaussian-smoothed (``sigma`` steps) joint trajectory and its central-difference
     velocity and acceleration: the feed-forward is computed on the motion, not on the
     contact impulses in the simulated accelerations."""
-    r = int(np.ceil(3 * sigma))
-    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
-    k /= k.sum()
-    pad = np.concatenate([np.repeat(q[:1], r, axis=0), q, np.repeat(q[-1:], r, axis=0)])
-    qs = np.stack([np.convolve(pad[:, j], k, mode="valid") for j in range(q.shape[1])], axis=1)
+    from spider_deploy.trajectory import gaussian_smooth
+
+    qs = gaussian_smooth(q, sigma)
     qd = np.gradient(qs, dt, axis=0)
     qdd = np.gradient(qd, dt, axis=0)
     return qs, qd, qdd
@@ -655,6 +701,7 @@ def _report(prep: Prepared, config: PipelineConfig, metrics: TrackingMetrics, ik
             "palm_rot_err_mean_rad": float(ref.ik.palm_rot_err.mean()),
             "tip_err_mean_m": {t: float(v) for t, v in zip(ref.tip_names, ref.ik.tip_err.mean(axis=0), strict=True)},
             "min_limit_margin_rad": float(ref.ik.min_limit_margin.min()),
+            "limits": ref.ik.stats.get("limits"),
         },
         "feasibility": feas.to_dict(),
         "refinement": refinement,

@@ -305,3 +305,28 @@ def test_progress_callback_reports_every_iteration():
     iters = [e for e in events if not e.tick_done]
     assert len(iters) == 3 * n_ticks
     assert all(e.n_ticks == n_ticks and e.n_iterations == 3 for e in events)
+
+
+def test_committed_controls_continue_the_executed_ones_within_limits():
+    from retarget.config import OptimizerConfig
+    from retarget.optimizer import _commit_smooth
+    from spider_deploy.trajectory import _peaks
+
+    dt, H, nu = 0.01, 80, 2
+    lim = {"lower": np.full(nu, -2.0), "upper": np.full(nu, 2.0), "vel": np.full(nu, 2.0),
+           "acc": np.full(nu, 10.0), "jerk": np.full(nu, 1000.0)}
+    t = np.arange(-20, H) * dt
+    smooth = np.stack([0.3 * np.sin(2 * t), 0.1 * t], axis=1)
+    executed, plan = smooth[:20], smooth[20:].copy()
+    rng = np.random.default_rng(0)
+    plan += np.repeat(rng.normal(0, 0.03, (8, nu)), 10, axis=0)  # step noise: 3 rad/s jumps every 0.1 s
+    cfg = OptimizerConfig(commit_limit_fraction=0.8)
+    out = _commit_smooth(executed, plan, dt, cfg, lim)
+    assert out.shape == plan.shape
+    seq = np.concatenate([executed, out])
+    v, a, j, _ = _peaks(seq, dt, 10)
+    assert np.abs(v).max() <= 0.8 * 2.0 + 1e-9 and np.abs(a).max() <= 0.8 * 10.0 + 1e-9
+    assert np.abs(j).max() <= 0.8 * 1000.0 + 1e-6
+    assert np.abs(out - plan).mean() < 0.03  # follows the plan, less its steps
+    with pytest.raises(ConfigError, match="commit_limit_fraction"):
+        OptimizerConfig(commit_limit_fraction=1.5)

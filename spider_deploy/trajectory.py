@@ -1,0 +1,265 @@
+"""Joint trajectories the robot can follow, from sampled references.
+
+Retargeting produces joint samples at the sim step (10 ms) from human motion, which is
+faster and noisier than a Franka or an Allegro may move: on the DexMV mustard demo the IK
+solution asked the Panda's joints for up to 4x their velocity limit and the fingers for
+8x, much of it mocap jitter (a wrist "turning" 7 rad/s for one frame).
+:func:`smooth_within_limits` turns such samples into samples whose interpolation (the
+streamer's C² cubic spline) stays inside a fraction of the velocity, acceleration and jerk
+limits, moving them as little as it can: a smoothing spline with a jerk penalty, whose
+data weights are lowered around every remaining violation until none is left.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from spider_deploy.errors import ConfigError
+
+__all__ = ["SmoothReport", "cubic_spline", "gaussian_smooth", "smooth_within_limits"]
+
+
+def gaussian_smooth(x: np.ndarray, sigma_rows: float) -> np.ndarray:
+    """Gaussian smoothing along axis 0 of ``x`` (N, n), σ in rows (kernel radius
+    round(3σ), at least 1), ends held (edge padding). σ ≤ 0 returns a copy."""
+    x = np.asarray(x, dtype=float)
+    if sigma_rows <= 0 or x.shape[0] < 2:
+        return x.copy()
+    r = max(1, int(3.0 * sigma_rows + 0.5))
+    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma_rows) ** 2)
+    k /= k.sum()
+    xp = np.concatenate([np.repeat(x[:1], r, axis=0), x, np.repeat(x[-1:], r, axis=0)])
+    win = np.lib.stride_tricks.sliding_window_view(xp, 2 * r + 1, axis=0)  # (N, n, 2r+1)
+    return win @ k
+
+
+def cubic_spline(q: np.ndarray, dt: float, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Natural C² cubic spline through samples ``q`` (N, n) at times ``k·dt``, evaluated at
+    ``t`` (M,) [s] (clamped to the sample span): position, velocity, acceleration (M, n)."""
+    q = np.asarray(q, dtype=float)
+    N, n = q.shape
+    t = np.clip(np.asarray(t, dtype=float), 0.0, (N - 1) * dt)
+    if N < 3:
+        if N == 1:
+            return np.repeat(q, len(t), axis=0), np.zeros((len(t), n)), np.zeros((len(t), n))
+        v = (q[1] - q[0]) / dt
+        return q[0] + np.outer(t, v), np.repeat(v[None], len(t), axis=0), np.zeros((len(t), n))
+    # second derivatives M at the knots: tridiagonal (1, 4, 1) M = 6/dt² Δ²q, natural ends
+    rhs = 6.0 / dt**2 * (q[2:] - 2.0 * q[1:-1] + q[:-2])
+    m = N - 2
+    c = np.zeros(m)
+    d = np.zeros((m, n))
+    c[0], d[0] = 1.0 / 4.0, rhs[0] / 4.0
+    for i in range(1, m):  # Thomas algorithm
+        den = 4.0 - c[i - 1]
+        c[i] = 1.0 / den
+        d[i] = (rhs[i] - d[i - 1]) / den
+    M = np.zeros((N, n))
+    M[m] = d[m - 1]
+    for i in range(m - 2, -1, -1):
+        M[i + 1] = d[i] - c[i] * M[i + 2]
+    k = np.minimum((t / dt).astype(int), N - 2)
+    s = t - k * dt
+    a0, a1, m0, m1 = q[k], q[k + 1], M[k], M[k + 1]
+    s_, u = s[:, None], (dt - s)[:, None]
+    pos = m0 * u**3 / (6 * dt) + m1 * s_**3 / (6 * dt) + (a0 / dt - m0 * dt / 6) * u + (a1 / dt - m1 * dt / 6) * s_
+    vel = -m0 * u**2 / (2 * dt) + m1 * s_**2 / (2 * dt) - (a0 / dt - m0 * dt / 6) + (a1 / dt - m1 * dt / 6)
+    acc = m0 * u / dt + m1 * s_ / dt
+    return pos, vel, acc
+
+
+def _banded_solve(diag_w: np.ndarray, lam: np.ndarray, rhs: np.ndarray, order: int) -> np.ndarray:
+    """Solve (diag(w) + λ Dᵀ D) x = rhs per column, D the ``order``-th difference operator
+    ((N-order) × N), by a banded Cholesky factorisation vectorised over the columns.
+
+    diag_w, rhs: (N, n); lam: (n,). Returns x (N, n).
+    """
+    N, n = rhs.shape
+    b = order
+    coef = np.array([(-1.0) ** (b - i) * float(np.prod(range(i + 1, b + 1))) / float(np.prod(range(1, b - i + 1)))
+                     for i in range(b + 1)])  # binomial with signs: D row = coef at offsets 0..b
+    # band of DᵀD: B[k, r] = (DᵀD)[r, r + k], k = 0..b
+    B = np.zeros((b + 1, N))
+    for r0 in range(N - b):  # each difference row touches r0..r0+b
+        for i in range(b + 1):
+            for j in range(i, b + 1):
+                B[j - i, r0 + i] += coef[i] * coef[j]
+    A = B[:, :, None] * lam[None, None, :]  # (b+1, N, n)
+    A[0] += diag_w
+    # banded Cholesky: L lower with bandwidth b, stored as Lb[k, r] = L[r + k, r]
+    Lb = np.zeros_like(A)
+    for r in range(N):
+        s = A[0, r].copy()
+        for k in range(1, min(b, r) + 1):
+            s -= Lb[k, r - k] ** 2
+        if (s <= 0).any():
+            raise ConfigError("limit smoothing: the system is not positive definite (weights too small)")
+        d = np.sqrt(s)
+        Lb[0, r] = d
+        for k in range(1, min(b, N - 1 - r) + 1):
+            t = A[k, r].copy()
+            for m in range(1, min(b - k, r) + 1):
+                t -= Lb[k + m, r - m] * Lb[m, r - m]
+            Lb[k, r] = t / d
+    y = np.zeros((N, n))
+    for r in range(N):
+        t = rhs[r].copy()
+        for k in range(1, min(b, r) + 1):
+            t -= Lb[k, r - k] * y[r - k]
+        y[r] = t / Lb[0, r]
+    x = np.zeros((N, n))
+    for r in range(N - 1, -1, -1):
+        t = y[r].copy()
+        for k in range(1, min(b, N - 1 - r) + 1):
+            t -= Lb[k, r] * x[r + k]
+        x[r] = t / Lb[0, r]
+    return x
+
+
+@dataclass(frozen=True)
+class SmoothReport:
+    """What :func:`smooth_within_limits` did (per joint arrays in the input's column order).
+
+    Attributes:
+        max_shift, mean_shift: (n,) largest / mean |output − input| [rad or m].
+        max_shift_time: (n,) time of the largest shift [s].
+        vel_peak, acc_peak, jerk_peak: (n,) peaks of the output (C² spline through the
+            samples, at the check step) as a fraction of the limits.
+        rounds: reweighting rounds used; ok: every peak within ``fraction``.
+        fraction, cutoff_hz: the settings.
+    """
+
+    max_shift: np.ndarray
+    mean_shift: np.ndarray
+    max_shift_time: np.ndarray
+    vel_peak: np.ndarray
+    acc_peak: np.ndarray
+    jerk_peak: np.ndarray
+    rounds: int
+    ok: bool
+    fraction: float
+    cutoff_hz: float
+
+    def to_dict(self, names) -> dict:
+        """JSON-ready, per joint by name."""
+        def per(a, nd=4):
+            return {n: round(float(v), nd) for n, v in zip(names, a, strict=True)}
+        return {"ok": self.ok, "rounds": self.rounds, "fraction": self.fraction, "cutoff_hz": self.cutoff_hz,
+                "max_shift": per(self.max_shift), "mean_shift": per(self.mean_shift),
+                "max_shift_time_s": per(self.max_shift_time, 3), "vel_peak_of_limit": per(self.vel_peak, 3),
+                "acc_peak_of_limit": per(self.acc_peak, 3), "jerk_peak_of_limit": per(self.jerk_peak, 3)}
+
+
+def _peaks(x: np.ndarray, dt: float, substeps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(vel, acc, jerk) by backward differences of the C² spline through ``x`` at
+    ``dt/substeps``, each (M, n), and the sample index of each fine step (M,)."""
+    h = dt / substeps
+    t = np.arange((x.shape[0] - 1) * substeps + 1) * h
+    P, _, _ = cubic_spline(x, dt, t)
+    v = np.diff(P, axis=0) / h
+    a = np.diff(v, axis=0) / h
+    j = np.diff(a, axis=0) / h
+    return v, a, j, np.arange(len(t)) // substeps
+
+
+def smooth_within_limits(q: np.ndarray, dt: float, *, lower: np.ndarray, upper: np.ndarray, vel: np.ndarray,
+                         acc: np.ndarray, jerk: np.ndarray, fraction: float = 0.8, cutoff_hz: float = 4.0,
+                         max_rounds: int = 25, substeps: int = 10, pin_start: bool = True,
+                         rest_s: float = 0.0, pin_rows: int = 0) -> tuple[np.ndarray, SmoothReport]:
+    """Samples ``q`` (N, n) at ``dt`` [s] turned into samples whose C² spline stays within
+    ``fraction`` of the velocity / acceleration / jerk limits, moved as little as needed.
+
+    A smoothing spline: x minimises Σ w_t (x_t − q_t)² + λ Σ (Δ³x_t)², with λ putting the
+    cutoff at ``cutoff_hz`` (λ = (2π f_c dt)⁻⁶; motion below it passes almost unchanged,
+    mocap jitter above it is removed). Where x still breaks a limit, the data weights
+    w_t around the violation are lowered and x solved again, with a window that grows each
+    round: x then bridges the stretch with the smoothest (least-jerk) motion and rejoins
+    the samples after it. Human motion the robot cannot follow at all (too fast for its
+    velocity limit even when smoothed) stays in violation after ``max_rounds``: the report
+    says so (``ok`` False) and the caller decides.
+
+    Args:
+        lower, upper: (n,) position range (the output is clipped into it).
+        vel, acc, jerk: (n,) limits (> 0).
+        fraction: share of the limits to stay within (the streamer checks 0.9 by default).
+        pin_start: keep the first sample (the episode starts where homing ends).
+        rest_s: the first ``rest_s`` seconds hold the first sample and the last ones
+            the sample where they begin, so that the trajectory starts and ends at rest
+            (the robot is homed to rest before it and holds still after it); the motion
+            out of and into the holds stays within the limits like any other.
+        pin_rows: keep the first ``pin_rows`` samples as they are (already executed
+            motion that the rest must continue smoothly).
+
+    Returns:
+        ``(x (N, n), report)``.
+    """
+    q = np.asarray(q, dtype=float)
+    if q.ndim != 2 or q.shape[0] < 1 or not np.isfinite(q).all():
+        raise ConfigError(f"smooth_within_limits: q must be finite (N, n), got shape {q.shape}")
+    if not (dt > 0 and 0 < fraction <= 1 and cutoff_hz > 0 and max_rounds >= 1 and substeps >= 1):
+        raise ConfigError(f"smooth_within_limits: need dt > 0, 0 < fraction <= 1, cutoff_hz > 0, max_rounds >= 1; "
+                          f"got dt={dt}, fraction={fraction}, cutoff_hz={cutoff_hz}, max_rounds={max_rounds}")
+    N, n = q.shape
+    lims = {}
+    for name, arr in (("lower", lower), ("upper", upper), ("vel", vel), ("acc", acc), ("jerk", jerk)):
+        a = np.asarray(arr, dtype=float).reshape(-1)
+        if a.shape != (n,):
+            raise ConfigError(f"smooth_within_limits: {name} must have {n} values, got {a.shape[0]}")
+        if name in ("vel", "acc", "jerk") and not (a > 0).all():
+            raise ConfigError(f"smooth_within_limits: every {name} limit must be > 0, got {a.tolist()}")
+        lims[name] = a
+    if N < 4:
+        x = np.clip(q, lims["lower"], lims["upper"])
+        z = np.zeros(n)
+        return x, SmoothReport(np.abs(x - q).max(0), np.abs(x - q).mean(0), z, z, z, z, 0, True, fraction, cutoff_hz)
+    if rest_s < 0:
+        raise ConfigError(f"smooth_within_limits: rest_s {rest_s} must be >= 0")
+    q_in = q
+    k_rest = min(int(round(rest_s / dt)), (N - 2) // 3)
+    pinned = np.zeros(N, dtype=bool)
+    if pin_start:
+        pinned[0] = True
+    pinned[:max(0, min(int(pin_rows), N))] = True
+    if k_rest > 0:
+        q = q.copy()
+        q[1:k_rest + 1] = q[0]
+        q[N - k_rest:] = q[N - 1 - k_rest]
+        pinned[:k_rest + 1] = True
+        pinned[N - 1 - k_rest:] = True
+    lam = np.full(n, (2.0 * np.pi * cutoff_hz * dt) ** -6)
+    w = np.ones((N, n))
+    w[pinned] = 1e6
+    f = fraction
+    vmax, amax, jmax = lims["vel"] * f, lims["acc"] * f, lims["jerk"] * f
+    rounds = 0
+    ok = False
+    for rounds in range(1, max_rounds + 1):
+        x = _banded_solve(w, lam, w * q, 3)
+        np.clip(x, lims["lower"], lims["upper"], out=x)
+        v, a, j, row = _peaks(x, dt, substeps)
+        bad = np.zeros((N, n), dtype=bool)
+        for arr, lim in ((v, vmax), (a, amax), (j, jmax)):
+            viol = np.abs(arr) > lim
+            if viol.any():
+                r_idx, c_idx = np.nonzero(viol)
+                bad[row[r_idx], c_idx] = True
+        if not bad.any():
+            ok = True
+            break
+        radius = 3 * rounds
+        grown = np.zeros_like(bad)
+        for s in range(-radius, radius + 1):
+            lo, hi = max(0, s), min(N, N + s)
+            grown[lo:hi] |= bad[lo - s:hi - s]
+        w = np.where(grown, np.maximum(w * 0.1, 1e-8), w)
+        w[pinned] = 1e6
+    v, a, j, _ = _peaks(x, dt, substeps)
+    shift = np.abs(x - q_in)
+    rep = SmoothReport(
+        max_shift=shift.max(0), mean_shift=shift.mean(0), max_shift_time=shift.argmax(0) * dt,
+        vel_peak=np.abs(v).max(0) / lims["vel"], acc_peak=np.abs(a).max(0) / lims["acc"],
+        jerk_peak=np.abs(j).max(0) / lims["jerk"], rounds=rounds, ok=ok, fraction=f, cutoff_hz=cutoff_hz,
+    )
+    return x, rep
