@@ -122,9 +122,10 @@ def _pct(xs) -> dict[str, float]:
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
-def bench_isolated(seconds: float, tmp: str, clock=time.perf_counter, rerun: bool = False) -> dict:
+def bench_isolated(seconds: float, tmp: str, clock=time.perf_counter, rerun: bool = False,
+                   robot: str = "franka_allegro") -> dict:
     load = os.getloadavg()[0]
-    spec = get_robot_spec("franka_allegro")
+    spec = get_robot_spec(robot)
     ep = smooth_episode(spec.name, seconds)
     arm, hand = _IdealArm(np.array(ep.q[0, :7])), _IdealHand(np.array(ep.q[0, 7:]))
     header = ExecLogHeader(episode_hash=ep.content_hash, robot_name=spec.name, model=ep.model, mode="dry-run",
@@ -154,9 +155,9 @@ def _rerun_counters(st) -> dict:
     return {k: d[k] for k in keep if k in d}
 
 
-def bench_twin(seconds: float, tmp: str, realtime: bool, rerun: bool = False) -> dict:
+def bench_twin(seconds: float, tmp: str, realtime: bool, rerun: bool = False, robot: str = "franka_allegro") -> dict:
     load = os.getloadavg()[0]
-    ep = smooth_episode("franka_allegro", seconds)
+    ep = smooth_episode(robot, seconds)
     name = os.path.join(tmp, f"twin_{realtime}_{rerun}")
     r = dry_run(ep, log_path=name + ".npz", realtime=realtime, config=StreamConfig(install_signal_handlers=False),
                 rerun=name + ".rrd" if rerun else None)
@@ -173,6 +174,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=3.0, help="episode length [s]")
     ap.add_argument("--json", help="write the figures here")
+    ap.add_argument("--robot", default="franka_allegro", help="franka_allegro (Panda) or fr3_allegro (FR3: "
+                    "position-dependent velocity limits)")
     ap.add_argument("--skip-realtime", action="store_true")
     ap.add_argument("--skip-twin", action="store_true", help="only the isolated figures")
     ap.add_argument("--no-rerun", action="store_true", help="leave out the runs with the live Rerun recording")
@@ -181,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
                     "needs the privilege; 0 = normal scheduling)")
     args = ap.parse_args(argv)
     out = {"load_avg_1min_before": os.getloadavg()[0], "cpus": os.cpu_count(), "python": sys.version.split()[0],
-           "scheduler": "normal"}
+           "scheduler": "normal", "robot": args.robot}
     if args.rt_priority > 0:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
@@ -190,19 +193,20 @@ def main(argv: list[str] | None = None) -> int:
             out["scheduler"] = f"normal (SCHED_FIFO refused: {err})"
     variants = (False,) if args.no_rerun else (False, True)
     with tempfile.TemporaryDirectory() as tmp:
-        bench_isolated(min(args.seconds, 0.5), tmp)  # warm-up (imports, first calls)
+        bench_isolated(min(args.seconds, 0.5), tmp, robot=args.robot)  # warm-up (imports, first calls)
         for rr_on in variants:
             sfx = "_rerun" if rr_on else ""
-            out["isolated" + sfx] = bench_isolated(args.seconds, tmp, rerun=rr_on)
+            out["isolated" + sfx] = bench_isolated(args.seconds, tmp, rerun=rr_on, robot=args.robot)
             # CPU time of the thread per tick: what the streamer costs, without the time other
             # processes of a shared machine take the core away (wall time above includes that)
-            out["isolated" + sfx + "_cpu"] = bench_isolated(args.seconds, tmp, clock=time.thread_time, rerun=rr_on)
+            out["isolated" + sfx + "_cpu"] = bench_isolated(args.seconds, tmp, clock=time.thread_time, rerun=rr_on,
+                                                            robot=args.robot)
         if not args.skip_twin:
             for rr_on in variants:
                 sfx = "_rerun" if rr_on else ""
-                out["lockstep" + sfx] = bench_twin(args.seconds, tmp, realtime=False, rerun=rr_on)
+                out["lockstep" + sfx] = bench_twin(args.seconds, tmp, realtime=False, rerun=rr_on, robot=args.robot)
                 if not args.skip_realtime:
-                    out["realtime" + sfx] = bench_twin(args.seconds, tmp, realtime=True, rerun=rr_on)
+                    out["realtime" + sfx] = bench_twin(args.seconds, tmp, realtime=True, rerun=rr_on, robot=args.robot)
     out["load_avg_1min_after"] = os.getloadavg()[0]
     text = json.dumps(out, indent=2)
     print(text)
