@@ -25,7 +25,10 @@ Rows (``--rows``):
 Columns: worlds (nworld), iterations run, s/iteration (mean wall time of one batched
 rollout, host transfer included) and optimizer s/iteration (whole wall time / iterations:
 sampling, weighting, nominal execution included), raw MuJoCo Warp steps/s of the same
-scene at the same nworld (``benchmarks/warp_raw.py``: random controls, same buffers),
+scene at the same nworld (``benchmarks/warp_raw.py``: random position targets on the
+robot actuators, guidance actuators held at 0, same buffers, from the problem's initial
+state; ``--raw-from keyframe`` gives session 1's definition: from the robot's home
+keyframe, every actuator random, guidance included),
 optimizer steps/s (physics steps simulated / wall time) and its ratio to the raw rate
 (utilization), output frames per second (frames of the 50 Hz reference processed per
 wall-clock second), real-time factor (demo seconds per wall second), and the tracking
@@ -196,7 +199,24 @@ def _metrics(res, problem, ev) -> dict:
     return m.to_dict()
 
 
-def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, quick: bool = False) -> dict:
+def raw_start(problem, rm, start: str) -> mujoco.MjData | None:
+    """Start data of the raw-rate measurement: ``"keyframe"`` (the robot's home keyframe,
+    session 1's rows), ``"start"`` (the problem's initial state) or ``"grasp"`` (2.5 s into
+    the reference controls); ctrl = the reference control there."""
+    if start == "keyframe":
+        return None
+    import warp_levers
+
+    x0, u0 = warp_levers.start_states(problem, rm)[start]
+    d = mujoco.MjData(rm.model)
+    mujoco.mj_setState(rm.model, d, x0, int(mujoco.mjtState.mjSTATE_FULLPHYSICS))
+    d.ctrl[:] = u0
+    mujoco.mj_forward(rm.model, d)
+    return d
+
+
+def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, quick: bool = False,
+            raw_from: str = "start") -> dict:
     """Run one table row (see the module docstring); returns its record."""
     import warp as wp
     import warp_raw
@@ -217,10 +237,13 @@ def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, q
     rm = build_rollout_model(probs[0], cfg.cost, cfg.guidance)
     sizes = buffer_sizes(rm, probs[0].palm_site_name)
     raw = warp_raw.measure_raw_rate(rm.model, nworld, nsteps=raw_steps, steps_per_graph=min(160, raw_steps),
-                                    device=device, nconmax=sizes.nconmax, njmax=sizes.njmax, status=status)
+                                    device=device, nconmax=sizes.nconmax, njmax=sizes.njmax, status=status,
+                                    mjd=raw_start(probs[0], rm, raw_from), solver_stats=True,
+                                    random_actuators=rm.robot_actuator_ids)
     rec: dict = {"row": name, "samples": S, "variations": V, "demos": len(probs), "nworld": nworld,
                  "fixed_iterations": iters, "raw_steps_per_s": raw.steps_per_s, "raw_overflow": raw.overflow,
-                 "device": raw.device, "nconmax": sizes.nconmax, "njmax": sizes.njmax}
+                 "device": raw.device, "nconmax": sizes.nconmax, "njmax": sizes.njmax, "raw_from": raw_from,
+                 "raw_niter_batch_max_mean": raw.niter_batch_max_mean}
     t0 = time.perf_counter()
     if batch:
         results, st = retarget_batch(probs, cfg, device=device, status=status)
@@ -261,7 +284,7 @@ def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, q
     return rec
 
 
-def _raw_sweep(paths: list[str], nworlds: list[int], device: str | None) -> None:
+def _raw_sweep(paths: list[str], nworlds: list[int], device: str | None, raw_from: str = "start") -> None:
     """Raw steps/s of each problem's rollout scene (same buffers as the backend)."""
     import warp_raw
 
@@ -281,6 +304,7 @@ def _raw_sweep(paths: list[str], nworlds: list[int], device: str | None) -> None
                   if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and (m.geom_contype[g] or m.geom_conaffinity[g])]
         for nw in nworlds:
             r = warp_raw.measure_raw_rate(m, nw, nsteps=320, steps_per_graph=160, device=device,
+                                          mjd=raw_start(prob, rm, raw_from), random_actuators=rm.robot_actuator_ids,
                                           nconmax=sz.nconmax, njmax=sz.njmax)
             print(f"| {os.path.basename(path)} | {len(pieces)} ({'/'.join(map(str, pieces))}) | {nw} | "
                   f"{r.steps_per_s / 1e6:.2f} M | {r.max_nacon / nw:.1f} |", flush=True)
@@ -324,11 +348,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     pw.add_argument("--problem", action="append", required=True)
     pw.add_argument("--nworld", type=int, nargs="+", default=[1024, 4096])
     pw.add_argument("--device", default=None)
+    pw.add_argument("--raw-from", choices=("keyframe", "start", "grasp"), default="start")
     pr = sub.add_parser("run", help="GPU machine: run the rows")
     pr.add_argument("--problem", action="append", required=True, help="problem file (repeat for batch16)")
     pr.add_argument("--rows", default="paper,paper16,peer16,wide16,batch16")
     pr.add_argument("--device", default=None)
     pr.add_argument("--raw-steps", type=int, default=320)
+    pr.add_argument("--raw-from", choices=("keyframe", "start", "grasp"), default="start",
+                    help="start of the raw-rate measurement (session 1: keyframe)")
     pr.add_argument("--quick", action="store_true", help="tiny sizes: a smoke run of the code path (CPU)")
     pr.add_argument("--json", default=None, help="append each row's record to this JSON-lines file")
     args = ap.parse_args(argv)
@@ -337,7 +364,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         max_hulls=args.max_hulls, max_hull_vertices=args.max_hull_vertices)
         return 0
     if args.cmd == "raw":
-        _raw_sweep(args.problem, args.nworld, args.device)
+        _raw_sweep(args.problem, args.nworld, args.device, args.raw_from)
         return 0
     loaded = [load_problem(p) for p in args.problem]
     problems = [x[0] for x in loaded]
@@ -351,7 +378,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"skipping {name}: give two or more --problem files", file=sys.stderr)
             continue
         t0 = time.perf_counter()
-        rec = run_row(name, problems, evals, device=args.device, raw_steps=args.raw_steps, quick=args.quick)
+        rec = run_row(name, problems, evals, device=args.device, raw_steps=args.raw_steps, quick=args.quick,
+                      raw_from=args.raw_from)
         rec["date"] = stamp
         rec["row_wall_s"] = time.perf_counter() - t0
         recs.append(rec)

@@ -64,6 +64,15 @@ class RawRate:
             each graph launch; max_nefc: largest constraint row count of one world.
         overflow: OR of the physics overflow bits over all worlds (0 = none).
         nan_worlds: worlds whose qpos holds a NaN at the end.
+        best_steps_per_s: nworld * steps_per_graph / the fastest single graph launch [1/s]
+            (robust against other load on a shared machine).
+        niter_mean: solver iterations per world and step, mean over the timed steps
+            (NaN unless ``solver_stats``).
+        ctrl_std_end: per actuator, the standard deviation of its target over the worlds
+            after the last step (0 for an actuator held at its start control).
+        niter_batch_max_mean: the largest iteration count over all worlds, per step,
+            averaged over the timed steps: what the batch pays, since MuJoCo Warp's solver
+            loop (``wp.capture_while``) runs until its slowest world has converged.
     """
 
     nworld: int
@@ -80,6 +89,10 @@ class RawRate:
     max_nefc: int
     overflow: int
     nan_worlds: int
+    best_steps_per_s: float = float("nan")
+    ctrl_std_end: tuple[float, ...] = ()
+    niter_mean: float = float("nan")
+    niter_batch_max_mean: float = float("nan")
 
 
 @wp.kernel
@@ -92,11 +105,16 @@ def _random_targets(
     lo: wp.array[float],
     hi: wp.array[float],
     std: float,
+    active: wp.array[int],
     ctrl: wp.array2d[float],
 ):
-    """ctrl[w, u] <- clip(ctrl[w, u] + std * half_range[u] * N(0, 1) pulled toward center)."""
+    """ctrl[w, u] <- clip(ctrl[w, u] + std * half_range[u] * N(0, 1) pulled toward center);
+    actuators with active[u] == 0 stay at center[u]."""
     w, u = wp.tid()
     nu = center.shape[0]
+    if active[u] == 0:
+        ctrl[w, u] = center[u]
+        return
     state = wp.rand_init(seed, (counter[0] * nworld + w) * nu + u)
     step = std * half_range[u] * wp.randn(state)
     # Mean-reverting walk so targets stay around the nominal pose.
@@ -107,6 +125,21 @@ def _random_targets(
 @wp.kernel
 def _advance(counter: wp.array[int]):
     counter[0] = counter[0] + 1
+
+
+@wp.kernel
+def _niter_stats(niter: wp.array[int], stats: wp.array[int]):
+    """stats[0] += niter[w] (sum over worlds); stats[1] = max(stats[1], niter[w])."""
+    w = wp.tid()
+    wp.atomic_add(stats, 0, niter[w])
+    wp.atomic_max(stats, 1, niter[w])
+
+
+@wp.kernel
+def _niter_fold(stats: wp.array[int]):
+    """stats[2] += stats[1] (this step's batch maximum); reset the step's maximum."""
+    stats[2] = stats[2] + stats[1]
+    stats[1] = 0
 
 
 def _nominal(mjm: mujoco.MjModel) -> mujoco.MjData:
@@ -129,6 +162,9 @@ def measure_raw_rate(
     nconmax: int | None = None,
     njmax: int | None = None,
     status: Callable[[str], None] | None = None,
+    mjd: mujoco.MjData | None = None,
+    solver_stats: bool = False,
+    random_actuators: Sequence[int] | None = None,
 ) -> RawRate:
     """Step ``nworld`` copies of ``mjm`` for ``nsteps`` steps and time it.
 
@@ -143,6 +179,12 @@ def measure_raw_rate(
         nconmax: contacts per world (None = mujoco_warp's default guess).
         njmax: constraint rows per world (None = mujoco_warp's default guess).
         status: called with one-line progress messages (e.g. print).
+        mjd: start state (its ctrl is the centre of the random targets); default: the
+            model's first keyframe (or qpos0).
+        solver_stats: also count solver iterations (two tiny kernels per step).
+        random_actuators: ids of the actuators that get random targets (default: all);
+            the others hold their start control (e.g. the retargeting scene's guidance
+            actuators, which the optimizer only drives with the demo's contact gates).
 
     Returns:
         The measurement.
@@ -156,7 +198,7 @@ def measure_raw_rate(
     say = status or (lambda _msg: None)
     nlaunch = -(-nsteps // steps_per_graph)
     nsteps = nlaunch * steps_per_graph
-    mjd = _nominal(mjm)
+    mjd = _nominal(mjm) if mjd is None else mjd
     dev = wp.get_device(device)
     with wp.ScopedDevice(dev):
         m = mjw.put_model(mjm)
@@ -165,13 +207,19 @@ def measure_raw_rate(
         lo = np.where(mjm.actuator_ctrllimited, mjm.actuator_ctrlrange[:, 0], -1.0)
         hi = np.where(mjm.actuator_ctrllimited, mjm.actuator_ctrlrange[:, 1], 1.0)
         center = np.clip(mjd.ctrl, lo, hi)
+        act = np.ones(mjm.nu, dtype=np.int32)
+        if random_actuators is not None:
+            act[:] = 0
+            act[np.asarray(random_actuators, dtype=int)] = 1
         arrays = {
+            "active": wp.array(act, dtype=int),
             "center": wp.array(center, dtype=float),
             "half_range": wp.array(0.5 * (hi - lo), dtype=float),
             "lo": wp.array(lo, dtype=float),
             "hi": wp.array(hi, dtype=float),
         }
         counter = wp.zeros(1, dtype=int)
+        stats = wp.zeros(3, dtype=int)
 
         def one_step():
             if mjm.nu:
@@ -179,11 +227,14 @@ def measure_raw_rate(
                     _random_targets,
                     dim=(nworld, mjm.nu),
                     inputs=[seed, nworld, counter, arrays["center"], arrays["half_range"],
-                            arrays["lo"], arrays["hi"], ctrl_std],
+                            arrays["lo"], arrays["hi"], ctrl_std, arrays["active"]],
                     outputs=[d.ctrl],
                 )
             mjw.step(m, d)
             wp.launch(_advance, dim=1, inputs=[counter])
+            if solver_stats:
+                wp.launch(_niter_stats, dim=nworld, inputs=[d.solver_niter, stats])
+                wp.launch(_niter_fold, dim=1, inputs=[stats])
 
         say(f"compiling MuJoCo Warp kernels on {dev.name} (first run on a machine: minutes; cached after)")
         t0 = time.perf_counter()
@@ -203,15 +254,24 @@ def measure_raw_rate(
         max_nacon = 0
         max_nefc = 0
         seconds = 0.0
+        best = float("inf")
+        stats.zero_()
         for _ in range(nlaunch):
             t0 = time.perf_counter()
             wp.capture_launch(capture.graph)
             wp.synchronize_device(dev)
-            seconds += time.perf_counter() - t0
+            dt = time.perf_counter() - t0
+            seconds += dt
+            best = min(best, dt)
             max_nacon = max(max_nacon, int(d.nacon.numpy()[0]))
             max_nefc = max(max_nefc, int(d.nefc.numpy().max()))
         overflow = int(np.bitwise_or.reduce(d.overflow.numpy())) & _PHYSICS_OVERFLOW
         nan_worlds = int(np.isnan(d.qpos.numpy()).any(axis=1).sum())
+        st = stats.numpy()
+        ctrl_std_end = tuple(float(x) for x in d.ctrl.numpy().std(axis=0))
+    extra = {"best_steps_per_s": nworld * steps_per_graph / best, "ctrl_std_end": ctrl_std_end}
+    if solver_stats:
+        extra.update(niter_mean=float(st[0]) / (nworld * nsteps), niter_batch_max_mean=float(st[2]) / nsteps)
     return RawRate(
         nworld=nworld,
         nsteps=nsteps,
@@ -227,6 +287,7 @@ def measure_raw_rate(
         max_nefc=max_nefc,
         overflow=overflow,
         nan_worlds=nan_worlds,
+        **extra,
     )
 
 

@@ -458,3 +458,34 @@ def test_batch_mode_runs_demos_in_one_launch(compiled):
     # the same demo alone: same seed, same physics; only the contact order in the shared
     # contact pool differs (float32 rounding), so the outcomes agree closely, not bit for bit
     assert abs(_metrics(single, probs[1])["pos"] - _metrics(results[1], probs[1])["pos"]) < 5e-3
+
+
+def test_raw_rate_counts_solver_iterations_and_holds_unrandomised_actuators(compiled):
+    """benchmarks/warp_raw.py (the utilization reference) and warp_levers.launch_profile on
+    the grip scene: solver-iteration statistics are consistent, actuators left out of
+    ``random_actuators`` hold their start control, and the launch count splits into the
+    part outside the solver loop and one per loop trip."""
+    import pathlib
+    import sys
+
+    bench = str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks")
+    if bench not in sys.path:
+        sys.path.insert(0, bench)
+    import warp_levers
+    import warp_raw
+
+    p = grip_problem(guidance=False)
+    m = p.model
+    d = mujoco.MjData(m)
+    p.initial_state.apply(m, d)
+    d.ctrl[:] = p.ctrl_ref[0]
+    mujoco.mj_forward(m, d)
+    r = warp_raw.measure_raw_rate(m, 4, nsteps=8, steps_per_graph=4, device=DEVICE, mjd=d,
+                                  solver_stats=True, random_actuators=[0, 1])
+    assert r.overflow == 0 and r.nan_worlds == 0
+    assert 0.0 <= r.niter_mean <= r.niter_batch_max_mean <= m.opt.iterations
+    assert r.best_steps_per_s >= r.steps_per_s > 0
+    assert all(s > 0 for s in r.ctrl_std_end[:2]) and all(s == 0 for s in r.ctrl_std_end[2:])
+    prof = warp_levers.launch_profile(m, d, nworld=2, nsteps=2, device=DEVICE)
+    assert prof["per_step"] > 10 and prof["iterations"] >= 1 and prof["per_iteration"] >= 1
+    assert sum(prof["by_module"].values()) == pytest.approx(prof["per_step"] + prof["per_iteration"] * prof["iterations"])
