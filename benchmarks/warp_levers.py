@@ -7,6 +7,9 @@ Subcommands (problem file from ``benchmarks/retarget_speed.py prepare``)::
     # tolerance MuJoCo Warp uses), from the demo's start and from a held grasp
     python benchmarks/warp_levers.py pairs --problem .whl/bench2/dexmv.npz
 
+    # CPU backend vs Warp backend (Warp CPU device) returns on the problem's own scene
+    python benchmarks/warp_levers.py agree --problem .whl/bench2/dexmv.npz
+
     # MuJoCo Warp (GPU, or the Warp CPU device): raw steps/s and solver iterations of each
     # variant of the rollout scene, same start states and random position targets
     python benchmarks/warp_levers.py raw --problem .whl/bench2/dexmv.npz --nworld 1024 4096 \\
@@ -434,6 +437,54 @@ def _cmd_launches(args) -> int:
     return 0
 
 
+def _cmd_agree(args) -> int:
+    """CPU backend vs Warp backend returns on the problem's own scene, from the demo's start
+    and from a held grasp, guidance off and at full strength."""
+    from retarget_speed import load_problem
+
+    import spider_deploy.config as C
+    from retarget.backends.cpu import CpuBackend
+    from retarget.backends.warp import WarpBackend
+    from retarget.config import preset
+    from retarget.problem import SimState
+    from retarget.robust import VariationSet
+
+    p, _, _ = load_problem(args.problem)
+    S = args.samples
+    cfg = C.replace(preset("paper"), n_samples=S, horizon=args.horizon, tick=0.1, variations={"n_variations": 1},
+                    n_threads=1)
+    vs = VariationSet(np.array([[1.0, 1.0, 1.0, 0.0, 0.0, 0.0]]))
+    m = p.model
+    d = mujoco.MjData(m)
+    p.initial_state.apply(m, d)
+    n = int(round(2.5 / p.dt))
+    for i in range(n):
+        d.ctrl[:] = p.ctrl_ref[i]
+        mujoco.mj_step(m, d)
+    starts = {"start": (p.initial_state, 0), "grasp": (SimState.from_data(m, d, p.ctrl_ref[n - 1:n]), n)}
+    rng = np.random.default_rng(args.seed)
+    lo, hi = p.ctrl_range
+    sig = np.array([0.01 if nm.startswith(("panda", "fr3")) else 0.05 for nm in p.actuator_names])
+    print(f"{args.problem}: {mujoco.mjtIntegrator(m.opt.integrator).name}, {mujoco.mjtCone(m.opt.cone).name}, "
+          f"impratio {m.opt.impratio:g}; {S} samples x {args.horizon} s")
+    print("| start | guidance | relative return difference, median / max |")
+    print("|---|---|---|")
+    with CpuBackend(p, cfg, variations=vs) as cb, WarpBackend(p, cfg, variations=vs, device=args.device) as wb:
+        H = cb.horizon
+        for name, (st, row) in starts.items():
+            win = p.window(row, H)
+            for be in (cb, wb):
+                be.reset(st)
+                be.set_tick(win)
+            u = np.clip(win.ctrl_ref[None] + rng.normal(size=(S, 1, p.nu)) * sig, lo, hi)
+            u = np.broadcast_to(u, (S, H, p.nu)).copy()
+            for gs in (0.0, 1.0):
+                rc, rw = cb.rollout(u, guidance_scale=gs), wb.rollout(u, guidance_scale=gs)
+                rel = np.abs(rw.costs - rc.costs) / np.maximum(np.abs(rc.costs), 1e-12)
+                print(f"| {name} | {gs:g} | {np.median(rel):.1e} / {rel.max():.1e} |", flush=True)
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -461,8 +512,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     pl.add_argument("--nworld", type=int, default=4)
     pl.add_argument("--device", default="cpu")
     pl.add_argument("--json", default=None)
+    pa = sub.add_parser("agree", help="CPU vs Warp backend returns on the problem's scene")
+    pa.add_argument("--problem", required=True)
+    pa.add_argument("--samples", type=int, default=6)
+    pa.add_argument("--horizon", type=float, default=0.2)
+    pa.add_argument("--seed", type=int, default=0)
+    pa.add_argument("--device", default="cpu")
     args = ap.parse_args(argv)
-    return {"pairs": _cmd_pairs, "raw": _cmd_raw, "launches": _cmd_launches}[args.cmd](args)
+    return {"pairs": _cmd_pairs, "raw": _cmd_raw, "launches": _cmd_launches, "agree": _cmd_agree}[args.cmd](args)
 
 
 if __name__ == "__main__":
