@@ -13,9 +13,9 @@ Subcommands (problem file from ``benchmarks/retarget_speed.py prepare``)::
     # MuJoCo Warp (GPU, or the Warp CPU device): raw steps/s and solver iterations of each
     # variant of the rollout scene, same start states and random position targets
     python benchmarks/warp_levers.py raw --problem .whl/bench2/dexmv.npz --nworld 1024 4096 \\
-        --variants baseline,implicitfast,iter30,ls10,filter,pyramidal,no_guidance,no_contact
+        --variants baseline,implicit,iter30,ls10,arm_self_off,pyramidal,no_guidance,no_contact
 
-Variants (``--variants``; ``+`` combines, e.g. ``implicitfast+filter``):
+Variants (``--variants``; ``+`` combines, e.g. ``implicit+arm_self_off``):
 
 ``baseline``      the pipeline's rollout scene as built (``scene.SCENE_*`` settings, guidance
                   tendons, the backend's buffers)
@@ -27,8 +27,9 @@ Variants (``--variants``; ``+`` combines, e.g. ``implicitfast+filter``):
 ``pyramidal``     pyramidal cone, impratio 1 (the pre-grasp-fix physics; information only)
 ``pyr``, ``impN``   pyramidal cone alone / impratio N alone (what of the two costs what)
 ``no_guidance``   without the four guidance tendons and actuators
-``filter``        :data:`ARM_EXCLUDES` added: arm link pairs that never come near each
-                  other, the table or the object within the joint limits (see ``pairs``)
+``arm_self_off``  every arm link excluded from contact with every other robot body
+                  (arm-arm, arm-hand pairs: none passes the broadphase in ``pairs``; only
+                  the broadphase kernel gets shorter)
 ``no_sensor``     sensors disabled (what the Warp backend now does on the device: its
                   cost kernels read poses directly; physics unchanged)
 ``no_contact``    contacts disabled (lower bound: smooth dynamics + integrator only)
@@ -57,11 +58,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-__all__ = ["ARM_EXCLUDES", "main", "pair_activity", "start_states", "variant_problem"]
-
-#: Arm body pairs whose geoms cannot touch (checked by ``pairs`` over random joint
-#: configurations within the limits), as (body, body) of the franka_allegro scene.
-ARM_EXCLUDES: tuple[tuple[str, str], ...] = ()
+__all__ = ["launch_profile", "main", "pair_activity", "start_states", "variant_problem"]
 
 _INTEGRATORS = {"implicit": mujoco.mjtIntegrator.mjINT_IMPLICIT,
                 "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST}
@@ -105,9 +102,16 @@ def variant_problem(problem, levers: Sequence[str]):
             o.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
         elif lv == "no_contact":
             o.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
-        elif lv == "filter":
-            for a, b in ARM_EXCLUDES:
-                spec.add_exclude(bodyname1=a, bodyname2=b)
+        elif lv == "arm_self_off":
+            arm = [b.name for b in spec.bodies if "_link" in b.name]
+            robot = [b.name for b in spec.bodies if b.name and b.name != problem.object_body_name
+                     and b.name != "world"]
+            for i, a in enumerate(arm):
+                for b in robot:
+                    if b != a and (b not in arm or arm.index(b) > i):
+                        spec.add_exclude(bodyname1=a, bodyname2=b)
+        else:
+            raise SystemExit(f"unknown lever {lv!r}")
     model = spec.compile()
     return dataclasses.replace(problem, spec=spec, model=model)
 
