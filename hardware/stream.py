@@ -621,6 +621,11 @@ class Streamer:
         estop: polled every tick; returning True triggers a controlled stop.
         hooks: called every tick as ``hook(streamer, t_play)`` (fault injection, tests).
         hand_open: hand pose used for homing (16,), default the spec's open pose.
+        q_expected: the joint positions the plan expects the robot to reach (N, n), the
+            episode's ``q_expected``, or None. A finger pressing the object stays short of
+            its target by design (a grasp squeezes); with ``q_expected`` the hand's tracking
+            monitor bounds the deviation from that planned shortfall, |target − measured −
+            (q − q_expected)|, instead of |target − measured|.
     """
 
     def __init__(
@@ -642,6 +647,7 @@ class Streamer:
         hooks: Sequence[Callable[[Streamer, float], None]] = (),
         hand_open: np.ndarray | None = None,
         clock_now: Callable[[], float] = time.perf_counter,
+        q_expected: np.ndarray | None = None,
     ) -> None:
         if robot.arm is None:
             raise ConfigError(f"Streamer: robot {robot.name} has no arm; streaming drives a Franka + Allegro")
@@ -685,6 +691,15 @@ class Streamer:
         self._hand_leads = [((-ph) % period) * ARM_DT for ph in self._hand_phases]
         self.checker = JointMotionChecker(robot.arm, dt=ARM_DT)
         self.hand_open = np.asarray(robot.home[-16:] if hand_open is None else hand_open, dtype=float)
+        # the planned hand shortfall (target − expected position), for the tracking monitor
+        self.hand_shortfall: SplineTrack | None = None
+        if q_expected is not None:
+            qe = np.asarray(q_expected, dtype=float)
+            if qe.shape != q_ref.shape or not np.isfinite(qe).all():
+                raise SafetyError(f"Streamer: q_expected must be finite with the targets' shape {q_ref.shape}, "
+                                  f"got {qe.shape}")
+            self.hand_shortfall = SplineTrack(t0, dt, q_ref[:, ih] - qe[:, ih])
+        self._shortfall = np.zeros(16)
         # run state
         self._stop_request: str | None = None
         self._lock = threading.Lock()
@@ -813,6 +828,8 @@ class Streamer:
         hand_tracks = self._hand_group_tracks
         hand_open_g, hand_start_g, z16 = self._hand_open_g, self._hand_start_g, self._z16
         ha_lim = cfg.hand_track_err_max_rad
+        shortfall = self.hand_shortfall
+        hand_exp = self._shortfall
         aa_lim = cfg.arm_track_err_max_rad
         err_ticks = cfg.track_err_ticks
         budget, streak = cfg.compute_budget_s, cfg.overrun_streak
@@ -929,13 +946,21 @@ class Streamer:
                 t_io += now() - t_a
                 hand_meas[:] = _hand_q(hst)
                 if ph >= _HOME_HAND and ph != _STOP:
-                    e = _max_abs_diff(hand_meas, hand_cmd)
+                    if shortfall is not None and (ph == _PLAY or ph == _FINISH):
+                        # a grasp presses by design: bound the deviation from the planned shortfall
+                        sp, _, _ = shortfall.eval_scaled(shortfall.t0 + self.t_ep, 1.0)
+                        hand_exp[:] = hand_cmd
+                        hand_exp -= sp
+                        e = _max_abs_diff(hand_meas, hand_exp)
+                    else:
+                        hand_exp[:] = hand_cmd
+                        e = _max_abs_diff(hand_meas, hand_cmd)
                     if e > hand_err_max:
                         hand_err_max = e
                     if e > ha_lim:
                         hand_err_n += period_ticks
                         if hand_err_n >= err_ticks and self.phase != _STOP:
-                            j = int(np.argmax(np.abs(hand_meas - hand_cmd)))
+                            j = int(np.argmax(np.abs(hand_meas - hand_exp)))
                             self._fault("stream", f"hand tracking error {e:.3f} rad on "
                                         f"{self.robot.hand.joint_names[j]} exceeds {ha_lim} rad", "tracking_error")
                     else:
@@ -1123,8 +1148,10 @@ def describe_result(res: StreamResult) -> str:
 
 def episode_streamer_args(episode: Any) -> dict[str, Any]:
     """The :class:`Streamer` arguments taken from an Episode (targets, names, timing)."""
+    q_exp = getattr(episode, "q_expected", None)
     return dict(q_ref=np.asarray(episode.q), joint_names=tuple(episode.joint_names), dt=float(episode.dt),
-                t0=float(episode.times[0]), qd0=np.asarray(episode.qd[0]), qd1=np.asarray(episode.qd[-1]))
+                t0=float(episode.times[0]), qd0=np.asarray(episode.qd[0]), qd1=np.asarray(episode.qd[-1]),
+                q_expected=None if q_exp is None else np.asarray(q_exp))
 
 
 def _log_header(episode: Any, robot: RobotSpec, mode: str, config: StreamConfig, has_object: bool) -> Any:

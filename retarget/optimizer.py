@@ -63,6 +63,7 @@ __all__ = [
     "feedforward_controls",
     "interpolation_matrix",
     "knot_positions",
+    "smooth_commit",
     "knot_scales",
     "n_exploit",
     "optimize",
@@ -350,7 +351,7 @@ def optimize(
     backend: RolloutBackend | None = None,
     progress: Callable[[ProgressEvent], None] | None = None,
     tail: str = "residual",
-    limits: dict | None = None,
+    commit_filter: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
 ) -> RetargetResult:
     """Retarget ``problem`` with annealed sampling MPC; see the module docstring.
 
@@ -365,9 +366,11 @@ def optimize(
             reference controls (the paper); ``"residual"`` appends the reference plus the
             committed plan's last offset from its reference (no jump at the horizon end
             when the plan compensates, e.g., servo sag or grip squeeze).
-        limits: joint limits in the problem's control order (``lower``, ``upper``, ``vel``,
-            ``acc``, ``jerk``: arrays (nu,)) for the committed-control smoothing
-            (``cfg.commit_limit_fraction``); None commits the sampled controls as they are.
+        commit_filter: ``commit_filter(executed, plan) -> plan``: makes the tick's plan
+            (H, nu) something the robot can execute, continuing the last executed controls
+            (k, nu) — e.g. :func:`smooth_commit` (joint limits) and table clearance; it runs
+            before the nominal world executes the tick. None commits the sampled controls
+            as they are (the paper).
 
     Returns:
         :class:`RetargetResult`. Deterministic: same problem, config and seed → the same
@@ -381,7 +384,7 @@ def optimize(
 
         backend = CpuBackend(problem, cfg)
     try:
-        return _optimize(problem, cfg, backend, progress, tail, limits)
+        return _optimize(problem, cfg, backend, progress, tail, commit_filter)
     finally:
         if own_backend:
             backend.close()
@@ -390,10 +393,11 @@ def optimize(
 _HISTORY_ROWS = 20  # executed controls the committed smoothing continues (0.2 s at 10 ms)
 
 
-def _commit_smooth(executed: np.ndarray, plan: np.ndarray, dt: float, cfg: OptimizerConfig,
-                   limits: dict) -> np.ndarray:
-    """``plan`` (H, nu) smoothed within the limits as the continuation of the last rows
-    of ``executed`` (k, nu), which are kept."""
+def smooth_commit(executed: np.ndarray, plan: np.ndarray, dt: float, cfg: OptimizerConfig,
+                  limits: dict) -> np.ndarray:
+    """``plan`` (H, nu) smoothed to within ``cfg.commit_limit_fraction`` of the joint
+    limits (``limits``: ``lower``, ``upper``, ``vel``, ``acc``, ``jerk``, arrays (nu,)) as
+    the continuation of the last rows of ``executed`` (k, nu), which are kept."""
     from spider_deploy.trajectory import smooth_within_limits
 
     hist = executed[-_HISTORY_ROWS:]
@@ -404,7 +408,7 @@ def _commit_smooth(executed: np.ndarray, plan: np.ndarray, dt: float, cfg: Optim
     return xs[len(hist):]
 
 
-def _optimize(problem, cfg, backend, progress, tail, limits=None) -> RetargetResult:
+def _optimize(problem, cfg, backend, progress, tail, commit_filter=None) -> RetargetResult:
     t_start = time.perf_counter()
     dt = problem.dt
     H = cfg.horizon_steps(dt)
@@ -487,8 +491,8 @@ def _optimize(problem, cfg, backend, progress, tail, limits=None) -> RetargetRes
         if not np.isfinite(best_score):
             # every guidance-free sample diverged: fall back to the incoming mean
             best_u = np.clip(plan, lo, hi)
-        if limits is not None and cfg.commit_limit_fraction > 0:
-            best_u = _commit_smooth(executed, best_u, dt, cfg, limits)
+        if commit_filter is not None:
+            best_u = np.asarray(commit_filter(executed, best_u), dtype=float)
         executed = np.concatenate([executed, best_u[:h_exec]])[-_HISTORY_ROWS:]
         traj = backend.step_nominal(best_u[:h_exec])
         trajs.append(traj)

@@ -463,13 +463,13 @@ def _state_at(rep: Replay, problem: RetargetProblem, row: int) -> SimState:
 
 
 def _run_optimizer(problem: RetargetProblem, cfg, backend: str, progress: ProgressFn | None,
-                   limits: dict | None = None):
+                   commit_filter=None):
     from retarget.backends import make_backend
     from retarget.optimizer import optimize
 
     cb = None if progress is None else (lambda ev: progress("optimizer", ev))
     with make_backend(backend, problem, cfg) as be:
-        return optimize(problem, cfg, backend=be, progress=cb, limits=limits)
+        return optimize(problem, cfg, backend=be, progress=cb, commit_filter=commit_filter)
 
 
 def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement | str | pathlib.Path | None = None,
@@ -527,8 +527,8 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     if config.optimize:
         t0 = time.perf_counter()
         _stage(progress, "optimize")
-        limits = _control_limits(prep)
-        result = _run_optimizer(problem, opt_cfg, config.backend, progress, limits)
+        commit = _commit_filter(prep, opt_cfg)
+        result = _run_optimizer(problem, opt_cfg, config.backend, progress, commit)
         sim_steps += int(result.rollout_steps)
         t_opt += time.perf_counter() - t0
         variations = result.variation_set.to_dict()
@@ -559,7 +559,7 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
                 t0 = time.perf_counter()
                 _stage(progress, "refine", (a_s, b_s))
                 sub = _sub_problem(problem, a, e, _state_at(final_rep, problem, a))
-                res2 = _run_optimizer(sub, rcfg, config.backend, progress, limits)
+                res2 = _run_optimizer(sub, rcfg, config.backend, progress, commit)
                 sim_steps += int(res2.rollout_steps)
                 t_opt += time.perf_counter() - t0
                 # splice: the first plan up to the segment, the refined one, the first plan after it
@@ -575,13 +575,15 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     t0 = time.perf_counter()
     _stage(progress, "export")
     export = {"smoothed": False}
+    command = final_rep.ctrl
     if config.optimize and config.export_limit_fraction > 0:
-        ctrl_s, srep = _limit_controls(final_rep.ctrl, prep, config)
-        rep_s = replay(problem, ctrl_s)
+        cmd, srep, n_clear = _limit_controls(_robot_command(final_rep.ctrl, prep), prep, config)
+        rep_s = replay(problem, _sim_controls(cmd, prep))
         m_s = _evaluate(rep_s, prep)
         export = {"smoothed": True, "before": final_metrics.to_dict(), "after": m_s.to_dict(),
-                  "smoothing": srep.to_dict(prep.kin.names)}
-        final_rep, final_metrics = rep_s, m_s
+                  "smoothing": srep.to_dict(prep.kin.names), "clearance_rows_lifted": int(n_clear),
+                  "arm_lead_s": {n: round(float(t), 4) for n, t in zip(*_arm_lead(prep), strict=True)}}
+        final_rep, final_metrics, command = rep_s, m_s, cmd
     tau = inverse_dynamics(prep.kin, *_smooth_derivatives(final_rep.q, problem.dt), final_rep.link_forces)
     feas = check_feasibility(final_rep, problem, _torque_limits(prep), _obj_err_sim_clock(final_rep, problem),
                              config.feasibility, tau_rnea=tau)
@@ -592,7 +594,7 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     ident = model_identity(robot_mjspec(config.robot))
     from spider_deploy.formats import ModelIdentity
 
-    q_t = np.concatenate([final_rep.ctrl, final_rep.ctrl[-1:]])
+    q_t = np.concatenate([command, command[-1:]])
     qd_t = np.gradient(q_t, problem.dt, axis=0) if len(q_t) > 1 else np.zeros_like(q_t)
     dr = prep.demo_robot
     episode = Episode(
@@ -604,6 +606,7 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
         table_height=float(dr.table_height), provenance=provenance, variations=variations,
         seeds=np.array(sorted({opt_cfg.seed, opt_cfg.variations.seed}), dtype=np.int64),
         metrics=_json_safe(report), object_mesh_vertices=dr.object_vertices, object_mesh_faces=dr.object_faces,
+        q_expected=final_rep.q,
     )
     timings["export_s"] = time.perf_counter() - t0
     return RetargetOutput(episode=episode, report=report, kinref=kinref, prepared=prep, result=result,
@@ -623,12 +626,99 @@ def _control_limits(prep: Prepared) -> dict:
             "acc": lim["acc"], "jerk": lim["jerk"]}
 
 
+def _arm_lead(prep: Prepared) -> tuple[list[str], np.ndarray]:
+    """Arm joint names and τ = k_v / k_p [s] of their position servos in the scene."""
+    spec = prep.kin.spec
+    if spec.arm is None:
+        return [], np.zeros(0)
+    m = prep.problem.model
+    names = list(spec.arm.joint_names)
+    aid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in names]
+    kp = m.actuator_gainprm[aid, 0]
+    kv = -m.actuator_biasprm[aid, 2]
+    return names, kv / kp
+
+
+def _robot_command(ctrl: np.ndarray, prep: Prepared) -> np.ndarray:
+    """The command that makes the real arm do what the scene's arm did under ``ctrl``.
+
+    The scene's arm servos apply k_p (u − q) − k_v q̇; the Franka's joint impedance
+    controller (and the twin's) applies k_p (q_c − q) + k_v (q̇_c − q̇). They are the same
+    torque when u = q_c + τ q̇_c with τ = k_v / k_p, so the arm command is ``ctrl``
+    through a first-order low-pass with time constant τ (exact for the held controls of
+    one sim step). Without it the real arm, which does not lag, would run ahead of the plan
+    by τ·q̇ (≈ 0.05 rad at 1 rad/s). The hand's servos are the hand's own PD: unchanged.
+    """
+    names, tau = _arm_lead(prep)
+    out = np.array(ctrl, dtype=float, copy=True)
+    if not names:
+        return out
+    cols = prep.kin.index(names)
+    dt = prep.problem.dt
+    a = np.exp(-dt / tau)
+    u = out[:, cols].copy()
+    qc = u.copy()
+    for k in range(1, len(u)):
+        qc[k] = u[k - 1] + (qc[k - 1] - u[k - 1]) * a
+    out[:, cols] = qc
+    return out
+
+
+def _sim_controls(command: np.ndarray, prep: Prepared) -> np.ndarray:
+    """The scene controls equivalent to sending ``command`` to the robot: the exact inverse
+    of :func:`_robot_command`'s low-pass, u_k = (q_c,k+1 − a q_c,k) / (1 − a) with
+    a = exp(−dt/τ) (≈ q_c + τ q̇_c); the last row holds."""
+    names, tau = _arm_lead(prep)
+    out = np.array(command, dtype=float, copy=True)
+    if not names:
+        return out
+    cols = prep.kin.index(names)
+    a = np.exp(-prep.problem.dt / tau)
+    qc = out[:, cols].copy()
+    u = qc.copy()
+    u[:-1] = (qc[1:] - a * qc[:-1]) / (1.0 - a)
+    lo, hi = _ctrlrange(prep.problem.model, names)
+    out[:, cols] = np.clip(u, lo, hi)
+    return out
+
+
+def _clearance(prep: Prepared):
+    from retarget.clearance import TableClearance
+
+    kin, p = prep.kin, prep.problem
+    return TableClearance(p.model, kin.names, p.tip_site_names, float(prep.demo_robot.table_height),
+                          kin.spec.hand.joint_names)
+
+
+def _commit_filter(prep: Prepared, opt_cfg):
+    """The optimizer's commit filter: table clearance of the targets, then the joint-limit
+    smoothing continuing the executed controls, then the clearance again."""
+    from retarget.optimizer import smooth_commit
+
+    limits = _control_limits(prep)
+    clr = _clearance(prep)
+    dt = prep.problem.dt
+
+    def f(executed: np.ndarray, plan: np.ndarray) -> np.ndarray:
+        plan = clr.project(plan)[0]
+        if opt_cfg.commit_limit_fraction > 0:
+            plan = smooth_commit(executed, plan, dt, opt_cfg, limits)
+        return clr.project(plan)[0]
+
+    return f
+
+
 def _limit_controls(ctrl: np.ndarray, prep: Prepared, config: PipelineConfig):
-    """The optimized controls (rows, nu) smoothed to within the joint limits' fraction."""
+    """The optimized controls (rows, nu) for export: table clearance, smoothing to within
+    the joint limits' fraction (at rest at both ends), clearance again."""
     from spider_deploy.trajectory import smooth_within_limits
 
-    return smooth_within_limits(ctrl, prep.problem.dt, **_control_limits(prep), fraction=config.export_limit_fraction,
-                                cutoff_hz=config.export_cutoff_hz, rest_s=config.export_rest_s)
+    clr = _clearance(prep)
+    ctrl, n1 = clr.project(ctrl)
+    x, rep = smooth_within_limits(ctrl, prep.problem.dt, **_control_limits(prep), fraction=config.export_limit_fraction,
+                                  cutoff_hz=config.export_cutoff_hz, rest_s=config.export_rest_s)
+    x, n2 = clr.project(x)
+    return x, rep, n1 + n2
 
 
 def _smooth_derivatives(q: np.ndarray, dt: float, sigma: float = 2.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -248,7 +248,7 @@ def smooth_within_limits(q: np.ndarray, dt: float, *, lower: np.ndarray, upper: 
         if not bad.any():
             ok = True
             break
-        radius = 3 * rounds
+        radius = min(3 * rounds, N - 1)
         grown = np.zeros_like(bad)
         for s in range(-radius, radius + 1):
             lo, hi = max(0, s), min(N, N + s)

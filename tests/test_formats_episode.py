@@ -133,3 +133,21 @@ def test_non_unit_quaternion_in_file(tmp_path):
     np.savez(tmp_path / "bad.npz", **entries)
     with pytest.raises(FormatError, match=r"bad\.npz: Episode: field 'object_pose' quaternion at index \(7,\) has norm 0.9"):
         load_episode(tmp_path / "bad.npz")
+
+
+def test_expected_positions_round_trip_slice_and_validate(tmp_path):
+    base = make_episode()
+    ep = make_episode(q_expected=base.q - 0.05)
+    back = load_episode(save_episode(ep, tmp_path / "ep.npz"))
+    np.testing.assert_array_equal(back.q_expected, ep.q_expected)
+    assert back.content_hash == ep.content_hash != base.content_hash
+    assert load_episode(save_episode(base, tmp_path / "b.npz")).q_expected is None  # optional
+    s = ep.slice(0.5, 0.7)
+    assert s.q_expected.shape == s.q.shape
+    np.testing.assert_array_equal(s.q_expected, s.q - 0.05)
+    with pytest.raises(FormatError, match="q_expected"):
+        make_episode(q_expected=np.zeros((100, len(JOINTS))))
+    bad = base.q.copy()
+    bad[3, 2] = np.nan
+    with pytest.raises(FormatError, match="q_expected"):
+        make_episode(q_expected=bad)

@@ -309,7 +309,7 @@ def test_progress_callback_reports_every_iteration():
 
 def test_committed_controls_continue_the_executed_ones_within_limits():
     from retarget.config import OptimizerConfig
-    from retarget.optimizer import _commit_smooth
+    from retarget.optimizer import smooth_commit
     from spider_deploy.trajectory import _peaks
 
     dt, H, nu = 0.01, 80, 2
@@ -321,7 +321,7 @@ def test_committed_controls_continue_the_executed_ones_within_limits():
     rng = np.random.default_rng(0)
     plan += np.repeat(rng.normal(0, 0.03, (8, nu)), 10, axis=0)  # step noise: 3 rad/s jumps every 0.1 s
     cfg = OptimizerConfig(commit_limit_fraction=0.8)
-    out = _commit_smooth(executed, plan, dt, cfg, lim)
+    out = smooth_commit(executed, plan, dt, cfg, lim)
     assert out.shape == plan.shape
     seq = np.concatenate([executed, out])
     v, a, j, _ = _peaks(seq, dt, 10)

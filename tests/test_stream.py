@@ -258,3 +258,32 @@ def test_fr3_position_dependent_velocity_limits_in_a_dry_run(tmp_path):
     assert rep["completed"] and rep["limit_violations"] == 0, rep["faults"]
     log = load_execlog(tmp_path / "fr3.npz")
     assert log.header.arm_joint_names[0] == "fr3_joint1"
+
+
+def test_hand_monitor_bounds_the_deviation_from_the_planned_shortfall(tmp_path):
+    """With ``q_expected`` a finger short of its target by plan (a grasp squeezing) is not a
+    fault, and a finger that reaches a target it was planned to stop short of (the object
+    is not there) is."""
+    import dataclasses
+
+    ep = synthetic_episode(duration=1.0, model_identity="project")
+    hand = list(ep.joint_index(get_robot_spec("franka_allegro").hand.joint_names))
+    j = ep.joint_names.index("index_j1")
+    cfg = StreamConfig(install_signal_handlers=False, hand_track_err_max_rad=0.4)
+    # the plan expected index_j1 to stop 0.5 rad short of its targets: the twin (nothing in
+    # the way) reaches them, so the deviation from the plan is 0.5 rad > 0.4
+    q_exp = np.array(ep.q, copy=True)
+    q_exp[:, j] -= 0.5 * np.sin(np.pi * np.arange(ep.n_steps) / (ep.n_steps - 1))
+    bad = dataclasses.replace(ep, q_expected=q_exp)
+    rep = dry_run(bad, log_path=str(tmp_path / "a.npz"), config=cfg, start_arm_q=np.asarray(ep.q[0, :7]),
+                  settle_s=0.05).report()
+    assert rep["stop_reason"] == "tracking_error", rep["faults"]
+    assert "index_j1" in rep["faults"][0]["text"]
+    assert rep["limit_violations"] == 0
+    # the plan expects what happens: no fault, the measured error stays small
+    good = dataclasses.replace(ep, q_expected=np.array(ep.q, copy=True))
+    rep = dry_run(good, log_path=str(tmp_path / "b.npz"), config=cfg, start_arm_q=np.asarray(ep.q[0, :7]),
+                  settle_s=0.05).report()
+    assert rep["completed"], rep["faults"]
+    assert rep["hand_track_err_max_rad"] < 0.3
+    assert len(hand) == 16

@@ -148,3 +148,13 @@ def test_rest_ends_start_and_stop_at_rest():
     assert x[0, 0] == pytest.approx(q[0, 0], abs=1e-6)  # the start sample itself is kept
     mid = slice(60, 140)
     assert np.abs(x[mid] - q[mid]).max() < 0.02  # follows the motion in between
+
+
+def test_short_sequences_with_violations_are_handled():
+    # the violation window grows past the sequence length: still bounded and within limits
+    q = np.zeros((12, 1))
+    q[6:] = 0.05  # a 5 cm step in 10 ms, then 60 ms to settle
+    lim = _limits(1)
+    x, rep = smooth_within_limits(q, DT, fraction=0.8, max_rounds=25, **lim)
+    assert x.shape == q.shape and np.isfinite(x).all()
+    assert rep.ok == _within(x, lim, 0.8)

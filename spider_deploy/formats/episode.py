@@ -33,6 +33,10 @@ key                      shape        meaning
                                       and ``tool_version``; ``preset``, ``command`` recommended
 ``object_mesh_vertices`` (V, 3)       optional [m], object frame
 ``object_mesh_faces``    (F, 3)       optional int32, counter-clockwise from outside
+``q_expected``           (N, n)       optional [rad] / [m] joint positions the plan expects
+                                      the robot to reach (its simulated motion): differs
+                                      from ``q`` where a finger presses the object — the
+                                      streamer's tracking monitor compares with it
 ======================== ============ =====================================================
 """
 
@@ -130,6 +134,7 @@ class Episode:
     metrics: str = "{}"
     object_mesh_vertices: np.ndarray | None = None
     object_mesh_faces: np.ndarray | None = None
+    q_expected: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         w = _W
@@ -188,6 +193,7 @@ class Episode:
                     f"(the mesh has {verts.shape[0]} vertices)"
                 )
             faces = faces.astype(np.int32)
+        q_exp = None if self.q_expected is None else check_array(w, "q_expected", self.q_expected, ("N", "n"), dims)
         s = object.__setattr__
         s(self, "dt", dt)
         s(self, "table_height", table)
@@ -199,7 +205,8 @@ class Episode:
         s(self, "metrics", met)
         for k, v in (("times", times), ("q", q), ("qd", qd), ("tau_ff", tau), ("object_pose", obj),
                      ("tip_contact", contact), ("contact_wrench", wrench), ("placement", pl),
-                     ("seeds", seeds), ("object_mesh_vertices", verts), ("object_mesh_faces", faces)):
+                     ("seeds", seeds), ("object_mesh_vertices", verts), ("object_mesh_faces", faces),
+                     ("q_expected", q_exp)):
             s(self, k, readonly(v))
 
     # --- derived ----------------------------------------------------------------------
@@ -273,6 +280,7 @@ class Episode:
             self, times=times, q=self.q[a:b], qd=self.qd[a:b], tau_ff=self.tau_ff[a:b],
             object_pose=self.object_pose[a:b], tip_contact=self.tip_contact[a:b],
             contact_wrench=self.contact_wrench[a:b], provenance=prov,
+            q_expected=None if self.q_expected is None else self.q_expected[a:b],
         )
 
 
@@ -303,6 +311,8 @@ def _entries(e: Episode) -> dict[str, object]:
     if e.object_mesh_vertices is not None:
         out["object_mesh_vertices"] = e.object_mesh_vertices
         out["object_mesh_faces"] = e.object_mesh_faces
+    if e.q_expected is not None:
+        out["q_expected"] = e.q_expected
     return out
 
 
@@ -339,6 +349,8 @@ def load_episode(path: PathLike) -> Episode:
         if r.has("object_mesh_vertices") or r.has("object_mesh_faces"):
             fields["object_mesh_vertices"] = r.raw("object_mesh_vertices")
             fields["object_mesh_faces"] = r.raw("object_mesh_faces")
+        if r.has("q_expected"):
+            fields["q_expected"] = r.raw("q_expected")
     try:
         return Episode(**fields)
     except FormatError as err:

@@ -1,0 +1,147 @@
+"""Table clearance of the commanded finger poses.
+
+The controls are joint *targets*: a grasp near the table can ask a curled finger to reach
+below the table top, and a position servo then pushes into the table with all its gain
+(the DexMV mustard plan pressed its ring finger's two outer links on the table with
+~90 N, which trips the Franka's Cartesian reflex at 20 N). :class:`TableClearance`
+computes, by forward kinematics of the target configuration, the lowest point of every
+collision geom of each finger (exact for boxes, spheres, capsules and cylinders; the
+bounding box for meshes) and lifts any that is below the table top plus the clearance by a
+few Gauss-Newton steps on that finger's own joints (flexing it less). The arm and the
+other fingers are not touched.
+
+Used on every committed optimizer tick (:func:`retarget.optimizer.optimize`'s
+``commit_filter``) and on the exported controls.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from spider_deploy.errors import ConfigError
+
+__all__ = ["TableClearance"]
+
+
+class TableClearance:
+    """Keep the target configuration's finger points above the table (module docstring).
+
+    Args:
+        model: the scene model (robot joints named ``joint_names`` in it).
+        joint_names: the control / target columns (robot joints, in order).
+        tip_sites: fingertip site names.
+        hand_joints: names of the hand's joints (only these are moved).
+        table_height: table top z [m] (world = robot base frame).
+        clearance: lowest allowed height of any finger geom above the table top [m].
+        iterations: Gauss-Newton steps per violating row.
+    """
+
+    def __init__(self, model: mujoco.MjModel, joint_names, tip_sites, table_height: float, hand_joints, *,
+                 clearance: float = 0.002, iterations: int = 8) -> None:
+        self.m = model
+        self.d = mujoco.MjData(model)
+        self.table = float(table_height)
+        self.iterations = int(iterations)
+        names = list(joint_names)
+        hand = set(hand_joints)
+        jids = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in names])
+        if (jids < 0).any():
+            raise ConfigError(f"TableClearance: joints {[n for n, j in zip(names, jids, strict=True) if j < 0]} "
+                              "are not in the model")
+        self.qadr = model.jnt_qposadr[jids]
+        self.dadr = model.jnt_dofadr[jids]
+        self.lo = model.jnt_range[jids, 0].copy()
+        self.hi = model.jnt_range[jids, 1].copy()
+        self.fingers = []  # per finger: (site id, [body ids], columns of its joints, clearances)
+        for s in tip_sites:
+            sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, s)
+            if sid < 0:
+                raise ConfigError(f"TableClearance: site {s!r} is not in the model")
+            b = int(model.site_bodyid[sid])
+            cols = []
+            bodies = []
+            chain = b
+            while chain > 0:  # the finger's joints: hand joints on the tip's chain
+                own = [int(np.flatnonzero(jids == j)[0])
+                       for j in range(model.body_jntadr[chain], model.body_jntadr[chain] + model.body_jntnum[chain])
+                       if j in jids and names[int(np.flatnonzero(jids == j)[0])] in hand]
+                if not own:
+                    break
+                cols += own
+                bodies.append(chain)
+                chain = int(model.body_parentid[chain])
+            if not cols:
+                raise ConfigError(f"TableClearance: no hand joint moves site {s!r}")
+            geoms = [g for g in range(model.ngeom) if int(model.geom_bodyid[g]) in bodies
+                     and (model.geom_contype[g] or model.geom_conaffinity[g])]
+            self.fingers.append((geoms, np.array(sorted(cols))))
+        self.clearance = float(clearance)
+        self._jac = np.zeros((3, model.nv))
+
+    def _lowest_point(self, g: int) -> tuple[float, np.ndarray]:
+        """Height [m] and world position of geom ``g``'s lowest point (current kinematics)."""
+        m, d = self.m, self.d
+        c = d.geom_xpos[g]
+        R = d.geom_xmat[g].reshape(3, 3)
+        size = m.geom_size[g]
+        t = m.geom_type[g]
+        if t == mujoco.mjtGeom.mjGEOM_SPHERE:
+            off = np.array([0.0, 0.0, -size[0]])
+        elif t == mujoco.mjtGeom.mjGEOM_BOX:
+            off = R @ (-np.sign(R[2]) * size)
+        elif t in (mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_CYLINDER):
+            axis = R[:, 2]
+            end = -np.sign(axis[2]) * size[1] * axis
+            if t == mujoco.mjtGeom.mjGEOM_CAPSULE:
+                off = end + np.array([0.0, 0.0, -size[0]])
+            else:
+                radial = np.array([0.0, 0.0, -1.0]) - axis * (-axis[2])
+                nr = np.linalg.norm(radial)
+                off = end + (size[0] * radial / nr if nr > 1e-9 else 0.0)
+        else:  # mesh / ellipsoid: its bounding box
+            aabb = m.geom_aabb[g]
+            off = R @ (aabb[:3] - np.sign(R[2]) * aabb[3:])
+        p = c + off
+        return float(p[2]), p
+
+    def lowest(self, q: np.ndarray) -> float:
+        """Smallest (height − table − clearance) over every finger geom at targets ``q``
+        (n,) [m]; negative means a geom is too low."""
+        self._set(q)
+        return min(self._lowest_point(g)[0] - self.table - self.clearance for geoms, _ in self.fingers for g in geoms)
+
+    def _set(self, q: np.ndarray) -> None:
+        self.d.qpos[self.qadr] = q
+        mujoco.mj_kinematics(self.m, self.d)
+        mujoco.mj_comPos(self.m, self.d)  # cdof, for the Jacobians
+
+    def project(self, ctrl: np.ndarray) -> tuple[np.ndarray, int]:
+        """``ctrl`` (rows, n) with every too-low finger lifted; returns (new ctrl, rows changed)."""
+        out = np.array(ctrl, dtype=float, copy=True)
+        changed = 0
+        for r in range(out.shape[0]):
+            q = out[r]
+            self._set(q)
+            touched = False
+            for geoms, cols in self.fingers:
+                for _ in range(self.iterations):
+                    worst = None
+                    for g in geoms:
+                        z, p = self._lowest_point(g)
+                        gap = z - self.table - self.clearance
+                        if gap < -1e-5 and (worst is None or gap < worst[0]):
+                            worst = (gap, g, p)
+                    if worst is None:
+                        break
+                    gap, g, p = worst
+                    mujoco.mj_jac(self.m, self.d, self._jac, None, p, int(self.m.geom_bodyid[g]))
+                    jz = self._jac[2, self.dadr[cols]]
+                    nn = float(jz @ jz)
+                    if nn < 1e-10:
+                        break
+                    q[cols] = np.clip(q[cols] + jz * (-gap * 1.2) / nn, self.lo[cols], self.hi[cols])
+                    self._set(q)
+                    touched = True
+            changed += touched
+        return out, changed

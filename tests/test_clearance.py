@@ -1,0 +1,98 @@
+"""retarget.clearance: commanded finger poses lifted above the table."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from retarget.clearance import TableClearance
+from spider_deploy.errors import ConfigError
+from spider_deploy.robots.spec import get_robot_spec
+from spider_deploy.scene import build_scene
+
+SPEC = get_robot_spec("franka_allegro")
+NAMES = SPEC.joint_names
+HAND = SPEC.hand.joint_names
+
+
+@pytest.fixture(scope="module")
+def setup():
+    model = build_scene("franka_allegro", None).compile()
+    q = np.asarray(SPEC.home, float).copy()
+    # curl every finger: flex the three distal joints of each
+    for f in ("index", "middle", "ring"):
+        for j in (1, 2, 3):
+            q[NAMES.index(f"{f}_j{j}")] = 1.2
+    probe = TableClearance(model, NAMES, SPEC.fingertip_sites, -10.0, HAND, clearance=0.0)
+    probe._set(q)
+    finger_low = min(probe._lowest_point(g)[0] for geoms, _ in probe.fingers for g in geoms)
+    # the table top 1 cm above the lowest finger point
+    return model, q, finger_low + 0.01
+
+
+def _geom_lowest_brute(tc: TableClearance, g: int) -> float:
+    # sample the geom's surface through MuJoCo's own ray casting from below
+    m, d = tc.m, tc.d
+    c = d.geom_xpos[g]
+    best = np.inf
+    for dx in np.linspace(-0.03, 0.03, 13):
+        for dy in np.linspace(-0.03, 0.03, 13):
+            start = np.array([c[0] + dx, c[1] + dy, c[2] - 0.5])
+            dist = mujoco.mj_rayMesh(m, d, g, start, np.array([0.0, 0.0, 1.0])) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH \
+                else mujoco.mju_rayGeom(d.geom_xpos[g], d.geom_xmat[g], m.geom_size[g], start, np.array([0.0, 0.0, 1.0]),
+                                        int(m.geom_type[g]))
+            if dist >= 0:
+                best = min(best, start[2] + dist)
+    return best
+
+
+def test_lowest_points_are_exact(setup):
+    model, q, _ = setup
+    tc = TableClearance(model, NAMES, SPEC.fingertip_sites, 0.0, HAND, clearance=0.0)
+    tc._set(q)
+    checked = 0
+    for geoms, _ in tc.fingers:
+        for g in geoms:
+            if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+                continue
+            z, _ = tc._lowest_point(g)
+            brute = _geom_lowest_brute(tc, g)
+            assert z <= brute + 1e-6  # never above the surface
+            assert z == pytest.approx(brute, abs=1.5e-3)  # and within the ray grid's resolution
+            checked += 1
+    assert checked >= 8
+
+
+def test_fingers_below_the_table_are_lifted_and_nothing_else_moves(setup):
+    model, q, table = setup
+    tc = TableClearance(model, NAMES, SPEC.fingertip_sites, table, HAND, clearance=0.002)
+    assert tc.lowest(q) < -0.005
+    ctrl = np.stack([q, q])
+    out, changed = tc.project(ctrl)
+    assert changed == 2
+    assert tc.lowest(out[0]) > -1e-3
+    arm = [NAMES.index(n) for n in SPEC.arm.joint_names]
+    np.testing.assert_array_equal(out[:, arm], ctrl[:, arm])
+    moved = np.abs(out[0] - q) > 1e-9
+    assert moved.any() and all(NAMES[i] in HAND for i in np.flatnonzero(moved))
+    lo = np.array([j.lower for j in SPEC.hand.joints])
+    hi = np.array([j.upper for j in SPEC.hand.joints])
+    h = [NAMES.index(n) for n in HAND]
+    assert (out[0, h] >= lo - 1e-12).all() and (out[0, h] <= hi + 1e-12).all()
+
+
+def test_a_clear_pose_is_left_alone(setup):
+    model, q, table = setup
+    tc = TableClearance(model, NAMES, SPEC.fingertip_sites, table - 0.1, HAND)
+    out, changed = tc.project(q[None])
+    assert changed == 0
+    np.testing.assert_array_equal(out[0], q)
+
+
+def test_unknown_names_are_refused(setup):
+    model, _, _ = setup
+    with pytest.raises(ConfigError, match="not in the model"):
+        TableClearance(model, ("nope",) + NAMES[1:], SPEC.fingertip_sites, 0.0, HAND)
+    with pytest.raises(ConfigError, match="site"):
+        TableClearance(model, NAMES, ("no_site",), 0.0, HAND)
