@@ -265,6 +265,12 @@ class SplineTrack:
 # --- ruckig online filter with position limits -------------------------------------------
 
 
+#: Round-off allowed on the filter's output range [rad]: ruckig lands on a target at the
+#: limit within ~1e-9 (seen: a thumb target on its 1.396 rad stop came out 1.5e-9 above);
+#: 1 µrad is far below any joint's resolution.
+_RANGE_TOL = 1e-6
+
+
 class JointFilter:
     """Ruckig online filter over ``n`` joints at period ``dt``, positions kept in range.
 
@@ -305,9 +311,8 @@ class JointFilter:
         self.acc = self._acc0.copy()
         self.jerk = self._jerk0.copy()
         self._lo, self._hi = self.lo.tolist(), self.hi.tolist()
-        # hard range of the output, with float round-off allowed (ruckig lands on a target at
-        # the limit within ~1e-15)
-        self._lower, self._upper = (self.lower - 1e-9).tolist(), (self.upper + 1e-9).tolist()
+        # hard range of the output, with round-off allowed (_RANGE_TOL)
+        self._lower, self._upper = (self.lower - _RANGE_TOL).tolist(), (self.upper + _RANGE_TOL).tolist()
         self._ql, self._dql, self._ddql = [0.0] * n, [0.0] * n, [0.0] * n
         self._ddq_out = False  # the acceleration is out.new_acceleration (read when asked)
         self._mode = ""
@@ -1411,7 +1416,10 @@ def dry_run(
                                 clock_now=time.perf_counter,
                                 **episode_streamer_args(episode))
             res = streamer.run()
-        # let the object come to rest with the arm holding
+        # the object where the playback ended (the hand still holding: after run() nothing
+        # drives the twin's hand any more, and a held object would fall in the settle below)
+        obj_end = twin.object_pose().copy()
+        # let the arm come to rest holding
         for _ in range(int(round(settle_s / ARM_DT))):
             server.read_once()
     except BaseException as err:
@@ -1422,7 +1430,7 @@ def dry_run(
             close_hand()
         finally:
             rerun_stats = _close_log(log, exc)
-    obj = twin.object_pose()
+    obj = obj_end
     err = float(np.linalg.norm(obj[:3] - np.asarray(episode.object_pose[-1, :3])))
     hand_stats: dict[str, Any] = {}
     stats_fn = getattr(hand, "stats", None)

@@ -138,6 +138,12 @@ class CostWeights:
     object, the error of the fingertip's position **in the object frame** against the
     reference's enters the norm, so the fingers stay where the grasp needs them even when
     the object moves (0 turns it off).
+    ``table_force`` [1/N] (not in the paper): the normal force the table feels beyond the
+    object's resting weight — the robot pressing on the table, or pressing the object into
+    it — is added to the step cost (a touch sensor over the table top). A position servo
+    pushes such contacts with its full gain at no cost to tracking, and on the robot they
+    end in a collision reflex (Franka's default Cartesian threshold is 20 N); 0.005 makes
+    20 N cost as much as 10 cm of object error.
     """
 
     obj_pos: float = 1.0
@@ -149,10 +155,11 @@ class CostWeights:
     wrist_joint: float = 0.0
     velocity: float = 1e-4
     contact_tip: float = 0.0
+    table_force: float = 0.005
 
     def __post_init__(self) -> None:
         _nonneg(self, "obj_pos", "obj_rot", "palm_pos", "palm_rot", "finger_joint", "arm_joint",
-                "wrist_joint", "velocity", "contact_tip")
+                "wrist_joint", "velocity", "contact_tip", "table_force")
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,10 @@ Optional (not in the paper, ``CostWeights.contact_tip``): for each fingertip k t
 demo has in contact at row h, ``w_ct (R_obj⁻¹ (p_tip − p_obj) − p̂_tip,obj)`` joins ``e``
 (fingertip error in the simulated object's frame against the reference's).
 
+Optional (``CostWeights.table_force``): ``+ w_tf · max(0, F_table − m_obj g)``, the
+normal force on the table top beyond the object's resting weight (the robot pressing on
+the table or pressing the object into it).
+
 Shapes: leading batch dimensions ``(...)`` then ``H`` steps, e.g. ``(B, H, 3)``.
 """
 
@@ -78,7 +82,9 @@ class StepErrors:
 
     ``obj_pos``/``palm_pos`` [m], ``obj_rot``/``palm_rot`` [rad], ``joint`` RMS [rad],
     ``tip`` mean object-frame fingertip error over the tips in contact [m] (None when the
-    contact-tip term is off).
+    contact-tip term is off); ``press`` table force beyond the object's weight [N] (None
+    when the table-force term is off; not among :meth:`terms`, which both backends report
+    alike).
     """
 
     cost: np.ndarray
@@ -88,6 +94,7 @@ class StepErrors:
     palm_rot: np.ndarray
     joint: np.ndarray
     tip: np.ndarray | None = None
+    press: np.ndarray | None = None
 
     def terms(self) -> dict[str, np.ndarray]:
         out = {
@@ -116,6 +123,8 @@ def step_costs(
     joint_pos: np.ndarray,
     joint_vel: np.ndarray,
     tip_pos: np.ndarray | None = None,
+    table_force: np.ndarray | None = None,
+    table_force_allow: float = 0.0,
     rows: slice | np.ndarray = slice(None),
 ) -> StepErrors:
     """Per-step costs of simulated trajectories against ``window``.
@@ -130,6 +139,9 @@ def step_costs(
         joint_pos, joint_vel: (..., H, n_joints) robot joints.
         tip_pos: (..., H, n_tips, 3) fingertip site positions (world) for the contact-tip
             term; None (or ``weights.contact_tip == 0``) leaves it out.
+        table_force: (..., H) normal force on the table top [N] for the ``table_force``
+            term, of which ``table_force_allow`` (the object's resting weight) is free;
+            None leaves it out.
     """
     ref_p = window.object_pos[rows]
     ref_q = window.object_quat[rows]
@@ -162,6 +174,10 @@ def step_costs(
         dq = joint_vel - window.joint_vel[rows]
         vsq = np.sum(dv * dv, axis=-1) + np.sum(dw * dw, axis=-1) + np.sum(dq * dq, axis=-1)
         cost = cost + weights.velocity * np.sqrt(vsq)
+    press = None
+    if table_force is not None and weights.table_force > 0:
+        press = np.maximum(table_force - table_force_allow, 0.0)
+        cost = cost + weights.table_force * press
     nj = max(dj.shape[-1], 1)
     return StepErrors(
         cost=cost,
@@ -171,6 +187,7 @@ def step_costs(
         palm_rot=np.linalg.norm(pr, axis=-1),
         joint=np.sqrt(np.sum(dj * dj, axis=-1) / nj),
         tip=tip,
+        press=press,
     )
 
 

@@ -135,7 +135,11 @@ class PipelineConfig:
 
     Attributes:
         robot: robot name; backend: rollout backend name; preset: optimizer preset name;
-        seed: optimizer (and variation) seed; dt: sim step [s].
+        seed: optimizer (and variation) seed; dt: sim step and control period [s].
+            5 ms, not the paper's 10 ms: plans optimized at 10 ms exploited the coarse step
+            (the default demo's box grasp lifted at 10 ms and dropped when the same controls
+            ran at 5 ms or at the twin's 1 ms); plans made at 5 ms replay at 1 ms with the
+            object within 1 mm.
         optimizer_overrides: top-level overrides of the preset (e.g. ``{"n_samples": 32}``).
         duration: only the first ``duration`` seconds of the demo (None: all).
         refine: re-optimize the first divergent stretch (from one tick before it to two
@@ -161,7 +165,7 @@ class PipelineConfig:
     backend: str = "cpu"
     preset: str = "cpu"
     seed: int = 0
-    dt: float = 0.01
+    dt: float = 0.005
     optimizer_overrides: dict = field(default_factory=dict)
     duration: float | None = None
     object: ObjectConfig = field(default_factory=ObjectConfig)

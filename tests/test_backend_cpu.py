@@ -253,3 +253,33 @@ def test_contact_buffer_overflow_is_reported():
         assert be.rollout(random_controls(be, q, start=60)).overflow
         with pytest.raises(ConfigError, match="overflowed"):
             be.step_nominal(q.window(60, be.horizon).ctrl_ref[:10])
+
+
+def test_table_force_term_counts_pressing_beyond_the_objects_weight():
+    from retarget.backends.base import build_rollout_model
+
+    p = pinch_problem(guidance=False)
+    cfg = small_cfg(variations={"n_variations": 1})
+    rm = build_rollout_model(p, cfg.cost, None)
+    assert rm.table_force_adr >= 0
+    assert rm.table_force_allow == pytest.approx(0.1 * 9.81, rel=1e-6)
+    # at rest the touch sensor reads the box's weight
+    d = mujoco.MjData(rm.model)
+    p.initial_state.apply(rm.model, d)
+    d.ctrl[rm.robot_actuator_ids] = p.ctrl_ref[0]  # the hand holds above the box
+    for _ in range(50):
+        mujoco.mj_step(rm.model, d)
+    assert d.sensordata[rm.table_force_adr] == pytest.approx(0.981, rel=0.05)
+    # pushing the box into the table costs, holding above it does not
+    off = C.replace(cfg, cost=C.replace(cfg.cost, table_force=0.0))
+    costs = {}
+    for name, c in (("on", cfg), ("off", off)):
+        with CpuBackend(p, c) as be:
+            be.reset(p.initial_state)
+            be.set_tick(p.window(0, be.horizon))
+            u = np.repeat(p.ctrl_ref[:1][None], be.n_samples, axis=0).repeat(be.horizon, axis=1)
+            u[1, :, 2] = BOX_HALF * 2 - 0.03  # palm driven 3 cm into the box top: presses it down
+            costs[name] = be.rollout(u).costs[:, 0]
+    extra = costs["on"] - costs["off"]
+    assert abs(extra[0]) < 0.005 * 0.2  # the hand hovers: the box settling, < 0.2 N on average
+    assert extra[1] > 0.005 * 5.0  # > 5 N beyond the weight, on average over the window

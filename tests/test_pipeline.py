@@ -40,8 +40,8 @@ def test_short_retarget_writes_a_valid_episode_and_report(short_run, tmp_path):
     # the object rests during the first second: both trajectories keep it in place
     assert r["object_pos_err_mean_m"] < 0.01 and r["ik_only"]["object_pos_err_mean_m"] < 0.01
     ep = out.episode
-    assert ep.dt == pytest.approx(0.01)
-    assert ep.q.shape == (101, 23) and ep.joint_names == out.prepared.kin.names
+    assert ep.dt == pytest.approx(0.005)
+    assert ep.q.shape == (201, 23) and ep.joint_names == out.prepared.kin.names
     assert np.all(np.isfinite(ep.tau_ff))
     lim = out.prepared.kin.spec.limits()
     assert np.all(ep.q >= lim["lower"] - 1e-9) and np.all(ep.q <= lim["upper"] + 1e-9)
@@ -53,7 +53,7 @@ def test_short_retarget_writes_a_valid_episode_and_report(short_run, tmp_path):
     assert prov["demo_hash"] == make_default_demo(0).content_hash and prov["command"] == "test"
     assert truncate_demo(make_default_demo(0), 1.0).n_frames == 31
     kr = out.kinref
-    assert kr.qpos.shape == (101, 23) and kr.residual_names[:2] == ("palm_pos", "palm_rot")
+    assert kr.qpos.shape == (201, 23) and kr.residual_names[:2] == ("palm_pos", "palm_rot")
     assert kr.residual("palm_pos").max() < 0.02  # the IK follows the human palm during the approach
 
 

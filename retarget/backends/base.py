@@ -41,6 +41,7 @@ from retarget.costs import joint_weights
 from retarget.guidance import GuidanceElements, add_guidance
 from retarget.problem import STATE_SPEC, RetargetProblem, SimState, TickWindow, resolve_names
 from spider_deploy.errors import ConfigError
+from spider_deploy.scene import TABLE_GEOM
 
 __all__ = [
     "COST_TERMS",
@@ -191,6 +192,9 @@ class RolloutModel:
         object_body_id, object_geom_ids, robot_geom_ids, tip_geom_ids (list per tip).
         joint_weights: (n_joints,) joint-error weights of the cost.
         guidance: the added guidance elements, or None.
+        table_force_adr: sensordata column of the table-top touch sensor (−1: none, the
+            ``table_force`` cost is off or the scene has no table);
+        table_force_allow: [N] the object's resting weight, not penalised.
     """
 
     model: mujoco.MjModel
@@ -209,6 +213,8 @@ class RolloutModel:
     tip_geom_ids: tuple[np.ndarray, ...]
     joint_weights: np.ndarray
     guidance: GuidanceElements | None
+    table_force_adr: int = -1
+    table_force_allow: float = 0.0
 
     @property
     def nstate(self) -> int:
@@ -238,9 +244,23 @@ def build_rollout_model(problem: RetargetProblem, cost: CostWeights, guidance: G
     for tip in problem.tip_site_names:
         spec.add_sensor(name=f"{_SENSOR_PREFIX}tip_{tip}", type=mujoco.mjtSensor.mjSENS_FRAMEPOS,
                         objtype=site, objname=tip)
+    base_m = problem.model
+    table_gid = mujoco.mj_name2id(base_m, mujoco.mjtObj.mjOBJ_GEOM, TABLE_GEOM)
+    touch = cost.table_force > 0 and table_gid >= 0 and int(base_m.geom_bodyid[table_gid]) == 0
+    if touch:
+        # a touch sensor zone over the table top (the table is a world geom: contacts of the
+        # world body inside the zone are the table's)
+        size = base_m.geom_size[table_gid]
+        if base_m.geom_type[table_gid] == mujoco.mjtGeom.mjGEOM_PLANE:  # top at its origin; 0 = infinite
+            top, half = base_m.geom_pos[table_gid].copy(), [float(size[0] or 10.0), float(size[1] or 10.0)]
+        else:
+            top, half = base_m.geom_pos[table_gid] + np.array([0.0, 0.0, size[2]]), size[:2].tolist()
+        zone = spec.worldbody.add_site(name=f"{_SENSOR_PREFIX}table_zone", type=mujoco.mjtGeom.mjGEOM_BOX,
+                                       pos=top.tolist(), size=[*half, 0.01], group=5, rgba=[0, 0, 0, 0])
+        spec.add_sensor(name=f"{_SENSOR_PREFIX}table_force", type=mujoco.mjtSensor.mjSENS_TOUCH,
+                        objtype=site, objname=zone.name)
     elems = None
     if guidance is not None and guidance.enabled and problem.has_guidance_inputs:
-        base_m = problem.model
         ob0 = mujoco.mj_name2id(base_m, mujoco.mjtObj.mjOBJ_BODY, problem.object_body_name)
         mass = float(base_m.body_subtreemass[ob0])
         elems = add_guidance(
@@ -311,6 +331,8 @@ def build_rollout_model(problem: RetargetProblem, cost: CostWeights, guidance: G
         tip_geom_ids=tip_geoms,
         joint_weights=joint_weights(problem.robot_joint_names, cost),
         guidance=elems,
+        table_force_adr=sadr(f"{_SENSOR_PREFIX}table_force") if touch else -1,
+        table_force_allow=float(m.body_subtreemass[ob] * np.linalg.norm(m.opt.gravity)) if touch else 0.0,
     )
 
 

@@ -209,6 +209,8 @@ class CpuBackend:
             joint_pos=st[..., rm.qpos_index],
             joint_vel=st[..., rm.qvel_index],
             tip_pos=np.stack([se[..., a : a + 3] for a in rm.tip_pos_adr], axis=-2) if rm.tip_pos_adr.size else None,
+            table_force=se[..., rm.table_force_adr] if rm.table_force_adr >= 0 else None,
+            table_force_allow=rm.table_force_allow,
             rows=rows,
         )
 

@@ -337,7 +337,9 @@ class WarpBatch:
             # kernels) and states through get_state; the cost sensors are evaluated on the
             # host (nominal execution). Sensors never act on the dynamics, so skipping them
             # on the device changes no physics and saves 8 kernel launches per step.
-            self._m.opt.disableflags |= int(mjw.DisableBit.SENSOR)
+            # The table-force cost reads its touch sensor on the device: then sensors stay on.
+            if self.rm.table_force_adr < 0:
+                self._m.opt.disableflags |= int(mjw.DisableBit.SENSOR)
             self.timings["put_model_s"] = time.perf_counter() - t0
             self._alloc_static()
             for g, grp in enumerate(self._groups):
@@ -386,8 +388,8 @@ class WarpBatch:
         self._guide_ids = wp.array(rm.guide_actuator_ids.astype(np.int32), dtype=int)
         w = self.cfg.cost
         self._contact_tip = float(getattr(w, "contact_tip", 0.0))
-        self._weights = wp.array([w.obj_pos, w.obj_rot, w.palm_pos, w.palm_rot, w.velocity, self._contact_tip],
-                                 dtype=f)
+        self._weights = wp.array([w.obj_pos, w.obj_rot, w.palm_pos, w.palm_rot, w.velocity, self._contact_tip,
+                                  float(getattr(w, "table_force", 0.0))], dtype=f)
         tips = self._groups[0].problem.tip_site_names
         self._tip_sites = wp.array(np.array([mujoco.mj_name2id(self._mjm, mujoco.mjtObj.mjOBJ_SITE, t)
                                              for t in tips], dtype=np.int32), dtype=int)
@@ -481,14 +483,19 @@ class WarpBatch:
                               self._obj_qadr, self._obj_dadr, self._jnt_q, self._jnt_d, self._jnt_w,
                               self._weights, r["object_pos"], r["object_quat"], r["object_vel"],
                               r["palm_pos"], r["palm_quat"], r["joint_pos"], r["joint_vel"],
-                              self._valid, self._invn],
+                              self._valid, self._invn, d.sensordata, self.rm.table_force_adr,
+                              float(self.rm.table_force_allow)],
                       outputs=[self._pending, self._cost, self._terms])
-        mjw.kinematics(m, d)
+        if self.rm.table_force_adr >= 0:
+            mjw.forward(m, d)  # the last row's touch sensor too
+        else:
+            mjw.kinematics(m, d)
         wp.launch(K.cost_finish, dim=nw,
                   inputs=[h_steps - 1, gv, V, d.site_xpos, d.site_xmat, d.xpos, d.xquat, self._palm_site,
                           self._obj_body, self._tip_sites, r["tip_pos_obj"], r["tip_gate"], self._weights,
                           r["palm_pos"], r["palm_quat"], self._valid, self._invn, self._pending,
-                          d.overflow, PHYSICS_OVERFLOW],
+                          d.overflow, PHYSICS_OVERFLOW, d.sensordata, self.rm.table_force_adr,
+                          float(self.rm.table_force_allow)],
                   outputs=[self._cost, self._terms, self._flag])
 
     def _nominal_ops(self) -> None:
@@ -723,7 +730,9 @@ class WarpBatch:
             obj_pos=oq[None, :, :3], obj_quat=oq[None, :, 3:], obj_linvel=ov[None, :, :3],
             obj_angvel_local=ov[None, :, 3:], palm_pos=sens[None, :, pa:pa + 3],
             palm_quat=sens[None, :, qa:qa + 4], joint_pos=states[None, :, rm.qpos_index],
-            joint_vel=states[None, :, rm.qvel_index], rows=slice(0, h),
+            joint_vel=states[None, :, rm.qvel_index],
+            table_force=sens[None, :, rm.table_force_adr] if rm.table_force_adr >= 0 else None,
+            table_force_allow=rm.table_force_allow, rows=slice(0, h),
         )
         tips = (np.stack([sens[:, a:a + 3] for a in rm.tip_pos_adr], axis=1)
                 if rm.tip_pos_adr.size else np.zeros((h, 0, 3)))

@@ -315,13 +315,21 @@ def cost_step(
     joint_vel: wp.array3d[float],
     valid: wp.array2d[float],
     inv_nvalid: wp.array[float],
+    sensordata: wp.array2d[float],
+    tf_adr: int,
+    tf_allow: float,
     pending: wp.array2d[float],
     cost: wp.array[float],
     terms: wp.array2d[float],
 ):
     """After step ``h``: finish row h-1 (palm pose now known), start row h (joint state).
 
-    ``weights`` = (w_obj_pos, w_obj_rot, w_palm_pos, w_palm_rot, w_velocity, w_contact_tip);
+    The table-force term of row h-1 (``tf_adr`` >= 0) reads the touch sensor step h
+    evaluated (sensors are computed at the start of a step, for the state after step h-1),
+    (the window's last row gets it in ``cost_finish``, after a forward pass).
+
+    ``weights`` = (w_obj_pos, w_obj_rot, w_palm_pos, w_palm_rot, w_velocity, w_contact_tip,
+    w_table_force);
     reference arrays are (G, H, ·) (``tip_pos_obj`` (G, H, 3 n_tips)); ``valid`` (G, H);
     ``inv_nvalid`` (G,) = 1 / max(sum valid, 1).
     ``pending[w]`` = (squared weighted object + joint error, squared velocity error) of
@@ -332,6 +340,9 @@ def cost_step(
     if h > 0:
         _finish_row(w, g, h - 1, valid, inv_nvalid, site_xpos, site_xmat, palm_site, palm_pos, palm_quat,
                     weights, xpos, xquat, obj_body, tip_sites, tip_pos_obj, tip_gate, pending, cost, terms)
+        if tf_adr >= 0:
+            press = wp.max(sensordata[w, tf_adr] - tf_allow, 0.0)
+            cost[w] += valid[g, h - 1] * inv_nvalid[g] * weights[6] * press
     vw = valid[g, h] * inv_nvalid[g]
     # object pose and twist (free joint: pos, quat; qvel: world linear, local angular)
     p = wp.vec3(qpos[w, obj_qadr], qpos[w, obj_qadr + 1], qpos[w, obj_qadr + 2])
@@ -384,15 +395,22 @@ def cost_finish(
     pending: wp.array2d[float],
     overflow: wp.array[int],
     overflow_mask: int,
+    sensordata: wp.array2d[float],
+    tf_adr: int,
+    tf_allow: float,
     cost: wp.array[float],
     terms: wp.array2d[float],
     flag: wp.array[int],
 ):
-    """After the final kinematics pass: finish row ``last``; OR the overflow bits into flag."""
+    """After the final kinematics pass (a forward pass with the table-force term): finish
+    row ``last``; OR the overflow bits into flag."""
     w = wp.tid()
     g = _group(w, gv, nvar)
     _finish_row(w, g, last, valid, inv_nvalid, site_xpos, site_xmat, palm_site, palm_pos, palm_quat,
                 weights, xpos, xquat, obj_body, tip_sites, tip_pos_obj, tip_gate, pending, cost, terms)
+    if tf_adr >= 0:
+        press = wp.max(sensordata[w, tf_adr] - tf_allow, 0.0)
+        cost[w] += valid[g, last] * inv_nvalid[g] * weights[6] * press
     bits = overflow[w] & overflow_mask
     if bits != 0:
         wp.atomic_or(flag, 0, bits)

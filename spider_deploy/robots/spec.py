@@ -10,6 +10,8 @@ jerk), the value is the project's own streaming limit and says so in ``source``.
 
 from __future__ import annotations
 
+import functools
+
 import math
 from dataclasses import dataclass, field
 
@@ -86,18 +88,24 @@ class ArmSpec:
         ``min(v_max, -0.30 + sqrt(12 (q_max - q)))`` toward the upper limit and the mirror
         toward the lower one). For Panda it is the constant table value.
         """
-        vmax = np.array([j.vel for j in self.joints])
+        vmax, lo, hi = self._vel_arrays
         if q is None or not self.position_dependent_velocity:
-            return vmax if q is None else np.broadcast_to(vmax, np.shape(q)).copy()
+            return vmax.copy() if q is None else np.broadcast_to(vmax, np.shape(q)).copy()
         q = np.asarray(q, dtype=float)
-        lo = np.array([j.lower for j in self.joints])
-        hi = np.array([j.upper for j in self.joints])
         # Datasheet: -0.30 + sqrt(12 (q_max' - q)) with q_max' slightly beyond q_max.
         # 12 = 2 * (FR3 decel budget 6 rad/s^2); 0.30 rad/s is the margin term.
         margin = 0.0064  # q_max' - q_max [rad] (datasheet joint 1: 2.7501 vs 2.7437)
         up = -0.30 + np.sqrt(np.maximum(12.0 * (hi + margin - q), 0.0))
         down = -0.30 + np.sqrt(np.maximum(12.0 * (q - (lo - margin)), 0.0))
         return np.clip(np.minimum(vmax, np.minimum(up, down)), 0.0, None)
+
+    @functools.cached_property
+    def _vel_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        # built once: velocity_limits runs twice per 1 kHz streamer tick on an FR3
+        out = tuple(np.array([getattr(j, k) for j in self.joints], dtype=float) for k in ("vel", "lower", "upper"))
+        for a in out:
+            a.setflags(write=False)
+        return out  # type: ignore[return-value]
 
     def as_arrays(self) -> dict[str, np.ndarray]:
         return _arrays(self.joints)
