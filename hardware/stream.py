@@ -890,6 +890,7 @@ class Streamer:
                 h(self, self.t_play)
             # --- arm command -------------------------------------------------------------
             ph = self.phase
+            arm_ph = ph  # the phase the arm filter ran in this tick (a hand fault below may stop)
             if ph == _PLAY or ph == _FINISH:
                 rate = self.rate
                 if self._paused:
@@ -978,7 +979,9 @@ class Streamer:
                     self.event("error", "stream", f"limit violation in the command: {self.checker.describe(flags)}")
             finished = False
             ph = self.phase
-            if ph == _STOP and (r == FILTER_FINISHED or not arm_alive):
+            # a stop is finished once the *braking* filter reports it (a fault raised after
+            # this tick's playback update must not end the motion while the arm moves)
+            if ph == _STOP and ((arm_ph == _STOP and r == FILTER_FINISHED) or not arm_alive):
                 finished = True
             elif ph == _FINISH and r == FILTER_FINISHED and self._hand_done \
                     and self.t_play - self._t_finish >= cfg.settle_s:

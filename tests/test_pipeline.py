@@ -54,7 +54,9 @@ def test_short_retarget_writes_a_valid_episode_and_report(short_run, tmp_path):
     assert truncate_demo(make_default_demo(0), 1.0).n_frames == 31
     kr = out.kinref
     assert kr.qpos.shape == (201, 23) and kr.residual_names[:2] == ("palm_pos", "palm_rot")
-    assert kr.residual("palm_pos").max() < 0.02  # the IK follows the human palm during the approach
+    # the IK follows the human palm during the approach; the cut demo's last 0.2 s bring the
+    # reference to rest (IKConfig.limit_rest_s) while the human hand still moves
+    assert kr.residual("palm_pos")[: -int(round(0.2 / ep.dt))].max() < 0.02
 
 
 def test_same_seed_same_episode(short_run, demo):

@@ -98,3 +98,19 @@ def test_arm_tracking_error_bound(episode, tmp_path):
     assert rep["stop_reason"] == "tracking_error", rep["faults"]
     assert "arm tracking error" in rep["faults"][0]["text"]
     assert rep["limit_violations"] == 0 and log.complete
+
+
+def test_hand_fault_mid_motion_brakes_the_moving_arm(tmp_path):
+    """A fault raised by the hand's monitor after the tick's arm update must still brake the
+    arm: the motion may end only once the braking filter reports it, never while moving."""
+    ep = synthetic_episode(duration=1.2, arm_amp=(0.4, -0.3, 0.3, 0.35, 0.4, -0.4, 0.5), model_identity="project")
+    for t_fault in (0.35, 0.45, 0.5, 0.55):
+        rep, log = _run(ep, tmp_path, [FaultSpec("track", t_fault)])
+        assert rep["stop_reason"] == "tracking_error", rep["faults"]
+        assert rep["server"]["errors"] == [], (t_fault, rep["server"])
+        t_stop = rep["faults"][0]["t"]
+        v_fault = np.abs(np.diff(log.arm_q_cmd, axis=0)).max(axis=1) / 1e-3
+        k = int(round(t_stop / 1e-3)) - 1
+        assert v_fault[k - 1] > 0.05  # the arm was moving when the fault came
+        assert rep["ticks"] * 1e-3 - t_stop > 0.01  # ... so the stop took time: it braked
+        assert v_fault[-1] < 1e-2

@@ -25,7 +25,7 @@ import json
 import math
 import pathlib
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import mujoco
@@ -60,10 +60,8 @@ class TwinDynamics:
     """Dynamics parameters of the twin (e.g. fitted by calibration); ``None`` keeps the model's.
 
     Arm arrays have 7 entries (arm joint order of the spec), hand arrays 16 (CAN order).
-    ``impedance_*`` are the gains of the emulated Franka joint-impedance controller; by
-    default those the retargeting plans with
-    (:func:`spider_deploy.robots.models.arm_joint_impedance`: Franka's default joint
-    impedance and the project's damping), so that the twin's arm moves as planned.
+    ``impedance_*`` are the gains of the emulated Franka joint-impedance controller
+    (libfranka's example values by default).
     """
 
     arm_damping: tuple[float, ...] | None = None  # physical joint damping [N·m·s/rad]
@@ -74,8 +72,8 @@ class TwinDynamics:
     hand_armature: tuple[float, ...] | None = None
     object_mass: float | None = None  # [kg]; inertia scaled with it
     object_friction: tuple[float, float, float] | None = None  # sliding, torsional, rolling
-    impedance_stiffness: tuple[float, ...] = field(default_factory=lambda: _impedance()[0])  # [N·m/rad]
-    impedance_damping: tuple[float, ...] = field(default_factory=lambda: _impedance()[1])  # [N·m·s/rad]
+    impedance_stiffness: tuple[float, ...] = (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0)  # [N·m/rad]
+    impedance_damping: tuple[float, ...] = (50.0, 50.0, 50.0, 20.0, 20.0, 20.0, 10.0)  # [N·m·s/rad]
 
     def __post_init__(self) -> None:
         for name, n in (("arm_damping", 7), ("arm_frictionloss", 7), ("arm_armature", 7),
@@ -91,12 +89,6 @@ class TwinDynamics:
                 raise ConfigError(f"TwinDynamics.{name}: values must be finite and >= 0, got {bad}")
         if self.object_mass is not None and not self.object_mass > 0:
             raise ConfigError(f"TwinDynamics.object_mass {self.object_mass} must be > 0 kg")
-
-
-def _impedance() -> tuple[tuple[float, ...], tuple[float, ...]]:
-    from spider_deploy.robots.models import arm_joint_impedance
-
-    return arm_joint_impedance()
 
 
 def load_twin_dynamics(path: str | pathlib.Path) -> TwinDynamics:

@@ -119,7 +119,6 @@ if TYPE_CHECKING:  # pragma: no cover
 
 __all__ = [
     "ACTUATIONS",
-    "arm_joint_impedance",
     "FINGERTIP_GEOMS",
     "HAND_BASE_TO_BASE_LINK",
     "MENAGERIE_PANDA_ATTACHMENT_IN_FLANGE",
@@ -285,14 +284,6 @@ def palm_pose_to_wrist_qpos(
 
 
 @functools.cache
-def arm_joint_impedance() -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """(stiffness [N·m/rad], damping [N·m·s/rad]) of the Franka joint-impedance controller the
-    arm's position servos stand for (7 values each): the plan is made with these gains, and
-    the twin's Franka controller and the deployment use the same."""
-    imp = _asset("franka_arm.json")["joint_impedance"]
-    return tuple(float(x) for x in imp["kp"]), tuple(float(x) for x in imp["kv"])
-
-
 def _asset(name: str) -> dict[str, Any]:
     path = ASSETS / name
     try:
