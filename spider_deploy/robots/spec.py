@@ -11,7 +11,6 @@ jerk), the value is the project's own streaming limit and says so in ``source``.
 from __future__ import annotations
 
 import functools
-
 import math
 from dataclasses import dataclass, field
 
