@@ -7,9 +7,10 @@
 robot's controller:
 
 * **joint impedance** (``ControllerMode.JointImpedance``): each 1 ms step applies
-  ``τ = K (q_c − q) + D (q̇_c − q̇) + c(q, q̇) + g(q)`` (Coriolis and gravity of the whole
-  robot tree, i.e. a correctly configured end-effector load), clipped to the spec's torque
-  and torque-rate limits. ``q_c`` is the commanded pose; when no motion runs it holds the
+  ``τ = K (q_c − q) + D (q̇_c − q̇) + M(q) q̈_c + c(q, q̇) + g(q)`` (the commanded
+  acceleration through the arm's mass matrix, Coriolis and gravity of the whole robot tree,
+  i.e. a correctly configured end-effector load), clipped to the spec's torque and
+  torque-rate limits. ``TwinDynamics.inertia_feedforward = False`` drops ``M q̈_c``. ``q_c`` is the commanded pose; when no motion runs it holds the
   pose where the last motion ended.
 * **the robot's own checks** on every command, by backward differences at 1 ms
   (:class:`~hardware.franka.limits.JointMotionChecker`): start pose, position, velocity,
@@ -93,6 +94,9 @@ class TwinFrankaServer:
             self._site = mujoco.mj_name2id(twin.model, mujoco.mjtObj.mjOBJ_SITE, flange_site)
         self._jacp = np.zeros((3, twin.model.nv))
         self._jacr = np.zeros((3, twin.model.nv))
+        self._Mfull = np.zeros((twin.model.nv, twin.model.nv))
+        self._ix = np.ix_(twin.arm_dadr, twin.arm_dadr)
+        self.inertia_feedforward = bool(getattr(twin.dynamics, "inertia_feedforward", True))
         # commanded motion
         self.q_c = twin.arm_q()
         self.dq_c = np.zeros(7)
@@ -192,6 +196,12 @@ class TwinFrankaServer:
         bias = d.qfrc_bias[twin.arm_dadr]
         # net motor torque, limited in size and rate as the robot's drives are
         tau = self.K * (self.q_c - q) + self.D * (self.dq_c - dq) + bias
+        if self.inertia_feedforward:
+            # the commanded acceleration through the arm's mass matrix (armature included):
+            # the robot's controller tracks a joint trajectory within ~1e-3 rad, which
+            # stiffness and damping alone do not (joint 7's 50 N·m/rad would lag 0.01 rad)
+            self._mj.mj_fullM(twin.model, d, self._Mfull)
+            tau += self._Mfull[self._ix] @ self.ddq_c
         np.clip(tau, self._tau - self._rate_max, self._tau + self._rate_max, out=tau)
         np.clip(tau, -self._torque_max, self._torque_max, out=tau)
         self._tau[:] = tau

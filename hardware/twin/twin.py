@@ -61,7 +61,10 @@ class TwinDynamics:
 
     Arm arrays have 7 entries (arm joint order of the spec), hand arrays 16 (CAN order).
     ``impedance_*`` are the gains of the emulated Franka joint-impedance controller
-    (libfranka's example values by default).
+    (libfranka's example values by default: with Franka's default 3000 N·m/rad the emulation,
+    whose torques are clipped to the 1000 N·m/s torque-rate limit, falls into a limit cycle
+    on joint 1); ``inertia_feedforward`` adds the commanded acceleration through the mass
+    matrix.
     """
 
     arm_damping: tuple[float, ...] | None = None  # physical joint damping [N·m·s/rad]
@@ -74,6 +77,7 @@ class TwinDynamics:
     object_friction: tuple[float, float, float] | None = None  # sliding, torsional, rolling
     impedance_stiffness: tuple[float, ...] = (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0)  # [N·m/rad]
     impedance_damping: tuple[float, ...] = (50.0, 50.0, 50.0, 20.0, 20.0, 20.0, 10.0)  # [N·m·s/rad]
+    inertia_feedforward: bool = True  # the Franka controller's M(q) q̈_c term (tracking precision)
 
     def __post_init__(self) -> None:
         for name, n in (("arm_damping", 7), ("arm_frictionloss", 7), ("arm_armature", 7),
