@@ -54,9 +54,12 @@ def test_short_retarget_writes_a_valid_episode_and_report(short_run, tmp_path):
     assert truncate_demo(make_default_demo(0), 1.0).n_frames == 31
     kr = out.kinref
     assert kr.qpos.shape == (201, 23) and kr.residual_names[:2] == ("palm_pos", "palm_rot")
-    # the IK follows the human palm during the approach; the cut demo's last 0.2 s bring the
-    # reference to rest (IKConfig.limit_rest_s) while the human hand still moves
-    assert kr.residual("palm_pos")[: -int(round(0.2 / ep.dt))].max() < 0.02
+    # the IK follows the human palm while the hand moves slowly (the first 0.3 s); the faster
+    # reach after it asks the arm for up to 6x its acceleration limits, and the reference is
+    # the limit-respecting smoothing of the IK (IKConfig.limit_fraction), within the limits
+    assert kr.residual("palm_pos")[: int(round(0.3 / ep.dt))].max() < 0.02
+    lim_rep = out.report["ik"]["limits"]
+    assert lim_rep["ok"] and max(lim_rep["acc_peak_of_limit"].values()) <= 0.8 + 1e-6
 
 
 def test_same_seed_same_episode(short_run, demo):
