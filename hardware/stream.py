@@ -952,15 +952,11 @@ class Streamer:
                 t_io += now() - t_a
                 hand_meas[:] = _hand_q(hst)
                 if ph >= _HOME_HAND and ph != _STOP:
+                    hand_exp[:] = hand_cmd
                     if shortfall is not None and (ph == _PLAY or ph == _FINISH):
                         # a grasp presses by design: bound the deviation from the planned shortfall
-                        sp, _, _ = shortfall.eval_scaled(shortfall.t0 + self.t_ep, 1.0)
-                        hand_exp[:] = hand_cmd
-                        hand_exp -= sp
-                        e = _max_abs_diff(hand_meas, hand_exp)
-                    else:
-                        hand_exp[:] = hand_cmd
-                        e = _max_abs_diff(hand_meas, hand_cmd)
+                        hand_exp -= shortfall.eval_scaled(shortfall.t0 + self.t_ep, 1.0)[0]
+                    e = _max_abs_diff(hand_meas, hand_exp)
                     if e > hand_err_max:
                         hand_err_max = e
                     if e > ha_lim:

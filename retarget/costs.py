@@ -82,9 +82,7 @@ class StepErrors:
 
     ``obj_pos``/``palm_pos`` [m], ``obj_rot``/``palm_rot`` [rad], ``joint`` RMS [rad],
     ``tip`` mean object-frame fingertip error over the tips in contact [m] (None when the
-    contact-tip term is off); ``press`` table force beyond the object's weight [N] (None
-    when the table-force term is off; not among :meth:`terms`, which both backends report
-    alike).
+    contact-tip term is off).
     """
 
     cost: np.ndarray
@@ -94,7 +92,6 @@ class StepErrors:
     palm_rot: np.ndarray
     joint: np.ndarray
     tip: np.ndarray | None = None
-    press: np.ndarray | None = None
 
     def terms(self) -> dict[str, np.ndarray]:
         out = {
@@ -174,10 +171,8 @@ def step_costs(
         dq = joint_vel - window.joint_vel[rows]
         vsq = np.sum(dv * dv, axis=-1) + np.sum(dw * dw, axis=-1) + np.sum(dq * dq, axis=-1)
         cost = cost + weights.velocity * np.sqrt(vsq)
-    press = None
     if table_force is not None and weights.table_force > 0:
-        press = np.maximum(table_force - table_force_allow, 0.0)
-        cost = cost + weights.table_force * press
+        cost = cost + weights.table_force * np.maximum(table_force - table_force_allow, 0.0)
     nj = max(dj.shape[-1], 1)
     return StepErrors(
         cost=cost,
@@ -187,7 +182,6 @@ def step_costs(
         palm_rot=np.linalg.norm(pr, axis=-1),
         joint=np.sqrt(np.sum(dj * dj, axis=-1) / nj),
         tip=tip,
-        press=press,
     )
 
 

@@ -32,16 +32,16 @@ def setup():
 
 
 def _geom_lowest_brute(tc: TableClearance, g: int) -> float:
-    # sample the geom's surface through MuJoCo's own ray casting from below
-    m, d = tc.m, tc.d
+    # sample the geom's surface with MuJoCo's own ray casting from below (primitives only)
+    d = tc.d
     c = d.geom_xpos[g]
+    up = np.array([0.0, 0.0, 1.0])
     best = np.inf
     for dx in np.linspace(-0.03, 0.03, 13):
         for dy in np.linspace(-0.03, 0.03, 13):
             start = np.array([c[0] + dx, c[1] + dy, c[2] - 0.5])
-            dist = mujoco.mj_rayMesh(m, d, g, start, np.array([0.0, 0.0, 1.0])) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH \
-                else mujoco.mju_rayGeom(d.geom_xpos[g], d.geom_xmat[g], m.geom_size[g], start, np.array([0.0, 0.0, 1.0]),
-                                        int(m.geom_type[g]))
+            dist = mujoco.mju_rayGeom(d.geom_xpos[g], d.geom_xmat[g], tc.m.geom_size[g], start, up,
+                                      int(tc.m.geom_type[g]))
             if dist >= 0:
                 best = min(best, start[2] + dist)
     return best

@@ -267,7 +267,6 @@ def test_hand_monitor_bounds_the_deviation_from_the_planned_shortfall(tmp_path):
     import dataclasses
 
     ep = synthetic_episode(duration=1.0, model_identity="project")
-    hand = list(ep.joint_index(get_robot_spec("franka_allegro").hand.joint_names))
     j = ep.joint_names.index("index_j1")
     cfg = StreamConfig(install_signal_handlers=False, hand_track_err_max_rad=0.4)
     # the plan expected index_j1 to stop 0.5 rad short of its targets: the twin (nothing in
@@ -286,4 +285,3 @@ def test_hand_monitor_bounds_the_deviation_from_the_planned_shortfall(tmp_path):
                   settle_s=0.05).report()
     assert rep["completed"], rep["faults"]
     assert rep["hand_track_err_max_rad"] < 0.3
-    assert len(hand) == 16
