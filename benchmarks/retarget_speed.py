@@ -38,6 +38,7 @@ metrics (:func:`retarget.evaluate.evaluate_tracking`: success rules spider and s
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import os
@@ -71,7 +72,7 @@ ROWS: dict[str, tuple[int, int, int | None, bool]] = {
 # --- problem file ---------------------------------------------------------------------------
 
 
-def save_problem(path: str | os.PathLike, problem, eval_data: dict, meta: dict) -> pathlib.Path:
+def save_problem(path: str | os.PathLike, problem, eval_data: dict, meta: dict, physics=None) -> pathlib.Path:
     """Write ``problem`` (:class:`retarget.problem.RetargetProblem`) as a self-contained npz:
     the scene as MJCF (``spec.to_xml()``), every reference array, names, the initial state,
     and ``eval_data`` (demo times, demo object poses, object vertices) for the metrics."""
@@ -95,6 +96,8 @@ def save_problem(path: str | os.PathLike, problem, eval_data: dict, meta: dict) 
         arrays["contact_points_obj"] = p.contact_points_obj
     for k, v in eval_data.items():
         arrays[f"eval_{k}"] = np.asarray(v)
+    if physics is not None:  # retarget.physics_stage.PhysicsInputs: the pipeline's physics stage
+        arrays.update(physics.to_arrays())
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(path, **arrays)
@@ -102,7 +105,8 @@ def save_problem(path: str | os.PathLike, problem, eval_data: dict, meta: dict) 
 
 
 def load_problem(path: str | os.PathLike):
-    """(problem, eval_data, meta) from :func:`save_problem`'s file; numpy + mujoco only."""
+    """(problem, eval_data, meta) from :func:`save_problem`'s file; numpy + mujoco only.
+    ``meta["physics_inputs"]``: the pipeline's physics-stage inputs when the file has them."""
     from retarget.problem import RetargetProblem, SimState
 
     z = np.load(path, allow_pickle=False)
@@ -123,13 +127,19 @@ def load_problem(path: str | os.PathLike):
         initial_state=st, actuator_names=names("actuator_names"), dt=float(z["dt"]), name=str(z["name"]),
     )
     ev = {k[5:]: z[k] for k in z.files if k.startswith("eval_")}
-    return prob, ev, json.loads(str(z["meta"]))
+    meta = json.loads(str(z["meta"]))
+    if "phys_control_names" in z.files:
+        from retarget.physics_stage import PhysicsInputs
+
+        meta["physics_inputs"] = PhysicsInputs.from_arrays(z, where=str(path))
+    return prob, ev, meta
 
 
 def prepare_problem(demo_path: str, out: str, *, duration: float | None, shift: float, robot: str,
                     max_hulls: int | None = None, max_hull_vertices: int | None = None) -> None:
     """Workstation step: contacts, placement, scene and IK (the pipeline's stages 1-4)."""
     import spider_deploy.config as C
+    from retarget.physics_stage import PhysicsInputs
     from retarget.pipeline import ObjectConfig, PipelineConfig, prepare
     from retarget.placement import Placement
     from spider_deploy.formats.demo import load_demo
@@ -152,8 +162,10 @@ def prepare_problem(demo_path: str, out: str, *, duration: float | None, shift: 
     meta = {"demo": os.path.basename(demo_path), "robot": robot, "duration": duration,
             "max_hulls": obj.max_hulls, "max_hull_vertices": obj.max_hull_vertices,
             "placement_shift_m": shift, "prepare_s": time.perf_counter() - t0, "timings": prep.timings,
-            "scene_info": {k: v for k, v in prep.scene_info.items() if isinstance(v, (int, float, str))}}
-    path = save_problem(out, prep.problem, ev, meta)
+            "scene_info": {k: v for k, v in prep.scene_info.items() if isinstance(v, (int, float, str))},
+            "pipeline": {"refine": cfg.refine, "refine_guidance": cfg.refine_guidance, "dt": cfg.dt,
+                         "feasibility": dataclasses.asdict(cfg.feasibility)}}
+    path = save_problem(out, prep.problem, ev, meta, physics=PhysicsInputs.from_prepared(prep))
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB): {prep.problem.n_rows} rows, "
           f"{prep.problem.duration:.2f} s, prepare {meta['prepare_s']:.1f} s")
 
@@ -215,9 +227,26 @@ def raw_start(problem, rm, start: str) -> mujoco.MjData | None:
     return d
 
 
+def _physics_kwargs(meta: dict) -> dict:
+    """The pipeline's refinement settings stored by ``prepare`` (defaults for older files)."""
+    from retarget.feasibility import FeasibilityConfig
+    from spider_deploy.config import from_dict
+
+    pl = meta.get("pipeline", {})
+    feas = from_dict(FeasibilityConfig, pl["feasibility"]) if "feasibility" in pl else FeasibilityConfig()
+    return {"feasibility": feas, "refine": bool(pl.get("refine", True)),
+            "refine_guidance": float(pl.get("refine_guidance", 2.0))}
+
+
 def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, quick: bool = False,
-            raw_from: str = "start") -> dict:
-    """Run one table row (see the module docstring); returns its record."""
+            raw_from: str = "start", metas: Sequence[dict] | None = None, save_dir: str | None = None) -> dict:
+    """Run one table row (see the module docstring); returns its record.
+
+    Single-problem rows run the pipeline's physics stage
+    (:func:`retarget.physics_stage.optimize_physics`: optimizer with the commit filter,
+    replay on MuJoCo CPU, feasibility, refinement of the first divergent stretch) when the
+    problem file carries its inputs, else the bare optimizer. ``save_dir``: write the plan
+    (``<row>.npz``: ctrl, replayed object pose) there for the workstation's export step."""
     import warp as wp
     import warp_raw
 
@@ -232,6 +261,7 @@ def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, q
         over = {"horizon": 0.2, "tick": 0.1}
     cfg = _cfg(S, V, iters, **over)
     probs = problems if batch else problems[:1]
+    metas = list(metas) if metas is not None else [{} for _ in problems]
     nworld = S * V * len(probs)
     status = lambda s: print(f"  [{name}] {s}", file=sys.stderr, flush=True)  # noqa: E731
     rm = build_rollout_model(probs[0], cfg.cost, cfg.guidance)
@@ -243,42 +273,76 @@ def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, q
     rec: dict = {"row": name, "samples": S, "variations": V, "demos": len(probs), "nworld": nworld,
                  "fixed_iterations": iters, "raw_steps_per_s": raw.steps_per_s, "raw_overflow": raw.overflow,
                  "device": raw.device, "nconmax": sizes.nconmax, "njmax": sizes.njmax, "raw_from": raw_from,
-                 "raw_niter_batch_max_mean": raw.niter_batch_max_mean}
-    t0 = time.perf_counter()
+                 "raw_niter_batch_max_mean": raw.niter_batch_max_mean, "dt": probs[0].dt,
+                 "horizon_steps": cfg.horizon_steps(probs[0].dt)}
+    first_pass_s = float("nan")
     if batch:
+        t0 = time.perf_counter()
         results, st = retarget_batch(probs, cfg, device=device, status=status)
         wall = time.perf_counter() - t0
         rollout_s = float("nan")
         rec["launches"] = st["launches"]
         iters_run = st["launches"]
         steps = sum(r.rollout_steps for r in results)
-        init_s = float("nan")
+        metrics = [_metrics(r, p, e) for r, p, e in zip(results, probs, evals, strict=False)]
+        rec["stage"] = "optimizer (batch)"
     else:
-        tb = time.perf_counter()
-        be = WarpBackend(probs[0], cfg, device=device, status=status)
-        init_s = time.perf_counter() - tb
-        timed = _Timed(be)
-        try:
-            t0 = time.perf_counter()
-            results = [optimize(probs[0], cfg, backend=timed)]
+        timers: list[_Timed] = []
+        backends: list = []
+
+        def wrap(be):
+            backends.append(be)
+            timers.append(_Timed(be))
+            return timers[-1]
+
+        inputs = metas[0].get("physics_inputs")
+        t0 = time.perf_counter()
+        if inputs is not None:
+            from retarget.physics_stage import optimize_physics
+
+            out = optimize_physics(probs[0], inputs, cfg, backend="warp", started=t0, wrap_backend=wrap,
+                                   backend_kwargs={"device": device, "status": status}, **_physics_kwargs(metas[0]))
             wall = time.perf_counter() - t0
-        finally:
-            be.close()
-        rollout_s = float(np.mean(timed.rollout_s))
-        iters_run = len(timed.rollout_s)
-        steps = results[0].rollout_steps
-        rec["grow_events"] = be.batch.grow_events
-        rec["backend_timings"] = be.batch.timings
+            results = out.results
+            steps = out.sim_steps
+            metrics = [out.metrics.to_dict()]
+            rec["stage"] = "pipeline physics stage (optimizer + commit filter, CPU replay, refinement)"
+            rec["refinement"] = {k: v for k, v in out.refinement.items() if k not in ("before", "after")}
+            rec["first_pass_metrics"] = out.refinement.get("before", out.metrics.to_dict())
+            rec["feasibility_ok"] = bool(out.feasibility.ok)
+            first_pass_s = float(np.sum(timers[0].rollout_s))
+            if save_dir is not None:
+                sp = pathlib.Path(save_dir)
+                sp.mkdir(parents=True, exist_ok=True)
+                np.savez_compressed(sp / f"{name}.npz", ctrl=out.ctrl, object_pose=out.replay.object_pose,
+                                    format=np.array("spider-bench-plan/1"), meta=np.array(json.dumps(
+                                        {"row": name, "device": raw.device, "problem": probs[0].name})))
+        else:
+            be = WarpBackend(probs[0], cfg, device=device, status=status)
+            try:
+                results = [optimize(probs[0], cfg, backend=wrap(be))]
+            finally:
+                be.close()
+            wall = time.perf_counter() - t0
+            steps = results[0].rollout_steps
+            metrics = [_metrics(results[0], probs[0], evals[0])]
+            rec["stage"] = "optimizer only (problem file without physics inputs)"
+        rollout_all = [x for t in timers for x in t.rollout_s]
+        rollout_s = float(np.mean(rollout_all))
+        iters_run = len(rollout_all)
+        rec["grow_events"] = sum(b.batch.grow_events for b in backends)
+        rec["backend_timings"] = backends[0].batch.timings
+        rec["nominal_metrics"] = _metrics(results[0], probs[0], evals[0])
     frames = sum(p.duration * OUTPUT_FPS for p in probs)
     demo_s = sum(p.duration for p in probs)
     rec.update(
-        init_s=init_s, wall_s=wall, iterations=iters_run, s_per_iteration=rollout_s,
+        wall_s=wall, iterations=iters_run, s_per_iteration=rollout_s, first_pass_rollout_s=first_pass_s,
         opt_s_per_iteration=wall / max(iters_run, 1), optimizer_steps_per_s=steps / wall,
         utilization=(steps / wall) / raw.steps_per_s, frames=frames, frames_per_s=frames / wall,
         realtime_factor=demo_s / wall, ticks=sum(len(r.ticks) for r in results),
         early_stops=sum(t.early_stop for r in results for t in r.ticks),
         overflow_iterations=sum(t.overflow_iterations for r in results for t in r.ticks),
-        metrics=[_metrics(r, p, e) for r, p, e in zip(results, probs, evals, strict=False)],
+        metrics=metrics,
     )
     wp.synchronize()
     return rec
@@ -358,6 +422,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="start of the raw-rate measurement (session 1: keyframe)")
     pr.add_argument("--quick", action="store_true", help="tiny sizes: a smoke run of the code path (CPU)")
     pr.add_argument("--json", default=None, help="append each row's record to this JSON-lines file")
+    pr.add_argument("--save-dir", default=None, help="write each single-problem row's plan here (<row>.npz)")
     args = ap.parse_args(argv)
     if args.cmd == "prepare":
         prepare_problem(args.demo, args.out, duration=args.duration, shift=args.placement_shift, robot=args.robot,
@@ -369,6 +434,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     loaded = [load_problem(p) for p in args.problem]
     problems = [x[0] for x in loaded]
     evals = [x[1] for x in loaded]
+    metas = [x[2] for x in loaded]
     recs = []
     stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     for name in args.rows.split(","):
@@ -379,14 +445,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             continue
         t0 = time.perf_counter()
         rec = run_row(name, problems, evals, device=args.device, raw_steps=args.raw_steps, quick=args.quick,
-                      raw_from=args.raw_from)
+                      raw_from=args.raw_from, metas=metas, save_dir=args.save_dir)
         rec["date"] = stamp
         rec["row_wall_s"] = time.perf_counter() - t0
         recs.append(rec)
-        print(json.dumps(rec), flush=True)
+        print(json.dumps(rec, default=str), flush=True)
         if args.json:
             with open(args.json, "a") as f:
-                f.write(json.dumps(rec) + "\n")
+                f.write(json.dumps(rec, default=str) + "\n")
     print()
     print(f"device: {recs[0]['device'] if recs else '?'}; date: {stamp}")
     print(_fmt_table(recs))

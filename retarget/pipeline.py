@@ -65,6 +65,7 @@ from retarget.kinematic import (
     human_palm_length,
 )
 from retarget.mesh import MeshSDF, convex_decomposition
+from retarget.physics_stage import PhysicsInputs, optimize_physics
 from retarget.placement import (
     Placement,
     PlacementConfig,
@@ -444,38 +445,6 @@ def _obj_err_sim_clock(rep: Replay, problem: RetargetProblem) -> np.ndarray:
     return np.linalg.norm(rep.object_pose[:, :3] - problem.object_ref[:, :3], axis=1)
 
 
-def _sub_problem(problem: RetargetProblem, a: int, e: int, state: SimState) -> RetargetProblem:
-    """Rows ``a .. e - 1`` of ``problem``, starting from ``state``."""
-    rows = slice(a, e)
-    return RetargetProblem(
-        model=problem.model, spec=problem.spec, ctrl_ref=problem.ctrl_ref[rows],
-        qpos_robot_ref=problem.qpos_robot_ref[rows], object_ref=problem.object_ref[rows],
-        palm_ref=problem.palm_ref[rows], robot_joint_names=problem.robot_joint_names,
-        palm_site_name=problem.palm_site_name, object_body_name=problem.object_body_name,
-        object_joint_name=problem.object_joint_name, tip_site_names=problem.tip_site_names,
-        tip_ref=None if problem.tip_ref is None else problem.tip_ref[rows],
-        contact_flags=None if problem.contact_flags is None else problem.contact_flags[rows],
-        contact_points_obj=problem.contact_points_obj, initial_state=state, actuator_names=problem.actuator_names,
-        dt=problem.dt, name=problem.name + f"[{a}:{e}]",
-    )
-
-
-def _state_at(rep: Replay, problem: RetargetProblem, row: int) -> SimState:
-    m = problem.model
-    ctrl = rep.ctrl[row - 1] if row > 0 else problem.ctrl_ref[0]
-    return SimState.from_qpos(m, rep.qpos[row], rep.qvel[row], ctrl=ctrl)
-
-
-def _run_optimizer(problem: RetargetProblem, cfg, backend: str, progress: ProgressFn | None,
-                   commit_filter=None):
-    from retarget.backends import make_backend
-    from retarget.optimizer import optimize
-
-    cb = None if progress is None else (lambda ev: progress("optimizer", ev))
-    with make_backend(backend, problem, cfg) as be:
-        return optimize(problem, cfg, backend=be, progress=cb, commit_filter=commit_filter)
-
-
 def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement | str | pathlib.Path | None = None,
              kinref_path: str | pathlib.Path | None = None, progress: ProgressFn | None = None,
              command: str = "", kinref=None) -> RetargetOutput:
@@ -529,52 +498,15 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     final_rep, final_metrics = ik_rep, ik_metrics
     variations = {"names": [], "values": []}
     if config.optimize:
-        t0 = time.perf_counter()
         _stage(progress, "optimize")
-        commit = _commit_filter(prep, opt_cfg)
-        result = _run_optimizer(problem, opt_cfg, config.backend, progress, commit)
-        sim_steps += int(result.rollout_steps)
-        t_opt += time.perf_counter() - t0
+        phys = optimize_physics(problem, PhysicsInputs.from_prepared(prep), opt_cfg, backend=config.backend,
+                                feasibility=config.feasibility, refine=config.refine,
+                                refine_guidance=config.refine_guidance, refine_budget_s=config.refine_budget_s,
+                                started=t_start, progress=progress)
+        result, refinement = phys.result, phys.refinement
+        final_rep, final_metrics = phys.replay, phys.metrics
+        sim_steps, t_opt = phys.sim_steps, phys.optimize_s
         variations = result.variation_set.to_dict()
-        _stage(progress, "feasibility")
-        final_rep = replay(problem, result.ctrl)
-        final_metrics = _evaluate(final_rep, prep)
-        replay_dev = float(np.abs(final_rep.object_pose[:, :3] - result.object_pose[:, :3]).max())
-        refinement["replay_object_deviation_m"] = replay_dev
-        feas = check_feasibility(final_rep, problem, _torque_limits(prep), _obj_err_sim_clock(final_rep, problem),
-                                 config.feasibility)
-        elapsed = time.perf_counter() - t_start
-        if config.refine and feas.divergent_segments:
-            a_s, b_s = feas.divergent_segments[0]
-            tick_rows = opt_cfg.tick_steps(problem.dt)
-            a = max(0, int(round(a_s / problem.dt)) - tick_rows)
-            e = min(problem.n_rows, int(round(b_s / problem.dt)) + 2 * tick_rows)
-            # the refinement costs about its share of the first optimization
-            estimate = t_opt * (e - a) / max(problem.n_rows, 1)
-            refinement.update(segment_s=[a_s, b_s], rows=[a, e], estimate_s=estimate)
-            budget_ok = config.refine_budget_s is None or elapsed + estimate <= config.refine_budget_s
-            if a < e - 2 and budget_ok:
-                refinement.update(attempted=True)
-                g = opt_cfg.guidance
-                k = config.refine_guidance
-                strong = cfg_replace(g, force_weight_ratio=g.force_weight_ratio * k, stiffness=g.stiffness * k,
-                                     max_force=g.max_force * k, release_fraction=min(1.0, g.release_fraction + 0.25))
-                rcfg = cfg_replace(opt_cfg, guidance=strong)
-                t0 = time.perf_counter()
-                _stage(progress, "refine", (a_s, b_s))
-                sub = _sub_problem(problem, a, e, _state_at(final_rep, problem, a))
-                res2 = _run_optimizer(sub, rcfg, config.backend, progress, commit)
-                sim_steps += int(res2.rollout_steps)
-                t_opt += time.perf_counter() - t0
-                # splice: the first plan up to the segment, the refined one, the first plan after it
-                ctrl2 = np.concatenate([result.ctrl[:a], res2.ctrl, result.ctrl[a + len(res2.ctrl):]])
-                rep2 = replay(problem, ctrl2)
-                m2 = _evaluate(rep2, prep)
-                better = _score(m2) < _score(final_metrics)
-                refinement.update(kept=bool(better), before=final_metrics.to_dict(), after=m2.to_dict(),
-                                  wall_s=time.perf_counter() - t0)
-                if better:
-                    final_rep, final_metrics = rep2, m2
         timings["optimize_s"] = t_opt
     t0 = time.perf_counter()
     _stage(progress, "export")
@@ -619,15 +551,12 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
 
 
 def _control_limits(prep: Prepared) -> dict:
-    """Joint limits in the problem's control order (the spec's joint order), the position
-    range narrowed to the actuators' ctrlrange."""
-    kin = prep.kin
-    if tuple(kin.names) != tuple(kin.spec.joint_names):
-        raise ConfigError(f"control order {kin.names} is not the spec's joint order {kin.spec.joint_names}")
-    lim = kin.spec.limits()
-    lo, hi = _ctrlrange(prep.problem.model, kin.names)
-    return {"lower": np.maximum(lim["lower"], lo), "upper": np.minimum(lim["upper"], hi), "vel": lim["vel"],
-            "acc": lim["acc"], "jerk": lim["jerk"]}
+    """Joint limits in the control order, the position range narrowed to the ctrlrange."""
+    return PhysicsInputs.from_prepared(prep).control_limits
+
+
+def _clearance(prep: Prepared):
+    return PhysicsInputs.from_prepared(prep).clearance(prep.problem.model, prep.problem.tip_site_names)
 
 
 def _arm_lead(prep: Prepared) -> tuple[list[str], np.ndarray]:
@@ -686,32 +615,6 @@ def _sim_controls(command: np.ndarray, prep: Prepared) -> np.ndarray:
     return out
 
 
-def _clearance(prep: Prepared):
-    from retarget.clearance import TableClearance
-
-    kin, p = prep.kin, prep.problem
-    return TableClearance(p.model, kin.names, p.tip_site_names, float(prep.demo_robot.table_height),
-                          kin.spec.hand.joint_names)
-
-
-def _commit_filter(prep: Prepared, opt_cfg):
-    """The optimizer's commit filter: table clearance of the targets, then the joint-limit
-    smoothing continuing the executed controls, then the clearance again."""
-    from retarget.optimizer import smooth_commit
-
-    limits = _control_limits(prep)
-    clr = _clearance(prep)
-    dt = prep.problem.dt
-
-    def f(executed: np.ndarray, plan: np.ndarray) -> np.ndarray:
-        plan = clr.project(plan)[0]
-        if opt_cfg.commit_limit_fraction > 0:
-            plan = smooth_commit(executed, plan, dt, opt_cfg, limits)
-        return clr.project(plan)[0]
-
-    return f
-
-
 def _limit_controls(ctrl: np.ndarray, prep: Prepared, config: PipelineConfig):
     """The optimized controls (rows, nu) for export: table clearance, smoothing to within
     the joint limits' fraction (at rest at both ends), clearance again."""
@@ -735,12 +638,6 @@ def _smooth_derivatives(q: np.ndarray, dt: float, sigma: float = 2.0) -> tuple[n
     qd = np.gradient(qs, dt, axis=0)
     qdd = np.gradient(qd, dt, axis=0)
     return qs, qd, qdd
-
-
-def _score(m: TrackingMetrics) -> float:
-    """Lower is better: the strict rule's quantities, NaN worst."""
-    v = m.object_pos_err_mean_m + 0.1 * m.object_rot_err_mean_rad + 0.5 * m.object_pos_err_final_m
-    return v if math.isfinite(v) else math.inf
 
 
 def _torque_limits(prep: Prepared) -> np.ndarray:
