@@ -156,3 +156,39 @@ def test_cached_kinref_must_fit(short_run, demo):
     assert "settings" in kinref_matches(kr, demo, dataclasses.replace(cfg, ik=IKConfig(iterations=9)))
     with pytest.raises(ConfigError, match="does not fit"):
         retarget(other, cfg, kinref=kr)
+
+
+def test_physics_inputs_round_trip_a_file_and_name_bad_fields(short_run, tmp_path):
+    """The GPU benchmark runs the pipeline's physics stage from a file: the inputs survive
+    an npz without pickle, and a broken one is refused naming the field."""
+    from retarget.physics_stage import PhysicsInputs
+    from spider_deploy.errors import ConfigError, FormatError
+
+    prep = short_run.prepared
+    inp = PhysicsInputs.from_prepared(prep)
+    assert inp.control_names == prep.kin.names
+    lim = prep.kin.spec.limits()
+    assert np.all(inp.control_limits["lower"] >= lim["lower"]) and np.all(inp.control_limits["upper"] <= lim["upper"])
+    np.savez(tmp_path / "p.npz", **inp.to_arrays())
+    z = np.load(tmp_path / "p.npz", allow_pickle=False)
+    back = PhysicsInputs.from_arrays(z)
+    assert back.control_names == inp.control_names and back.hand_joint_names == inp.hand_joint_names
+    for k in ("lower", "upper", "vel", "acc", "jerk"):
+        np.testing.assert_array_equal(back.control_limits[k], inp.control_limits[k])
+    # the same metrics as the pipeline's evaluation of its own replay
+    m = back.evaluate(short_run.ik_only)
+    assert m.object_pos_err_mean_m == pytest.approx(short_run.ik_only_metrics.object_pos_err_mean_m, abs=1e-12)
+    # the commit filter keeps the fingers above the table and within the limits' fraction
+    f = back.commit_filter(prep.problem, PipelineConfig(preset="ci").optimizer_config())
+    plan = np.repeat(prep.problem.ctrl_ref[:1], 20, axis=0)
+    plan[10:] += 0.3  # a step: the filter must smooth it
+    out = f(prep.problem.ctrl_ref[:3], plan)
+    assert out.shape == plan.shape and np.abs(np.diff(out, axis=0)).max() < 0.3
+    arrays = inp.to_arrays()
+    del arrays["phys_limit_jerk"]
+    with pytest.raises(FormatError, match="phys_limit_jerk"):
+        PhysicsInputs.from_arrays(arrays)
+    bad = dict(inp.control_limits, vel=inp.control_limits["vel"][:-1])
+    with pytest.raises(ConfigError, match="vel"):
+        PhysicsInputs(inp.control_names, inp.hand_joint_names, bad, inp.torque_limits, inp.table_height,
+                      inp.demo_times, inp.demo_object_pose)
