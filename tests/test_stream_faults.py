@@ -75,7 +75,10 @@ def test_hand_release_on_stop(episode, tmp_path):
 
 
 def test_arm_tracking_error_bound(episode, tmp_path):
-    """A push below the collision thresholds that still drags the arm off its command."""
+    """A push below the collision thresholds that still drags the arm off its command.
+
+    With Franka's default joint stiffness the 12 N push deflects the arm by 1.7 mrad (the
+    unpushed episode tracks within 0.5 mrad), so the bound is 1 mrad."""
     from hardware import stream as S
 
     orig = S.Streamer.__init__
@@ -92,7 +95,7 @@ def test_arm_tracking_error_bound(episode, tmp_path):
 
     S.Streamer.__init__ = patched
     try:
-        rep, log = _run(episode, tmp_path, [], arm_track_err_max_rad=0.004)
+        rep, log = _run(episode, tmp_path, [], arm_track_err_max_rad=0.001)
     finally:
         S.Streamer.__init__ = orig
     assert rep["stop_reason"] == "tracking_error", rep["faults"]

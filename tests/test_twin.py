@@ -8,10 +8,18 @@ import time
 import mujoco
 import numpy as np
 import pytest
+import ruckig
 
 from hardware.franka.types import FrankaError, JointPositions
 from hardware.twin.franka_server import TwinFrankaServer
-from hardware.twin.twin import TWIN_DT, Twin, TwinDynamics, build_twin_model, load_twin_dynamics
+from hardware.twin.twin import (
+    FRANKA_DEFAULT_JOINT_STIFFNESS,
+    TWIN_DT,
+    Twin,
+    TwinDynamics,
+    build_twin_model,
+    load_twin_dynamics,
+)
 from spider_deploy.clock import SimClock, WallClock
 from spider_deploy.errors import ConfigError, FormatError
 from spider_deploy.robots.spec import get_robot_spec
@@ -135,3 +143,69 @@ def test_disturbances_reach_the_joints(model):
     twin.push_body(None)
     twin.disturb_joint("index_j1", 0.0)
     assert not np.any(twin.qfrc_disturbance)
+
+
+def test_arm_holds_a_grasp_load_as_stiff_as_the_robot(model):
+    """A grasp load on the hand (1 kg weight and 15 N sideways at the palm, 1.5 N·m about the
+    flange axis) deflects every arm joint by τ/K with Franka's default joint stiffness, as
+    the robot's internal controller does: ≈ 2 mrad, not the 0.025 rad of the example gains
+    (600…50 N·m/rad) under which the DexMV grasp slipped."""
+    twin = _twin(model)
+    server = TwinFrankaServer(twin)
+    K = np.array(FRANKA_DEFAULT_JOINT_STIFFNESS)
+    np.testing.assert_array_equal(server.K, K)
+    for _ in range(300):  # the unpowered fingers settle
+        server.read_once()
+    q0 = twin.arm_q()
+    palm = mujoco.mj_name2id(twin.model, mujoco.mjtObj.mjOBJ_BODY, "palm")
+    force = np.array([0.0, 15.0, -9.81])
+    jacp = np.zeros((3, twin.model.nv))
+    mujoco.mj_jac(twin.model, twin.data, jacp, None, twin.data.xpos[palm], palm)
+    tau_load = jacp[:, twin.arm_dadr].T @ force
+    tau_load[6] += 1.5
+    twin.push_body("palm", force)
+    twin.disturb_joint(ROBOT.arm.joint_names[6], 1.5)
+    for _ in range(700):
+        server.read_once()
+    deflection = twin.arm_q() - q0
+    # static balance K Δq = J^T F: the stiffness, not the gravity model, carries the load
+    np.testing.assert_allclose(deflection, tau_load / K, rtol=0.03, atol=2e-5)
+    assert np.abs(deflection).max() < 3e-3
+    assert not server.errors
+
+
+def test_fast_move_is_tracked_and_the_held_pose_is_still(model):
+    """A move at 90 % of the velocity/acceleration/jerk limits: the stiff controller tracks
+    it within 2.5 mrad (1.1 measured), then holds the pose without a limit cycle. Clipping the
+    internal loop's torque to the 1000 N·m/s user-torque rate lagged it to 6 mrad here and,
+    in dry-runs, grew into an oscillation of joint 1 (−2.2 rad/s)."""
+    twin = _twin(model)
+    server = TwinFrankaServer(twin)
+    lim = ROBOT.arm.as_arrays()
+    ctrl = server.start_joint_position_control()
+    st, _ = ctrl.readOnce()
+    q0 = st.q_d.copy()
+    ctrl.writeOnce(JointPositions(q0))
+    otg, inp, out = ruckig.Ruckig(7, TWIN_DT), ruckig.InputParameter(7), ruckig.OutputParameter(7)
+    inp.current_position, inp.target_position = list(q0), list(q0 + np.array([0.5, 0.3, -0.4, 0.4, 0.5, -0.4, 0.6]))
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = (list(0.9 * lim[k]) for k in ("vel", "acc", "jerk"))
+    err_move = 0.0
+    finished = False
+    while not finished:
+        finished = otg.update(inp, out) == ruckig.Result.Finished
+        out.pass_to_input(inp)
+        st, _ = ctrl.readOnce()
+        err_move = max(err_move, float(np.abs(st.q - st.q_d).max()))
+        cmd = JointPositions(out.new_position)
+        cmd.motion_finished = finished
+        ctrl.writeOnce(cmd)
+    assert err_move < 2.5e-3
+    tau, err = [], []
+    for _ in range(1500):
+        st = server.read_once()
+        tau.append(st.tau_J)
+        err.append(st.q - st.q_d)
+    tau, err = np.array(tau[500:]), np.array(err[500:])  # the last second
+    assert np.ptp(tau, axis=0).max() < 0.1  # [N·m] (0.03 measured: the fingers settling)
+    assert np.abs(err).max() < 2e-5
+    assert not server.errors

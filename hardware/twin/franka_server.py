@@ -9,13 +9,31 @@ robot's controller:
 * **joint impedance** (``ControllerMode.JointImpedance``): each 1 ms step applies
   ``τ = K (q_c − q) + D (q̇_c − q̇) + M(q) q̈_c + c(q, q̇) + g(q)`` (the commanded
   acceleration through the arm's mass matrix, Coriolis and gravity of the whole robot tree,
-  i.e. a correctly configured end-effector load), clipped to the spec's torque and
-  torque-rate limits. ``TwinDynamics.inertia_feedforward = False`` drops ``M q̈_c``. ``q_c`` is the commanded pose; when no motion runs it holds the
-  pose where the last motion ended.
+  i.e. a correctly configured end-effector load), clipped to the spec's joint torque limits.
+  ``K``/``D`` default to the robot's own (:class:`~hardware.twin.twin.TwinDynamics`:
+  Franka's default joint impedance, 3000…2000 N·m/rad); ``set_joint_impedance`` changes
+  them. ``TwinDynamics.inertia_feedforward = False`` drops ``M q̈_c``. ``q_c`` is the
+  commanded pose; when no motion runs it holds the pose where the last motion ended.
+
+  No torque-rate clip: the 1000 N·m/s torque rate of the robot's limits (HARDWARE.md) is a
+  limit on *commanded* signals, like the position/velocity/acceleration/jerk limits in the
+  same list: it applies to the torques a user's torque controller sends (libfranka's rate
+  limiter, ``controller_torque_discontinuity``), not to the robot's internal impedance loop,
+  whose drives close their current loops far faster than 1 kHz. Emulating it on the internal
+  loop was unfaithful and unstable: at 3000 N·m/rad one cycle's 1 N·m step answers only
+  0.33 mrad of error, and the lagging torque fed a limit cycle on joint 1 (it reached
+  −2.2 rad/s in a dry-run). Without it the explicit 1 kHz stiffness is stable with margin: with the models'
+  armature the stiffest mode has ω·dt ≈ 0.14 (Panda) / 0.16 (FR3), far below the
+  explicit-spring bound of 2, and ``−D q̇`` is integrated implicitly (joint damping).
 * **the robot's own checks** on every command, by backward differences at 1 ms
   (:class:`~hardware.franka.limits.JointMotionChecker`): start pose, position, velocity,
   acceleration (``velocity_discontinuity``), jerk (``acceleration_discontinuity``); on the
-  measured motion: joint position and velocity limits.
+  measured motion: joint position and velocity limits. Order within a cycle: the command
+  for the cycle first, then the measured state, then the control step. A stiff arm that
+  tracks a stream running into a limit reaches it together with the command (the measured
+  state of a cycle already shows the motion the next command asks for); in this order a
+  stream that leaves the limits is refused with the command's flag, as the robot validates
+  a command before it executes it.
 * **communication**: a cycle without a new command is missed; the robot extrapolates the
   command at constant acceleration (FCI's model for lost packets) and aborts after 20
   consecutive misses
@@ -81,7 +99,6 @@ class TwinFrankaServer:
         lim = arm.as_arrays()
         self._torque_max = lim["torque"]
         self._lower, self._upper = lim["lower"], lim["upper"]
-        self._rate_max = arm.torque_rate * twin.dt
         self.K = np.asarray(twin.dynamics.impedance_stiffness, dtype=float).copy()
         self.D = np.asarray(twin.dynamics.impedance_damping, dtype=float).copy()
         self.checker = JointMotionChecker(arm, dt=twin.dt)
@@ -194,15 +211,15 @@ class TwinFrankaServer:
         q = d.qpos[twin.arm_qadr]
         dq = d.qvel[twin.arm_dadr]
         bias = d.qfrc_bias[twin.arm_dadr]
-        # net motor torque, limited in size and rate as the robot's drives are
+        # net motor torque, limited in size as the robot's drives are (no rate clip: see the
+        # module docstring)
         tau = self.K * (self.q_c - q) + self.D * (self.dq_c - dq) + bias
         if self.inertia_feedforward:
             # the commanded acceleration through the arm's mass matrix (armature included):
             # the robot's controller tracks a joint trajectory within ~1e-3 rad, which
-            # stiffness and damping alone do not (joint 7's 50 N·m/rad would lag 0.01 rad)
+            # stiffness and damping alone lag by about M q̈_c / K
             self._mj.mj_fullM(twin.model, d, self._Mfull)
             tau += self._Mfull[self._ix] @ self.ddq_c
-        np.clip(tau, self._tau - self._rate_max, self._tau + self._rate_max, out=tau)
         np.clip(tau, -self._torque_max, self._torque_max, out=tau)
         self._tau[:] = tau
         # -D q̇ is integrated implicitly through the joints' damping (Twin.set_impedance_damping),
@@ -274,9 +291,10 @@ class TwinFrankaServer:
                     self._abort("communication_constraints_violation",
                                 f"{ctrl.missed_streak} consecutive cycles without a command")
             ctrl.history = (ctrl.history << 1 | (1 if commanded else 0)) & ((1 << 100) - 1)
+        # the cycle's command is checked (above, or in writeOnce) before the measured state
+        self._robot_checks()
         self.twin.step()
         self.cycles += 1
-        self._robot_checks()
 
     def _robot_checks(self) -> None:
         if self.errors:

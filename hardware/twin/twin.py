@@ -37,6 +37,8 @@ from spider_deploy.errors import ConfigError, FormatError
 from spider_deploy.robots.spec import RobotSpec
 
 __all__ = [
+    "FRANKA_DEFAULT_JOINT_DAMPING",
+    "FRANKA_DEFAULT_JOINT_STIFFNESS",
     "RETARGET_CONVEX",
     "TWIN_DT",
     "Twin",
@@ -50,6 +52,13 @@ TWIN_DT = 0.001  # [s] physics step = the Franka control period
 
 TWIN_DYNAMICS_FORMAT = "spider-twin-dynamics/1"
 
+#: Stiffness of the Franka's internal joint impedance controller when the user sets none
+#: [N·m/rad] (7,): libfranka ``Robot::setJointImpedance`` default.
+FRANKA_DEFAULT_JOINT_STIFFNESS = (3000.0, 3000.0, 3000.0, 2500.0, 2500.0, 2000.0, 2000.0)
+#: Damping of the emulated controller [N·m·s/rad] (7,) (not published by Franka; see
+#: :class:`TwinDynamics`).
+FRANKA_DEFAULT_JOINT_DAMPING = (150.0, 150.0, 150.0, 100.0, 40.0, 30.0, 30.0)
+
 # The retargeting pipeline's convex decomposition of the object (retarget.pipeline.ObjectConfig
 # defaults), so that the twin collides with the same pieces the episode was optimized on.
 RETARGET_CONVEX = {"threshold": 0.05, "max_hulls": 8, "max_hull_vertices": 128}
@@ -60,11 +69,17 @@ class TwinDynamics:
     """Dynamics parameters of the twin (e.g. fitted by calibration); ``None`` keeps the model's.
 
     Arm arrays have 7 entries (arm joint order of the spec), hand arrays 16 (CAN order).
-    ``impedance_*`` are the gains of the emulated Franka joint-impedance controller
-    (libfranka's example values by default: with Franka's default 3000 N·m/rad the emulation,
-    whose torques are clipped to the 1000 N·m/s torque-rate limit, falls into a limit cycle
-    on joint 1); ``inertia_feedforward`` adds the commanded acceleration through the mass
-    matrix.
+    ``impedance_*`` are the gains of the emulated Franka joint-impedance controller, by
+    default what the robot's internal controller does when the user sets nothing: stiffness
+    Franka's default joint impedance (libfranka ``Robot::setJointImpedance`` default,
+    :data:`FRANKA_DEFAULT_JOINT_STIFFNESS`); Franka publishes no damping, so
+    :data:`FRANKA_DEFAULT_JOINT_DAMPING` is about critical damping of the home-pose joint
+    inertia with armature (2·√(K·M_ii) ≈ 88, 141, 114, 106, 42, 39, 29 N·m·s/rad on the
+    Panda twin; the values are those the retargeting's arm servos use, so the twin's arm and
+    the plan's differ only where the robot's controller does: ``M q̈_c``). Under a grasp
+    load the arm then deflects as the real one (0.33–0.5 mrad per N·m of joint load), not the
+    0.025 rad of libfranka's example gains (600…50 N·m/rad, a user torque controller's).
+    ``inertia_feedforward`` adds the commanded acceleration through the mass matrix.
     """
 
     arm_damping: tuple[float, ...] | None = None  # physical joint damping [N·m·s/rad]
@@ -75,8 +90,8 @@ class TwinDynamics:
     hand_armature: tuple[float, ...] | None = None
     object_mass: float | None = None  # [kg]; inertia scaled with it
     object_friction: tuple[float, float, float] | None = None  # sliding, torsional, rolling
-    impedance_stiffness: tuple[float, ...] = (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0)  # [N·m/rad]
-    impedance_damping: tuple[float, ...] = (50.0, 50.0, 50.0, 20.0, 20.0, 20.0, 10.0)  # [N·m·s/rad]
+    impedance_stiffness: tuple[float, ...] = FRANKA_DEFAULT_JOINT_STIFFNESS  # [N·m/rad]
+    impedance_damping: tuple[float, ...] = FRANKA_DEFAULT_JOINT_DAMPING  # [N·m·s/rad]
     inertia_feedforward: bool = True  # the Franka controller's M(q) q̈_c term (tracking precision)
 
     def __post_init__(self) -> None:
