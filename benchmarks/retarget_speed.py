@@ -22,6 +22,13 @@ Rows (``--rows``):
 ``batch16``   every problem given (``--problem`` repeated) in ONE batch
               (:func:`retarget.backends.warp.retarget_batch`), 1024 × 4 each, 16 iterations.
 
+Single-problem rows run the shipped pipeline's physics stage
+(:func:`retarget.physics_stage.optimize_physics`: the optimizer with the commit filter, the
+replay of the plan on MuJoCo CPU, the feasibility checks, one refinement of the first
+divergent stretch); the metrics are those of the CPU replay (what the twin runs), with the
+GPU nominal world's metrics beside them (``nominal_metrics``). ``--save-dir`` keeps each
+row's plan for the workstation's export step. ``batch16`` runs the optimizer only.
+
 Columns: worlds (nworld), iterations run, s/iteration (mean wall time of one batched
 rollout, host transfer included) and optimizer s/iteration (whole wall time / iterations:
 sampling, weighting, nominal execution included), raw MuJoCo Warp steps/s of the same

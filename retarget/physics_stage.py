@@ -238,7 +238,9 @@ def optimize_physics(problem: RetargetProblem, inputs: PhysicsInputs, opt_cfg, *
         backend: rollout backend name (``cpu``, ``warp``); ``backend_kwargs`` go to its
             constructor (e.g. ``device``, ``status`` for Warp).
         feasibility: the checks' thresholds (defaults: :class:`FeasibilityConfig`).
-        refine, refine_guidance, refine_budget_s: see :class:`retarget.pipeline.PipelineConfig`;
+        refine, refine_guidance, refine_budget_s: see :class:`retarget.pipeline.PipelineConfig`
+            (``refine_guidance`` > 0: the refinement runs WITH guidance at that factor on the
+            preset's force, whether or not the preset enables it; 0: without guidance);
             ``started``: ``time.perf_counter()`` of the whole run, for the budget.
         progress: ``progress(kind, payload)``: ``("stage", (name, detail))`` and
             ``("optimizer", ProgressEvent)``.
@@ -277,8 +279,12 @@ def optimize_physics(problem: RetargetProblem, inputs: PhysicsInputs, opt_cfg, *
             refinement.update(attempted=True)
             g = opt_cfg.guidance
             k = refine_guidance
-            strong = cfg_replace(g, force_weight_ratio=g.force_weight_ratio * k, stiffness=g.stiffness * k,
-                                 max_force=g.max_force * k, release_fraction=min(1.0, g.release_fraction + 0.25))
+            if k > 0:  # guidance on in the refinement, also where the preset leaves it off
+                strong = cfg_replace(g, enabled=True, force_weight_ratio=g.force_weight_ratio * k,
+                                     stiffness=g.stiffness * k, max_force=g.max_force * k,
+                                     release_fraction=min(1.0, g.release_fraction + 0.25))
+            else:
+                strong = cfg_replace(g, enabled=False)
             rcfg = cfg_replace(opt_cfg, guidance=strong)
             t0 = time.perf_counter()
             stage("refine", (a_s, b_s))

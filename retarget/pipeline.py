@@ -65,7 +65,7 @@ from retarget.kinematic import (
     human_palm_length,
 )
 from retarget.mesh import MeshSDF, convex_decomposition
-from retarget.physics_stage import PhysicsInputs, optimize_physics
+from retarget.physics_stage import PhysicsInputs, optimize_physics, score
 from retarget.placement import (
     Placement,
     PlacementConfig,
@@ -146,8 +146,9 @@ class PipelineConfig:
         refine: re-optimize the first divergent stretch (from one tick before it to two
             ticks after it) with stronger guidance; kept only when the whole trajectory
             then evaluates better.
-        refine_guidance: factor on the guidance force (and stiffness) for the refinement;
-            its release also comes a quarter of the iterations later.
+        refine_guidance: the refinement runs with contact guidance (also where the preset
+            leaves it off) at this factor on the guidance force (and stiffness), released a
+            quarter of the iterations later; 0 refines without guidance.
         refine_budget_s: skip the refinement when the run so far plus its estimated cost
             would exceed this [s]. None (default): always refine a divergent stretch, so the
             result never depends on the machine's speed (determinism by seed).
@@ -158,8 +159,12 @@ class PipelineConfig:
             (:func:`spider_deploy.trajectory.smooth_within_limits`, cutoff in Hz) and
             simulated again; the episode and every reported metric are of that smoothed,
             re-simulated trajectory (the report's ``export`` entry gives the metrics before
-            it). 0 exports the controls as optimized. ``export_rest_s``: the episode starts
-            and ends at rest (its first and last samples held that long).
+            it). 0 exports the controls as optimized. The smoothing changes the grasp a
+            little; when its re-simulation loses the optimized plan's strict success, the
+            cutoff is doubled (at most twice: 2x, 4x) — the least smoothing that keeps the
+            result, still within the limits (the report's ``export.tries``).
+            ``export_rest_s``: the episode starts and ends at rest (its first and last
+            samples held that long).
     """
 
     robot: str = "franka_allegro"
@@ -192,6 +197,8 @@ class PipelineConfig:
             raise ConfigError(f"PipelineConfig.duration {self.duration} s must be > 0")
         if self.seed < 0:
             raise ConfigError(f"PipelineConfig.seed {self.seed} must be >= 0")
+        if not self.refine_guidance >= 0:
+            raise ConfigError(f"PipelineConfig.refine_guidance {self.refine_guidance} must be >= 0")
         if not 0 <= self.export_limit_fraction <= 1:
             raise ConfigError(f"PipelineConfig.export_limit_fraction {self.export_limit_fraction} must be in [0, 1]")
         if not self.export_rest_s >= 0:
@@ -513,10 +520,25 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     export = {"smoothed": False}
     command = final_rep.ctrl
     if config.optimize and config.export_limit_fraction > 0:
-        cmd, srep, n_clear = _limit_controls(_robot_command(final_rep.ctrl, prep), prep, config)
-        rep_s = replay(problem, _sim_controls(cmd, prep))
-        m_s = _evaluate(rep_s, prep)
+        base = _robot_command(final_rep.ctrl, prep)
+        tries, chosen = [], None
+        for fc in config.export_cutoff_hz * np.array([1.0, 2.0, 4.0]):
+            cmd, srep, n_clear = _limit_controls(base, prep, config, cutoff_hz=float(fc))
+            rep_s = replay(problem, _sim_controls(cmd, prep))
+            m_s = _evaluate(rep_s, prep)
+            tries.append({"cutoff_hz": float(fc), "within_limits": bool(srep.ok), "score": score(m_s),
+                          "success_strict": bool(m_s.success_strict)})
+            cand = (cmd, srep, n_clear, rep_s, m_s, float(fc))
+            if chosen is None or (srep.ok and (not chosen[1].ok or score(m_s) < score(chosen[4]))):
+                chosen = cand
+            # the least smoothing that is needed: stop at the first cutoff whose re-simulation
+            # keeps the optimized plan's strict success (the first one when there was none)
+            if srep.ok and (m_s.success_strict or not final_metrics.success_strict):
+                chosen = cand
+                break
+        cmd, srep, n_clear, rep_s, m_s, fc = chosen
         export = {"smoothed": True, "before": final_metrics.to_dict(), "after": m_s.to_dict(),
+                  "cutoff_hz": fc, "tries": tries,
                   "smoothing": srep.to_dict(prep.kin.names), "clearance_rows_lifted": int(n_clear),
                   "arm_lead_s": {n: round(float(t), 4) for n, t in zip(*_arm_lead(prep), strict=True)}}
         final_rep, final_metrics, command = rep_s, m_s, cmd
@@ -615,15 +637,16 @@ def _sim_controls(command: np.ndarray, prep: Prepared) -> np.ndarray:
     return out
 
 
-def _limit_controls(ctrl: np.ndarray, prep: Prepared, config: PipelineConfig):
+def _limit_controls(ctrl: np.ndarray, prep: Prepared, config: PipelineConfig, cutoff_hz: float | None = None):
     """The optimized controls (rows, nu) for export: table clearance, smoothing to within
-    the joint limits' fraction (at rest at both ends), clearance again."""
+    the joint limits' fraction (at rest at both ends; ``cutoff_hz`` default
+    ``config.export_cutoff_hz``), clearance again."""
     from spider_deploy.trajectory import smooth_within_limits
 
     clr = _clearance(prep)
     ctrl, n1 = clr.project(ctrl)
     x, rep = smooth_within_limits(ctrl, prep.problem.dt, **_control_limits(prep), fraction=config.export_limit_fraction,
-                                  cutoff_hz=config.export_cutoff_hz, rest_s=config.export_rest_s)
+                                  cutoff_hz=cutoff_hz or config.export_cutoff_hz, rest_s=config.export_rest_s)
     x, n2 = clr.project(x)
     return x, rep, n1 + n2
 
