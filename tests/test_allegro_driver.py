@@ -211,39 +211,72 @@ def test_targets_clamped_to_limits_and_reported():
             r.drv.set_target(np.zeros(15))
 
 
+NO_FRICTION_COMP = {"friction_coulomb_nm": 0.0, "friction_viscous_nm_s": 0.0}
+
+
+def friction_pwm(cfg: AllegroDriverConfig, v: np.ndarray, full_scale: float = 1200.0) -> np.ndarray:
+    """The driver's gear-friction compensation [PWM] at velocity estimate ``v`` [rad/s]."""
+    tau = cfg.friction_coulomb_nm * np.tanh(v / cfg.friction_smoothing_rad_s) + cfg.friction_viscous_nm_s * v
+    return tau / SPEC.max_joint_torque * full_scale
+
+
 def test_pwm_clamped_to_per_joint_caps():
-    with rig(sniff=True) as r:
+    far = idx("index_j1", "middle_j2", "thumb_j0", "thumb_j3")
+    caps = LIM["pwm_caps"]
+    with rig(sniff=True, **NO_FRICTION_COMP) as r:
         q = r.drv.state().q.copy()
-        far = idx("index_j1", "middle_j2", "thumb_j0", "thumb_j3")
         q[far] = LIM["upper"][far]
         r.drv.set_target(q)
         run(r, 0.01)
         st = r.drv.state()
-        caps = LIM["pwm_caps"]
         assert np.all(np.abs(st.pwm) <= caps)
         np.testing.assert_array_equal(st.pwm[far], caps[far])  # saturated at the spec's caps
         for m in drain(r.sniffer):
             if isinstance(m, P.SetTorque):
                 assert all(abs(v) <= c for v, c in zip(m.pwm, caps[4 * m.finger: 4 * m.finger + 4], strict=True))
+    # with the gear-friction compensation (default) the cap bounds the servo's torque; the
+    # compensation of the moving joints comes on top
+    with rig() as r:
+        q = r.drv.state().q.copy()
+        q[far] = LIM["upper"][far]
+        r.drv.set_target(q)
+        run(r, 0.01)
+        st = r.drv.state()
+        comp = friction_pwm(r.drv.config, st.qd)
+        assert np.all(np.abs(comp[far]) > 10)  # the saturated joints move: the compensation shows
+        np.testing.assert_allclose(st.pwm[far], caps[far] + comp[far], atol=0.5)
+        assert np.all(np.abs(st.pwm - comp) <= caps + 0.5)
 
 
 def test_v3_hand_uses_800_pwm_scale():
-    with rig(firmware=FirmwareConfig(hw_version=0x0301)) as r:
+    with rig(firmware=FirmwareConfig(hw_version=0x0301), **NO_FRICTION_COMP) as r:
         assert r.drv.pwm_full_scale == 800 and r.drv.info.generation == 3
         q = r.drv.state().q.copy()
         q[idx("index_j1")] = LIM["upper"][idx("index_j1")]
         r.drv.set_target(q)
         run(r, 0.01)
         assert r.drv.state().pwm[idx("index_j1")[0]] == 675 * 800 / 1200
-
-
-def test_global_pwm_cap():
-    with rig(pwm_global_cap=300) as r:
+    with rig(firmware=FirmwareConfig(hw_version=0x0301)) as r:  # compensation at the 800 scale
         q = r.drv.state().q.copy()
         q[idx("index_j1")] = LIM["upper"][idx("index_j1")]
         r.drv.set_target(q)
         run(r, 0.01)
-        assert r.drv.state().pwm[idx("index_j1")[0]] == 300
+        st = r.drv.state()
+        j = idx("index_j1")[0]
+        assert st.pwm[j] == pytest.approx(675 * 800 / 1200 + friction_pwm(r.drv.config, st.qd, 800.0)[j], abs=0.5)
+
+
+def test_global_pwm_cap():
+    # the global cap (supply voltage) bounds the whole PWM, friction compensation included
+    for cfg in (NO_FRICTION_COMP, {}):
+        with rig(pwm_global_cap=300, **cfg) as r:
+            q = r.drv.state().q.copy()
+            q[idx("index_j1")] = LIM["upper"][idx("index_j1")]
+            r.drv.set_target(q)
+            run(r, 0.01)
+            st = r.drv.state()
+            assert st.pwm[idx("index_j1")[0]] == 300
+            assert np.all(np.abs(st.pwm) <= 300)
 
 
 def test_left_hand_refused():

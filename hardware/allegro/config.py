@@ -15,9 +15,24 @@ import numpy as np
 from spider_deploy.errors import ConfigError
 from spider_deploy.robots.spec import ALLEGRO_V4_RIGHT, HandSpec
 
-__all__ = ["AllegroDriverConfig", "parse_can_arg"]
+__all__ = [
+    "GEAR_COULOMB_FRICTION_NM",
+    "GEAR_FRICTION_SMOOTHING_RAD_S",
+    "GEAR_VISCOUS_FRICTION_NM_S",
+    "AllegroDriverConfig",
+    "parse_can_arg",
+]
 
 _SPEC = ALLEGRO_V4_RIGHT
+
+#: Gear-train friction of one Allegro joint, the prior both the twin's firmware emulation
+#: (:class:`hardware.twin.allegro_firmware.FirmwareConfig`) and the driver's friction
+#: compensation start from: ``tau_f = coulomb * tanh(qd / smoothing) + viscous * qd``
+#: opposes the motion, on top of the joint damping of the MuJoCo hand model. Not a vendor
+#: figure (HARDWARE.md gives none): a calibration of the real hand replaces it.
+GEAR_COULOMB_FRICTION_NM = 0.01  # [N·m]
+GEAR_VISCOUS_FRICTION_NM_S = 0.003  # [N·m·s/rad]
+GEAR_FRICTION_SMOOTHING_RAD_S = 0.05  # [rad/s]
 
 
 def parse_can_arg(text: str) -> tuple[str, str]:
@@ -53,8 +68,17 @@ class AllegroDriverConfig:
     Loop: ``kp`` [PWM/rad] and ``kd`` [PWM·s/rad] at the v4 scale (1200 PWM = full
     torque): empty = the spec's gain for all joints, one value = all joints, 16 values =
     per joint. First-order low-pass filters on positions and on the finite-difference
-    velocity (cutoff [Hz], 0 = off). PWM is clamped per joint to the spec's caps (scaled
-    to the detected full scale) and to ``pwm_global_cap`` if set.
+    velocity (cutoff [Hz], 0 = off). The PD (+ gravity) PWM is clamped per joint to the
+    spec's caps (scaled to the detected full scale) and to ``pwm_global_cap`` if set.
+
+    Friction compensation: the plan's hand is a frictionless position servo (the scene's
+    ``kp``/``kd`` through the PWM caps), the hand's gears are not; the driver adds
+    ``friction_coulomb_nm * tanh(v / friction_smoothing_rad_s) + friction_viscous_nm_s * v``
+    [N·m] with ``v`` its velocity estimate, on top of the capped PD torque (the cap bounds
+    the torque the servo delivers to the joint; the compensation is what the gear takes
+    before that); the sum stays within the full scale and ``pwm_global_cap``. Zeros turn it
+    off. Defaults: the gear-friction prior (:data:`GEAR_COULOMB_FRICTION_NM` …), the twin's;
+    a calibration of the real hand replaces it.
 
     Plausibility (frames that fail are "corrupt", rejected and counted): a position more
     than ``position_limit_margin_rad`` outside the joint's limits, or a change since the
@@ -81,6 +105,9 @@ class AllegroDriverConfig:
     position_cutoff_hz: float = 0.0
     velocity_cutoff_hz: float = 60.0
     gravity_compensation: bool = False
+    friction_coulomb_nm: float = GEAR_COULOMB_FRICTION_NM
+    friction_viscous_nm_s: float = GEAR_VISCOUS_FRICTION_NM_S
+    friction_smoothing_rad_s: float = GEAR_FRICTION_SMOOTHING_RAD_S
     pwm_global_cap: int | None = None
     on_start: Literal["hold", "release"] = "hold"
     watchdog_periods: int = 3
@@ -119,10 +146,14 @@ class AllegroDriverConfig:
             raise ConfigError(f"AllegroDriverConfig.request_retries {self.request_retries} must be >= 1")
         for name in ("listen_s", "reply_timeout_s", "position_wait_s", "startup_timeout_s",
                      "servo_on_grace_s", "position_limit_margin_rad", "jump_velocity_factor",
-                     "jump_margin_rad", "position_cutoff_hz", "velocity_cutoff_hz", "thread_poll_s"):
+                     "jump_margin_rad", "position_cutoff_hz", "velocity_cutoff_hz", "thread_poll_s",
+                     "friction_coulomb_nm", "friction_viscous_nm_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"AllegroDriverConfig.{name} {v} must be finite and >= 0")
+        if not (math.isfinite(self.friction_smoothing_rad_s) and self.friction_smoothing_rad_s > 0):
+            raise ConfigError(f"AllegroDriverConfig.friction_smoothing_rad_s {self.friction_smoothing_rad_s} "
+                              "must be finite and > 0")
         if self.jump_velocity_factor < 1:
             raise ConfigError(f"AllegroDriverConfig.jump_velocity_factor {self.jump_velocity_factor} must be >= 1")
         if self.pwm_global_cap is not None and not 0 < self.pwm_global_cap <= 32767:

@@ -27,9 +27,14 @@ measured pose (``on_start="hold"``) or sends zero torque (``"release"``).
 Loop, per complete cycle (all 4 finger frames): positions low-pass filtered, velocity
 from filtered finite differences over the cycle's period (``dt = n * period``, ``n`` the
 number of periods since the previous cycle), then
-``pwm = clip((kp (q* - q) + kd (qd* - qd)) / 1200 * full_scale + tau_g / 0.7 * full_scale, ±cap)``
-with ``tau_g`` the optional gravity torques [N·m] and ``cap`` the spec's per-joint PWM
-caps scaled to the full scale. Targets are clamped to the joint limits (reported).
+``pwm = clip(clip((kp (q* - q) + kd (qd* - qd)) / 1200 * full_scale + tau_g / 0.7 * full_scale, ±cap)
++ tau_f / 0.7 * full_scale, ±limit)`` with ``tau_g`` the optional gravity torques [N·m],
+``cap`` the spec's per-joint PWM caps scaled to the full scale (and ``pwm_global_cap``),
+``limit`` the full scale or ``pwm_global_cap`` (the supply's bound on the sum) and
+``tau_f = c tanh(qd / v_s) + b qd`` [N·m] the gear-friction compensation (config
+``friction_*``; the hand's gears take it before the servo's torque reaches the joint, so
+the joint sees the capped PD torque of the plan's servo). Targets are clamped to the joint
+limits (reported).
 
 Plausibility (corrupt frames, rejected and counted): a known id with a wrong DLC / frame
 type; a position further than ``position_limit_margin_rad`` outside the joint limits; a
@@ -341,6 +346,9 @@ class AllegroDriver:
         self._c2r = spec.counts_to_rad
         self._period = config.period_s
         self._tau_max = spec.max_joint_torque
+        self._fric_c = config.friction_coulomb_nm / self._tau_max  # normalized torque
+        self._fric_b = config.friction_viscous_nm_s / self._tau_max
+        self._fric_vs = config.friction_smoothing_rad_s
         self._lock = threading.RLock()
         self._close_lock = threading.Lock()
         self._thread: threading.Thread | None = None
@@ -354,6 +362,7 @@ class AllegroDriver:
         self.info: HandInfo | None = None
         self.pwm_full_scale = 0
         self._caps = self._caps_v4.copy()
+        self._pwm_limit = V4_SCALE  # |PWM| bound of the sum: full scale or the global (supply) cap
         self._torque_msgs = [P.encode(P.SetTorque(f, (0, 0, 0, 0), config.device_id)) for f in range(4)]
         for msg in self._torque_msgs:
             msg.data = bytearray(msg.data)
@@ -673,7 +682,13 @@ class AllegroDriver:
             if self._gravity is not None:
                 self._tau_g = np.asarray(self._gravity.torques(self._q_f), dtype=float)
                 u = u + self._tau_g / self._tau_max
-            self._pwm = np.minimum(np.maximum(np.rint(u * self.pwm_full_scale), -self._caps), self._caps)
+            pwm = np.minimum(np.maximum(u * self.pwm_full_scale, -self._caps), self._caps)
+            if self._fric_c or self._fric_b:
+                v = self._v_f
+                uf = self._fric_c * np.tanh(v * (1.0 / self._fric_vs)) + self._fric_b * v
+                lim = self._pwm_limit
+                pwm = np.minimum(np.maximum(pwm + uf * float(self.pwm_full_scale), -lim), lim)
+            self._pwm = np.rint(pwm)
         self._send_torque(self._pwm)
         return True
 
@@ -837,8 +852,10 @@ class AllegroDriver:
             return
         self.pwm_full_scale = scale
         self._caps = np.round(self._caps_v4 * scale / V4_SCALE)
+        self._pwm_limit = float(scale)
         if c.pwm_global_cap is not None:
             self._caps = np.minimum(self._caps, c.pwm_global_cap)
+            self._pwm_limit = float(min(scale, c.pwm_global_cap))
         log.info("allegro driver: %s hand v%d hw 0x%04X fw 0x%04X serial %s, PWM full scale %d",
                  info.side_name, P.hw_major(info.hw_version), info.hw_version, info.fw_version, serial.text, scale)
         self._commanded = True

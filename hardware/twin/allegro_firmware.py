@@ -7,7 +7,8 @@ frames (and temperature, IMU, status when asked) at the configured periods **in 
 twin's clock**, applies PWM as joint torque, and models what the host must survive:
 
 * torque: ``tau = pwm / full_scale * max_torque_nm`` (0.7 N·m at full scale), minus gear
-  friction ``coulomb * tanh(qd / v_s) + viscous * qd`` [N·m] (always present);
+  friction ``coulomb * tanh(qd / v_s) + viscous * qd`` [N·m] (always present; default the
+  prior of :mod:`hardware.allegro.config`, which the driver compensates by default);
 * temperature per joint, first order: ``dT/dt = (heating_c_at_full * u² - (T - ambient)) / tau``
   with ``u`` the applied normalized torque; above ``throttle_c`` the joint's torque is
   multiplied by ``throttle_factor`` and status bit 2 (throttling) is set; above
@@ -46,6 +47,11 @@ import mujoco
 import numpy as np
 
 from hardware.allegro import protocol as P
+from hardware.allegro.config import (
+    GEAR_COULOMB_FRICTION_NM,
+    GEAR_FRICTION_SMOOTHING_RAD_S,
+    GEAR_VISCOUS_FRICTION_NM_S,
+)
 from hardware.twin.hand_plant import HandPlant, MujocoHandPlant, build_hand_model
 from spider_deploy.clock import Clock, SimClock
 from spider_deploy.errors import ConfigError, DriverError
@@ -76,9 +82,9 @@ class FirmwareConfig:
     side: Literal["right", "left"] = "right"
     serial: str = "SAH040R1"
     max_torque_nm: float = _SPEC.max_joint_torque
-    coulomb_friction_nm: float = 0.01
-    viscous_friction_nm_s: float = 0.003
-    friction_smoothing_rad_s: float = 0.05
+    coulomb_friction_nm: float = GEAR_COULOMB_FRICTION_NM
+    viscous_friction_nm_s: float = GEAR_VISCOUS_FRICTION_NM_S
+    friction_smoothing_rad_s: float = GEAR_FRICTION_SMOOTHING_RAD_S
     comm_timeout_s: float = 0.05
     ambient_c: float = 30.0
     initial_temperature_c: float | None = None
