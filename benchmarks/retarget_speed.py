@@ -404,6 +404,48 @@ def _fmt_table(recs: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def export_plan(demo_path: str, plan_path: str, out: str, report: str | None, *, robot: str = "franka_allegro",
+                duration: float | None = None, shift: float = 0.0) -> dict:
+    """Workstation step after a GPU row: the row's plan through the pipeline's export (replay,
+    smoothing within the limits, re-simulation, checks) into an episode + report, the same
+    placement as ``prepare``. Returns the report."""
+    from retarget.pipeline import PipelineConfig, prepare, retarget
+    from retarget.placement import Placement
+    from spider_deploy.formats import save_episode
+    from spider_deploy.formats.demo import load_demo
+
+    z = np.load(plan_path, allow_pickle=False)
+    if "format" not in z.files or str(z["format"]) != "spider-bench-plan/1":
+        raise SystemExit(f"{plan_path}: not a benchmark plan file")
+    demo = load_demo(demo_path)
+    cfg = PipelineConfig(robot=robot, duration=duration)
+    placement = None
+    if shift:
+        pl = prepare(demo, cfg).placement
+        placement = Placement(yaw=pl.yaw, x=pl.x, y=pl.y + shift, table_height=pl.table_height,
+                              demo_table_height=pl.demo_table_height, source="manual")
+    outp = retarget(demo, cfg, placement=placement, plan=z["ctrl"],
+                    command=f"retarget_speed.py export --plan {plan_path}")
+    rep_gpu = z["object_pose"]
+    from retarget.feasibility import replay
+
+    here = replay(outp.prepared.problem, z["ctrl"])
+    dev = float(np.abs(here.object_pose[:, :3] - rep_gpu[:, :3]).max()) if rep_gpu.shape == here.object_pose.shape \
+        else float("nan")
+    r = dict(outp.report)
+    r["plan_meta"] = json.loads(str(z["meta"]))
+    r["replay_vs_gpu_host_max_m"] = dev
+    save_episode(outp.episode, out)
+    if report:
+        pathlib.Path(report).write_text(json.dumps(r, indent=1, default=str))
+    m = outp.metrics
+    print(f"episode {out}: strict {m.success_strict}, spider {m.success_spider}, pos mean "
+          f"{100 * m.object_pos_err_mean_m:.1f} cm, final {100 * m.object_pos_err_final_m:.1f} cm, rot mean "
+          f"{m.object_rot_err_mean_rad:.3f} rad, lift ratio {m.lift_ratio:.2f}; plan before export: "
+          f"{r['export'].get('before', {})}; replay here vs the GPU host's: {dev:.2e} m")
+    return r
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -430,7 +472,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     pr.add_argument("--quick", action="store_true", help="tiny sizes: a smoke run of the code path (CPU)")
     pr.add_argument("--json", default=None, help="append each row's record to this JSON-lines file")
     pr.add_argument("--save-dir", default=None, help="write each single-problem row's plan here (<row>.npz)")
+    pe = sub.add_parser("export", help="workstation: a row's saved plan -> episode + report (pipeline export)")
+    pe.add_argument("--demo", required=True)
+    pe.add_argument("--plan", required=True, help="<row>.npz from run --save-dir")
+    pe.add_argument("-o", "--out", required=True)
+    pe.add_argument("--report", default=None)
+    pe.add_argument("--robot", default="franka_allegro")
+    pe.add_argument("--placement-shift", type=float, default=0.0)
     args = ap.parse_args(argv)
+    if args.cmd == "export":
+        export_plan(args.demo, args.plan, args.out, args.report, robot=args.robot, shift=args.placement_shift)
+        return 0
     if args.cmd == "prepare":
         prepare_problem(args.demo, args.out, duration=args.duration, shift=args.placement_shift, robot=args.robot,
                         max_hulls=args.max_hulls, max_hull_vertices=args.max_hull_vertices)

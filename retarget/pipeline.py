@@ -454,7 +454,7 @@ def _obj_err_sim_clock(rep: Replay, problem: RetargetProblem) -> np.ndarray:
 
 def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement | str | pathlib.Path | None = None,
              kinref_path: str | pathlib.Path | None = None, progress: ProgressFn | None = None,
-             command: str = "", kinref=None) -> RetargetOutput:
+             command: str = "", kinref=None, plan: np.ndarray | None = None) -> RetargetOutput:
     """Retarget ``demo`` (:class:`spider_deploy.formats.demo.Demo`) to the robot; see the
     module docstring for the stages. Deterministic for a given config (seed included).
 
@@ -466,6 +466,10 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
         progress: ``progress(kind, payload)`` with kind ``"stage"`` (payload (name, detail))
             or ``"optimizer"`` (a :class:`retarget.optimizer.ProgressEvent`).
         command: the command line, for the provenance record.
+        plan: (N−1, nu) scene controls made elsewhere (e.g. by the physics stage on a GPU
+            machine, ``benchmarks/retarget_speed.py``) in place of the optimization: it is
+            replayed, checked and exported like an optimized plan (``config.optimize`` is
+            then ignored).
     """
     from spider_deploy.formats.episode import Episode
     from spider_deploy.formats.kinref import save_kinref
@@ -504,7 +508,16 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     refinement = {"attempted": False}
     final_rep, final_metrics = ik_rep, ik_metrics
     variations = {"names": [], "values": []}
-    if config.optimize:
+    if plan is not None:
+        plan = np.asarray(plan, dtype=float)
+        want = (problem.n_rows - 1, len(problem.actuator_names))
+        if plan.shape != want or not np.all(np.isfinite(plan)):
+            raise ConfigError(f"retarget: plan must be finite {want} (rows - 1, actuators), got {plan.shape}")
+        _stage(progress, "feasibility")
+        final_rep = replay(problem, plan)
+        final_metrics = _evaluate(final_rep, prep)
+        provenance["plan"] = "given"
+    elif config.optimize:
         _stage(progress, "optimize")
         phys = optimize_physics(problem, PhysicsInputs.from_prepared(prep), opt_cfg, backend=config.backend,
                                 feasibility=config.feasibility, refine=config.refine,
@@ -519,7 +532,7 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     _stage(progress, "export")
     export = {"smoothed": False}
     command = final_rep.ctrl
-    if config.optimize and config.export_limit_fraction > 0:
+    if (config.optimize or plan is not None) and config.export_limit_fraction > 0:
         base = _robot_command(final_rep.ctrl, prep)
         tries, chosen = [], None
         for fc in config.export_cutoff_hz * np.array([1.0, 2.0, 4.0]):
