@@ -192,3 +192,22 @@ def test_physics_inputs_round_trip_a_file_and_name_bad_fields(short_run, tmp_pat
     with pytest.raises(ConfigError, match="vel"):
         PhysicsInputs(inp.control_names, inp.hand_joint_names, bad, inp.torque_limits, inp.table_height,
                       inp.demo_times, inp.demo_object_pose)
+
+
+def test_a_plan_made_elsewhere_exports_like_the_pipelines_own(demo, short_run):
+    """``retarget(plan=...)`` (the GPU benchmark's plans) replays, checks and exports a given
+    plan exactly as the pipeline exports its own optimized plan; a wrong plan is refused."""
+    from spider_deploy.errors import ConfigError
+
+    cfg = PipelineConfig(preset="ci", duration=1.0, seed=3, refine=False)
+    plan = short_run.result.ctrl
+    out = retarget(demo, cfg, plan=plan, kinref=short_run.kinref)
+    assert out.result is None and json.loads(out.episode.provenance)["plan"] == "given"
+    np.testing.assert_allclose(out.episode.q, short_run.episode.q, atol=1e-12)
+    assert out.metrics.object_pos_err_mean_m == pytest.approx(short_run.metrics.object_pos_err_mean_m, abs=1e-12)
+    with pytest.raises(ConfigError, match="plan must be finite"):
+        retarget(demo, cfg, plan=plan[:-1], kinref=short_run.kinref)
+    bad = plan.copy()
+    bad[3, 2] = np.nan
+    with pytest.raises(ConfigError, match="plan must be finite"):
+        retarget(demo, cfg, plan=bad, kinref=short_run.kinref)
