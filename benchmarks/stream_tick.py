@@ -117,6 +117,9 @@ class _IdealHand:
     def release(self) -> None: ...
 
 
+PAUSE_GC = True  # StreamConfig.pause_gc of every run (``--gc on`` leaves the collector running)
+
+
 def _pct(xs) -> dict[str, float]:
     a = np.asarray(xs, dtype=float)
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
@@ -139,7 +142,7 @@ def bench_isolated(seconds: float, tmp: str, clock=time.perf_counter, rerun: boo
 
         log = ExecLogTee(log, ExecutionRerunLogger(name + ".rrd", spec.arm.joint_names + spec.hand.joint_names))
     with log:
-        st = Streamer(spec, arm=arm, hand=hand, config=StreamConfig(install_signal_handlers=False), log=log,
+        st = Streamer(spec, arm=arm, hand=hand, config=StreamConfig(install_signal_handlers=False, pause_gc=PAUSE_GC), log=log,
                       observer=lambda: obj, clock_now=clock, **episode_streamer_args(ep))
         res = st.run()
     out = {"load_avg": load, "ticks": res.ticks, "completed": res.completed, "compute_us": res.compute_us,
@@ -159,7 +162,7 @@ def bench_twin(seconds: float, tmp: str, realtime: bool, rerun: bool = False, ro
     load = os.getloadavg()[0]
     ep = smooth_episode(robot, seconds)
     name = os.path.join(tmp, f"twin_{realtime}_{rerun}")
-    r = dry_run(ep, log_path=name + ".npz", realtime=realtime, config=StreamConfig(install_signal_handlers=False),
+    r = dry_run(ep, log_path=name + ".npz", realtime=realtime, config=StreamConfig(install_signal_handlers=False, pause_gc=PAUSE_GC),
                 rerun=name + ".rrd" if rerun else None)
     rep = r.report()
     keep = ("completed", "stop_reason", "ticks", "overruns", "missed_cycles", "limit_violations", "compute_us",
@@ -177,14 +180,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--robot", default="franka_allegro", help="franka_allegro (Panda) or fr3_allegro (FR3: "
                     "position-dependent velocity limits)")
     ap.add_argument("--skip-realtime", action="store_true")
+    ap.add_argument("--gc", choices=("pause", "on"), default="pause",
+                    help="Python's garbage collector during the runs: paused (the streamer's default) or on")
     ap.add_argument("--skip-twin", action="store_true", help="only the isolated figures")
     ap.add_argument("--no-rerun", action="store_true", help="leave out the runs with the live Rerun recording")
     ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
                     help="run under SCHED_FIFO priority N (as libfranka's RealtimeConfig.kEnforce does; "
                     "needs the privilege; 0 = normal scheduling)")
     args = ap.parse_args(argv)
+    global PAUSE_GC
+    PAUSE_GC = args.gc == "pause"
     out = {"load_avg_1min_before": os.getloadavg()[0], "cpus": os.cpu_count(), "python": sys.version.split()[0],
-           "scheduler": "normal", "robot": args.robot}
+           "scheduler": "normal", "robot": args.robot, "gc": args.gc}
     if args.rt_priority > 0:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))

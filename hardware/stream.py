@@ -48,6 +48,7 @@ signal handlers are to be installed); :meth:`request_stop`, :meth:`pause`,
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import operator
 import signal
@@ -539,6 +540,10 @@ class StreamConfig:
     hand_period_ticks: int = 3  # hand update every 3 ms (333 Hz)
     hand_start_timeout_s: float = 2.0
     install_signal_handlers: bool = True
+    # Python's cyclic garbage collector paused for the run: a collection pass lands on a
+    # random tick and costs 0.1-1 ms there (the loop itself makes no reference cycles: its
+    # arrays are freed by reference counting); collected once the run has ended
+    pause_gc: bool = True
 
     def __post_init__(self) -> None:
         if not (0 < self.speed <= 2.0):
@@ -764,9 +769,17 @@ class Streamer:
         :class:`~hardware.franka.types.FrankaError`).
         """
         old_handlers = self._install_signals()
+        gc_paused = self.config.pause_gc and gc.isenabled()
+        if gc_paused:
+            gc.collect()
+            gc.freeze()  # what exists now is never scanned during the run
+            gc.disable()
         try:
             return self._run()
         finally:
+            if gc_paused:
+                gc.enable()
+                gc.unfreeze()
             for sig, h in old_handlers:
                 signal.signal(sig, h)
 

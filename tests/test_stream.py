@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -285,3 +286,29 @@ def test_hand_monitor_bounds_the_deviation_from_the_planned_shortfall(tmp_path):
                   settle_s=0.05).report()
     assert rep["completed"], rep["faults"]
     assert rep["hand_track_err_max_rad"] < 0.3
+
+
+def test_garbage_collector_is_paused_during_the_run_and_restored(monkeypatch):
+    """StreamConfig.pause_gc: no collector pass lands on a control tick; afterwards the
+    collector runs again; ``pause_gc=False`` leaves it alone."""
+    import gc
+
+    from hardware import stream as S
+
+    ep = synthetic_episode(duration=0.6, arm_amp=(0.05,) * 7, hand_amp=0.1, model_identity="project")
+    during = []
+    orig = S.Streamer.__init__
+
+    def init(self, *a, **kw):
+        kw["hooks"] = [lambda s, t: during.append(gc.isenabled())]
+        orig(self, *a, **kw)
+
+    monkeypatch.setattr(S.Streamer, "__init__", init)
+    assert gc.isenabled()
+    rep = dry_run(ep, log_path=None, config=CFG, start_arm_q=np.asarray(ep.q[0, :7]), settle_s=0.05).report()
+    assert rep["completed"] and during and not any(during)
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+    during.clear()
+    rep = dry_run(ep, log_path=None, config=dataclasses.replace(CFG, pause_gc=False),
+                  start_arm_q=np.asarray(ep.q[0, :7]), settle_s=0.05).report()
+    assert rep["completed"] and during and all(during)
