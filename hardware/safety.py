@@ -19,7 +19,11 @@ violation (it does not stop at the first):
   velocity limit);
 * ``table_clearance``: fingertip sites and the flange above the table plane (with the
   clearances), by forward kinematics of the robot model at every sample;
-* ``workspace``: those sites inside the workspace box (robot base frame).
+* ``workspace``: those sites inside the workspace box (robot base frame);
+* ``contact_load``: the force the plan's contacts put on the robot (the episode's
+  ``contact_wrench``, summed over links), low-pass filtered like the robot's external-wrench
+  estimate, within ``contact_force_fraction`` of the arm's Cartesian collision-reflex
+  thresholds: above them the real robot stops itself mid-grasp (``cartesian_reflex``).
 
 Each :class:`Violation` names the check, the joint or site, the worst value, its time, the
 limit and how many samples violate. The CLI prints them and exits 2.
@@ -89,8 +93,20 @@ class PreflightConfig:
     workspace_max: tuple[float, float, float] = (1.0, 0.85, 1.3)
     hand_period_s: float = 0.003
     check_model_identity: bool = True
+    # the arm's Cartesian reflex thresholds (force x, y, z [N]); None: the driver's defaults
+    # (hardware.franka.driver.FrankaArmConfig.upper_force_thresholds)
+    contact_force_limit_n: tuple[float, float, float] | None = None
+    contact_force_fraction: float = 1.0
+    contact_force_filter_s: float = 0.005  # time constant of the robot's estimate (as the twin's)
 
     def __post_init__(self) -> None:
+        if not 0 < self.contact_force_fraction <= 1:
+            raise ConfigError(f"PreflightConfig.contact_force_fraction {self.contact_force_fraction} must be in (0, 1]")
+        if self.contact_force_limit_n is not None and (len(self.contact_force_limit_n) != 3
+                                                       or not all(v > 0 for v in self.contact_force_limit_n)):
+            raise ConfigError(f"PreflightConfig.contact_force_limit_n {self.contact_force_limit_n} must be 3 values > 0")
+        if not self.contact_force_filter_s >= 0:
+            raise ConfigError(f"PreflightConfig.contact_force_filter_s {self.contact_force_filter_s} must be >= 0")
         if not 0 < self.speed <= 2:
             raise ConfigError(f"PreflightConfig.speed {self.speed} must be in (0, 2]")
         if not 0 < self.limit_fraction <= 1:
@@ -118,7 +134,8 @@ class Violation:
             return f"{self.check}: {self.subject}: {self.detail}"
         when = "" if self.t is None else f" at t={self.t:.3f} s"
         extra = "" if self.count <= 1 else f" ({self.count} samples from t={self.first_t:.3f} s)"
-        what = {"table_clearance": "height above the table", "workspace": "position"}.get(self.check, self.check)
+        what = {"table_clearance": "height above the table", "workspace": "position",
+                "contact_load": "on the robot"}.get(self.check, self.check)
         rel = "below" if self.check == "table_clearance" else "exceeds"
         return (f"{self.subject} {what} {self.value:.6g} {self.unit} {rel} limit {self.limit:.6g} {self.unit}"
                 f"{when}{extra}{(' — ' + self.detail) if self.detail else ''}")
@@ -306,8 +323,35 @@ def preflight(
         V += _cartesian_checks(episode, robot, q, times, cfg, fk_model)
     except ConfigError as err:
         V.append(Violation("table_clearance", "model", None, None, "", None, detail=str(err)))
+    if robot.arm is not None:
+        checks.append("contact_load")
+        V += _contact_load(episode, times, cfg)
     summary["violations"] = len(V)
     return PreflightReport(not V, V, checks, summary)
+
+
+def _contact_load(episode: Any, times: np.ndarray, cfg: PreflightConfig) -> list[Violation]:
+    """The plan's contact force on the robot (−Σ_links wrench on the object), filtered by a
+    first-order low-pass with ``cfg.contact_force_filter_s`` at the episode's samples, per
+    axis against the reflex thresholds."""
+    if cfg.contact_force_limit_n is None:
+        from hardware.franka.driver import FrankaArmConfig
+
+        limit = np.asarray(FrankaArmConfig().upper_force_thresholds[:3], dtype=float)
+    else:
+        limit = np.asarray(cfg.contact_force_limit_n, dtype=float)
+    from spider_deploy.trajectory import contact_force_on_robot
+
+    w = np.asarray(episode.contact_wrench, dtype=float)
+    if w.size == 0:
+        return []
+    force = contact_force_on_robot(w, float(episode.dt), cfg.contact_force_filter_s)
+    lim = np.broadcast_to(limit * cfg.contact_force_fraction, force.shape)
+    out = _grouped("contact_load", ["force x", "force y", "force z"], force, lim, np.abs(force) > lim, times, "N")
+    for v in out:
+        v.detail = ("the plan's contacts push the robot this hard (filtered like the robot's external-wrench "
+                    "estimate): the arm's Cartesian collision reflex would stop it here")
+    return out
 
 
 def _cartesian_checks(episode: Any, robot: RobotSpec, q: np.ndarray, times: np.ndarray,

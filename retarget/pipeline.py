@@ -562,6 +562,15 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     report = _report(prep, config, final_metrics, ik_metrics, feas, result, refinement, timings, wall, sim_steps,
                      t_opt)
     report["export"] = _json_safe(export)
+    # the push of the plan's contacts on the robot as its collision reflex sees it (the
+    # pre-flight's contact_load check compares it with the arm's Cartesian thresholds)
+    from spider_deploy.trajectory import contact_force_on_robot
+
+    f = np.abs(contact_force_on_robot(final_rep.contact_wrench, problem.dt))
+    k = f.argmax(axis=0)
+    report["contact_load"] = {"peak_n": [round(float(f[k[i], i]), 3) for i in range(3)],
+                              "t_s": [round(float(final_rep.times[k[i]] - final_rep.times[0]), 3) for i in range(3)],
+                              "filter_s": 0.005, "axes": ["x", "y", "z"]}
     ident = model_identity(robot_mjspec(config.robot))
     from spider_deploy.formats import ModelIdentity
 

@@ -18,7 +18,34 @@ import numpy as np
 
 from spider_deploy.errors import ConfigError
 
-__all__ = ["SmoothReport", "cubic_spline", "gaussian_smooth", "smooth_within_limits"]
+__all__ = ["SmoothReport", "contact_force_on_robot", "cubic_spline", "first_order_lowpass", "gaussian_smooth",
+           "smooth_within_limits"]
+
+
+def first_order_lowpass(x: np.ndarray, dt: float, tau: float) -> np.ndarray:
+    """``x`` (N, ...) sampled every ``dt`` [s] through y_k = y_{k-1} + a (x_k − y_{k-1}),
+    a = 1 − exp(−dt/τ), y_0 = x_0 (τ ≤ 0 returns a copy)."""
+    x = np.asarray(x, dtype=float)
+    if tau <= 0 or x.shape[0] < 2:
+        return x.copy()
+    a = 1.0 - np.exp(-dt / tau)
+    y = np.empty_like(x)
+    acc = x[0].copy()
+    for k in range(x.shape[0]):
+        acc += a * (x[k] - acc)
+        y[k] = acc
+    return y
+
+
+def contact_force_on_robot(contact_wrench: np.ndarray, dt: float, filter_s: float = 0.005) -> np.ndarray:
+    """The force (N, 3) [N] the object's contacts put on the robot, from an episode's
+    ``contact_wrench`` (N, L, 6: the wrench each robot link applies ON the object), low-pass
+    filtered with ``filter_s`` like the Franka's external-wrench estimate (the quantity its
+    Cartesian collision reflex compares with its thresholds)."""
+    w = np.asarray(contact_wrench, dtype=float)
+    if w.ndim != 3 or w.shape[2] != 6:
+        raise ConfigError(f"contact_force_on_robot: contact_wrench must be (N, L, 6), got {w.shape}")
+    return first_order_lowpass(-w[:, :, :3].sum(axis=1), dt, filter_s)
 
 
 def gaussian_smooth(x: np.ndarray, sigma_rows: float) -> np.ndarray:

@@ -36,6 +36,8 @@ def test_short_retarget_writes_a_valid_episode_and_report(short_run, tmp_path):
               "object_pos_err_final_m", "lift_ratio"):
         assert k in r["ik_only"], k
     assert r["robot"] == "franka_allegro" and r["backend"] == "cpu" and r["preset"] == "ci"
+    # the approach touches nothing: no contact load on the robot
+    assert r["contact_load"]["axes"] == ["x", "y", "z"] and max(r["contact_load"]["peak_n"]) < 1.0
     assert r["frames"] == 31 and r["sim_steps"] > 0 and r["wall_s"] > 0
     # the object rests during the first second: both trajectories keep it in place
     assert r["object_pos_err_mean_m"] < 0.01 and r["ik_only"]["object_pos_err_mean_m"] < 0.01

@@ -169,3 +169,31 @@ def test_hand_targets_on_their_stop_pass_unless_a_hand_margin_is_asked(fk_model)
     assert "position" not in _kinds(_check(ep2, fk_model, smoothing_s=0.0))
     rep = _check(ep2, fk_model, smoothing_s=0.0, hand_position_margin_rad=0.02)
     assert any(v.check == "position" and v.subject == "joint index_j1" for v in rep.violations)
+
+
+def test_planned_contact_load_above_the_reflex_threshold_is_refused(fk_model):
+    """A plan whose contacts push the robot harder than its Cartesian reflex threshold
+    would stop mid-grasp on the real arm: refused, naming the axis, the force and the limit;
+    a short spike is judged after the robot's own 5 ms estimate filter."""
+    from hardware.franka.driver import FrankaArmConfig
+
+    ep = synthetic_episode(duration=1.0)
+    w = np.zeros((len(ep.times), 2, 6))
+    w[:, 0, 2] = -3.0  # a light object held: 3 N on the robot
+    rep = _check(dataclasses.replace(ep, contact_links=("palm", "thumb_tip"), contact_wrench=w), fk_model)
+    assert rep.ok and "contact_load" in rep.checks, rep.to_text()
+    w[40:60, 1, 2] = -25.0  # the thumb presses the object down: the robot feels +25 N more in z
+    rep = _check(dataclasses.replace(ep, contact_links=("palm", "thumb_tip"), contact_wrench=w), fk_model)
+    (v,) = [v for v in rep.violations if v.check == "contact_load"]
+    assert v.subject == "force z" and v.limit == pytest.approx(FrankaArmConfig().upper_force_thresholds[2])
+    assert v.value == pytest.approx(28.0, abs=0.1) and 0.4 <= v.t <= 0.6 and v.count >= 15
+    assert "force z on the robot 28" in v.message() and "reflex" in v.message()
+    spike = np.zeros_like(w)
+    spike[50, 0, 2] = -30.0  # one 10 ms sample: the filtered estimate sees 26 N
+    rep = _check(dataclasses.replace(ep, contact_links=("palm", "thumb_tip"), contact_wrench=spike), fk_model)
+    assert "contact_load" in _kinds(rep)
+    rep = _check(dataclasses.replace(ep, contact_links=("palm", "thumb_tip"), contact_wrench=spike), fk_model,
+                 contact_force_limit_n=(40.0, 40.0, 40.0))
+    assert rep.ok
+    with pytest.raises(ConfigError, match="contact_force_fraction"):
+        PreflightConfig(contact_force_fraction=1.5)
