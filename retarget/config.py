@@ -143,7 +143,10 @@ class CostWeights:
     it — is added to the step cost (a touch sensor over the table top). A position servo
     pushes such contacts with its full gain at no cost to tracking, and on the robot they
     end in a collision reflex (Franka's default Cartesian threshold is 20 N); 0.005 makes
-    20 N cost as much as 10 cm of object error.
+    20 N cost as much as 10 cm of object error. Beyond ``table_force_limit`` [N] each
+    newton costs ``table_force_over`` [1/N] more: the push on the object comes back on the
+    robot, and the Franka's Cartesian collision reflex (20 N by default) stops a plan that
+    presses harder than that mid-grasp (the pre-flight's ``contact_load`` check).
     """
 
     obj_pos: float = 1.0
@@ -156,10 +159,12 @@ class CostWeights:
     velocity: float = 1e-4
     contact_tip: float = 0.0
     table_force: float = 0.005
+    table_force_over: float = 0.1
+    table_force_limit: float = 10.0
 
     def __post_init__(self) -> None:
         _nonneg(self, "obj_pos", "obj_rot", "palm_pos", "palm_rot", "finger_joint", "arm_joint",
-                "wrist_joint", "velocity", "contact_tip", "table_force")
+                "wrist_joint", "velocity", "contact_tip", "table_force", "table_force_over", "table_force_limit")
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,8 @@ demo has in contact at row h, ``w_ct (R_obj⁻¹ (p_tip − p_obj) − p̂_tip,o
 
 Optional (``CostWeights.table_force``): ``+ w_tf · max(0, F_table − m_obj g)``, the
 normal force on the table top beyond the object's resting weight (the robot pressing on
-the table or pressing the object into it).
+the table or pressing the object into it), ``+ w_over · max(0, F_table − m_obj g − F_lim)``
+above ``CostWeights.table_force_limit`` (a push the arm's collision reflex would stop).
 
 Shapes: leading batch dimensions ``(...)`` then ``H`` steps, e.g. ``(B, H, 3)``.
 """
@@ -171,8 +172,10 @@ def step_costs(
         dq = joint_vel - window.joint_vel[rows]
         vsq = np.sum(dv * dv, axis=-1) + np.sum(dw * dw, axis=-1) + np.sum(dq * dq, axis=-1)
         cost = cost + weights.velocity * np.sqrt(vsq)
-    if table_force is not None and weights.table_force > 0:
-        cost = cost + weights.table_force * np.maximum(table_force - table_force_allow, 0.0)
+    if table_force is not None and (weights.table_force > 0 or weights.table_force_over > 0):
+        press = np.maximum(table_force - table_force_allow, 0.0)
+        cost = cost + weights.table_force * press + weights.table_force_over * np.maximum(
+            press - weights.table_force_limit, 0.0)
     nj = max(dj.shape[-1], 1)
     return StepErrors(
         cost=cost,

@@ -248,6 +248,7 @@ class RetargetOutput:
     ik_only_metrics: TrackingMetrics
     metrics: TrackingMetrics
     feasibility: FeasibilityReport
+    plan: np.ndarray | None = None  # (N-1, nu) scene controls before the export (optimized or given)
 
 
 def truncate_demo(demo, duration: float):
@@ -528,6 +529,7 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
         sim_steps, t_opt = phys.sim_steps, phys.optimize_s
         variations = result.variation_set.to_dict()
         timings["optimize_s"] = t_opt
+    plan_out = final_rep.ctrl.copy() if (config.optimize or plan is not None) else None
     t0 = time.perf_counter()
     _stage(progress, "export")
     export = {"smoothed": False}
@@ -591,7 +593,7 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     timings["export_s"] = time.perf_counter() - t0
     return RetargetOutput(episode=episode, report=report, kinref=kinref, prepared=prep, result=result,
                           ik_only=ik_rep, final=final_rep, ik_only_metrics=ik_metrics, metrics=final_metrics,
-                          feasibility=feas)
+                          feasibility=feas, plan=plan_out)
 
 
 def _control_limits(prep: Prepared) -> dict:

@@ -271,9 +271,11 @@ def test_table_force_term_counts_pressing_beyond_the_objects_weight():
         mujoco.mj_step(rm.model, d)
     assert d.sensordata[rm.table_force_adr] == pytest.approx(0.981, rel=0.05)
     # pushing the box into the table costs, holding above it does not
-    off = C.replace(cfg, cost=C.replace(cfg.cost, table_force=0.0))
+    off = C.replace(cfg, cost=C.replace(cfg.cost, table_force=0.0, table_force_over=0.0))
+    lin = C.replace(cfg, cost=C.replace(cfg.cost, table_force_over=0.0))
+    low = C.replace(cfg, cost=C.replace(cfg.cost, table_force_limit=1.0))  # hinge from 1 N beyond the weight
     costs = {}
-    for name, c in (("on", cfg), ("off", off)):
+    for name, c in (("on", cfg), ("off", off), ("lin", lin), ("low", low)):
         with CpuBackend(p, c) as be:
             be.reset(p.initial_state)
             be.set_tick(p.window(0, be.horizon))
@@ -283,3 +285,6 @@ def test_table_force_term_counts_pressing_beyond_the_objects_weight():
     extra = costs["on"] - costs["off"]
     assert abs(extra[0]) < 0.005 * 0.2  # the hand hovers: the box settling, < 0.2 N on average
     assert extra[1] > 0.005 * 5.0  # > 5 N beyond the weight, on average over the window
+    # the hinge above table_force_limit: a 5 N push costs 0.1/N over a 1 N limit
+    hinge = costs["low"] - costs["lin"]
+    assert abs(hinge[0]) < 0.1 * 0.2 and hinge[1] > 0.1 * 3.0  # hover: only the settling transient

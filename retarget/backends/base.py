@@ -246,7 +246,7 @@ def build_rollout_model(problem: RetargetProblem, cost: CostWeights, guidance: G
                         objtype=site, objname=tip)
     base_m = problem.model
     table_gid = mujoco.mj_name2id(base_m, mujoco.mjtObj.mjOBJ_GEOM, TABLE_GEOM)
-    touch = cost.table_force > 0 and table_gid >= 0 and int(base_m.geom_bodyid[table_gid]) == 0
+    touch = (cost.table_force > 0 or cost.table_force_over > 0) and table_gid >= 0 and int(base_m.geom_bodyid[table_gid]) == 0
     if touch:
         # a touch sensor zone over the table top (the table is a world geom: contacts of the
         # world body inside the zone are the table's)

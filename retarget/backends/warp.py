@@ -389,7 +389,8 @@ class WarpBatch:
         w = self.cfg.cost
         self._contact_tip = float(getattr(w, "contact_tip", 0.0))
         self._weights = wp.array([w.obj_pos, w.obj_rot, w.palm_pos, w.palm_rot, w.velocity, self._contact_tip,
-                                  float(getattr(w, "table_force", 0.0))], dtype=f)
+                                  float(getattr(w, "table_force", 0.0)), float(getattr(w, "table_force_over", 0.0)),
+                                  float(getattr(w, "table_force_limit", 0.0))], dtype=f)
         tips = self._groups[0].problem.tip_site_names
         self._tip_sites = wp.array(np.array([mujoco.mj_name2id(self._mjm, mujoco.mjtObj.mjOBJ_SITE, t)
                                              for t in tips], dtype=np.int32), dtype=int)

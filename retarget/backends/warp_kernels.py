@@ -329,7 +329,7 @@ def cost_step(
     (the window's last row gets it in ``cost_finish``, after a forward pass).
 
     ``weights`` = (w_obj_pos, w_obj_rot, w_palm_pos, w_palm_rot, w_velocity, w_contact_tip,
-    w_table_force);
+    w_table_force, w_table_force_over, table_force_limit);
     reference arrays are (G, H, ·) (``tip_pos_obj`` (G, H, 3 n_tips)); ``valid`` (G, H);
     ``inv_nvalid`` (G,) = 1 / max(sum valid, 1).
     ``pending[w]`` = (squared weighted object + joint error, squared velocity error) of
@@ -342,7 +342,7 @@ def cost_step(
                     weights, xpos, xquat, obj_body, tip_sites, tip_pos_obj, tip_gate, pending, cost, terms)
         if tf_adr >= 0:
             press = wp.max(sensordata[w, tf_adr] - tf_allow, 0.0)
-            cost[w] += valid[g, h - 1] * inv_nvalid[g] * weights[6] * press
+            cost[w] += valid[g, h - 1] * inv_nvalid[g] * (weights[6] * press + weights[7] * wp.max(press - weights[8], 0.0))
     vw = valid[g, h] * inv_nvalid[g]
     # object pose and twist (free joint: pos, quat; qvel: world linear, local angular)
     p = wp.vec3(qpos[w, obj_qadr], qpos[w, obj_qadr + 1], qpos[w, obj_qadr + 2])
@@ -410,7 +410,7 @@ def cost_finish(
                 weights, xpos, xquat, obj_body, tip_sites, tip_pos_obj, tip_gate, pending, cost, terms)
     if tf_adr >= 0:
         press = wp.max(sensordata[w, tf_adr] - tf_allow, 0.0)
-        cost[w] += valid[g, last] * inv_nvalid[g] * weights[6] * press
+        cost[w] += valid[g, last] * inv_nvalid[g] * (weights[6] * press + weights[7] * wp.max(press - weights[8], 0.0))
     bits = overflow[w] & overflow_mask
     if bits != 0:
         wp.atomic_or(flag, 0, bits)
