@@ -117,16 +117,13 @@ class _IdealHand:
     def release(self) -> None: ...
 
 
-PAUSE_GC = True  # StreamConfig.pause_gc of every run (``--gc on`` leaves the collector running)
-
-
 def _pct(xs) -> dict[str, float]:
     a = np.asarray(xs, dtype=float)
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
 def bench_isolated(seconds: float, tmp: str, clock=time.perf_counter, rerun: bool = False,
-                   robot: str = "franka_allegro") -> dict:
+                   robot: str = "franka_allegro", pause_gc: bool = True) -> dict:
     load = os.getloadavg()[0]
     spec = get_robot_spec(robot)
     ep = smooth_episode(spec.name, seconds)
@@ -142,7 +139,7 @@ def bench_isolated(seconds: float, tmp: str, clock=time.perf_counter, rerun: boo
 
         log = ExecLogTee(log, ExecutionRerunLogger(name + ".rrd", spec.arm.joint_names + spec.hand.joint_names))
     with log:
-        st = Streamer(spec, arm=arm, hand=hand, config=StreamConfig(install_signal_handlers=False, pause_gc=PAUSE_GC), log=log,
+        st = Streamer(spec, arm=arm, hand=hand, config=StreamConfig(install_signal_handlers=False, pause_gc=pause_gc), log=log,
                       observer=lambda: obj, clock_now=clock, **episode_streamer_args(ep))
         res = st.run()
     out = {"load_avg": load, "ticks": res.ticks, "completed": res.completed, "compute_us": res.compute_us,
@@ -158,11 +155,12 @@ def _rerun_counters(st) -> dict:
     return {k: d[k] for k in keep if k in d}
 
 
-def bench_twin(seconds: float, tmp: str, realtime: bool, rerun: bool = False, robot: str = "franka_allegro") -> dict:
+def bench_twin(seconds: float, tmp: str, realtime: bool, rerun: bool = False, robot: str = "franka_allegro",
+               pause_gc: bool = True) -> dict:
     load = os.getloadavg()[0]
     ep = smooth_episode(robot, seconds)
     name = os.path.join(tmp, f"twin_{realtime}_{rerun}")
-    r = dry_run(ep, log_path=name + ".npz", realtime=realtime, config=StreamConfig(install_signal_handlers=False, pause_gc=PAUSE_GC),
+    r = dry_run(ep, log_path=name + ".npz", realtime=realtime, config=StreamConfig(install_signal_handlers=False, pause_gc=pause_gc),
                 rerun=name + ".rrd" if rerun else None)
     rep = r.report()
     keep = ("completed", "stop_reason", "ticks", "overruns", "missed_cycles", "limit_violations", "compute_us",
@@ -188,8 +186,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="run under SCHED_FIFO priority N (as libfranka's RealtimeConfig.kEnforce does; "
                     "needs the privilege; 0 = normal scheduling)")
     args = ap.parse_args(argv)
-    global PAUSE_GC
-    PAUSE_GC = args.gc == "pause"
+    run_kw = {"robot": args.robot, "pause_gc": args.gc == "pause"}
     out = {"load_avg_1min_before": os.getloadavg()[0], "cpus": os.cpu_count(), "python": sys.version.split()[0],
            "scheduler": "normal", "robot": args.robot, "gc": args.gc}
     if args.rt_priority > 0:
@@ -200,20 +197,20 @@ def main(argv: list[str] | None = None) -> int:
             out["scheduler"] = f"normal (SCHED_FIFO refused: {err})"
     variants = (False,) if args.no_rerun else (False, True)
     with tempfile.TemporaryDirectory() as tmp:
-        bench_isolated(min(args.seconds, 0.5), tmp, robot=args.robot)  # warm-up (imports, first calls)
+        bench_isolated(min(args.seconds, 0.5), tmp, **run_kw)  # warm-up (imports, first calls)
         for rr_on in variants:
             sfx = "_rerun" if rr_on else ""
-            out["isolated" + sfx] = bench_isolated(args.seconds, tmp, rerun=rr_on, robot=args.robot)
+            out["isolated" + sfx] = bench_isolated(args.seconds, tmp, rerun=rr_on, **run_kw)
             # CPU time of the thread per tick: what the streamer costs, without the time other
             # processes of a shared machine take the core away (wall time above includes that)
             out["isolated" + sfx + "_cpu"] = bench_isolated(args.seconds, tmp, clock=time.thread_time, rerun=rr_on,
-                                                            robot=args.robot)
+                                                            **run_kw)
         if not args.skip_twin:
             for rr_on in variants:
                 sfx = "_rerun" if rr_on else ""
-                out["lockstep" + sfx] = bench_twin(args.seconds, tmp, realtime=False, rerun=rr_on, robot=args.robot)
+                out["lockstep" + sfx] = bench_twin(args.seconds, tmp, realtime=False, rerun=rr_on, **run_kw)
                 if not args.skip_realtime:
-                    out["realtime" + sfx] = bench_twin(args.seconds, tmp, realtime=True, rerun=rr_on, robot=args.robot)
+                    out["realtime" + sfx] = bench_twin(args.seconds, tmp, realtime=True, rerun=rr_on, **run_kw)
     out["load_avg_1min_after"] = os.getloadavg()[0]
     text = json.dumps(out, indent=2)
     print(text)

@@ -58,6 +58,7 @@ import numpy as np
 
 from spider_deploy.errors import ConfigError
 from spider_deploy.robots.spec import RobotSpec
+from spider_deploy.trajectory import WRENCH_ESTIMATE_FILTER_S
 
 __all__ = [
     "FAULT_KINDS",
@@ -97,7 +98,7 @@ class PreflightConfig:
     # (hardware.franka.driver.FrankaArmConfig.upper_force_thresholds)
     contact_force_limit_n: tuple[float, float, float] | None = None
     contact_force_fraction: float = 1.0
-    contact_force_filter_s: float = 0.005  # time constant of the robot's estimate (as the twin's)
+    contact_force_filter_s: float = WRENCH_ESTIMATE_FILTER_S  # the robot's estimate (as the twin's)
 
     def __post_init__(self) -> None:
         if not 0 < self.contact_force_fraction <= 1:

@@ -38,9 +38,15 @@ from retarget.problem import RetargetProblem, SimState
 from spider_deploy.config import replace as cfg_replace
 from spider_deploy.errors import ConfigError, FormatError
 
-__all__ = ["PhysicsInputs", "PhysicsOutcome", "optimize_physics", "score", "state_at", "sub_problem"]
+__all__ = ["PhysicsInputs", "PhysicsOutcome", "ctrl_range", "optimize_physics", "score", "state_at", "sub_problem"]
 
 _LIMIT_KEYS = ("lower", "upper", "vel", "acc", "jerk")
+
+
+def ctrl_range(m: mujoco.MjModel, names) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) ctrlrange of the actuators ``names`` of ``m``."""
+    aid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in names]
+    return m.actuator_ctrlrange[aid, 0], m.actuator_ctrlrange[aid, 1]
 
 
 @dataclass(frozen=True, eq=False)
@@ -93,8 +99,7 @@ class PhysicsInputs:
         if tuple(kin.names) != tuple(kin.spec.joint_names):
             raise ConfigError(f"control order {kin.names} is not the spec's joint order {kin.spec.joint_names}")
         lim = kin.spec.limits()
-        aid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in kin.names]
-        lo, hi = m.actuator_ctrlrange[aid, 0], m.actuator_ctrlrange[aid, 1]
+        lo, hi = ctrl_range(m, kin.names)
         limits = {"lower": np.maximum(lim["lower"], lo), "upper": np.minimum(lim["upper"], hi),
                   "vel": lim["vel"], "acc": lim["acc"], "jerk": lim["jerk"]}
         dr = prep.demo_robot

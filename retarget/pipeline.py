@@ -65,7 +65,7 @@ from retarget.kinematic import (
     human_palm_length,
 )
 from retarget.mesh import MeshSDF, convex_decomposition
-from retarget.physics_stage import PhysicsInputs, optimize_physics, score
+from retarget.physics_stage import PhysicsInputs, ctrl_range, optimize_physics, score
 from retarget.placement import (
     Placement,
     PlacementConfig,
@@ -389,7 +389,7 @@ def prepare(demo, config: PipelineConfig, *, placement: Placement | str | pathli
         q0[[model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in kin.names]] = ref.q[0]
         oa = model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, OBJECT_JOINT)]
         q0[oa:oa + 7] = pose0
-        st0 = SimState.from_qpos(model, q0, ctrl=np.clip(ref.q[0], *_ctrlrange(model, kin.names)))
+        st0 = SimState.from_qpos(model, q0, ctrl=np.clip(ref.q[0], *ctrl_range(model, kin.names)))
     problem = build_problem(model, scene.spec, ref, kin, object_body=OBJECT_BODY, object_joint=OBJECT_JOINT,
                             contact_points_obj=pts_site, contact_flags=ref.contact_flags, name=demo.object_name,
                             initial_state=st0)
@@ -436,11 +436,6 @@ def _placement_of_kinref(kinref, demo) -> Placement:
         table = float(pl[2] + demo.table_height)
     return Placement(yaw=yaw, x=float(pl[0]), y=float(pl[1]), table_height=table,
                      demo_table_height=float(demo.table_height), source="file")
-
-
-def _ctrlrange(m: mujoco.MjModel, names) -> tuple[np.ndarray, np.ndarray]:
-    aid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in names]
-    return m.actuator_ctrlrange[aid, 0], m.actuator_ctrlrange[aid, 1]
 
 
 def _evaluate(rep: Replay, prep: Prepared) -> TrackingMetrics:
@@ -503,6 +498,7 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     ik_metrics = _evaluate(ik_rep, prep)
     timings["ik_only_s"] = time.perf_counter() - t0
 
+    inputs = PhysicsInputs.from_prepared(prep)
     result = None
     sim_steps = 0
     t_opt = 0.0
@@ -520,7 +516,7 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
         provenance["plan"] = "given"
     elif config.optimize:
         _stage(progress, "optimize")
-        phys = optimize_physics(problem, PhysicsInputs.from_prepared(prep), opt_cfg, backend=config.backend,
+        phys = optimize_physics(problem, inputs, opt_cfg, backend=config.backend,
                                 feasibility=config.feasibility, refine=config.refine,
                                 refine_guidance=config.refine_guidance, refine_budget_s=config.refine_budget_s,
                                 started=t_start, progress=progress)
@@ -536,21 +532,23 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     command = final_rep.ctrl
     if (config.optimize or plan is not None) and config.export_limit_fraction > 0:
         base = _robot_command(final_rep.ctrl, prep)
-        tries, chosen = [], None
+        clr = inputs.clearance(problem.model, problem.tip_site_names)
+        tries, cands = [], []
         for fc in config.export_cutoff_hz * np.array([1.0, 2.0, 4.0]):
-            cmd, srep, n_clear = _limit_controls(base, prep, config, cutoff_hz=float(fc))
+            cmd, srep, n_clear = _limit_controls(base, problem.dt, inputs, clr, config, float(fc))
             rep_s = replay(problem, _sim_controls(cmd, prep))
             m_s = _evaluate(rep_s, prep)
             tries.append({"cutoff_hz": float(fc), "within_limits": bool(srep.ok), "score": score(m_s),
                           "success_strict": bool(m_s.success_strict)})
-            cand = (cmd, srep, n_clear, rep_s, m_s, float(fc))
-            if chosen is None or (srep.ok and (not chosen[1].ok or score(m_s) < score(chosen[4]))):
-                chosen = cand
+            cands.append((cmd, srep, n_clear, rep_s, m_s, float(fc)))
             # the least smoothing that is needed: stop at the first cutoff whose re-simulation
             # keeps the optimized plan's strict success (the first one when there was none)
             if srep.ok and (m_s.success_strict or not final_metrics.success_strict):
-                chosen = cand
+                chosen = cands[-1]
                 break
+        else:  # none kept it: the best within the limits (else the default cutoff's)
+            ok = [c for c in cands if c[1].ok]
+            chosen = min(ok, key=lambda c: score(c[4])) if ok else cands[0]
         cmd, srep, n_clear, rep_s, m_s, fc = chosen
         export = {"smoothed": True, "before": final_metrics.to_dict(), "after": m_s.to_dict(),
                   "cutoff_hz": fc, "tries": tries,
@@ -558,7 +556,7 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
                   "arm_lead_s": {n: round(float(t), 4) for n, t in zip(*_arm_lead(prep), strict=True)}}
         final_rep, final_metrics, command = rep_s, m_s, cmd
     tau = inverse_dynamics(prep.kin, *_smooth_derivatives(final_rep.q, problem.dt), final_rep.link_forces)
-    feas = check_feasibility(final_rep, problem, _torque_limits(prep), _obj_err_sim_clock(final_rep, problem),
+    feas = check_feasibility(final_rep, problem, inputs.torque_limits, _obj_err_sim_clock(final_rep, problem),
                              config.feasibility, tau_rnea=tau)
     wall = time.perf_counter() - t_start
     report = _report(prep, config, final_metrics, ik_metrics, feas, result, refinement, timings, wall, sim_steps,
@@ -566,13 +564,13 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     report["export"] = _json_safe(export)
     # the push of the plan's contacts on the robot as its collision reflex sees it (the
     # pre-flight's contact_load check compares it with the arm's Cartesian thresholds)
-    from spider_deploy.trajectory import contact_force_on_robot
+    from spider_deploy.trajectory import WRENCH_ESTIMATE_FILTER_S, contact_force_on_robot
 
     f = np.abs(contact_force_on_robot(final_rep.contact_wrench, problem.dt))
     k = f.argmax(axis=0)
     report["contact_load"] = {"peak_n": [round(float(f[k[i], i]), 3) for i in range(3)],
                               "t_s": [round(float(final_rep.times[k[i]] - final_rep.times[0]), 3) for i in range(3)],
-                              "filter_s": 0.005, "axes": ["x", "y", "z"]}
+                              "filter_s": WRENCH_ESTIMATE_FILTER_S, "axes": ["x", "y", "z"]}
     ident = model_identity(robot_mjspec(config.robot))
     from spider_deploy.formats import ModelIdentity
 
@@ -594,15 +592,6 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     return RetargetOutput(episode=episode, report=report, kinref=kinref, prepared=prep, result=result,
                           ik_only=ik_rep, final=final_rep, ik_only_metrics=ik_metrics, metrics=final_metrics,
                           feasibility=feas, plan=plan_out)
-
-
-def _control_limits(prep: Prepared) -> dict:
-    """Joint limits in the control order, the position range narrowed to the ctrlrange."""
-    return PhysicsInputs.from_prepared(prep).control_limits
-
-
-def _clearance(prep: Prepared):
-    return PhysicsInputs.from_prepared(prep).clearance(prep.problem.model, prep.problem.tip_site_names)
 
 
 def _arm_lead(prep: Prepared) -> tuple[list[str], np.ndarray]:
@@ -656,22 +645,21 @@ def _sim_controls(command: np.ndarray, prep: Prepared) -> np.ndarray:
     qc = out[:, cols].copy()
     u = qc.copy()
     u[:-1] = (qc[1:] - a * qc[:-1]) / (1.0 - a)
-    lo, hi = _ctrlrange(prep.problem.model, names)
+    lo, hi = ctrl_range(prep.problem.model, names)
     out[:, cols] = np.clip(u, lo, hi)
     return out
 
 
-def _limit_controls(ctrl: np.ndarray, prep: Prepared, config: PipelineConfig, cutoff_hz: float | None = None):
+def _limit_controls(ctrl: np.ndarray, dt: float, inputs: PhysicsInputs, clearance, config: PipelineConfig,
+                    cutoff_hz: float):
     """The optimized controls (rows, nu) for export: table clearance, smoothing to within
-    the joint limits' fraction (at rest at both ends; ``cutoff_hz`` default
-    ``config.export_cutoff_hz``), clearance again."""
+    the joint limits' fraction (at rest at both ends) with ``cutoff_hz``, clearance again."""
     from spider_deploy.trajectory import smooth_within_limits
 
-    clr = _clearance(prep)
-    ctrl, n1 = clr.project(ctrl)
-    x, rep = smooth_within_limits(ctrl, prep.problem.dt, **_control_limits(prep), fraction=config.export_limit_fraction,
-                                  cutoff_hz=cutoff_hz or config.export_cutoff_hz, rest_s=config.export_rest_s)
-    x, n2 = clr.project(x)
+    ctrl, n1 = clearance.project(ctrl)
+    x, rep = smooth_within_limits(ctrl, dt, **inputs.control_limits, fraction=config.export_limit_fraction,
+                                  cutoff_hz=cutoff_hz, rest_s=config.export_rest_s)
+    x, n2 = clearance.project(x)
     return x, rep, n1 + n2
 
 
@@ -685,10 +673,6 @@ def _smooth_derivatives(q: np.ndarray, dt: float, sigma: float = 2.0) -> tuple[n
     qd = np.gradient(qs, dt, axis=0)
     qdd = np.gradient(qd, dt, axis=0)
     return qs, qd, qdd
-
-
-def _torque_limits(prep: Prepared) -> np.ndarray:
-    return prep.kin.spec.limits()["torque"]
 
 
 def _json_safe(obj):

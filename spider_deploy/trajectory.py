@@ -18,8 +18,12 @@ import numpy as np
 
 from spider_deploy.errors import ConfigError
 
-__all__ = ["SmoothReport", "contact_force_on_robot", "cubic_spline", "first_order_lowpass", "gaussian_smooth",
+__all__ = ["WRENCH_ESTIMATE_FILTER_S", "SmoothReport", "contact_force_on_robot", "cubic_spline", "first_order_lowpass", "gaussian_smooth",
            "smooth_within_limits"]
+
+
+#: [s] time constant of the Franka's external-wrench estimate as the twin models it
+WRENCH_ESTIMATE_FILTER_S = 0.005
 
 
 def first_order_lowpass(x: np.ndarray, dt: float, tau: float) -> np.ndarray:
@@ -37,7 +41,8 @@ def first_order_lowpass(x: np.ndarray, dt: float, tau: float) -> np.ndarray:
     return y
 
 
-def contact_force_on_robot(contact_wrench: np.ndarray, dt: float, filter_s: float = 0.005) -> np.ndarray:
+def contact_force_on_robot(contact_wrench: np.ndarray, dt: float,
+                           filter_s: float = WRENCH_ESTIMATE_FILTER_S) -> np.ndarray:
     """The force (N, 3) [N] the object's contacts put on the robot, from an episode's
     ``contact_wrench`` (N, L, 6: the wrench each robot link applies ON the object), low-pass
     filtered with ``filter_s`` like the Franka's external-wrench estimate (the quantity its

@@ -68,12 +68,13 @@ from hardware.franka.types import (
     RobotState,
 )
 from hardware.twin.twin import Twin
+from spider_deploy.trajectory import WRENCH_ESTIMATE_FILTER_S
 
 __all__ = ["MISSED_CYCLES_LIMIT", "START_POSE_TOLERANCE", "TwinActiveControl", "TwinFrankaServer"]
 
 MISSED_CYCLES_LIMIT = 20  # consecutive missed cycles → communication_constraints_violation
 START_POSE_TOLERANCE = 1e-6  # [rad] first command vs. commanded pose q_c
-EXT_TORQUE_FILTER_S = 0.005  # [s] time constant of the external torque / wrench estimate
+EXT_TORQUE_FILTER_S = WRENCH_ESTIMATE_FILTER_S  # [s] time constant of the external torque / wrench estimate
 
 DEFAULT_TORQUE_THRESHOLDS = (20.0, 20.0, 18.0, 18.0, 16.0, 14.0, 12.0)  # [N·m] libfranka example
 DEFAULT_FORCE_THRESHOLDS = (20.0, 20.0, 20.0, 25.0, 25.0, 25.0)  # [N, N·m] libfranka example
