@@ -284,6 +284,20 @@ class JointFilter:
     Status codes: :data:`FILTER_WORKING`, :data:`FILTER_FINISHED`, :data:`FILTER_ERROR`
     (ruckig refused the input), :data:`FILTER_LIMIT`.
 
+    Tracking (``set_fraction(..., synchronized=False)``, the playback): every update asks
+    ruckig for a profile that reaches the target state (the reference at the time of the
+    output) in no less than one period, all joints arriving together
+    (``minimum_duration = dt``, time synchronization). A reference within the limits is
+    then reproduced exactly: from a state on the reference, the reference's own next
+    period is such a profile. Ruckig's default (each joint on its own, as fast as it can)
+    reaches a close target before the period ends and extrapolates past it, so the filter
+    runs ahead of the reference; and from that state, where the reference's acceleration
+    changes sign, the time-optimal profile to its (p, v, a) can be a long detour (a blocked
+    interval of durations): on the default demo's episode it left a reference well within
+    the limits by 20 mrad (arm, panda_joint2) and 0.22 rad (hand), which moved the grasped
+    box off the plan. Synchronized moves (homing, holds) keep the straight-line (phase)
+    synchronization without a minimum duration.
+
     The per-update work on targets is done on Python floats (ruckig takes and returns
     lists): for 7 or 16 joints one pass over floats costs a fraction of the dozens of
     small-array numpy calls it replaces. The state is kept as lists (:attr:`q_list`);
@@ -332,7 +346,12 @@ class JointFilter:
         self.inp.max_velocity = self._vl
         self.inp.max_acceleration = self._al
         self.inp.max_jerk = self.jerk.tolist()
-        self.inp.synchronization = ruckig.Synchronization.Phase if synchronized else ruckig.Synchronization.No
+        if synchronized:
+            self.inp.synchronization = ruckig.Synchronization.Phase
+            self.inp.minimum_duration = None
+        else:  # tracking: reach the reference's state at the output time (class docstring)
+            self.inp.synchronization = ruckig.Synchronization.Time
+            self.inp.minimum_duration = self.dt
 
     def reset(self, q: np.ndarray, dq: np.ndarray | None = None, ddq: np.ndarray | None = None) -> None:
         """Set the filter state (the state the robot is commanded at)."""
