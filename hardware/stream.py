@@ -271,6 +271,13 @@ class SplineTrack:
 #: 1 µrad is far below any joint's resolution.
 _RANGE_TOL = 1e-6
 
+#: How close a target must be to the filter's constant-jerk prediction to be passed
+#: through without ruckig (:meth:`JointFilter._reachable`): position [rad], velocity
+#: [rad/s]. A target on one cubic piece of the spline matches to ~1e-15; 1e-9 rad is
+#: ruckig's own landing accuracy on a target.
+_DIRECT_POS_TOL = 1e-9
+_DIRECT_VEL_TOL = 1e-7
+
 
 class JointFilter:
     """Ruckig online filter over ``n`` joints at period ``dt``, positions kept in range.
@@ -345,7 +352,9 @@ class JointFilter:
         self._inv2a = (0.5 / self.acc).tolist()
         self.inp.max_velocity = self._vl
         self.inp.max_acceleration = self._al
-        self.inp.max_jerk = self.jerk.tolist()
+        self._jl = self.jerk.tolist()
+        self.inp.max_jerk = self._jl
+        self._tracking = not synchronized
         if synchronized:
             self.inp.synchronization = ruckig.Synchronization.Phase
             self.inp.minimum_duration = None
@@ -409,6 +418,7 @@ class JointFilter:
         no copies)."""
         vel, nvel = self._vel_limits()
         lo, hi, acc, nacc, inv2a, q, dq = self._lo, self._hi, self._al, self._nal, self._inv2a, self._ql, self._dql
+        direct = self._tracking and self._mode == "pos"  # the target may be passed through
         for i in range(self.n):
             x = tp[i]
             d = dq[i]
@@ -419,14 +429,19 @@ class JointFilter:
                 y = tv[i]
                 if y > vel[i]:
                     tv[i] = vel[i]
+                    direct = False
                 elif y < nvel[i]:
                     tv[i] = nvel[i]
+                    direct = False
                 y = ta[i]
                 if y > acc[i]:
                     ta[i] = acc[i]
+                    direct = False
                 elif y < nacc[i]:
                     ta[i] = nacc[i]
+                    direct = False
                 continue
+            direct = False
             if x < l_ or stop < l_:
                 tp[i] = l_
             elif x > h_ or stop > h_:
@@ -436,6 +451,15 @@ class JointFilter:
             tv[i] = 0.0
             ta[i] = 0.0
         inp = self.inp
+        if direct and self._reachable(tp, tv, ta, vel):
+            # the target is the end of one constant-jerk period within every limit: ruckig
+            # (time synchronization, minimum duration one period) would return it; skip it
+            self._ql, self._dql, self._ddql = tp, tv, ta
+            self._ddq_out = False
+            inp.current_position = tp
+            inp.current_velocity = tv
+            inp.current_acceleration = ta
+            return FILTER_WORKING
         if self._mode != "pos":
             inp.control_interface = ruckig.ControlInterface.Position
             self._mode = "pos"
@@ -443,6 +467,39 @@ class JointFilter:
         inp.target_velocity = tv
         inp.target_acceleration = ta
         return self._update()
+
+    def _reachable(self, tp: list[float], tv: list[float], ta: list[float], vel: list[float]) -> bool:
+        """Whether the (in-range, clamped) target state is reached from the filter's state in
+        one period by a constant jerk within the jerk limit, the velocity staying within
+        ``vel`` on the way (the acceleration is linear: its ends are within the limit). A
+        target at rest (a hold, the end of the episode) is left to ruckig, whose result
+        says when it is reached.
+
+        The constant-jerk prediction must match the target's position to
+        :data:`_DIRECT_POS_TOL` and its velocity to :data:`_DIRECT_VEL_TOL` — a target on one
+        cubic piece of the streamer's spline does to round-off; one across a knot of the
+        spline falls back to ruckig."""
+        if not (any(tv) or any(ta)):
+            return False  # a target at rest: ruckig says when it is reached (FILTER_FINISHED)
+        dt = self.dt
+        a0l = self.out.new_acceleration if self._ddq_out else self._ddql
+        q, dq, jl = self._ql, self._dql, self._jl
+        for i in range(self.n):
+            a0 = a0l[i]
+            a1 = ta[i]
+            j = (a1 - a0) / dt
+            if abs(j) > jl[i]:
+                return False
+            v0 = dq[i]
+            if abs(v0 + 0.5 * dt * (a0 + a1) - tv[i]) > _DIRECT_VEL_TOL:
+                return False
+            if abs(q[i] + dt * (v0 + dt * (2.0 * a0 + a1) / 6.0) - tp[i]) > _DIRECT_POS_TOL:
+                return False
+            if a0 * a1 < 0.0:  # the velocity turns inside the period: its extreme
+                ve = v0 - 0.5 * a0 * a0 / j
+                if abs(ve) > vel[i]:
+                    return False
+        return True
 
     def brake(self) -> int:
         """One update of a stop: velocity interface, target velocity and acceleration zero."""

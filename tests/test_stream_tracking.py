@@ -132,3 +132,41 @@ def test_dry_run_sends_the_episode_unchanged(tmp_path):
     sent = play[np.rint(np.asarray(L.t)[play] / ARM_DT).astype(int) % cfg.hand_period_ticks == 0]
     err_hand = np.abs(np.asarray(L.hand_q_cmd)[sent] - hand.sample(t_ep[sent])[0]).max()
     assert err_hand < 1e-4, f"the hand targets left the episode by {err_hand:.2e} rad"
+
+
+def test_pass_through_matches_ruckig(monkeypatch):
+    """A target one constant-jerk period away within the limits is passed through without
+    ruckig (the tick's largest cost); the output is what ruckig gives, and a target that
+    is not (beyond the acceleration limit, across the spline's knots) still goes to ruckig."""
+    lim = PANDA.as_arrays()
+    calls = {"n": 0}
+    orig = JointFilter._update
+
+    def counting(self):
+        calls["n"] += 1
+        return orig(self)
+
+    monkeypatch.setattr(JointFilter, "_update", counting)
+    ref = _reference(7, PANDA.home, 0.03, 1)
+
+    def make():
+        return JointFilter(7, ARM_DT, lim["lower"], lim["upper"], lim["vel"], lim["acc"], lim["jerk"], margin=0.01)
+
+    out, want = _track(make(), ref, ARM_DT)
+    n_ticks, n_ruckig = len(out), calls["n"]
+    # the spline is C2: a tick across one of its knots is a constant jerk within 1e-9 rad
+    # too, so only the first update (the filter not yet in position mode) needs ruckig
+    assert n_ruckig <= 2, f"{n_ruckig} of {n_ticks} ticks needed ruckig"
+    monkeypatch.setattr(JointFilter, "_reachable", lambda self, *a: False)
+    out_r, _ = _track(make(), ref, ARM_DT)
+    assert np.abs(out - out_r).max() < 1e-8
+    assert np.abs(out - want).max() < 1e-6
+    # beyond the limits: never passed through
+    monkeypatch.undo()
+    monkeypatch.setattr(JointFilter, "_update", counting)
+    calls["n"] = 0
+    fast = _reference(7, PANDA.home, 0.05, 0, freqs=(4.0,))
+    out_f, want_f = _track(make(), fast, ARM_DT)
+    assert calls["n"] > 0.2 * len(out_f)
+    assert np.abs(out_f - want_f).max() > 0.005
+    _within(out_f, ARM_DT, lim, 0.9)
