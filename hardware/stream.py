@@ -64,6 +64,7 @@ import ruckig
 from hardware.franka.driver import ARM_OK, FrankaArm
 from hardware.franka.limits import JointMotionChecker
 from spider_deploy.errors import ConfigError, DriverError, SafetyError
+from spider_deploy.formats.execlog import PAUSE_EVENT, RESUME_EVENT, run_speed
 from spider_deploy.robots.spec import RobotSpec
 
 __all__ = [
@@ -928,6 +929,7 @@ class Streamer:
         err_ticks = cfg.track_err_ticks
         budget, streak = cfg.compute_budget_s, cfg.overrun_streak
         speed, ramp = cfg.speed, ARM_DT / cfg.pause_ramp_s
+        was_paused = False
         af, hf = self.arm_filter, self.hand_filter
         arm_track = self.arm_track
         arm_t0, arm_dur = arm_track.t0, arm_track.duration
@@ -982,6 +984,9 @@ class Streamer:
             arm_ph = ph  # the phase the arm filter ran in this tick (a hand fault below may stop)
             if ph == _PLAY or ph == _FINISH:
                 rate = self.rate
+                if self._paused is not was_paused:  # the log says when the playback time bends
+                    was_paused = self._paused
+                    self.event("info", "stream", PAUSE_EVENT if was_paused else RESUME_EVENT)
                 if self._paused:
                     if rate > 0.0:
                         rate = self.rate = max(0.0, rate - ramp)
@@ -1275,7 +1280,8 @@ def _open_log(log_path: str, header: Any, *, overwrite: bool, rerun: Any, rerun_
     rl = ExecutionRerunLogger(rerun, names, **rerun_options)
     try:
         if episode is not None:
-            rl.set_reference(np.asarray(episode.times), np.asarray(episode.object_pose))
+            rl.set_reference(np.asarray(episode.times), np.asarray(episode.object_pose),
+                             speed=run_speed(header))
         writer = ExecLogWriter(log_path, header, overwrite=overwrite)
     except BaseException:
         rl.close()

@@ -170,3 +170,53 @@ def test_pass_through_matches_ruckig(monkeypatch):
     assert calls["n"] > 0.2 * len(out_f)
     assert np.abs(out_f - want_f).max() > 0.005
     _within(out_f, ARM_DT, lim, 0.9)
+
+
+def test_log_dates_the_playback(tmp_path, monkeypatch):
+    """The log's ticks map to the episode's time line — the start pose while homing, the
+    playback at its speed after the ``phase play`` event, unknown after a pause (logged as
+    an event, its ramp is not) — so the twin object is compared with the episode's object
+    where the playback was, not at the log's clock (which includes homing)."""
+    from spider_deploy.formats.execlog import PAUSE_EVENT, PLAY_EVENT, RESUME_EVENT, playback_times
+
+    t = np.array([0.0, 1.0, 2.0, 3.0, 4.0])
+    np.testing.assert_allclose(playback_times(t, 0.5, None, 1.0), 0.5)
+    np.testing.assert_allclose(playback_times(t, 0.0, 2.0, 0.5), [0.0, 0.0, 0.0, 0.5, 1.0])
+    te = playback_times(t, 0.0, 1.0, 1.0, t_pause=3.0)
+    np.testing.assert_allclose(te[:3], [0.0, 0.0, 1.0])
+    assert np.isnan(te[3:]).all()
+
+    ep = synthetic_episode(duration=0.8, arm_amp=(0.05,) * 7, hand_amp=0.1, model_identity="project")
+    cfg = StreamConfig(install_signal_handlers=False, speed=0.5)
+    log = tmp_path / "dated.npz"
+
+    def pause_late(st, t_play):  # pause 0.3 s into the playback, resume 0.2 s later
+        if abs(t_play - 0.3) < 0.5 * ARM_DT:
+            st.pause()
+        elif abs(t_play - 0.5) < 0.5 * ARM_DT:
+            st.resume()
+
+    from hardware import stream as S
+
+    orig = S.Streamer.__init__
+
+    def with_hook(self, *a, **kw):
+        kw["hooks"] = list(kw.get("hooks", ())) + [pause_late]
+        orig(self, *a, **kw)
+
+    monkeypatch.setattr(S.Streamer, "__init__", with_hook)
+    rep = dry_run(ep, log_path=str(log), config=cfg, start_arm_q=np.asarray(ep.q[0, :7]), settle_s=0.05).report()
+    assert rep["completed"]
+    L = load_execlog(log)
+    texts = [(e[0], e[3]) for e in L.events if e[2] == "stream"]
+    t_play = next(t for t, x in texts if x == PLAY_EVENT)
+    t_pause = next(t for t, x in texts if x == PAUSE_EVENT)
+    assert any(x == RESUME_EVENT and t > t_pause for t, x in texts)
+    assert t_play > 0.1  # homing took time: log time and episode time differ
+    te = L.episode_times(float(ep.times[0]))
+    lt = np.asarray(L.t)
+    before = lt < t_play
+    assert before.any() and np.all(te[before] == ep.times[0])
+    mid = (lt >= t_play) & (lt < t_pause)
+    np.testing.assert_allclose(te[mid], ep.times[0] + 0.5 * (lt[mid] - t_play), atol=1e-12)
+    assert np.isnan(te[lt >= t_pause]).all()

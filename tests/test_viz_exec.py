@@ -50,6 +50,7 @@ def test_push_from_control_thread_all_logged(tmp_path):
     lg.set_reference(obj_ref_t, obj_ref)
 
     def control():
+        lg.event(t[0], "info", "phase play", source="stream")  # the playback starts at once (dates the ticks)
         for k in range(n):
             pose = np.array([0.3, 0.0, 0.05 + 0.1 * t[k], 1, 0, 0, 0])  # reference + 0 (z = 0.05 + 0.1 t)
             lg.push(t[k], qc[k], qm[k], wall=1.7e9 + t[k], object_pose=pose, compute_s=2e-4,
@@ -65,7 +66,7 @@ def test_push_from_control_thread_all_logged(tmp_path):
     th.join()
     stats = lg.close()
     assert (stats.pushed, stats.logged, stats.dropped, stats.decimated) == (n, n, 0, 0)
-    assert stats.events == 2 and stats.events_dropped == 0 and stats.batches >= 1
+    assert stats.events == 3 and stats.events_dropped == 0 and stats.batches >= 1
     s = read_rrd(path)
     assert s.application_id == "spider-deploy-execution" and s.has_blueprint
     assert {"episode_time", "wall_clock"} <= s.timelines
@@ -93,7 +94,7 @@ def test_push_from_control_thread_all_logged(tmp_path):
     _, lv = read_column(path, "events/safety", "TextLog:level", "episode_time")
     assert lv == [["WARN"]]
     _, lv = read_column(path, "events/stream", "TextLog:level", "episode_time")
-    assert lv == [["CRITICAL"]]
+    assert lv == [["INFO"], ["CRITICAL"]]
     _, summary = read_column(path, "events/logger", "TextLog:text", "episode_time")
     assert f"{n} ticks pushed, {n} logged, 0 dropped" in summary[0][0]
 

@@ -51,6 +51,7 @@ key                   shape      meaning
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import pathlib
 import queue
@@ -80,12 +81,17 @@ from spider_deploy.formats.episode import canonical_json
 __all__ = [
     "EVENT_LEVELS",
     "EXECLOG_FORMAT",
+    "PAUSE_EVENT",
+    "PLAY_EVENT",
+    "RESUME_EVENT",
     "EXEC_MODES",
     "ExecLog",
     "ExecLogHeader",
     "ExecLogWriter",
     "load_execlog",
+    "playback_times",
     "recover_execlog",
+    "run_speed",
 ]
 
 EXECLOG_FORMAT = "spider-deploy/execlog/1"
@@ -95,8 +101,38 @@ EVENT_LEVELS = ("debug", "info", "warning", "error", "fault")
 EXEC_MODES = ("dry-run", "play")
 PathLike = str | os.PathLike
 _CHUNK_RE = re.compile(r"^chunk_(\d{6})\.npz$")
+
+#: Event texts of the streamer (source ``stream``) that fix the playback's time line: the
+#: start of the playback, and a pause / resume of it (the rate ramps to 0 / back to 1).
+PLAY_EVENT = "phase play"
+PAUSE_EVENT = "pause"
+RESUME_EVENT = "resume"
 _ROW_FIELDS = ("t", "arm_q_cmd", "arm_q_meas", "hand_q_cmd", "hand_q_meas", "object_pose_twin",
                "compute_s", "overrun")
+
+
+def playback_times(t: np.ndarray, t0: float, t_play: float | None, speed: float,
+                   t_pause: float | None = None) -> np.ndarray:
+    """Episode time [s] at the log times ``t`` (N,) [s] of a playback that started at log
+    time ``t_play`` (None: it never did) at ``speed``, the episode starting at ``t0``:
+    ``t0`` before the playback, ``t0 + speed (t - t_play)`` during it; NaN from the first
+    pause on (``t_pause``: the rate ramp is not in the log, so the time is not known)."""
+    t = np.asarray(t, dtype=np.float64)
+    out = np.full(t.shape, float(t0))
+    if t_play is not None:
+        on = t >= t_play
+        out[on] = t0 + speed * (t[on] - t_play)
+    if t_pause is not None:
+        out[t >= t_pause] = np.nan
+    return out
+
+
+def run_speed(header: ExecLogHeader) -> float:
+    """The playback speed of the run ``header`` describes (its streamer config's ``speed``)."""
+    try:
+        return float(json.loads(header.config).get("speed", 1.0))
+    except (ValueError, TypeError, AttributeError) as err:
+        raise FormatError(f"ExecLogHeader: field 'config' is not a JSON object with a numeric speed: {err}") from err
 
 
 def parts_dir(path: PathLike) -> pathlib.Path:
@@ -245,6 +281,14 @@ class ExecLog:
         """All events as ``(t, level, source, text)``, in the order they were logged."""
         return [(float(t), lv, s, x) for t, lv, s, x in
                 zip(self.event_t, self.event_level, self.event_source, self.event_text, strict=True)]
+
+    def episode_times(self, t0: float = 0.0) -> np.ndarray:
+        """(N,) the episode time [s] of every tick (:func:`playback_times`; the episode
+        starting at ``t0``): from the streamer's playback-start and pause events and the
+        run's speed (the header's config)."""
+        t_play = next((e[0] for e in self.events if e[2] == "stream" and e[3] == PLAY_EVENT), None)
+        t_pause = next((e[0] for e in self.events if e[2] == "stream" and e[3] == PAUSE_EVENT), None)
+        return playback_times(self.t, t0, t_play, run_speed(self.header), t_pause)
 
     @property
     def faults(self) -> list[tuple[float, str, str, str]]:

@@ -42,6 +42,7 @@ import rerun as rr
 
 from spider_deploy import geometry as geo
 from spider_deploy.errors import ConfigError, FormatError, SpiderDeployError
+from spider_deploy.formats.execlog import PAUSE_EVENT, PLAY_EVENT, playback_times, run_speed
 from spider_deploy.viz.quat import wxyz_to_xyzw
 from spider_deploy.viz.rr_util import (
     EVENTS,
@@ -103,6 +104,9 @@ class _Writer:
         self.yield_gil = yield_gil
         self.ref_t: np.ndarray | None = None
         self.ref_obj: np.ndarray | None = None
+        self.speed = 1.0
+        self.play_t: float | None = None  # log time of the playback's start (its event)
+        self.pause_t: float | None = None  # log time of its first pause
         self.overruns = 0
         for n, p in zip(self.joint_names, self.joint_paths, strict=True):
             rec.log(p, rr.SeriesLines(names=[f"{n} cmd", f"{n} meas"]), static=True)
@@ -130,8 +134,9 @@ class _Writer:
         if self.yield_gil:
             time.sleep(0)  # let the control thread take the GIL between entities
 
-    def set_reference(self, times: np.ndarray, object_pose: np.ndarray | None) -> None:
+    def set_reference(self, times: np.ndarray, object_pose: np.ndarray | None, speed: float = 1.0) -> None:
         self.ref_t = np.asarray(times, dtype=np.float64)
+        self.speed = float(speed)
         self.ref_obj = None if object_pose is None else np.asarray(object_pose, dtype=np.float64)
         if self.ref_obj is not None:
             if self.ref_obj.shape != (self.ref_t.shape[0], 7):
@@ -176,12 +181,18 @@ class _Writer:
                 self._send("world/twin/object", oidx, rr.Transform3D.columns(
                     translation=o[:, :3], quaternion=wxyz_to_xyzw(o[:, 3:], name="twin object pose")))
                 if self.ref_obj is not None and self.ref_t is not None:
-                    tq = np.clip(t[sel_obj], self.ref_t[0], self.ref_t[-1])
-                    ref = geo.interpolate_poses(self.ref_t, self.ref_obj, tq)
-                    self._send("plots/object/pos_err", oidx, rr.Scalars.columns(
-                        scalars=np.linalg.norm(o[:, :3] - ref[:, :3], axis=1)))
-                    self._send("plots/object/rot_err", oidx, rr.Scalars.columns(
-                        scalars=geo.quat_angle(o[:, 3:], ref[:, 3:])))
+                    # the episode's object where the playback was (events: start, pause)
+                    te = playback_times(t[sel_obj], float(self.ref_t[0]), self.play_t, self.speed, self.pause_t)
+                    ok = np.isfinite(te)
+                    if ok.any():
+                        tq = np.clip(te[ok], self.ref_t[0], self.ref_t[-1])
+                        ref = geo.interpolate_poses(self.ref_t, self.ref_obj, tq)
+                        eidx = [time_column(TIMELINE_EPISODE, t[sel_obj][ok]),
+                                time_column(TIMELINE_WALL, wall[sel_obj][ok], "timestamp")]
+                        self._send("plots/object/pos_err", eidx, rr.Scalars.columns(
+                            scalars=np.linalg.norm(o[ok, :3] - ref[:, :3], axis=1)))
+                        self._send("plots/object/rot_err", eidx, rr.Scalars.columns(
+                            scalars=geo.quat_angle(o[ok, 3:], ref[:, 3:])))
         if self.scene is not None and sel.size:
             have_obj = obj is not None and bool(np.all(np.isfinite(obj[sel])))
             free = {self.object_body: obj[sel]} if (have_obj and self.object_body) else None
@@ -195,6 +206,11 @@ class _Writer:
         by_src: dict[str, list] = collections.defaultdict(list)
         for e in ev:
             by_src[e[3]].append(e)
+            if e[3] == "stream":  # the playback's time line (before the ticks that follow)
+                if e[4] == PLAY_EVENT and self.play_t is None:
+                    self.play_t = float(e[0])
+                elif e[4] == PAUSE_EVENT and self.pause_t is None:
+                    self.pause_t = float(e[0])
         for src, rows in by_src.items():
             rows.sort(key=lambda r: r[0])
             path = EVENTS if not src else f"{EVENTS}/{entity_name(src)}"
@@ -386,10 +402,11 @@ class ExecutionRerunLogger:
         """One received CAN frame at time ``t`` [s] (same clock as ``push``). Any thread."""
         self._can.append((t, arbitration_id))
 
-    def set_reference(self, times: np.ndarray, object_pose: np.ndarray | None = None) -> None:
+    def set_reference(self, times: np.ndarray, object_pose: np.ndarray | None = None, speed: float = 1.0) -> None:
         """The episode's object track (N, 7) at ``times`` (N,) [s]: drawn, and the twin
-        object's error is measured against it. Call before the loop starts."""
-        self._writer.set_reference(times, object_pose)
+        object's error is measured against it, at the episode time the playback (``speed``,
+        dated by the streamer's events) had reached. Call before the loop starts."""
+        self._writer.set_reference(times, object_pose, speed)
 
     # --- worker ----------------------------------------------------------------------------
 
@@ -415,6 +432,13 @@ class ExecutionRerunLogger:
 
     def _drain(self) -> None:
         t0 = time.perf_counter()
+        # events first: the playback's start event dates the ticks that follow it
+        with self._ev_lock:
+            ev = list(self._events)
+            self._events.clear()
+        if ev:
+            self._writer.write_events(ev)
+            self._events_logged += len(ev)
         b = self._take()
         if b is not None and b[0].size:
             ks, t, wall, qc, qm, obj, comp, ovr = b
@@ -423,12 +447,6 @@ class ExecutionRerunLogger:
                                      pose_stride=self._pose_stride, tick_index=ks)
             self._logged += int(ks.size)
             self._last_t, self._last_wall = float(t[-1]), float(wall[-1])
-        with self._ev_lock:
-            ev = list(self._events)
-            self._events.clear()
-        if ev:
-            self._writer.write_events(ev)
-            self._events_logged += len(ev)
         can = []
         while self._can:
             can.append(self._can.popleft())
@@ -618,15 +636,15 @@ def log_execlog(rec: rr.RecordingStream, log, *, model=None, object_body: str | 
         object_body = free_body_name(model)
     w = _Writer(rec, names, model=model, object_body=object_body, yield_gil=False)
     if episode is not None:
-        w.set_reference(episode.times, episode.object_pose)
+        w.set_reference(episode.times, episode.object_pose, speed=run_speed(h))
     rate = 1.0 / h.tick_dt
     stride = max(1, int(round(rate / 30.0)))
-    w.write_ticks(t, wall, qc, qm, obj=log.object_pose_twin, compute=np.asarray(log.compute_s, dtype=np.float64),
-                  overrun=np.asarray(log.overrun, dtype=bool), pose_stride=stride)
     rows = [(float(et), float(h.start_wall_time + et - t[0]), _level(lv), src, text)
             for et, lv, src, text in log.events]
-    if rows:
+    if rows:  # first: the playback's events date the ticks
         w.write_events(rows)
+    w.write_ticks(t, wall, qc, qm, obj=log.object_pose_twin, compute=np.asarray(log.compute_s, dtype=np.float64),
+                  overrun=np.asarray(log.overrun, dtype=bool), pose_stride=stride)
     info = _info_markdown(h, ticks=f"{log.n_ticks} ticks at {rate:g} Hz, {t[-1] - t[0]:.2f} s, "
                           f"complete: {log.complete}")
     rec.log("info/execution", rr.TextDocument(info, media_type=rr.MediaType.MARKDOWN), static=True)

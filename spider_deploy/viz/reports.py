@@ -191,8 +191,13 @@ def _object_panel(ax, t, pos_err, rot_err, title: str) -> None:
     ax2 = ax.twinx()
     ax2.plot(t, np.degrees(rot_err), color="tab:red", label="rotation [deg]")
     ax2.set_ylabel("rotation error [deg]", color="tab:red")
-    ax.set_title(f"{title}: mean {np.mean(pos_err) * 1e3:.1f} mm / {np.degrees(np.mean(rot_err)):.1f} deg, "
-                 f"max {np.max(pos_err) * 1e3:.1f} mm / {np.degrees(np.max(rot_err)):.1f} deg", fontsize=9)
+    pe, re_ = np.asarray(pos_err, dtype=float), np.asarray(rot_err, dtype=float)
+    if not np.isfinite(pe).any():
+        ax.set_title(f"{title}: no comparable samples", fontsize=9)
+        ax.grid(alpha=0.3)
+        return
+    ax.set_title(f"{title}: mean {np.nanmean(pe) * 1e3:.1f} mm / {np.degrees(np.nanmean(re_)):.1f} deg, "
+                 f"max {np.nanmax(pe) * 1e3:.1f} mm / {np.degrees(np.nanmax(re_)):.1f} deg", fontsize=9)
     ax.grid(alpha=0.3)
 
 
@@ -340,11 +345,18 @@ def execlog_figure(path: str | Path, log, episode=None, *, title: str | None = N
     qm = np.concatenate([np.asarray(log.arm_q_meas).reshape(n, -1), np.asarray(log.hand_q_meas)], axis=1)
     pe = re = None
     if episode is not None and log.object_pose_twin is not None:
+        # the episode's object where the playback was at each tick (its start pose while
+        # homing, its end pose after it; unknown after a pause)
         et = np.asarray(episode.times)
-        ref = geo.interpolate_poses(et, episode.object_pose, np.clip(log.t, et[0], et[-1]))
+        te = log.episode_times(float(et[0]))
+        ok = np.isfinite(te)
         o = np.asarray(log.object_pose_twin)
-        pe = np.linalg.norm(o[:, :3] - ref[:, :3], axis=1)
-        re = geo.quat_angle(o[:, 3:], ref[:, 3:])
+        pe = np.full(n, np.nan)
+        re = np.full(n, np.nan)
+        if ok.any():
+            ref = geo.interpolate_poses(et, episode.object_pose, np.clip(te[ok], et[0], et[-1]))
+            pe[ok] = np.linalg.norm(o[ok, :3] - ref[:, :3], axis=1)
+            re[ok] = geo.quat_angle(o[ok, 3:], ref[:, 3:])
     return execution_figure(path, t=log.t, joint_names=names, q_cmd=qc, q_meas=qm, object_pos_err=pe,
                             object_rot_err=re, compute_s=log.compute_s, overrun=log.overrun, tick_dt=h.tick_dt,
                             title=title or f"{h.mode}: {h.robot_name} ({n} ticks, {len(log.faults)} faults)")
