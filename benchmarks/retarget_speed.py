@@ -181,11 +181,21 @@ def prepare_problem(demo_path: str, out: str, *, duration: float | None, shift: 
 
 
 class _Timed:
-    """Wraps a backend and times its rollouts (the optimizer's view is unchanged)."""
+    """Wraps a backend and times its rollouts (the optimizer's view is unchanged).
 
-    def __init__(self, be) -> None:
+    ``progress``: a JSON-lines file that gets one line per rollout (row, optimizer pass — 0
+    the first, 1 the refinement —, iteration within the pass, rollout seconds, seconds since
+    the row started), flushed at once — what a run cut by its machine's time limit still
+    leaves behind."""
+
+    def __init__(self, be, progress: str | None = None, row: str = "", t0: float | None = None,
+                 stage: int = 0) -> None:
         self._be = be
         self.rollout_s: list[float] = []
+        self._progress = progress
+        self._row = row
+        self._stage = stage
+        self._t0 = time.perf_counter() if t0 is None else t0
 
     def __getattr__(self, name):
         return getattr(self._be, name)
@@ -193,7 +203,13 @@ class _Timed:
     def rollout(self, *a, **kw):
         t0 = time.perf_counter()
         r = self._be.rollout(*a, **kw)
-        self.rollout_s.append(time.perf_counter() - t0)
+        t1 = time.perf_counter()
+        self.rollout_s.append(t1 - t0)
+        if self._progress is not None:
+            with open(self._progress, "a") as f:
+                nworld = int(self._be.n_samples * self._be.n_variations)
+                f.write(json.dumps({"row": self._row, "pass": self._stage, "iteration": len(self.rollout_s),
+                                    "rollout_s": t1 - t0, "since_start_s": t1 - self._t0, "nworld": nworld}) + "\n")
         return r
 
 
@@ -246,7 +262,8 @@ def _physics_kwargs(meta: dict) -> dict:
 
 
 def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, quick: bool = False,
-            raw_from: str = "start", metas: Sequence[dict] | None = None, save_dir: str | None = None) -> dict:
+            raw_from: str = "start", metas: Sequence[dict] | None = None, save_dir: str | None = None,
+            progress: str | None = None) -> dict:
     """Run one table row (see the module docstring); returns its record.
 
     Single-problem rows run the pipeline's physics stage
@@ -261,6 +278,7 @@ def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, q
     from retarget.backends.warp import WarpBackend, buffer_sizes, retarget_batch
     from retarget.optimizer import optimize
 
+    t_row = time.perf_counter()
     S, V, iters, batch = ROWS[name]
     over = {}
     if quick:  # CPU smoke run of the code path: tiny batch, short horizon
@@ -299,7 +317,7 @@ def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, q
 
         def wrap(be):
             backends.append(be)
-            timers.append(_Timed(be))
+            timers.append(_Timed(be, progress, name, t_row, stage=len(timers)))
             return timers[-1]
 
         inputs = metas[0].get("physics_inputs")
@@ -472,6 +490,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     pr.add_argument("--quick", action="store_true", help="tiny sizes: a smoke run of the code path (CPU)")
     pr.add_argument("--json", default=None, help="append each row's record to this JSON-lines file")
     pr.add_argument("--save-dir", default=None, help="write each single-problem row's plan here (<row>.npz)")
+    pr.add_argument("--progress", default=None,
+                    help="JSON-lines file: one line per rollout (kept when the machine's time limit cuts the row)")
     pe = sub.add_parser("export", help="workstation: a row's saved plan -> episode + report (pipeline export)")
     pe.add_argument("--demo", required=True)
     pe.add_argument("--plan", required=True, help="<row>.npz from run --save-dir")
@@ -504,7 +524,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             continue
         t0 = time.perf_counter()
         rec = run_row(name, problems, evals, device=args.device, raw_steps=args.raw_steps, quick=args.quick,
-                      raw_from=args.raw_from, metas=metas, save_dir=args.save_dir)
+                      raw_from=args.raw_from, metas=metas, save_dir=args.save_dir, progress=args.progress)
         rec["date"] = stamp
         rec["row_wall_s"] = time.perf_counter() - t0
         recs.append(rec)
