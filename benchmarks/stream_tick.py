@@ -16,7 +16,9 @@ Three measurements (``python benchmarks/stream_tick.py [--seconds S] [--json OUT
    (``|period - 1 ms|``) and compute (wall time) per tick; ``realtime_rerun``: the same
    with the live recording.
 
-Every figure carries the 1-minute load average measured just before it (``load_avg``).
+Every figure carries the 1-minute load average measured just before it (``load_avg``);
+the isolated runs also give the compute per streamer phase (``by_phase_us``: homing,
+play, finish), from their execution log.
 
 Target: p99 of the streamer's compute < 100 µs (libfranka's budget is ≈ 300 µs).
 The machine's load is printed with the figures: on a shared machine every number moves.
@@ -39,7 +41,7 @@ from hardware.franka.types import RobotState
 from hardware.stream import StreamConfig, Streamer, dry_run, episode_streamer_args
 from spider_deploy.formats import ModelIdentity
 from spider_deploy.formats.episode import Episode
-from spider_deploy.formats.execlog import ExecLogHeader, ExecLogWriter
+from spider_deploy.formats.execlog import ExecLogHeader, ExecLogWriter, load_execlog
 from spider_deploy.robots.spec import get_robot_spec
 
 
@@ -122,6 +124,22 @@ def _pct(xs) -> dict[str, float]:
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
+def _by_phase(log_path: str) -> dict[str, dict[str, float]]:
+    """Per-tick compute [µs] of each streamer phase (homing, play, ...), from the run's log:
+    the playback is what the target is about; homing's phase-synchronized ruckig moves
+    cost more per tick but last a fraction of a second."""
+    log = load_execlog(log_path)
+    t = np.asarray(log.t)
+    c = np.asarray(log.compute_s) * 1e6
+    marks = [(e[0], e[3].removeprefix("phase ")) for e in log.events if e[2] == "stream" and e[3].startswith("phase ")]
+    out = {}
+    for (t0, name), (t1, _) in zip(marks, [*marks[1:], (np.inf, "")], strict=True):
+        sel = c[(t >= t0) & (t < t1)]
+        if sel.size:
+            out[name] = {"ticks": int(sel.size), **_pct(sel)}
+    return out
+
+
 def bench_isolated(seconds: float, tmp: str, clock=time.perf_counter, rerun: bool = False,
                    robot: str = "franka_allegro", pause_gc: bool = True) -> dict:
     load = os.getloadavg()[0]
@@ -143,7 +161,7 @@ def bench_isolated(seconds: float, tmp: str, clock=time.perf_counter, rerun: boo
                       observer=lambda: obj, clock_now=clock, **episode_streamer_args(ep))
         res = st.run()
     out = {"load_avg": load, "ticks": res.ticks, "completed": res.completed, "compute_us": res.compute_us,
-           "limit_violations": res.limit_violations}
+           "limit_violations": res.limit_violations, "by_phase_us": _by_phase(name + ".npz")}
     if rerun:
         out["rerun"] = _rerun_counters(log.rerun_stats)
     return out
