@@ -45,6 +45,7 @@ metrics (:func:`retarget.evaluate.evaluate_tracking`: success rules spider and s
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import datetime
 import json
@@ -263,8 +264,12 @@ def _physics_kwargs(meta: dict) -> dict:
 
 def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, quick: bool = False,
             raw_from: str = "start", metas: Sequence[dict] | None = None, save_dir: str | None = None,
-            progress: str | None = None) -> dict:
+            progress: str | None = None, solver=None) -> dict:
     """Run one table row (see the module docstring); returns its record.
+
+    ``solver``: a :class:`retarget.backends.warp.DeviceSolver` for the device model (the
+    raw rate is measured with it too; the CPU replay keeps the scene's solver); the row is
+    then named ``<row>@<solver label>``.
 
     Single-problem rows run the pipeline's physics stage
     (:func:`retarget.physics_stage.optimize_physics`: optimizer with the commit filter,
@@ -280,6 +285,8 @@ def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, q
 
     t_row = time.perf_counter()
     S, V, iters, batch = ROWS[name]
+    tag = solver.label() if solver is not None else ""
+    bkw = {"device": device, "status": None, "solver": solver}
     over = {}
     if quick:  # CPU smoke run of the code path: tiny batch, short horizon
         S, iters = 8, 2
@@ -288,14 +295,22 @@ def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, q
     probs = problems if batch else problems[:1]
     metas = list(metas) if metas is not None else [{} for _ in problems]
     nworld = S * V * len(probs)
+    if tag:
+        name = f"{name}@{tag}"
     status = lambda s: print(f"  [{name}] {s}", file=sys.stderr, flush=True)  # noqa: E731
+    bkw["status"] = status
     rm = build_rollout_model(probs[0], cfg.cost, cfg.guidance)
     sizes = buffer_sizes(rm, probs[0].palm_site_name)
-    raw = warp_raw.measure_raw_rate(rm.model, nworld, nsteps=raw_steps, steps_per_graph=min(160, raw_steps),
+    raw_model = copy.copy(rm.model)  # the device solver's settings; put_model carries them
+    if solver is not None and solver.iterations is not None:
+        raw_model.opt.iterations = solver.iterations
+    if solver is not None and solver.tolerance is not None:
+        raw_model.opt.tolerance = solver.tolerance
+    raw = warp_raw.measure_raw_rate(raw_model, nworld, nsteps=raw_steps, steps_per_graph=min(160, raw_steps),
                                     device=device, nconmax=sizes.nconmax, njmax=sizes.njmax, status=status,
                                     mjd=raw_start(probs[0], rm, raw_from), solver_stats=True,
                                     random_actuators=rm.robot_actuator_ids)
-    rec: dict = {"row": name, "samples": S, "variations": V, "demos": len(probs), "nworld": nworld,
+    rec: dict = {"row": name, "device_solver": tag or "scene", "samples": S, "variations": V, "demos": len(probs), "nworld": nworld,
                  "fixed_iterations": iters, "raw_steps_per_s": raw.steps_per_s, "raw_overflow": raw.overflow,
                  "device": raw.device, "nconmax": sizes.nconmax, "njmax": sizes.njmax, "raw_from": raw_from,
                  "raw_niter_batch_max_mean": raw.niter_batch_max_mean, "dt": probs[0].dt,
@@ -303,7 +318,7 @@ def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, q
     first_pass_s = float("nan")
     if batch:
         t0 = time.perf_counter()
-        results, st = retarget_batch(probs, cfg, device=device, status=status)
+        results, st = retarget_batch(probs, cfg, **bkw)
         wall = time.perf_counter() - t0
         rollout_s = float("nan")
         rec["launches"] = st["launches"]
@@ -326,7 +341,7 @@ def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, q
             from retarget.physics_stage import optimize_physics
 
             out = optimize_physics(probs[0], inputs, cfg, backend="warp", started=t0, wrap_backend=wrap,
-                                   backend_kwargs={"device": device, "status": status}, **_physics_kwargs(metas[0]))
+                                   backend_kwargs=bkw, **_physics_kwargs(metas[0]))
             wall = time.perf_counter() - t0
             results = out.results
             steps = out.sim_steps
@@ -339,11 +354,12 @@ def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, q
             if save_dir is not None:
                 sp = pathlib.Path(save_dir)
                 sp.mkdir(parents=True, exist_ok=True)
-                np.savez_compressed(sp / f"{name}.npz", ctrl=out.ctrl, object_pose=out.replay.object_pose,
+                fname = name.replace("@", "_").replace("+", "_")  # plain names come back from $OUT
+                np.savez_compressed(sp / f"{fname}.npz", ctrl=out.ctrl, object_pose=out.replay.object_pose,
                                     format=np.array("spider-bench-plan/1"), meta=np.array(json.dumps(
                                         {"row": name, "device": raw.device, "problem": probs[0].name})))
         else:
-            be = WarpBackend(probs[0], cfg, device=device, status=status)
+            be = WarpBackend(probs[0], cfg, **bkw)
             try:
                 results = [optimize(probs[0], cfg, backend=wrap(be))]
             finally:
@@ -490,6 +506,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     pr.add_argument("--quick", action="store_true", help="tiny sizes: a smoke run of the code path (CPU)")
     pr.add_argument("--json", default=None, help="append each row's record to this JSON-lines file")
     pr.add_argument("--save-dir", default=None, help="write each single-problem row's plan here (<row>.npz)")
+    pr.add_argument("--device-solver", default="",
+                    help="device model only, e.g. iterations=6,tolerance=1e-4 (retarget.backends.warp.DeviceSolver)")
     pr.add_argument("--progress", default=None,
                     help="JSON-lines file: one line per rollout (kept when the machine's time limit cuts the row)")
     pe = sub.add_parser("export", help="workstation: a row's saved plan -> episode + report (pipeline export)")
@@ -510,6 +528,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.cmd == "raw":
         _raw_sweep(args.problem, args.nworld, args.device, args.raw_from)
         return 0
+    from retarget.backends.warp import DeviceSolver
+
+    solver = DeviceSolver.parse(args.device_solver) if args.device_solver else None
     loaded = [load_problem(p) for p in args.problem]
     problems = [x[0] for x in loaded]
     evals = [x[1] for x in loaded]
@@ -524,7 +545,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             continue
         t0 = time.perf_counter()
         rec = run_row(name, problems, evals, device=args.device, raw_steps=args.raw_steps, quick=args.quick,
-                      raw_from=args.raw_from, metas=metas, save_dir=args.save_dir, progress=args.progress)
+                      raw_from=args.raw_from, metas=metas, save_dir=args.save_dir, progress=args.progress,
+                      solver=solver)
         rec["date"] = stamp
         rec["row_wall_s"] = time.perf_counter() - t0
         recs.append(rec)

@@ -45,6 +45,7 @@ from retarget.backends.warp import (
     PHYSICS_OVERFLOW,
     STATE_SIG,
     BufferSizes,
+    DeviceSolver,
     WarpBackend,
     buffer_sizes,
     retarget_batch,
@@ -407,6 +408,35 @@ def test_bad_inputs_raise_config_errors(compiled):
             be.set_tick(p.window(0, be.horizon + 1))
     with pytest.raises(ConfigError, match="closed"):
         be.rollout(np.zeros((be.n_samples, be.horizon, be.nu)))
+
+
+def test_device_solver_settings_reach_the_device_physics_only(compiled):
+    """DeviceSolver (the benchmark's speed lever) changes the device model's solver and
+    nothing else: a one-iteration cap changes the returns of a held grasp, a tolerance at
+    MuJoCo Warp's own float32 floor changes nothing, and the host model keeps its solver."""
+    p = grip_problem()
+    start = 70  # the box is held: many constraint rows, the Newton loop runs several trips
+    out = {}
+    for key, solver in (("scene", None), ("floor", DeviceSolver(tolerance=1e-9)), ("cap1", DeviceSolver(iterations=1))):
+        with warp(p, solver=solver) as wb:
+            drive(wb, p, start)
+            wb.set_tick(p.window(start, wb.horizon))
+            out[key] = wb.rollout(controls(wb, p, start, seed=3)).costs
+            if solver is not None and solver.iterations is not None:
+                assert wb.batch._m.opt.iterations == 1
+                assert wb.rm.model.opt.iterations == p.model.opt.iterations == 100
+    np.testing.assert_array_equal(out["floor"], out["scene"])
+    assert np.max(np.abs(out["cap1"] - out["scene"]) / np.abs(out["scene"])) > 1e-4
+
+
+def test_device_solver_parsing_and_limits():
+    s = DeviceSolver.parse("iterations=6, tolerance=1e-4")
+    assert (s.iterations, s.tolerance, s.label()) == (6, 1e-4, "it6+tol1e-04")
+    assert DeviceSolver.parse("").label() == ""
+    for bad, field in (("iterations=0", "iterations"), ("tolerance=0.5", "tolerance"), ("iters=3", "expected"),
+                       ("iterations=x", "not a number"), ("iterations=2.5", "not a number")):
+        with pytest.raises(ConfigError, match=field):
+            DeviceSolver.parse(bad)
 
 
 def _metrics(res, p):

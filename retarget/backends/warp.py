@@ -76,6 +76,7 @@ __all__ = [
     "PHYSICS_OVERFLOW",
     "STATE_SIG",
     "BufferSizes",
+    "DeviceSolver",
     "WarpBackend",
     "WarpBatch",
     "batched_model",
@@ -125,6 +126,61 @@ class BufferSizes:
         grow_c = bool(bits & _CONTACT_BITS) or not bits & (_CONTACT_BITS | _ROW_BITS)
         grow_j = bool(bits & _ROW_BITS) or grow_c  # more contacts need more rows
         return BufferSizes(self.nconmax * (2 if grow_c else 1), self.njmax * (2 if grow_j else 1))
+
+
+@dataclasses.dataclass(frozen=True)
+class DeviceSolver:
+    """Constraint-solver settings of the device model only (the host model, the CPU replay
+    and the twin keep the scene's own): a speed lever measured by ``benchmarks/``.
+
+    MuJoCo Warp runs the Newton iterations of a batch in one conditional graph loop until
+    its slowest world has converged, so a step costs ≈ 10 graph nodes per iteration of the
+    batch's worst world; a cap or a looser tolerance shortens that loop and changes the
+    physics of the worlds it cuts. Both are runtime values of MuJoCo Warp (no new kernels);
+    the line-search iteration count is a compile-time constant there and is not offered.
+
+    Attributes:
+        iterations: Newton iterations per step at most (None: the scene's, 100).
+        tolerance: solver tolerance (None: the scene's; MuJoCo Warp raises anything below
+            1e-6 to 1e-6, its float32 floor).
+    """
+
+    iterations: int | None = None
+    tolerance: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.iterations is not None and not (isinstance(self.iterations, int) and 1 <= self.iterations <= 1000):
+            raise ConfigError(f"DeviceSolver.iterations {self.iterations!r} must be an integer in [1, 1000]")
+        if self.tolerance is not None and not (np.isfinite(self.tolerance) and 0.0 < self.tolerance <= 1e-1):
+            raise ConfigError(f"DeviceSolver.tolerance {self.tolerance!r} must be in (0, 0.1]")
+
+    @classmethod
+    def parse(cls, text: str) -> DeviceSolver:
+        """From ``"iterations=6,tolerance=1e-4"`` (either key may be left out)."""
+        kw: dict = {}
+        for part in filter(None, (x.strip() for x in text.split(","))):
+            key, sep, val = part.partition("=")
+            key = key.strip()
+            if not sep or key not in ("iterations", "tolerance"):
+                raise ConfigError(f"device solver setting {part!r}: expected iterations=N or tolerance=X")
+            try:
+                kw[key] = int(val) if key == "iterations" else float(val)
+            except ValueError as exc:
+                raise ConfigError(f"device solver setting {part!r}: {val!r} is not a number") from exc
+        return cls(**kw)
+
+    def label(self) -> str:
+        """Short tag for benchmark rows, e.g. ``it6+tol1e-04`` ('' when nothing is set)."""
+        parts = ([f"it{self.iterations}"] if self.iterations is not None else []) + (
+            [f"tol{self.tolerance:.0e}"] if self.tolerance is not None else [])
+        return "+".join(parts)
+
+    def apply(self, m) -> None:
+        """Set these values on the MuJoCo Warp model ``m`` (every world)."""
+        if self.iterations is not None:
+            m.opt.iterations = int(self.iterations)
+        if self.tolerance is not None:
+            m.opt.tolerance.fill_(max(float(self.tolerance), 1e-6))
 
 
 def _can_collide(m: mujoco.MjModel, g1: int, g2: int) -> bool:
@@ -274,6 +330,7 @@ class WarpBatch:
         max_grow: how many times an overflowing rollout may double the buffers.
         status: called with one-line progress messages (compilation, capture, growth);
             default: the module logger at INFO level.
+        solver: :class:`DeviceSolver` settings of the device model (default: the scene's).
     """
 
     def __init__(
@@ -288,6 +345,7 @@ class WarpBatch:
         sizes: BufferSizes | None = None,
         max_grow: int = 4,
         status: Callable[[str], None] | None = None,
+        solver: DeviceSolver | None = None,
     ) -> None:
         if not problems:
             raise ConfigError("WarpBatch needs at least one problem")
@@ -333,6 +391,8 @@ class WarpBatch:
             t0 = time.perf_counter()
             self._m, self.batched_fields = batched_model(models)
             self._m.opt.warn_overflow = 0  # the flags are read back instead of printed
+            self.solver = solver or DeviceSolver()
+            self.solver.apply(self._m)
             # The device path reads poses straight from site_xpos / site_xmat / xpos (cost
             # kernels) and states through get_state; the cost sensors are evaluated on the
             # host (nominal execution). Sensors never act on the dynamics, so skipping them
