@@ -173,6 +173,7 @@ def sample_controls(
     exploit_scale: float,
     lower: np.ndarray,
     upper: np.ndarray,
+    dtype: type = np.float64,
 ) -> np.ndarray:
     """(S, H, nu) samples: row 0 = ``mean``, then exploit rows, then full-noise rows.
 
@@ -181,15 +182,18 @@ def sample_controls(
         sigma_knots: (K, nu) σ per knot and component.
         interp: (H, K) :func:`interpolation_matrix`.
         lower, upper: (nu,) bounds (±inf allowed).
+        dtype: of the returned samples: float32 for a backend that simulates in float32
+            (half the host memory traffic of this, the largest host step of an iteration:
+            1024 × 320 × 23 values), float64 otherwise. The random draws are the same.
     """
     H, nu = mean.shape
     K = sigma_knots.shape[0]
     eps = rng.standard_normal((n_samples, K, nu)) * sigma_knots
     eps[0] = 0.0
     eps[1 : 1 + n_exploit_samples] *= exploit_scale
-    dense = np.einsum("hk,skj->shj", interp, eps, optimize=True)
-    out = mean[None] + dense
-    np.clip(out, lower, upper, out=out)
+    out = np.matmul(interp.astype(dtype)[None], eps.astype(dtype))  # (S, H, nu)
+    out += mean.astype(dtype)[None]
+    np.clip(out, np.asarray(lower, dtype), np.asarray(upper, dtype), out=out)
     out[0] = mean
     return out
 
@@ -429,6 +433,7 @@ def _optimize(problem, cfg, backend, progress, tail, commit_filter=None) -> Reta
     guided = problem.has_guidance_inputs and cfg.guidance.enabled
     r_iter = release_iteration(cfg.guidance, N_iter) if guided else 0
     rng = np.random.default_rng(cfg.seed)
+    udtype = getattr(backend, "control_dtype", np.float64)
     n_steps = problem.n_steps
     n_ticks = -(-n_steps // T)
     ctrl_ref = feedforward_controls(problem, cfg.feedforward)
@@ -458,7 +463,7 @@ def _optimize(problem, cfg, backend, progress, tail, commit_filter=None) -> Reta
         for it in range(N_iter):
             g = curriculum(cfg.guidance, it, N_iter) if guided else 0.0
             sigma = sk[:, None] * cj[None, :] * gi[it]
-            U = sample_controls(rng, mean, sigma, interp, S, n_exp, cfg.noise.exploit_scale, lo, hi)
+            U = sample_controls(rng, mean, sigma, interp, S, n_exp, cfg.noise.exploit_scale, lo, hi, udtype)
             if g == 0.0 and S >= 3:
                 # incumbent: the best guidance-free plan so far (at first: the incoming plan,
                 # which guided iterations never scored without guidance) takes the last slot
@@ -475,7 +480,7 @@ def _optimize(problem, cfg, backend, progress, tail, commit_filter=None) -> Reta
                 # candidate: the mean (sample 0, smooth) unless a sample beats it by >= tol
                 c = 0 if scores[0] <= scores[b] + cfg.tolerance else b
                 if scores[c] < best_score:
-                    best_score, best_u = float(scores[c]), U[c].copy()
+                    best_score, best_u = float(scores[c]), U[c].astype(np.float64)
                     best_terms = {k: float(np.mean(v[c])) for k, v in res.terms.items()}
             w = elite_weights(scores, cfg.weighting)
             mean = np.einsum("s,shj->hj", w, U)

@@ -125,6 +125,8 @@ class RolloutBackend(Protocol):
         horizon: H, the steps per rollout (fixed at construction).
         variation_set: the :class:`~retarget.robust.VariationSet` in use (names + values),
             for the episode record.
+        control_dtype: optional; the dtype :meth:`rollout` takes without a conversion
+            (the optimizer samples in it; float64 when absent).
     """
 
     nu: int

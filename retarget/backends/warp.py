@@ -644,7 +644,9 @@ class WarpBatch:
         results never hold dropped contacts (``overflow`` is always False).
         """
         G, S, V, H = self.n_groups, self.n_samples, self.n_variations, self.horizon
-        u = np.asarray(controls, dtype=float)
+        u = np.asarray(controls)
+        if u.dtype not in (np.float32, np.float64):
+            u = u.astype(np.float64)
         if u.shape != (G, S, H, self.nu):
             raise ConfigError(f"controls: expected shape ({G}, {S}, {H}, {self.nu}), got {u.shape}")
         gs = np.broadcast_to(np.asarray(guidance_scale, dtype=float), (G,))
@@ -853,6 +855,9 @@ class WarpBackend:
     ``n_samples``, ``horizon``, ``device``, ``sizes``, ``max_grow``, ``status``).
     """
 
+    #: MuJoCo Warp simulates in float32: controls in it are copied to the device as they are
+    control_dtype = np.float32
+
     def __init__(self, problem: RetargetProblem, cfg: OptimizerConfig, **kwargs) -> None:
         self._batch = WarpBatch([problem], cfg, **kwargs)
         self._g = 0
@@ -894,7 +899,9 @@ class WarpBackend:
 
     def rollout(self, controls: np.ndarray, guidance_scale: float = 0.0, *, terms: bool = False) -> RolloutResult:
         """Roll out ``controls`` (S, H, nu) in all V variations; see the interface."""
-        u = np.asarray(controls, dtype=float)
+        u = np.asarray(controls)
+        if u.dtype not in (np.float32, np.float64):
+            u = u.astype(np.float64)
         if u.shape != (self.n_samples, self.horizon, self.nu):
             raise ConfigError(f"controls: expected shape ({self.n_samples}, {self.horizon}, {self.nu}), got {u.shape}")
         if not 0.0 <= guidance_scale <= 1.0:
@@ -929,7 +936,7 @@ class _Gather:
         self.results: dict[int, RolloutResult | BaseException] = {}
         self.launches = 0
         G, S, H, nu = batch.n_groups, batch.n_samples, batch.horizon, batch.nu
-        self._u = np.zeros((G, S, H, nu))
+        self._u = np.zeros((G, S, H, nu), dtype=WarpBackend.control_dtype)
         self._g = np.zeros(G)
 
     def _launch_if_ready(self) -> None:
@@ -973,12 +980,12 @@ class _BatchedView(WarpBackend):
     _gather: _Gather
 
     def rollout(self, controls: np.ndarray, guidance_scale: float = 0.0, *, terms: bool = False) -> RolloutResult:
-        u = np.asarray(controls, dtype=float)
+        u = np.asarray(controls)
         if u.shape != (self.n_samples, self.horizon, self.nu):
             raise ConfigError(f"controls: expected shape ({self.n_samples}, {self.horizon}, {self.nu}), got {u.shape}")
         if not 0.0 <= guidance_scale <= 1.0:
             raise ConfigError(f"guidance_scale {guidance_scale} must be in [0, 1]")
-        return self._gather.submit(self._g, u, float(guidance_scale), terms)
+        return self._gather.submit(self._g, u, float(guidance_scale), terms)  # copied into float32
 
 
 def retarget_batch(
