@@ -21,13 +21,15 @@ Rows (``--rows``):
 ``wide16``    2048 samples × 4 variations (8192 worlds), 16 iterations.
 ``batch16``   every problem given (``--problem`` repeated) in ONE batch
               (:func:`retarget.backends.warp.retarget_batch`), 1024 × 4 each, 16 iterations.
+``batchpeer16`` the same batch mode at the peer's size per demo: 1024 × 1 each (2048
+              worlds for two demos), 16 iterations.
 
 Single-problem rows run the shipped pipeline's physics stage
 (:func:`retarget.physics_stage.optimize_physics`: the optimizer with the commit filter, the
 replay of the plan on MuJoCo CPU, the feasibility checks, one refinement of the first
 divergent stretch); the metrics are those of the CPU replay (what the twin runs), with the
 GPU nominal world's metrics beside them (``nominal_metrics``). ``--save-dir`` keeps each
-row's plan for the workstation's export step. ``batch16`` runs the optimizer only.
+row's plan for the workstation's export step. The batch rows run the optimizer only.
 
 Columns: worlds (nworld), iterations run, s/iteration (mean wall time of one batched
 rollout, host transfer included) and optimizer s/iteration (whole wall time / iterations:
@@ -74,6 +76,7 @@ ROWS: dict[str, tuple[int, int, int | None, bool]] = {
     "peer16": (1024, 1, 16, False),
     "wide16": (2048, 4, 16, False),
     "batch16": (1024, 4, 16, True),
+    "batchpeer16": (1024, 1, 16, True),
 }
 
 
