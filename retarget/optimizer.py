@@ -191,7 +191,7 @@ def sample_controls(
     eps = rng.standard_normal((n_samples, K, nu)) * sigma_knots
     eps[0] = 0.0
     eps[1 : 1 + n_exploit_samples] *= exploit_scale
-    out = np.matmul(interp.astype(dtype)[None], eps.astype(dtype))  # (S, H, nu)
+    out = np.einsum("hk,skj->shj", interp.astype(dtype), eps.astype(dtype), optimize=True)
     out += mean.astype(dtype)[None]
     np.clip(out, np.asarray(lower, dtype), np.asarray(upper, dtype), out=out)
     out[0] = mean
