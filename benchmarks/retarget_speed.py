@@ -18,6 +18,7 @@ Rows (``--rows``):
 ``paper16``   the same at a fixed 16 iterations per tick (``min_iterations = 16``).
 ``peer16``    1024 samples × 1 variation (1024 worlds), 16 iterations: the public code's
               batch (its 0.51 s/iteration on an H200 is the peer figure).
+``peer``      1024 samples × 1 variation with the preset's early stop (≤ 32 iterations).
 ``wide16``    2048 samples × 4 variations (8192 worlds), 16 iterations.
 ``batch16``   every problem given (``--problem`` repeated) in ONE batch
               (:func:`retarget.backends.warp.retarget_batch`), 1024 × 4 each, 16 iterations.
@@ -74,6 +75,7 @@ ROWS: dict[str, tuple[int, int, int | None, bool]] = {
     "paper": (1024, 4, None, False),
     "paper16": (1024, 4, 16, False),
     "peer16": (1024, 1, 16, False),
+    "peer": (1024, 1, None, False),
     "wide16": (2048, 4, 16, False),
     "batch16": (1024, 4, 16, True),
     "batchpeer16": (1024, 1, 16, True),
