@@ -10,6 +10,11 @@ Subcommands (problem file from ``benchmarks/retarget_speed.py prepare``)::
     # CPU backend vs Warp backend (Warp CPU device) returns on the problem's own scene
     python benchmarks/warp_levers.py agree --problem .whl/bench2/dexmv.npz
 
+    # MuJoCo CPU: a saved plan (retarget_speed.py run --save-dir) replayed under each
+    # variant against the scene's own physics: does the lever change what the plan does?
+    python benchmarks/warp_levers.py replay --problem .whl/bench3/dexmv.npz \\
+        --plan plans/paper16.npz --variants iter4,iter6,iter8,tol4,tol3
+
     # MuJoCo Warp (GPU, or the Warp CPU device): raw steps/s and solver iterations of each
     # variant of the rollout scene, same start states and random position targets
     python benchmarks/warp_levers.py raw --problem .whl/bench2/dexmv.npz --nworld 1024 4096 \\
@@ -489,6 +494,47 @@ def _cmd_agree(args) -> int:
     return 0
 
 
+def _cmd_replay(args) -> int:
+    """A plan's MuJoCo CPU replay under each variant vs under the scene's own physics."""
+    from retarget_speed import load_problem
+
+    from retarget.evaluate import evaluate_tracking
+    from retarget.feasibility import replay
+
+    prob, ev, _ = load_problem(args.problem)
+    z = np.load(args.plan, allow_pickle=False)
+    if str(z["format"]) != "spider-bench-plan/1":
+        raise SystemExit(f"{args.plan}: not a spider-bench-plan/1 file")
+    u = np.asarray(z["ctrl"], float)
+    t_demo = ev["demo_times"] - ev["demo_times"][0]
+
+    def track(pose):
+        t = prob.dt * np.arange(pose.shape[0])
+        return evaluate_tracking(t, pose, t_demo, ev["demo_object_pose"], vertices=ev.get("object_vertices"))
+
+    base = replay(prob, u).object_pose
+    m0 = track(base)
+    print(f"{args.plan} on {args.problem}: scene's physics: pos err mean {100 * m0.object_pos_err_mean_m:.1f} cm, "
+          f"lift {m0.lift_ratio:.2f}, strict {m0.success_strict}")
+    print("| variant | object vs the scene's replay, max / final [mm] | pos err mean / final [cm] | rot err mean [rad] | "
+          "lift ratio | strict |")
+    print("|---|---|---|---|---|---|")
+    out = []
+    for var in args.variants.split(","):
+        levers = [x for x in var.split("+") if x and x != "baseline"]
+        pose = replay(variant_problem(prob, levers), u).object_pose
+        dev = np.linalg.norm(pose[:, :3] - base[:, :3], axis=1)
+        mt = track(pose)
+        out.append({"variant": var, "dev_max_m": float(dev.max()), "dev_final_m": float(dev[-1]), **mt.to_dict()})
+        print(f"| {var} | {1e3 * dev.max():.1f} / {1e3 * dev[-1]:.1f} | {100 * mt.object_pos_err_mean_m:.1f} / "
+              f"{100 * mt.object_pos_err_final_m:.1f} | {mt.object_rot_err_mean_rad:.3f} | {mt.lift_ratio:.2f} | "
+              f"{'yes' if mt.success_strict else 'no'} |", flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -522,8 +568,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     pa.add_argument("--horizon", type=float, default=0.2)
     pa.add_argument("--seed", type=int, default=0)
     pa.add_argument("--device", default="cpu")
+    pv = sub.add_parser("replay", help="MuJoCo CPU: a saved plan replayed under each variant")
+    pv.add_argument("--problem", required=True)
+    pv.add_argument("--plan", required=True, help="<row>.npz from retarget_speed.py run --save-dir")
+    pv.add_argument("--variants", default="iter4,iter6,iter8,tol4,tol3")
+    pv.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    return {"pairs": _cmd_pairs, "raw": _cmd_raw, "launches": _cmd_launches, "agree": _cmd_agree}[args.cmd](args)
+    cmds = {"pairs": _cmd_pairs, "raw": _cmd_raw, "launches": _cmd_launches, "agree": _cmd_agree,
+            "replay": _cmd_replay}
+    return cmds[args.cmd](args)
 
 
 if __name__ == "__main__":
