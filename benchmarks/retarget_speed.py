@@ -315,7 +315,8 @@ def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, q
                                     device=device, nconmax=sizes.nconmax, njmax=sizes.njmax, status=status,
                                     mjd=raw_start(probs[0], rm, raw_from), solver_stats=True,
                                     random_actuators=rm.robot_actuator_ids)
-    rec: dict = {"row": name, "device_solver": tag or "scene", "samples": S, "variations": V, "demos": len(probs), "nworld": nworld,
+    rec: dict = {"row": name, "device_solver": tag or "scene", "samples": S, "variations": V, "demos": len(probs),
+                 "nworld": nworld,
                  "fixed_iterations": iters, "raw_steps_per_s": raw.steps_per_s, "raw_overflow": raw.overflow,
                  "device": raw.device, "nconmax": sizes.nconmax, "njmax": sizes.njmax, "raw_from": raw_from,
                  "raw_niter_batch_max_mean": raw.niter_batch_max_mean, "dt": probs[0].dt,
