@@ -122,6 +122,19 @@ def test_sample_controls_mean_first_clipped_exploit_small():
     assert np.abs(U[1:3]).max() < 0.05 < np.abs(U[3:]).max()
 
 
+def test_sample_controls_in_float32_are_the_same_draws_rounded():
+    H, nu, S = 40, 3, 50
+    mean = np.linspace(-0.05, 0.05, H * nu).reshape(H, nu)
+    lo, hi = np.array([-0.1, -1, -1]), np.array([0.1, 1, 1])
+    args = (mean, np.full((4, nu), 0.3), interpolation_matrix(H, 4), S, 2, 0.01, lo, hi)
+    u64 = sample_controls(np.random.default_rng(7), *args)
+    u32 = sample_controls(np.random.default_rng(7), *args, np.float32)
+    assert u64.dtype == np.float64 and u32.dtype == np.float32
+    np.testing.assert_allclose(u32, u64, rtol=0, atol=1e-6)
+    assert np.all(u32 >= lo.astype(np.float32)) and np.all(u32 <= hi.astype(np.float32))
+    assert np.abs(u32 - u64).max() > 0  # really computed in float32
+
+
 def test_config_validation():
     with pytest.raises(ConfigError, match="tick"):
         C.replace(preset("paper"), tick=2.0)
