@@ -12,7 +12,8 @@ Presets:
 * ``paper``: the paper's optimizer (1024 samples, 1.6 s horizon, ≤ 32 iterations per
   0.4 s tick, 4 dynamics variations); meant for the GPU backend.
 * ``cpu``: sized for a 2-core machine (64 samples, ≤ 8 iterations, nominal world only,
-  guidance off): the 4.07 s DexMV demo with franka_allegro in ≈ 2-3 min. On that demo
+  guidance off): the 4.07 s DexMV demo with franka_allegro took 1023 s on a 2-core
+  machine shared with two other retargeting jobs (5 ms step, refinement included). On that demo
   (one seed each, the pipeline's reference) both a 2-world variation set and the
   guidance curriculum made the result worse at this budget, so they are opt-in here
   (``variations={"n_variations": 2}``, ``guidance={"enabled": True}``).
