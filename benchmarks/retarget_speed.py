@@ -48,7 +48,6 @@ metrics (:func:`retarget.evaluate.evaluate_tracking`: success rules spider and s
 from __future__ import annotations
 
 import argparse
-import copy
 import dataclasses
 import datetime
 import json
@@ -291,7 +290,6 @@ def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, q
     t_row = time.perf_counter()
     S, V, iters, batch = ROWS[name]
     tag = solver.label() if solver is not None else ""
-    bkw = {"device": device, "status": None, "solver": solver}
     over = {}
     if quick:  # CPU smoke run of the code path: tiny batch, short horizon
         S, iters = 8, 2
@@ -303,14 +301,10 @@ def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, q
     if tag:
         name = f"{name}@{tag}"
     status = lambda s: print(f"  [{name}] {s}", file=sys.stderr, flush=True)  # noqa: E731
-    bkw["status"] = status
+    bkw = {"device": device, "status": status, "solver": solver}  # every Warp backend of the row
     rm = build_rollout_model(probs[0], cfg.cost, cfg.guidance)
     sizes = buffer_sizes(rm, probs[0].palm_site_name)
-    raw_model = copy.copy(rm.model)  # the device solver's settings; put_model carries them
-    if solver is not None and solver.iterations is not None:
-        raw_model.opt.iterations = solver.iterations
-    if solver is not None and solver.tolerance is not None:
-        raw_model.opt.tolerance = solver.tolerance
+    raw_model = solver.applied_to(rm.model) if solver is not None else rm.model
     raw = warp_raw.measure_raw_rate(raw_model, nworld, nsteps=raw_steps, steps_per_graph=min(160, raw_steps),
                                     device=device, nconmax=sizes.nconmax, njmax=sizes.njmax, status=status,
                                     mjd=raw_start(probs[0], rm, raw_from), solver_stats=True,
@@ -421,6 +415,27 @@ def _raw_sweep(paths: list[str], nworlds: list[int], device: str | None, raw_fro
                   f"{r.steps_per_s / 1e6:.2f} M | {r.max_nacon / nw:.1f} |", flush=True)
 
 
+def summarize_progress(path: str | os.PathLike) -> list[dict]:
+    """Per row and pass (0: first pass, 1: refinement) of a ``run --progress`` file: the
+    rollouts, their mean wall time, the mean host time between two rollouts (sampling,
+    weighting, nominal execution) and the span from the first to the last rollout's end."""
+    groups: dict[tuple[str, int], list[dict]] = {}
+    with open(path) as f:
+        for line in f:
+            if line.strip():
+                x = json.loads(line)
+                groups.setdefault((x["row"], int(x["pass"])), []).append(x)
+    out = []
+    for (row, ps), xs in groups.items():
+        r = np.array([x["rollout_s"] for x in xs])
+        end = np.array([x["since_start_s"] for x in xs])
+        gap = np.diff(end) - r[1:]
+        out.append({"row": row, "pass": ps, "rollouts": len(xs), "nworld": xs[0]["nworld"],
+                    "rollout_s_mean": float(r.mean()), "host_gap_s_mean": float(gap.mean()) if gap.size else float("nan"),
+                    "span_s": float(end[-1] - end[0])})
+    return out
+
+
 def _fmt_table(recs: list[dict]) -> str:
     hdr = ("| row | worlds | iters | s/iter | opt s/iter | raw steps/s | opt steps/s | util | frames/s | RTF "
            "| obj err mean [cm] | rot err mean [rad] | lift [cm] | success spider / strict |")
@@ -523,7 +538,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     pe.add_argument("--report", default=None)
     pe.add_argument("--robot", default="franka_allegro")
     pe.add_argument("--placement-shift", type=float, default=0.0)
+    pg = sub.add_parser("progress", help="summarize a run --progress file (per row and pass)")
+    pg.add_argument("file")
     args = ap.parse_args(argv)
+    if args.cmd == "progress":
+        print("| row | pass | worlds | rollouts | s per rollout | host s between rollouts | span s |")
+        print("|---|---|---|---|---|---|---|")
+        for g in summarize_progress(args.file):
+            print(f"| {g['row']} | {g['pass']} | {g['nworld']} | {g['rollouts']} | {g['rollout_s_mean']:.3f} | "
+                  f"{g['host_gap_s_mean']:.3f} | {g['span_s']:.1f} |")
+        return 0
     if args.cmd == "export":
         export_plan(args.demo, args.plan, args.out, args.report, robot=args.robot, shift=args.placement_shift)
         return 0

@@ -46,6 +46,7 @@ which serialises its threads' device work.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import logging
 import threading
@@ -174,6 +175,16 @@ class DeviceSolver:
         parts = ([f"it{self.iterations}"] if self.iterations is not None else []) + (
             [f"tol{self.tolerance:.0e}"] if self.tolerance is not None else [])
         return "+".join(parts)
+
+    def applied_to(self, m: mujoco.MjModel) -> mujoco.MjModel:
+        """A copy of the host model ``m`` with these values (``mujoco_warp.put_model``
+        carries them to a device model, the tolerance floored there)."""
+        out = copy.copy(m)
+        if self.iterations is not None:
+            out.opt.iterations = int(self.iterations)
+        if self.tolerance is not None:
+            out.opt.tolerance = float(self.tolerance)
+        return out
 
     def apply(self, m) -> None:
         """Set these values on the MuJoCo Warp model ``m`` (every world)."""
@@ -899,9 +910,7 @@ class WarpBackend:
 
     def rollout(self, controls: np.ndarray, guidance_scale: float = 0.0, *, terms: bool = False) -> RolloutResult:
         """Roll out ``controls`` (S, H, nu) in all V variations; see the interface."""
-        u = np.asarray(controls)
-        if u.dtype not in (np.float32, np.float64):
-            u = u.astype(np.float64)
+        u = np.asarray(controls)  # rollout_all converts a dtype other than float32/64
         if u.shape != (self.n_samples, self.horizon, self.nu):
             raise ConfigError(f"controls: expected shape ({self.n_samples}, {self.horizon}, {self.nu}), got {u.shape}")
         if not 0.0 <= guidance_scale <= 1.0:
