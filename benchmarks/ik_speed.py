@@ -49,7 +49,7 @@ def main() -> None:
     ref = prep.reference
     kin = prep.kin
     from retarget.kinematic import ObjectProxy
-    from retarget.mesh import convex_decomposition
+    from spider_deploy.mesh import convex_decomposition
 
     proxy = ObjectProxy.from_pieces(convex_decomposition(demo.object_vertices, demo.object_faces))
     tg = IKTargets(palm=ref.palm_target, tips=ref.tip_target, contact=ref.contact_blend,

@@ -15,7 +15,7 @@ reports, and says so.
 The recordings (what each image shows):
 
 * ``demo.rrd``: the shared DexMV mustard-bottle demo (real data) with fingertip-to-surface
-  distances and contact flags from ``retarget.mesh.MeshSDF``;
+  distances and contact flags from ``spider_deploy.mesh.MeshSDF``;
 * ``retarget.rrd``: a REAL optimizer run (``retarget.optimizer.optimize``, CPU backend,
   CI-sized budget) on the small pinch-gripper scene of the retargeting tests
   (``tests/test_backend_cpu.pinch_problem``), logged live through
@@ -42,7 +42,7 @@ SHARED_DEMO = REPO.parent / "shared" / "demos" / "dexmv_mustard.npz"
 
 
 def build_demo(out: Path) -> Path:
-    from spider_deploy.viz.cli import build_recording
+    from spider_deploy.viz.recordings import build_recording
 
     src = SHARED_DEMO
     if not src.is_file():

@@ -153,8 +153,8 @@ def prepare_problem(demo_path: str, out: str, *, duration: float | None, shift: 
     import spider_deploy.config as C
     from retarget.physics_stage import PhysicsInputs
     from retarget.pipeline import ObjectConfig, PipelineConfig, prepare
-    from retarget.placement import Placement
     from spider_deploy.formats.demo import load_demo
+    from spider_deploy.formats.placement import Placement
 
     demo = load_demo(demo_path)
     obj = ObjectConfig()
@@ -465,9 +465,9 @@ def export_plan(demo_path: str, plan_path: str, out: str, report: str | None, *,
     smoothing within the limits, re-simulation, checks) into an episode + report, the same
     placement as ``prepare``. Returns the report."""
     from retarget.pipeline import PipelineConfig, prepare, retarget
-    from retarget.placement import Placement
     from spider_deploy.formats import save_episode
     from spider_deploy.formats.demo import load_demo
+    from spider_deploy.formats.placement import Placement
 
     z = np.load(plan_path, allow_pickle=False)
     if "format" not in z.files or str(z["format"]) != "spider-bench-plan/1":

@@ -1,1 +1,51 @@
-"""Demo → episode: kinematic reference (IK), SPIDER physics optimization, evaluation."""
+"""Demo → episode: kinematic reference (IK), SPIDER physics optimization, evaluation.
+
+The face the commands call (names load lazily, so ``import retarget`` stays cheap):
+
+* :func:`retarget_to_files` -- a demo file → episode, kinematic reference, placement and
+  report files (:mod:`retarget.files`);
+* :func:`retarget` -- a loaded demo → :class:`RetargetOutput` in memory
+  (:mod:`retarget.pipeline`), configured by :class:`PipelineConfig`;
+* :data:`PRESETS` -- the optimizer presets by name (:mod:`retarget.config`).
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from retarget.config import PRESETS
+    from retarget.files import RetargetFiles, load_demo_arg, retarget_to_files
+    from retarget.pipeline import PipelineConfig, RetargetOutput, retarget
+
+_FACE = {
+    "RetargetFiles": "retarget.files",
+    "load_demo_arg": "retarget.files",
+    "retarget_to_files": "retarget.files",
+    "PipelineConfig": "retarget.pipeline",
+    "RetargetOutput": "retarget.pipeline",
+    "retarget": "retarget.pipeline",
+    "PRESETS": "retarget.config",
+}
+
+__all__ = [
+    "PRESETS",
+    "PipelineConfig",
+    "RetargetFiles",
+    "RetargetOutput",
+    "load_demo_arg",
+    "retarget",
+    "retarget_to_files",
+]
+
+
+def __getattr__(name: str) -> Any:
+    mod = _FACE.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'retarget' has no attribute {name!r}")
+    return getattr(importlib.import_module(mod), name)
+
+
+def __dir__() -> list[str]:
+    return __all__

@@ -1,7 +1,7 @@
 """Contacts in the human demo: per fingertip, when it touches the object and where.
 
 Per frame, the signed distance of each human fingertip to the object mesh (negative
-inside; :class:`retarget.mesh.MeshSDF`, exact, sign by pseudo-normals of the closed mesh)
+inside; :class:`spider_deploy.mesh.MeshSDF`, exact, sign by pseudo-normals of the closed mesh)
 is thresholded, then **debounced**: gaps shorter than ``min_off`` are closed first, then
 contacts shorter than ``min_on`` are dropped (brief, spurious touches). The contact point
 of a fingertip is the mean of its closest surface points **in the object frame** over its
@@ -19,9 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from retarget.mesh import MeshSDF
 from spider_deploy import geometry as geo
 from spider_deploy.errors import ConfigError, FormatError
+from spider_deploy.mesh import MeshSDF
 
 __all__ = [
     "ContactConfig",

@@ -281,7 +281,7 @@ class ObjectProxy:
 
     @staticmethod
     def from_pieces(pieces) -> ObjectProxy:
-        """From :class:`retarget.mesh.ConvexPiece` hulls (vertices, faces)."""
+        """From :class:`spider_deploy.mesh.ConvexPiece` hulls (vertices, faces)."""
         ns, ds = [], []
         for pc in pieces:
             v, f = np.asarray(pc.vertices, float), np.asarray(pc.faces, int)
@@ -1062,7 +1062,7 @@ def build_reference(demo, kin: RobotKinematics, *, dt: float, contacts=None, sdf
         dt: sim step [s]; the reference has a row every ``dt`` from 0 to the last frame.
         contacts: :class:`retarget.contacts.RobotContacts` of the demo for this robot's
             fingertips (:func:`retarget.contacts.robot_grasps`; None: no contacts).
-        sdf: :class:`retarget.mesh.MeshSDF` of the object (projects targets out of it).
+        sdf: :class:`spider_deploy.mesh.MeshSDF` of the object (projects targets out of it).
         object_proxy: convex pieces for the IK's hand-object non-penetration.
         q_override: (N, n) a cached solution (a kinematic-reference file) used instead of
             solving; the targets are still built, the diagnostics are of this solution.

@@ -64,20 +64,15 @@ from retarget.kinematic import (
     human_hand_frames,
     human_palm_length,
 )
-from retarget.mesh import MeshSDF, convex_decomposition
 from retarget.physics_stage import PhysicsInputs, ctrl_range, optimize_physics, score
-from retarget.placement import (
-    Placement,
-    PlacementConfig,
-    auto_placement,
-    load_placement,
-    transform_demo,
-)
+from retarget.placement import PlacementConfig, auto_placement, transform_demo
 from retarget.problem import RetargetProblem, SimState
 from spider_deploy import __version__
 from spider_deploy import geometry as geo
 from spider_deploy.config import replace as cfg_replace
 from spider_deploy.errors import ConfigError, FormatError
+from spider_deploy.formats.placement import Placement, load_placement
+from spider_deploy.mesh import MeshSDF, convex_decomposition
 from spider_deploy.robots.spec import get_robot_spec
 
 __all__ = [

@@ -1,7 +1,7 @@
 """The ``spider-deploy`` command line: parse, call the library, print.
 
-Each command lives in the package that owns its capability and is wired here by name;
-the modules are imported only when their command runs, so ``--help`` stays fast and a
+Each command is a module of :mod:`spider_deploy.commands`, wired here by name; the
+modules are imported only when their command runs, so ``--help`` stays fast and a
 missing optional dependency only affects its own command. A command whose capability
 is not built yet says so and exits 2: it never prints made-up output.
 """
@@ -34,23 +34,23 @@ class _Command:
 
 _COMMANDS: tuple[_Command, ...] = (
     _Command("demo", "run every stage on the embedded default demo, write all artifacts",
-             "spider_deploy.app", "add_demo_parser", "demo_main", "issue 2"),
+             "spider_deploy.commands.app", "add_demo_parser", "demo_main", "issue 2"),
     _Command("retarget", "demo -> physically feasible episode (SPIDER)",
-             "retarget.cli_retarget", "add_retarget_parser", "retarget_main", "issue 3"),
+             "spider_deploy.commands.retarget", "add_retarget_parser", "retarget_main", "issue 3"),
     _Command("check", "pre-flight checks of an episode against every limit",
-             "hardware.cli_hw", "add_check_parser", "check_main", "issue 6"),
+             "spider_deploy.commands.hw", "add_check_parser", "check_main", "issue 6"),
     _Command("dry-run", "play an episode (or a demo) on the simulated twin",
-             "hardware.cli_hw", "add_dry_run_parser", "dry_run_main", "issue 6"),
+             "spider_deploy.commands.hw", "add_dry_run_parser", "dry_run_main", "issue 6"),
     _Command("play", "stream an episode (or a demo) to the real Franka + Allegro",
-             "hardware.cli_hw", "add_play_parser", "play_main", "issue 6"),
+             "spider_deploy.commands.hw", "add_play_parser", "play_main", "issue 6"),
     _Command("hand", "Allegro hand utilities (hand info --can IFACE:CHANNEL)",
-             "hardware.cli_hand", "add_hand_parser", "hand_main", "issue 5"),
+             "spider_deploy.commands.hand", "add_hand_parser", "hand_main", "issue 5"),
     _Command("calibrate", "fit the twin / world frame to what the robot did",
-             "calibration.cli", "add_calibrate_parser", "calibrate_main", "calibration"),
+             "spider_deploy.commands.calibrate", "add_calibrate_parser", "calibrate_main", "calibration"),
     _Command("view", "open a demo, episode or execution log in Rerun",
-             "spider_deploy.viz.cli", "add_view_parser", "view_main", "issue 7"),
+             "spider_deploy.commands.view", "add_view_parser", "view_main", "issue 7"),
     _Command("batch", "retarget several demos in one launch (fills a GPU)",
-             "retarget.cli_retarget", "add_batch_parser", "batch_main", "issue 4"),
+             "spider_deploy.commands.batch", "add_batch_parser", "batch_main", "issue 17"),
 )
 
 

@@ -6,7 +6,7 @@
   frame). Its contact with the robot's root body (which stands on it) is excluded.
 * **Object**: a free body :data:`OBJECT_BODY` (joint :data:`OBJECT_JOINT`) with one
   collision mesh per convex piece of the object's mesh (``object_col_<i>``, from
-  :func:`retarget.mesh.convex_decomposition`-style pieces) and the full mesh as a visual geom
+  :func:`spider_deploy.mesh.convex_decomposition`-style pieces) and the full mesh as a visual geom
   (``object_visual``, no contact, no mass). Mass and inertia come from the closed mesh at a
   uniform density, or a given total mass (:class:`ObjectSpec`).
 
@@ -51,9 +51,9 @@ class ObjectSpec:
         name: a label (the body is always :data:`OBJECT_BODY`).
         vertices: (V, 3), faces: (F, 3): the closed visual mesh, object frame [m].
         pieces: convex collision pieces, each ``(vertices (n, 3), faces (m, 3))`` in the
-            object frame (e.g. :func:`retarget.mesh.convex_decomposition`).
+            object frame (e.g. :func:`spider_deploy.mesh.convex_decomposition`).
         mass: total mass [kg]; com: (3,) [m]; inertia: (3, 3) about the COM [kg m²]
-            (:func:`retarget.mesh.mass_properties`).
+            (:func:`spider_deploy.mesh.mass_properties`).
         pose: (7,) initial pose in the robot base frame.
         friction: MuJoCo geom friction (sliding, torsional, rolling).
         condim: contact dimensionality of the object's collision geoms.
@@ -90,8 +90,8 @@ class ObjectSpec:
                   density: float | None = None, mass: float | None = None, pieces=None,
                   convex: dict | None = None, **kw) -> ObjectSpec:
         """Mass properties from the mesh (``density`` [kg/m³] or ``mass`` [kg]) and convex
-        pieces from :func:`retarget.mesh.convex_decomposition` (cached) unless given."""
-        from retarget.mesh import convex_decomposition, mass_properties
+        pieces from :func:`spider_deploy.mesh.convex_decomposition` (cached) unless given."""
+        from spider_deploy.mesh import convex_decomposition, mass_properties
 
         if density is None and mass is None:
             raise ConfigError(f"ObjectSpec {name}: give the object's density [kg/m^3] or mass [kg]")

@@ -46,7 +46,7 @@ def test_demo_job_writes_every_artifact(tmp_path, monkeypatch):
 
     Whether the short-budget episode meets the strict rule is the retargeting tests' business;
     here each stage must either succeed or say why, and what it wrote must exist."""
-    from spider_deploy.app import run_demo
+    from spider_deploy.commands.app import run_demo
 
     run = run_demo(tmp_path / "out", preset="ci")
     names = [s for s, _, _ in run.stages]

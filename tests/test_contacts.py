@@ -16,9 +16,9 @@ from retarget.contacts import (
     flags_on_clock,
     robot_grasps,
 )
-from retarget.mesh import MeshSDF, mass_properties
 from spider_deploy import geometry as geo
 from spider_deploy.demos.default import BOX_SIZE, box_mesh, box_signed_distance, make_default_demo
+from spider_deploy.mesh import MeshSDF, mass_properties
 
 TIPS = ("index_tip", "middle_tip", "ring_tip", "thumb_tip")
 

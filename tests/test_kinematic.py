@@ -19,17 +19,11 @@ from retarget.kinematic import (
     human_hand_frames,
     human_palm_length,
 )
-from retarget.placement import (
-    Placement,
-    PlacementConfig,
-    auto_placement,
-    load_placement,
-    save_placement,
-    transform_demo,
-)
+from retarget.placement import PlacementConfig, auto_placement, transform_demo
 from spider_deploy import geometry as geo
 from spider_deploy.demos.default import make_default_demo
 from spider_deploy.errors import FormatError
+from spider_deploy.formats.placement import Placement, load_placement, save_placement
 from spider_deploy.robots import models
 
 

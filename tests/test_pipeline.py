@@ -110,8 +110,8 @@ def test_divergent_segments():
 
 
 def test_cli_writes_every_artifact(tmp_path, short_run):
-    from retarget.cli_retarget import add_retarget_parser, retarget_main
-    from retarget.placement import save_placement
+    from spider_deploy.commands.retarget import add_retarget_parser, retarget_main
+    from spider_deploy.formats.placement import save_placement
 
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers(dest="command")

@@ -8,9 +8,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from retarget.mesh import ConvexPiece, convex_decomposition, mesh_hash
 from spider_deploy.demos.default import BOX_SIZE, box_mesh
 from spider_deploy.errors import ConfigError
+from spider_deploy.mesh import ConvexPiece, convex_decomposition, mesh_hash
 from spider_deploy.scene import (
     OBJECT_BODY,
     OBJECT_JOINT,
@@ -104,7 +104,7 @@ def test_convex_decomposition_is_cached_by_mesh_hash(tmp_path):
         j = (i + 1) % n
         faces += [(i, j, j + n), (i, j + n, i + n)]
     f = np.array(faces)
-    from retarget.mesh import mass_properties
+    from spider_deploy.mesh import mass_properties
 
     assert mass_properties(v, f, density=1.0).volume == pytest.approx(0.03 * (0.06 * 0.02 + 0.02 * 0.04), rel=1e-9)
     t0 = time.perf_counter()

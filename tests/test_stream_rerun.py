@@ -14,9 +14,9 @@ import rerun as rr
 from test_stream_standins import synthetic_episode
 
 from hardware import safety
-from hardware.cli_hw import add_dry_run_parser, add_play_parser, dry_run_main
 from hardware.safety import FaultSpec
 from hardware.stream import StreamConfig, dry_run
+from spider_deploy.commands.hw import add_dry_run_parser, add_play_parser, dry_run_main
 from spider_deploy.errors import ConfigError
 from spider_deploy.formats.episode import save_episode
 from spider_deploy.formats.execlog import load_execlog
@@ -131,7 +131,7 @@ def _parse(add, argv):
 
 
 def test_cli_recording_options(tmp_path):
-    from hardware.cli_hw import _rerun_target
+    from spider_deploy.commands.hw import _rerun_target
 
     a = _parse(add_dry_run_parser, ["dry-run", "ep.npz", "--log", str(tmp_path / "l.npz"), "--report", "r.json"])
     assert _rerun_target(a, a.log) == RecordingTarget(path=tmp_path / "l.rrd")

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from spider_deploy import cli
+from spider_deploy.commands.view import add_view_parser, view_main
 from spider_deploy.errors import FormatError
 from spider_deploy.formats import ExecLogHeader, ExecLogWriter, ModelIdentity, save_episode
-from spider_deploy.viz.cli import add_view_parser, detect_kind, view_main
+from spider_deploy.viz.recordings import detect_kind
 from spider_deploy.viz.rrd_read import read_rrd
 
 

@@ -100,7 +100,7 @@ def test_contact_from_distances_and_shape_errors(tmp_path):
 
 
 def test_dexmv_demo_recording(tmp_path, dexmv_path):
-    from retarget.mesh import MeshSDF
+    from spider_deploy.mesh import MeshSDF
 
     demo = load_demo(dexmv_path)
     tips = geo.pose_apply(geo.pose_inverse(demo.object_pose)[:, None, :], demo.fingertips)
@@ -125,7 +125,7 @@ def test_default_demo_recording_opens(tmp_path):
     """The embedded default demo (what ``spider-deploy demo`` runs) becomes a readable recording
     through the same path ``spider-deploy view`` takes (contact distances from the mesh)."""
     from spider_deploy.demos.default import write_default_demo
-    from spider_deploy.viz.cli import build_recording
+    from spider_deploy.viz.recordings import build_recording
     from spider_deploy.viz.rrd_read import blueprint_views
 
     src = write_default_demo(tmp_path / "default.npz")

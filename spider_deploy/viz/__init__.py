@@ -11,7 +11,7 @@ Modules (import the one you need; names below are also reachable lazily from her
 * :mod:`~spider_deploy.viz.reports` -- PNG figures and rich tables;
 * :mod:`~spider_deploy.viz.progress` -- the progress helper every long step uses;
 * :mod:`~spider_deploy.viz.rrd_read` -- read a written ``.rrd`` back (tests, ``view --summary``);
-* :mod:`~spider_deploy.viz.cli` -- ``spider-deploy view``.
+* :mod:`~spider_deploy.viz.recordings` -- a demo, episode or log file → ``.rrd``.
 
 Importing this package is cheap: rerun, mujoco and matplotlib load only with the module
 that needs them.
@@ -35,6 +35,7 @@ _LAZY = {
     "ablation_table": "reports", "print_tables": "reports",
     "progress": "progress", "track": "progress",
     "read_rrd": "rrd_read", "read_column": "rrd_read",
+    "build_recording": "recordings", "detect_kind": "recordings",
 }
 
 __all__ = sorted(_LAZY)

@@ -15,7 +15,7 @@ What is logged (timeline ``episode_time`` = frame ``k / fps``):
 * ``info/demo``: a text document with the demo's source, licence and processing notes.
 
 Contact flags are not part of a demo file: the caller passes them (``contact_flags``)
-and/or the signed distances (``tip_distance``, from ``retarget.mesh.MeshSDF``); given
+and/or the signed distances (``tip_distance``, from ``spider_deploy.mesh.MeshSDF``); given
 only distances, a flag is ``distance < contact_threshold``.
 """
 

@@ -24,7 +24,6 @@ to a live viewer with ``--rerun-connect HOST:PORT`` or ``--rerun-spawn``.
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import pathlib
 import sys
@@ -33,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from spider_deploy.errors import ConfigError, FormatError, NotBuiltError
+from spider_deploy.errors import ConfigError, FormatError
 
 __all__ = [
     "add_check_parser",
@@ -66,21 +65,8 @@ def _add_preflight_args(p: argparse.ArgumentParser) -> None:
                    help="skip the model identity check (the episode's model sha256 vs the project's)")
 
 
-def _add_retarget_args(p: argparse.ArgumentParser) -> bool:
-    """The ``retarget`` command's options, when the retargeting package provides them."""
-    try:
-        from retarget import cli_retarget  # type: ignore[attr-defined]
-    except ImportError:
-        return False
-    add = getattr(cli_retarget, "add_retarget_options", None)
-    if add is None:
-        return False
-    add(p.add_argument_group("retargeting (when the input is a demo)"))
-    return True
-
-
 def _preflight_config(args: argparse.Namespace) -> Any:
-    from hardware.safety import PreflightConfig
+    from hardware import PreflightConfig
 
     return PreflightConfig(speed=args.speed, smoothing_s=args.smoothing, position_margin_rad=args.position_margin,
                            hand_position_margin_rad=args.hand_position_margin,
@@ -88,7 +74,7 @@ def _preflight_config(args: argparse.Namespace) -> Any:
 
 
 def _stream_config(args: argparse.Namespace, **kw: Any) -> Any:
-    from hardware.stream import StreamConfig
+    from hardware import StreamConfig
 
     return StreamConfig(speed=args.speed, smoothing_s=args.smoothing, limit_fraction=args.limit_fraction,
                         hand_on_stop=getattr(args, "hand_on_stop", "hold"), **kw)
@@ -102,7 +88,7 @@ def _file_format(path: pathlib.Path) -> str:
         raise FormatError(f"{path}: not a readable .npz file ({err})") from err
 
 
-def load_episode_or_demo(path: str | pathlib.Path, args: argparse.Namespace | None = None) -> Any:
+def load_episode_or_demo(path: str | pathlib.Path) -> Any:
     """The episode at ``path``; a demo (HOI-npz) is retargeted first and the episode saved
     beside it as ``<demo stem>.episode.npz``."""
     from spider_deploy.formats.episode import EPISODE_FORMAT, load_episode
@@ -114,25 +100,17 @@ def load_episode_or_demo(path: str | pathlib.Path, args: argparse.Namespace | No
     if fmt == EPISODE_FORMAT:
         return load_episode(p)
     if fmt.startswith("hoi-npz/"):
-        try:
-            from retarget import cli_retarget  # type: ignore[attr-defined]
-        except ImportError as err:
-            raise NotBuiltError(f"{p} is a demo; retargeting it needs the retarget package ({err})") from err
-        fn = getattr(cli_retarget, "retarget_demo_to_files", None)
-        if fn is None:
-            raise NotBuiltError(f"{p} is a demo, but retarget.cli_retarget has no retarget_demo_to_files(demo, episode)")
+        from retarget import retarget_to_files
+
         out = p.with_name(p.stem + ".episode.npz")
-        print(f"{p} is a demo: retargeting it to {out}", file=sys.stderr)
-        # the retarget command's options, passed by the names of the function's parameters
-        params = inspect.signature(fn).parameters
-        kw = {k: v for k, v in vars(args).items() if k in params and k not in ("demo", "episode")} if args else {}
-        fn(p, out, **kw)
+        print(f"{p} is a demo: retargeting it to {out} (default settings)", file=sys.stderr)
+        retarget_to_files(p, out)
         return load_episode(out)
     raise FormatError(f"{p}: format {fmt!r} is neither an episode ({EPISODE_FORMAT}) nor a demo (hoi-npz/1)")
 
 
 def _run_preflight(episode: Any, args: argparse.Namespace) -> Any:
-    from hardware.safety import preflight
+    from hardware import preflight
     from spider_deploy.robots.spec import get_robot_spec
 
     robot = get_robot_spec(episode.robot_name)
@@ -199,7 +177,6 @@ def add_dry_run_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--rerun-scene", action="store_true",
                    help="also draw the twin (robot at the measured joints, object) in 3D in the recording")
     _add_preflight_args(p)
-    _add_retarget_args(p)
     return p
 
 
@@ -242,13 +219,12 @@ def _execution_views(args: argparse.Namespace, episode: Any, rep: dict) -> None:
 
 
 def dry_run_main(args: argparse.Namespace) -> int:
-    from hardware.safety import parse_fault_spec
-    from hardware.stream import dry_run
-    from hardware.twin.twin import load_twin_dynamics
+    from hardware import dry_run, parse_fault_spec
+    from spider_deploy.formats.twin_dynamics import load_twin_dynamics
 
     faults = parse_fault_spec(args.fault)
     dynamics = load_twin_dynamics(args.twin_calibration) if args.twin_calibration else None
-    episode = load_episode_or_demo(args.episode, args)
+    episode = load_episode_or_demo(args.episode)
     report = _run_preflight(episode, args)
     print(report.to_text())
     if not report.ok:
@@ -318,16 +294,15 @@ def add_play_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--hand-on-stop", choices=("hold", "release"), default="hold")
     _add_rerun_args(p)
     _add_preflight_args(p)
-    _add_retarget_args(p)
     return p
 
 
 def play_main(args: argparse.Namespace, input_fn: Any = None) -> int:
-    from hardware.stream import play
+    from hardware import play
 
     host = _parse_arm(args.arm)
     iface, channel = _parse_hand(args.hand)
-    episode = load_episode_or_demo(args.episode, args)
+    episode = load_episode_or_demo(args.episode)
     report = _run_preflight(episode, args)
     print(report.to_text())
     if not report.ok:

@@ -66,7 +66,7 @@ def run_demo(out: str | pathlib.Path, *, seed: int = 0, preset: str = "cpu",
         a["demo"] = write_default_demo(out / "demo.npz", seed=seed)
         d = load_demo(a["demo"])
         if recordings:
-            from spider_deploy.viz.cli import build_recording
+            from spider_deploy.viz.recordings import build_recording
 
             build_recording(a["demo"], out / "demo.rrd", kind="demo")
             a["demo recording"] = out / "demo.rrd"
@@ -76,7 +76,7 @@ def run_demo(out: str | pathlib.Path, *, seed: int = 0, preset: str = "cpu",
         return run
 
     def retarget_stage() -> str:
-        from retarget.cli_retarget import retarget_demo_to_files
+        from spider_deploy.commands.retarget import retarget_demo_to_files
 
         res = retarget_demo_to_files(a["demo"], out / "episode.npz", report=out / "retarget_report.json",
                                      preset=preset, seed=seed, recording=(out / "retarget.rrd") if recordings else None)
@@ -92,7 +92,7 @@ def run_demo(out: str | pathlib.Path, *, seed: int = 0, preset: str = "cpu",
         return run
 
     def check_stage() -> str:
-        from hardware.safety import preflight
+        from hardware import preflight
         from spider_deploy.formats import load_episode
         from spider_deploy.robots.spec import get_robot_spec
 
@@ -109,7 +109,7 @@ def run_demo(out: str | pathlib.Path, *, seed: int = 0, preset: str = "cpu",
         return run
 
     def dry_run_stage_fn() -> str:
-        from hardware.stream import dry_run
+        from hardware import dry_run
         from spider_deploy.formats import load_episode, load_execlog
         from spider_deploy.viz.reports import execlog_figure
 
@@ -123,7 +123,7 @@ def run_demo(out: str | pathlib.Path, *, seed: int = 0, preset: str = "cpu",
         log = load_execlog(a["execution log"])
         a["dry-run figure"] = execlog_figure(out / "dry_run_report.png", log, ep)
         if recordings:
-            from spider_deploy.viz.cli import build_recording
+            from spider_deploy.viz.recordings import build_recording
 
             build_recording(a["execution log"], out / "execution.rrd", kind="execution", episode_path=a["episode"])
             a["execution recording"] = out / "execution.rrd"

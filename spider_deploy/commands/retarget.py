@@ -24,18 +24,12 @@ import json
 import pathlib
 import sys
 import time
-from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
-__all__ = ["RetargetFiles", "add_retarget_parser", "retarget_demo_to_files", "retarget_main"]
+if TYPE_CHECKING:
+    from retarget.files import RetargetFiles
 
-
-@dataclass
-class RetargetFiles:
-    """What :func:`retarget_demo_to_files` wrote: artifacts by name, and the report."""
-
-    artifacts: dict[str, pathlib.Path] = field(default_factory=dict)
-    report: dict = field(default_factory=dict)
-    output: object | None = None  # retarget.pipeline.RetargetOutput
+__all__ = ["add_retarget_parser", "retarget_demo_to_files", "retarget_main", "write_retarget_recording"]
 
 
 def add_retarget_parser(subparsers) -> argparse.ArgumentParser:
@@ -91,16 +85,6 @@ def _overrides(items: list[str]) -> dict:
             d = d.setdefault(p, {})
         d[parts[-1]] = v
     return out
-
-
-def _load_demo(arg: str, seed: int):
-    if arg == "default":
-        from spider_deploy.demos import make_default_demo
-
-        return make_default_demo(seed=seed)
-    from spider_deploy.formats import load_demo
-
-    return load_demo(arg)
 
 
 class _Progress:
@@ -170,58 +154,20 @@ def _summary_table(report: dict):
 
 
 def retarget_demo_to_files(demo: str | pathlib.Path, episode: str | pathlib.Path, *, report: str | pathlib.Path | None = None,
-                           robot: str = "franka_allegro", backend: str = "cpu", preset: str = "cpu", seed: int = 0,
-                           placement: str | pathlib.Path | None = None, kinref: str | pathlib.Path | None = None,
-                           overrides: dict | None = None, recording: str | pathlib.Path | None = None,
-                           progress=None, command: str = "") -> RetargetFiles:
-    """Retarget the demo file ``demo`` (or ``"default"``) and write every artifact.
+                           recording: str | pathlib.Path | None = None, **kw) -> RetargetFiles:
+    """:func:`retarget.retarget_to_files` plus the views: the report's PNG figure next to
+    ``report`` and, with ``recording``, a Rerun recording. ``kw`` are
+    :func:`retarget.retarget_to_files`'s options."""
+    from retarget import retarget_to_files
 
-    Writes the episode, the kinematic-reference file, the placement JSON and (with
-    ``report``) the JSON report and its PNG figure; with ``recording`` a Rerun recording.
-    Returns the artifact paths and the report.
-    """
-    from retarget.pipeline import PipelineConfig, kinref_matches, retarget
-    from retarget.placement import save_placement
-    from spider_deploy.config import from_dict
-    from spider_deploy.errors import FormatError
-    from spider_deploy.formats.episode import save_episode
-    from spider_deploy.formats.kinref import load_kinref, save_kinref
-
-    episode = pathlib.Path(episode)
-    cfg_data = {"robot": robot, "backend": backend, "preset": preset, "seed": seed, **(overrides or {})}
-    cfg = from_dict(PipelineConfig, cfg_data)
-    d = _load_demo(str(demo), seed)
-    kp = pathlib.Path(kinref) if kinref is not None else episode.with_name(episode.stem + ".kinref.npz")
-    cached = None
-    notes = []
-    if kp.is_file():  # a cached kinematic reference: reuse it when it fits this run
-        try:
-            cached = load_kinref(kp)
-            why = kinref_matches(cached, d, cfg)
-        except FormatError as err:
-            why = str(err)
-        if why is not None:
-            notes.append(f"kinematic reference {kp} not reused: {why}")
-            cached = None
-    out = retarget(d, cfg, placement=None if cached is not None else placement, progress=progress,
-                   command=command, kinref=cached)
-    files = RetargetFiles(report=out.report, output=out)
-    files.report["notes"] = notes
-    episode.parent.mkdir(parents=True, exist_ok=True)
-    files.artifacts["episode"] = save_episode(out.episode, episode)
-    files.artifacts["kinematic reference"] = kp if cached is not None else save_kinref(out.kinref, kp)
-    files.artifacts["placement"] = save_placement(out.prepared.placement, episode.with_name(episode.stem + ".placement.json"))
+    files = retarget_to_files(demo, episode, report=report, **kw)
     if report is not None:
-        rp = pathlib.Path(report)
-        rp.parent.mkdir(parents=True, exist_ok=True)
-        rp.write_text(json.dumps(out.report, indent=2, sort_keys=True))
-        files.artifacts["report"] = rp
         try:
-            files.artifacts["report figure"] = _figure(out, rp.with_suffix(".png"))
+            files.artifacts["report figure"] = _figure(files.output, pathlib.Path(report).with_suffix(".png"))
         except ImportError:  # matplotlib missing: the JSON report is the record
             pass
     if recording is not None:
-        files.artifacts["recording"] = write_retarget_recording(out, pathlib.Path(recording))
+        files.artifacts["recording"] = write_retarget_recording(files.output, pathlib.Path(recording))
     return files
 
 
