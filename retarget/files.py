@@ -25,30 +25,32 @@ class RetargetFiles:
     output: Any = None  # retarget.pipeline.RetargetOutput
 
 
-def load_demo_arg(arg: str, seed: int = 0):
-    """The demo named by a command-line argument: a demo file, or ``"default"`` for the
-    embedded default demo (made with ``seed``)."""
+def load_demo_arg(arg: str, seed: int = 0, fps: float | None = None):
+    """The demo named by a command-line argument: a demo file (``fps``: the frame rate of a
+    SPIDER keypoints file, which stores none), or ``"default"`` for the embedded default
+    demo (made with ``seed``)."""
     if arg == "default":
         from spider_deploy.demos import make_default_demo
 
         return make_default_demo(seed=seed)
     from spider_deploy.formats import load_demo
 
-    return load_demo(arg)
+    return load_demo(arg, fps=fps)
 
 
 def retarget_to_files(demo: str | pathlib.Path, episode: str | pathlib.Path, *,
                       report: str | pathlib.Path | None = None, robot: str = "franka_allegro",
                       backend: str = "cpu", preset: str = "cpu", seed: int = 0,
                       placement: str | pathlib.Path | None = None, kinref: str | pathlib.Path | None = None,
-                      overrides: dict | None = None, progress=None, command: str = "") -> RetargetFiles:
+                      overrides: dict | None = None, progress=None, command: str = "",
+                      fps: float | None = None) -> RetargetFiles:
     """Retarget the demo file ``demo`` (or ``"default"``) and write every artifact.
 
     Writes the episode, the kinematic-reference file (``kinref``, default
     ``EPISODE.kinref.npz``: reused when it exists and fits the run), the placement JSON
     (``EPISODE.placement.json``) and, with ``report``, the JSON report. ``overrides`` are
     :class:`retarget.pipeline.PipelineConfig` fields (nested dicts); ``progress`` receives
-    the pipeline's ``(kind, payload)`` events. Returns the artifact paths and the report.
+    the pipeline's ``(kind, payload)`` events; ``fps`` is a SPIDER keypoints file's frame rate. Returns the artifact paths and the report.
     """
     from retarget.pipeline import PipelineConfig, kinref_matches, retarget
     from spider_deploy.config import from_dict
@@ -60,7 +62,7 @@ def retarget_to_files(demo: str | pathlib.Path, episode: str | pathlib.Path, *,
     episode = pathlib.Path(episode)
     cfg_data = {"robot": robot, "backend": backend, "preset": preset, "seed": seed, **(overrides or {})}
     cfg = from_dict(PipelineConfig, cfg_data)
-    d = load_demo_arg(str(demo), seed)
+    d = load_demo_arg(str(demo), seed, fps)
     kp = pathlib.Path(kinref) if kinref is not None else episode.with_name(episode.stem + ".kinref.npz")
     cached = None
     notes = []

@@ -73,6 +73,7 @@ from spider_deploy.config import replace as cfg_replace
 from spider_deploy.errors import ConfigError, FormatError
 from spider_deploy.formats.placement import Placement, load_placement
 from spider_deploy.mesh import MeshSDF, convex_decomposition
+from spider_deploy.objects import DEFAULT_CONVEX, OBJECT_DENSITY, OBJECT_FRICTION
 from spider_deploy.robots.spec import get_robot_spec
 
 __all__ = [
@@ -104,19 +105,17 @@ class ObjectConfig:
     """The demo object in the scene: ``density`` [kg/m³] or total ``mass`` [kg] (mass wins),
     friction (sliding, torsional, rolling) and the convex decomposition settings.
 
-    Demo files carry no mass. The default density, 500 kg/m³ (a half-full container: the
-    DexMV mustard bottle 0.31 kg, the default demo's box 0.15 kg), is chosen for the hand:
-    with the public driver's PWM caps the modelled Allegro presses 1.5–3 N per fingertip, and
-    a full YCB bottle (1000 kg/m³, 0.61 kg) then slips out of a fingertip grasp in most
-    rollouts. Give ``mass`` when the real object's mass is known.
+    Demo files carry no mass: the defaults are the project's one record of them
+    (:mod:`spider_deploy.objects`, which the twin reads too). Give ``mass`` when the real
+    object's mass is known.
     """
 
-    density: float = 500.0
+    density: float = OBJECT_DENSITY
     mass: float | None = None
-    friction: tuple[float, float, float] = (1.0, 0.005, 0.0001)
-    convex_threshold: float = 0.05
-    max_hulls: int = 8
-    max_hull_vertices: int = 128
+    friction: tuple[float, float, float] = OBJECT_FRICTION
+    convex_threshold: float = DEFAULT_CONVEX.threshold
+    max_hulls: int = DEFAULT_CONVEX.max_hulls
+    max_hull_vertices: int = DEFAULT_CONVEX.max_hull_vertices
 
     def __post_init__(self) -> None:
         if not self.density > 0:

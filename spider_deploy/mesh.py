@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from spider_deploy.errors import ConfigError, FormatError
+from spider_deploy.objects import DEFAULT_CONVEX
 
 __all__ = [
     "ConvexPiece",
@@ -304,8 +305,9 @@ def cache_dir() -> pathlib.Path:
     return pathlib.Path(env) if env else pathlib.Path.home() / ".cache" / "spider-deploy"
 
 
-def convex_decomposition(vertices: np.ndarray, faces: np.ndarray, *, threshold: float = 0.05,
-                         max_hulls: int = 8, max_hull_vertices: int = 128, seed: int = 0,
+def convex_decomposition(vertices: np.ndarray, faces: np.ndarray, *, threshold: float = DEFAULT_CONVEX.threshold,
+                         max_hulls: int = DEFAULT_CONVEX.max_hulls,
+                         max_hull_vertices: int = DEFAULT_CONVEX.max_hull_vertices, seed: int = 0,
                          cache: pathlib.Path | str | None | bool = None) -> list[ConvexPiece]:
     """Approximate convex decomposition of a closed mesh with CoACD, cached on disk.
 

@@ -22,6 +22,7 @@ import mujoco
 import numpy as np
 
 from spider_deploy.errors import ConfigError
+from spider_deploy.objects import OBJECT_FRICTION, TABLE_FRICTION
 
 __all__ = [
     "SCENE_CONE",
@@ -67,7 +68,7 @@ class ObjectSpec:
     com: np.ndarray
     inertia: np.ndarray
     pose: np.ndarray
-    friction: tuple[float, float, float] = (1.0, 0.005, 0.0001)
+    friction: tuple[float, float, float] = OBJECT_FRICTION
     condim: int = 4
 
     def __post_init__(self) -> None:
@@ -114,7 +115,7 @@ class TableSpec:
     height: float = 0.0
     center_xy: tuple[float, float] = (0.45, 0.0)
     half_size: tuple[float, float, float] = (0.75, 0.9, 0.02)
-    friction: tuple[float, float, float] = (0.8, 0.005, 0.0001)
+    friction: tuple[float, float, float] = TABLE_FRICTION
 
     def __post_init__(self) -> None:
         if not all(h > 0 for h in self.half_size):

@@ -191,7 +191,7 @@ def test_not_an_npz_and_missing_file(tmp_path):
     with pytest.raises(FormatError, match="no such file"):
         load_demo(tmp_path / "nope.npz")
     np.savez(bad, foo=np.zeros(2))
-    with pytest.raises(FormatError, match="unknown demo layout"):
+    with pytest.raises(FormatError, match="no .format. field and not SPIDER keypoints"):
         load_demo(bad)
 
 

@@ -126,4 +126,4 @@ def test_unknown_input_format(tmp_path, capsys):
     p = tmp_path / "x.npz"
     np.savez(p, format=np.array("something/else"))
     assert main(["dry-run", str(p), "--log", str(tmp_path / "l.npz"), "--report", str(tmp_path / "r.json")]) == 2
-    assert "neither an episode" in capsys.readouterr().err
+    assert "'format' is 'something/else'; expected one of" in capsys.readouterr().err

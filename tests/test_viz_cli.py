@@ -89,11 +89,11 @@ def test_view_execlog(tmp_path, capsys):
 def test_unknown_files(tmp_path):
     p = tmp_path / "x.npz"
     np.savez(p, format=np.array("something/else"))
-    with pytest.raises(FormatError, match="is not one view opens"):
+    with pytest.raises(FormatError, match="'format' is 'something/else'; expected one of"):
         detect_kind(p)
-    with pytest.raises(FormatError, match="not found"):
+    with pytest.raises(FormatError, match="no such file"):
         detect_kind(tmp_path / "missing.npz")
     (tmp_path / "t.txt").write_text("hello")
-    with pytest.raises(FormatError, match="not an .npz"):
+    with pytest.raises(FormatError, match="not a readable .npz"):
         detect_kind(tmp_path / "t.txt")
     assert cli.main(["view", str(p), "--no-viewer"]) == 2  # FormatError -> exit 2 with the message

@@ -30,10 +30,11 @@ import numpy as np
 from spider_deploy.clock import Clock, SimClock, WallClock
 from spider_deploy.errors import ConfigError
 from spider_deploy.formats.twin_dynamics import TwinDynamics
+from spider_deploy.objects import DEFAULT_CONVEX, OBJECT_DENSITY, OBJECT_FRICTION, ConvexSettings
 from spider_deploy.robots.spec import RobotSpec
+from spider_deploy.scene import ObjectSpec, TableSpec, build_scene
 
 __all__ = [
-    "RETARGET_CONVEX",
     "TWIN_DT",
     "Twin",
     "build_twin_model",
@@ -42,9 +43,6 @@ __all__ = [
 
 TWIN_DT = 0.001  # [s] physics step = the Franka control period
 
-# The retargeting pipeline's convex decomposition of the object (retarget.pipeline.ObjectConfig
-# defaults), so that the twin collides with the same pieces the episode was optimized on.
-RETARGET_CONVEX = {"threshold": 0.05, "max_hulls": 8, "max_hull_vertices": 128}
 
 
 def build_twin_model(
@@ -55,8 +53,8 @@ def build_twin_model(
     object_vertices: np.ndarray | None = None,
     object_faces: np.ndarray | None = None,
     object_mass: float | None = None,
-    object_density: float = 1000.0,
-    convex: dict | None = None,
+    object_density: float = OBJECT_DENSITY,
+    convex: ConvexSettings | None = None,
 ) -> mujoco.MjModel:
     """Robot + table + object at 1 kHz, arm and hand torque-driven, for the twin.
 
@@ -65,48 +63,22 @@ def build_twin_model(
     ``table_height`` [m], the object from the episode's mesh (``object_vertices`` (V, 3) [m]
     in the object frame, ``object_faces`` (F, 3)) at ``object_pose`` (7,) (xyz + wxyz, world
     = robot base frame), mass ``object_mass`` [kg] or uniform ``object_density`` [kg/m³].
-    ``convex``: the convex decomposition's settings (default :data:`RETARGET_CONVEX`, those
-    the retargeting pipeline uses, so that both simulate the same collision pieces).
-    Without a mesh the object is a 5 cm box. If the scene module is unavailable the same
-    scene is assembled here from the robot model.
+    The defaults (density, friction, ``convex``: the convex decomposition's settings) are
+    :mod:`spider_deploy.objects`, those retargeting uses, so that both simulate the same
+    object. Without a mesh the object is a 5 cm box.
     """
     pose = np.array([0.5, 0.0, table_height + 0.025, 1.0, 0.0, 0.0, 0.0]) if object_pose is None \
         else np.asarray(object_pose, dtype=float)
-    has_mesh = object_vertices is not None and object_faces is not None
-    try:
-        from spider_deploy.scene import ObjectSpec, TableSpec, build_scene
-    except ImportError:
-        build_scene = None  # type: ignore[assignment]
-    if build_scene is not None:
-        obj = None
-        if has_mesh:
-            kw = {"mass": object_mass} if object_mass is not None else {"density": object_density}
-            obj = ObjectSpec.from_mesh("object", np.asarray(object_vertices), np.asarray(object_faces), pose,
-                                       convex=dict(RETARGET_CONVEX if convex is None else convex), **kw)
-        scene = build_scene(robot_name, obj, table=TableSpec(height=table_height), arm_actuation="torque",
-                            hand_actuation="torque", timestep=TWIN_DT)
-        spec = scene.spec
-        if obj is None:
-            _add_box_object(spec, pose, object_mass, object_density)
-    else:
-        try:
-            from spider_deploy.robots.models import robot_mjspec
-        except ImportError as err:
-            raise ConfigError(f"the twin needs the project's robot models ({err})") from err
-        spec = robot_mjspec(robot_name, arm_actuation="torque", hand_actuation="torque", timestep=TWIN_DT)
-        spec.worldbody.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.75, 0.9, 0.02],
-                                pos=[0.45, 0.0, table_height - 0.02], friction=[0.8, 0.005, 0.0001])
-        if has_mesh:
-            body = spec.worldbody.add_body(name="object", pos=pose[:3].tolist(), quat=pose[3:].tolist())
-            body.add_freejoint(name="object_free")
-            spec.add_mesh(name="object_mesh", uservert=np.asarray(object_vertices, dtype=float).ravel().tolist(),
-                          userface=np.asarray(object_faces, dtype=np.int32).ravel().tolist())
-            g = body.add_geom(name="object_geom", type=mujoco.mjtGeom.mjGEOM_MESH, meshname="object_mesh",
-                              density=object_density, friction=[1.0, 0.005, 0.0001], condim=4)
-            if object_mass is not None:
-                g.mass = object_mass
-        else:
-            _add_box_object(spec, pose, object_mass, object_density)
+    obj = None
+    if object_vertices is not None and object_faces is not None:
+        kw = {"mass": object_mass} if object_mass is not None else {"density": object_density}
+        obj = ObjectSpec.from_mesh("object", np.asarray(object_vertices), np.asarray(object_faces), pose,
+                                   convex=(DEFAULT_CONVEX if convex is None else convex).as_kwargs(), **kw)
+    scene = build_scene(robot_name, obj, table=TableSpec(height=table_height), arm_actuation="torque",
+                        hand_actuation="torque", timestep=TWIN_DT)
+    spec = scene.spec
+    if obj is None:
+        _add_box_object(spec, pose, object_mass, object_density)
     spec.modelname = f"twin_{robot_name}"
     try:
         return spec.compile()
@@ -118,7 +90,7 @@ def _add_box_object(spec: mujoco.MjSpec, pose: np.ndarray, mass: float | None, d
     body = spec.worldbody.add_body(name="object", pos=pose[:3].tolist(), quat=pose[3:].tolist())
     body.add_freejoint(name="object_free")
     g = body.add_geom(name="object_geom", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.025, 0.025, 0.025],
-                      density=density, friction=[1.0, 0.005, 0.0001], condim=4, rgba=[0.9, 0.7, 0.1, 1.0])
+                      density=density, friction=list(OBJECT_FRICTION), condim=4, rgba=[0.9, 0.7, 0.1, 1.0])
     if mass is not None:
         g.mass = mass
 

@@ -80,33 +80,24 @@ def _stream_config(args: argparse.Namespace, **kw: Any) -> Any:
                         hand_on_stop=getattr(args, "hand_on_stop", "hold"), **kw)
 
 
-def _file_format(path: pathlib.Path) -> str:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return str(z["format"]) if "format" in z.files else ""
-    except (OSError, ValueError) as err:
-        raise FormatError(f"{path}: not a readable .npz file ({err})") from err
-
-
-def load_episode_or_demo(path: str | pathlib.Path) -> Any:
-    """The episode at ``path``; a demo (HOI-npz) is retargeted first and the episode saved
-    beside it as ``<demo stem>.episode.npz``."""
-    from spider_deploy.formats.episode import EPISODE_FORMAT, load_episode
+def load_episode_or_demo(path: str | pathlib.Path, *, fps: float | None = None) -> Any:
+    """The episode at ``path``; a demo (either layout; ``fps`` for SPIDER keypoints) is
+    retargeted first and the episode saved beside it as ``<demo stem>.episode.npz``."""
+    from spider_deploy.formats.episode import load_episode
+    from spider_deploy.formats.sniff import KINDS, file_kind, is_demo
 
     p = pathlib.Path(path)
-    if not p.is_file():
-        raise FormatError(f"{p}: no such file")
-    fmt = _file_format(p)
-    if fmt == EPISODE_FORMAT:
+    kind = file_kind(p)
+    if kind == "episode":
         return load_episode(p)
-    if fmt.startswith("hoi-npz/"):
+    if is_demo(kind):
         from retarget import retarget_to_files
 
         out = p.with_name(p.stem + ".episode.npz")
         print(f"{p} is a demo: retargeting it to {out} (default settings)", file=sys.stderr)
-        retarget_to_files(p, out)
+        retarget_to_files(p, out, fps=fps)
         return load_episode(out)
-    raise FormatError(f"{p}: format {fmt!r} is neither an episode ({EPISODE_FORMAT}) nor a demo (hoi-npz/1)")
+    raise FormatError(f"{p}: is {KINDS[kind]}; expected an episode or a demo")
 
 
 def _run_preflight(episode: Any, args: argparse.Namespace) -> Any:
@@ -164,6 +155,7 @@ def add_dry_run_parser(subparsers: Any) -> argparse.ArgumentParser:
                               description="Pre-flight checks, then the episode on the MuJoCo twin through "
                               "the real Franka/Allegro drivers: homing, playback, controlled stop on faults.")
     p.add_argument("episode", help="episode .npz (or a demo .npz, retargeted first)")
+    p.add_argument("--fps", type=float, help="frame rate of a SPIDER keypoints demo (that layout stores none)")
     p.add_argument("--log", required=True, help="execution log to write (.npz)")
     p.add_argument("--report", required=True, help="dry-run report to write (.json)")
     p.add_argument("--realtime", action="store_true", help="pace the twin by the wall clock (default lockstep)")
@@ -224,7 +216,7 @@ def dry_run_main(args: argparse.Namespace) -> int:
 
     faults = parse_fault_spec(args.fault)
     dynamics = load_twin_dynamics(args.twin_calibration) if args.twin_calibration else None
-    episode = load_episode_or_demo(args.episode)
+    episode = load_episode_or_demo(args.episode, fps=args.fps)
     report = _run_preflight(episode, args)
     print(report.to_text())
     if not report.ok:
@@ -284,6 +276,7 @@ def add_play_parser(subparsers: Any) -> argparse.ArgumentParser:
                               description="Pre-flight checks, then (after typing 'yes') homing, open-loop "
                               "playback at 1 kHz / 333 Hz and a controlled stop on any fault or Ctrl-C.")
     p.add_argument("episode", help="episode .npz (or a demo .npz, retargeted first)")
+    p.add_argument("--fps", type=float, help="frame rate of a SPIDER keypoints demo (that layout stores none)")
     p.add_argument("--arm", required=True, metavar="franka:HOST", help="the Franka's FCI address")
     p.add_argument("--hand", required=True, metavar="can:INTERFACE:CHANNEL", help="the Allegro's CAN bus")
     p.add_argument("--yes", action="store_true", help="do not ask before moving")
@@ -302,7 +295,7 @@ def play_main(args: argparse.Namespace, input_fn: Any = None) -> int:
 
     host = _parse_arm(args.arm)
     iface, channel = _parse_hand(args.hand)
-    episode = load_episode_or_demo(args.episode)
+    episode = load_episode_or_demo(args.episode, fps=args.fps)
     report = _run_preflight(episode, args)
     print(report.to_text())
     if not report.ok:

@@ -54,6 +54,7 @@ def add_retarget_parser(subparsers) -> argparse.ArgumentParser:
                    help="kinematic-reference file: reused when it exists and fits, else written (default EPISODE.kinref.npz)")
     p.add_argument("--object-density", type=float, help="object density [kg/m^3] (default 500)")
     p.add_argument("--object-mass", type=float, help="object mass [kg] (overrides the density)")
+    p.add_argument("--fps", type=float, help="frame rate of a SPIDER keypoints demo (that layout stores none)")
     p.add_argument("--duration", type=float, help="retarget only the first DURATION seconds of the demo")
     p.add_argument("--ik-only", action="store_true", help="skip the physics optimization (episode = IK-only baseline)")
     p.add_argument("--no-refine", action="store_true", help="skip the re-optimization of divergent stretches")
@@ -240,7 +241,7 @@ def retarget_main(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     kw = dict(report=args.report, robot=args.robot, backend=args.backend, preset=args.preset, seed=args.seed,
               placement=args.placement, kinref=args.kinref, overrides=overrides, recording=args.recording,
-              command=command)
+              command=command, fps=args.fps)
     if args.quiet:
         files = retarget_demo_to_files(args.demo, args.output, **kw)
     else:

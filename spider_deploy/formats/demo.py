@@ -528,18 +528,19 @@ def load_demo(
     A file with a ``format`` field must be HOI-npz v1 (``object_index`` applies); a file
     with ``qpos_wrist_right`` is SPIDER's layout and needs ``fps`` (``mesh`` optional).
     """
-    with NpzReader(path) as r:
-        keys = r.keys
-        w = r.where
-    if "format" in keys:
+    from spider_deploy.formats.sniff import file_kind
+
+    w = pathlib.Path(path).name
+    kind = file_kind(path)
+    if kind == "demo-hoi":
         if fps is not None or mesh is not None:
             raise FormatError(f"{w}: fps and mesh are read from a HOI-npz file, do not pass them")
         return load_hoi_npz(path, object_index=object_index)
-    if "qpos_wrist_right" in keys:
+    if kind == "demo-spider":
         if fps is None:
-            raise FormatError(f"{w}: a SPIDER keypoints file stores no frame rate: pass fps")
+            raise FormatError(f"{w}: a SPIDER keypoints file stores no frame rate: pass fps (--fps)")
         return load_spider_keypoints(path, fps=fps, mesh=mesh)
     raise FormatError(
-        f"{w}: unknown demo layout (keys {sorted(keys)}): expected HOI-npz v1 ('format' == {HOI_FORMAT!r}) "
+        f"{w}: is {kind}, not a demo: expected HOI-npz v1 ('format' == {HOI_FORMAT!r}) "
         "or SPIDER keypoints ('qpos_wrist_right', 'qpos_finger_right', 'qpos_obj_right')"
     )

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from spider_deploy.errors import ConfigError, FormatError
 
 __all__ = ["KINDS", "build_recording", "detect_kind"]
@@ -20,32 +18,17 @@ KINDS = ("demo", "episode", "execution", "rrd")
 
 
 def detect_kind(path: Path) -> str:
-    """``demo``, ``episode``, ``execution`` or ``rrd`` from the file's content."""
-    path = Path(path)
-    if path.is_dir():
-        if path.name.endswith(".parts"):
-            return "execution"
-        raise FormatError(f"{path}: a directory that is not an execution log's .parts directory")
-    if not path.is_file():
-        raise FormatError(f"{path}: file not found")
-    if path.suffix == ".rrd":
-        return "rrd"
-    try:
-        with np.load(path, allow_pickle=False) as d:
-            keys = set(d.files)
-            fmt = str(d["format"]) if "format" in keys else ""
-    except (OSError, ValueError) as err:
-        raise FormatError(f"{path}: not an .npz or .rrd file ({err})") from err
-    from spider_deploy.formats import EPISODE_FORMAT, EXECLOG_FORMAT, HOI_FORMAT
+    """``demo``, ``episode``, ``execution`` or ``rrd`` from the file's content
+    (:func:`spider_deploy.formats.sniff.file_kind`, the sniffer every command uses)."""
+    from spider_deploy.formats.sniff import file_kind, is_demo
 
-    if fmt == HOI_FORMAT or (not fmt and "qpos_wrist_right" in keys):
+    kind = file_kind(path)
+    if is_demo(kind):
         return "demo"
-    if fmt == EPISODE_FORMAT:
-        return "episode"
-    if fmt == EXECLOG_FORMAT:
-        return "execution"
-    raise FormatError(f"{path}: format {fmt!r} is not one view opens; expected {HOI_FORMAT!r}, "
-                      f"{EPISODE_FORMAT!r} or {EXECLOG_FORMAT!r}")
+    if kind not in KINDS:
+        raise FormatError(f"{path}: is a {kind} file, which view does not open; it opens a demo, an "
+                          "episode, an execution log or an .rrd")
+    return kind
 
 
 def _demo_contacts(demo):
