@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from spider_deploy.errors import FormatError
+
 __all__ = [
     "IDENTITY_POSE",
     "IDENTITY_QUAT",
@@ -43,6 +45,9 @@ __all__ = [
     "quat_slerp",
     "quat_to_matrix",
     "resample_times",
+    "split_pose",
+    "wxyz_to_xyzw",
+    "xyzw_to_wxyz",
 ]
 
 IDENTITY_QUAT = np.array([1.0, 0.0, 0.0, 0.0])
@@ -362,3 +367,54 @@ def interpolate_poses(
     p = (1.0 - uu) * poses[i, ..., :3] + uu * poses[i + 1, ..., :3]
     q = quat_slerp(poses[i, ..., 3:], poses[i + 1, ..., 3:], u.reshape(u.shape + (1,) * (poses.ndim - 2)))
     return np.concatenate([p, quat_continuous(q)], axis=-1)
+
+
+# --- quaternion order: the project (MuJoCo, HOI-npz, episodes) stores (w, x, y, z); --------
+# --- Rerun's Quaternion and its quaternion columns take (x, y, z, w) ----------------------
+
+_NORM_TOL = 1e-3  # a stored unit quaternion may be off by float32 rounding, not more
+
+
+def _as_quat(q: np.ndarray, name: str) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    if q.shape[-1:] != (4,):
+        raise FormatError(f"{name}: expected shape (..., 4), got {q.shape}")
+    if not np.all(np.isfinite(q)):
+        raise FormatError(f"{name}: contains NaN or inf")
+    return q
+
+
+def wxyz_to_xyzw(q: np.ndarray, *, normalize: bool = True, name: str = "quaternion") -> np.ndarray:
+    """``(..., 4)`` scalar-first (MuJoCo) -> scalar-last (Rerun), float64 copy.
+
+    With ``normalize`` (default) each quaternion is scaled to unit norm; a norm further
+    than 1e-3 from 1 (or zero) raises :class:`FormatError` naming ``name``, the worst
+    index and its norm: a non-unit quaternion in a file is a bug, not something to paper
+    over in a viewer.
+    """
+    q = _as_quat(q, name)
+    if normalize:
+        n = np.linalg.norm(q, axis=-1, keepdims=True)
+        bad = np.abs(n[..., 0] - 1.0) > _NORM_TOL
+        if np.any(bad):
+            idx = np.unravel_index(np.argmax(np.abs(n[..., 0] - 1.0)), n.shape[:-1])
+            raise FormatError(
+                f"{name}: not a unit quaternion at index {tuple(int(i) for i in idx)}: "
+                f"norm {float(n[idx][0]):.6f} (tolerance {_NORM_TOL})"
+            )
+        q = q / n
+    return np.concatenate([q[..., 1:4], q[..., 0:1]], axis=-1)
+
+
+def xyzw_to_wxyz(q: np.ndarray, *, name: str = "quaternion") -> np.ndarray:
+    """``(..., 4)`` scalar-last (Rerun) -> scalar-first (MuJoCo), float64 copy."""
+    q = _as_quat(q, name)
+    return np.concatenate([q[..., 3:4], q[..., 0:3]], axis=-1)
+
+
+def split_pose(pose: np.ndarray, *, name: str = "pose") -> tuple[np.ndarray, np.ndarray]:
+    """``(..., 7)`` pose -> (translation ``(..., 3)`` [m], Rerun quaternion ``(..., 4)`` xyzw)."""
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.shape[-1:] != (7,):
+        raise FormatError(f"{name}: expected shape (..., 7) (x, y, z, qw, qx, qy, qz), got {pose.shape}")
+    return pose[..., :3].copy(), wxyz_to_xyzw(pose[..., 3:], name=f"{name} quaternion")

@@ -4,7 +4,6 @@ Modules (import the one you need; names below are also reachable lazily from her
 
 * :mod:`~spider_deploy.viz.rr_util` -- recording setup (file / spawn / connect),
   timelines, entity layout, blueprints;
-* :mod:`~spider_deploy.viz.quat` -- MuJoCo w-x-y-z <-> Rerun x-y-z-w;
 * :mod:`~spider_deploy.viz.scene_log` -- MuJoCo geometry as static entities + body poses;
 * :mod:`~spider_deploy.viz.demo_log`, :mod:`~spider_deploy.viz.retarget_log`,
   :mod:`~spider_deploy.viz.exec_log` -- one logger per stage;
@@ -25,7 +24,7 @@ from typing import Any
 _LAZY = {
     "RecordingTarget": "rr_util", "open_recording": "rr_util", "close_recording": "rr_util",
     "make_blueprint": "rr_util", "add_recording_args": "rr_util", "target_from_args": "rr_util",
-    "wxyz_to_xyzw": "quat", "xyzw_to_wxyz": "quat",
+    "rr_quaternion": "rr_util",
     "SceneLogger": "scene_log",
     "log_demo": "demo_log",
     "RetargetRecorder": "retarget_log", "log_episode": "retarget_log",

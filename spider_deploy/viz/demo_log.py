@@ -28,7 +28,7 @@ import numpy as np
 import rerun as rr
 
 from spider_deploy.errors import FormatError
-from spider_deploy.viz.quat import wxyz_to_xyzw
+from spider_deploy.geometry import wxyz_to_xyzw
 from spider_deploy.viz.rr_util import (
     EVENTS,
     TIMELINE_EPISODE,

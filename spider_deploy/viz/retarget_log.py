@@ -47,7 +47,7 @@ import rerun as rr
 
 from spider_deploy import geometry as geo
 from spider_deploy.errors import ConfigError, FormatError
-from spider_deploy.viz.quat import wxyz_to_xyzw
+from spider_deploy.geometry import wxyz_to_xyzw
 from spider_deploy.viz.rr_util import (
     EVENTS,
     TIMELINE_EPISODE,

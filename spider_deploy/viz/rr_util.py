@@ -44,6 +44,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from spider_deploy.errors import ConfigError
+from spider_deploy.geometry import wxyz_to_xyzw
 
 __all__ = [
     "EVENTS",
@@ -306,3 +307,8 @@ def make_blueprint(
         rrb.BlueprintPanel(state="collapsed"),  # room for the data; one click reopens them
         rrb.SelectionPanel(state="collapsed"),
     )
+
+
+def rr_quaternion(q_wxyz: np.ndarray) -> rr.Quaternion:
+    """One scalar-first quaternion ``(4,)`` as a :class:`rerun.Quaternion`."""
+    return rr.Quaternion(xyzw=wxyz_to_xyzw(np.asarray(q_wxyz).reshape(4)))

@@ -27,7 +27,7 @@ import numpy as np
 import rerun as rr
 
 from spider_deploy.errors import ConfigError, FormatError
-from spider_deploy.viz.quat import quat_wxyz_to_matrix, wxyz_to_xyzw
+from spider_deploy.geometry import quat_to_matrix, wxyz_to_xyzw
 from spider_deploy.viz.rr_util import TIMELINE_EPISODE, entity_name, time_column
 
 __all__ = ["SceneLogger", "SceneStats", "model_focus", "vertex_normals"]
@@ -171,7 +171,7 @@ class SceneLogger:
             size = np.asarray(m.geom_size[g], dtype=np.float64)
             pos = np.asarray(m.geom_pos[g], dtype=np.float64)
             qw = np.asarray(m.geom_quat[g], dtype=np.float64)
-            rot = quat_wxyz_to_matrix(qw)
+            rot = quat_to_matrix(qw)
             common = dict(quaternions=wxyz_to_xyzw(qw), colors=self._rgba(g),
                           labels=_name(m, mujoco.mjtObj.mjOBJ_GEOM, g, "geom"))
             if t == G.mjGEOM_PLANE:

@@ -1,4 +1,4 @@
-"""Quaternion order conversions: MuJoCo / project (w, x, y, z) <-> Rerun (x, y, z, w)."""
+"""Quaternion order conversions (spider_deploy.geometry): MuJoCo / project (w, x, y, z) <-> Rerun (x, y, z, w)."""
 
 from __future__ import annotations
 
@@ -12,13 +12,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from spider_deploy.errors import FormatError
-from spider_deploy.viz.quat import (
-    quat_wxyz_to_matrix,
-    rr_quaternion,
-    split_pose,
-    wxyz_to_xyzw,
-    xyzw_to_wxyz,
-)
+from spider_deploy.geometry import quat_to_matrix as quat_wxyz_to_matrix
+from spider_deploy.geometry import split_pose, wxyz_to_xyzw, xyzw_to_wxyz
+from spider_deploy.viz.rr_util import rr_quaternion
 from spider_deploy.viz.rrd_read import read_column
 
 finite = st.floats(-1.0, 1.0, allow_nan=False)
