@@ -66,6 +66,7 @@ from hardware.franka.limits import JointMotionChecker
 from spider_deploy.errors import ConfigError, DriverError, SafetyError
 from spider_deploy.formats.execlog import PAUSE_EVENT, RESUME_EVENT, run_speed
 from spider_deploy.robots.spec import RobotSpec
+from spider_deploy.trajectory import gaussian_smooth
 
 __all__ = [
     "FILTER_ERROR",
@@ -89,37 +90,12 @@ _le = operator.le
 # --- reference: C² cubic spline ---------------------------------------------------------
 
 
-def smooth_samples(q: np.ndarray, dt: float, sigma_s: float) -> np.ndarray:
-    """Zero-phase Gaussian smoothing of samples ``q`` (N, n) at period ``dt`` [s] with
-    standard deviation ``sigma_s`` [s] (0: unchanged).
-
-    Near the ends the width tapers to zero (σ_i = σ · min(1, d_i / 3σ), d_i the time to the
-    nearer end), so the kernel never reaches past the data: the first and last samples and
-    the motion at the ends are kept as they are (no padding artefact; the clamped end
-    velocities of the spline stay consistent).
-    """
-    q = np.asarray(q, dtype=float)
-    N = q.shape[0]
-    if sigma_s <= 0 or N < 3:
-        return q.copy()
-    out = q.copy()
-    for i in range(1, N - 1):
-        d = min(i, N - 1 - i)  # samples to the nearer end
-        s_i = min(sigma_s, d * dt / 3.0)
-        if s_i < 0.25 * dt:
-            continue
-        r = min(int(np.ceil(3.0 * s_i / dt)), d)
-        x = np.arange(-r, r + 1) * dt
-        w = np.exp(-0.5 * (x / s_i) ** 2)
-        out[i] = (w / w.sum()) @ q[i - r:i + r + 1]
-    return out
-
-
 class SplineTrack:
     """C² cubic spline through samples ``q`` (N, n) at uniform times ``t0 + k·dt``.
 
     End conditions: clamped to ``qd0``/``qd1`` (n,) [units/s] when given, else natural.
-    ``smoothing_s`` > 0 first smooths the samples (:func:`smooth_samples`, Gaussian σ [s]);
+    ``smoothing_s`` > 0 first smooths the samples (Gaussian σ [s], the ends kept:
+    :func:`~spider_deploy.trajectory.gaussian_smooth` with ``ends="taper"``);
     :attr:`deviation` is then the largest change per column. Outside ``[t0, t_end]`` the
     end samples are held with zero velocity. Evaluation allocates nothing but the lists it
     returns.
@@ -134,7 +110,7 @@ class SplineTrack:
         if not dt > 0:
             raise ConfigError(f"SplineTrack: dt {dt} must be > 0")
         if smoothing_s > 0:
-            qs = smooth_samples(q, dt, smoothing_s)
+            qs = gaussian_smooth(q, smoothing_s, dt=dt, ends="taper")
             self.deviation = np.abs(qs - q).max(axis=0)
             q = qs
         else:

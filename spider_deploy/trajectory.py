@@ -13,6 +13,7 @@ data weights are lowered around every remaining violation until none is left.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -53,18 +54,53 @@ def contact_force_on_robot(contact_wrench: np.ndarray, dt: float,
     return first_order_lowpass(-w[:, :, :3].sum(axis=1), dt, filter_s)
 
 
-def gaussian_smooth(x: np.ndarray, sigma_rows: float) -> np.ndarray:
-    """Gaussian smoothing along axis 0 of ``x`` (N, n), σ in rows (kernel radius
-    round(3σ), at least 1), ends held (edge padding). σ ≤ 0 returns a copy."""
+def _gauss_weights(offsets: np.ndarray, sigma: float) -> np.ndarray:
+    """Normalized Gaussian weights at ``offsets`` (σ in the offsets' units)."""
+    w = np.exp(-0.5 * (offsets / sigma) ** 2)
+    return w / w.sum()
+
+
+def gaussian_smooth(x: np.ndarray, sigma: float, *, dt: float = 1.0,
+                    ends: Literal["hold", "taper"] = "hold") -> np.ndarray:
+    """Zero-phase Gaussian smoothing along axis 0 of ``x`` (N, n), standard deviation
+    ``sigma`` in the units of ``dt`` (the sample period; rows by default). σ ≤ 0 returns
+    a copy.
+
+    ``ends`` says what the kernel does near the first and last samples:
+
+    * ``"hold"``: kernel radius round(3σ) rows (at least 1), the end samples repeated
+      beyond the data (edge padding): the ends are pulled toward their neighbours
+      (retargeting's reference, the inverse-dynamics derivatives);
+    * ``"taper"``: the width tapers to zero, σ_i = σ · min(1, d_i / 3σ) with d_i the time
+      to the nearer end, so that the kernel never reaches past the data: the first and
+      last samples and the motion at the ends are kept as they are (the streamer's
+      smoothing: homing ends at the first sample, the spline's clamped end velocities
+      stay consistent).
+    """
     x = np.asarray(x, dtype=float)
-    if sigma_rows <= 0 or x.shape[0] < 2:
+    if ends == "hold":
+        s_rows = sigma / dt
+        if s_rows <= 0 or x.shape[0] < 2:
+            return x.copy()
+        r = max(1, int(3.0 * s_rows + 0.5))
+        k = _gauss_weights(np.arange(-r, r + 1), s_rows)
+        xp = np.concatenate([np.repeat(x[:1], r, axis=0), x, np.repeat(x[-1:], r, axis=0)])
+        win = np.lib.stride_tricks.sliding_window_view(xp, 2 * r + 1, axis=0)  # (N, n, 2r+1)
+        return win @ k
+    if ends != "taper":
+        raise ConfigError(f"gaussian_smooth: ends {ends!r} must be 'hold' or 'taper'")
+    N = x.shape[0]
+    if sigma <= 0 or N < 3:
         return x.copy()
-    r = max(1, int(3.0 * sigma_rows + 0.5))
-    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma_rows) ** 2)
-    k /= k.sum()
-    xp = np.concatenate([np.repeat(x[:1], r, axis=0), x, np.repeat(x[-1:], r, axis=0)])
-    win = np.lib.stride_tricks.sliding_window_view(xp, 2 * r + 1, axis=0)  # (N, n, 2r+1)
-    return win @ k
+    out = x.copy()
+    for i in range(1, N - 1):
+        d = min(i, N - 1 - i)  # samples to the nearer end
+        s_i = min(sigma, d * dt / 3.0)
+        if s_i < 0.25 * dt:
+            continue
+        r = min(int(np.ceil(3.0 * s_i / dt)), d)
+        out[i] = _gauss_weights(np.arange(-r, r + 1) * dt, s_i) @ x[i - r:i + r + 1]
+    return out
 
 
 def cubic_spline(q: np.ndarray, dt: float, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -53,6 +53,36 @@ def test_gaussian_smooth_keeps_constants_and_lines():
     np.testing.assert_array_equal(gaussian_smooth(x, 0.0), x)
 
 
+
+# one smoother with two end treatments; the expected values are the outputs of the two
+# smoothers it replaced (retargeting's edge-padded one, the streamer's tapered one) on this
+# input, to the last bit
+_SMOOTH_T = np.arange(12) * 0.01
+_SMOOTH_X = np.stack([np.sin(3 * _SMOOTH_T) + 0.1 * np.cos(17 * _SMOOTH_T),
+                      _SMOOTH_T**2 - 0.2 * _SMOOTH_T + 0.05 * np.sin(40 * _SMOOTH_T)], axis=1)
+_SMOOTH_TAPER = [[0.1, 0.0], [0.12852280355959445, 0.017539683478333994],
+                 [0.15362791649561647, 0.03106752084993397], [0.175865628254839, 0.038030686684719386],
+                 [0.1954162134506588, 0.03716532304851188], [0.21267921637534043, 0.029237808274434177],
+                 [0.2291048383335702, 0.01896105416206785], [0.24452442697497537, 0.0056174177226610104],
+                 [0.25822099786762587, -0.012195471033750634], [0.2707309946313877, -0.031214190391157075],
+                 [0.2826369039361352, -0.04777302721970779], [0.2945670930951423, -0.0574801036944758]]
+_SMOOTH_HOLD = [[0.1156507484830319, 0.009135820569761012], [0.1321077505387457, 0.01796941862540775],
+                [0.15290761639951037, 0.027499693272468102], [0.17458432930283319, 0.03422786514725831],
+                [0.1949002354197785, 0.035602858928754255], [0.21318003756007728, 0.030713395383402828],
+                [0.2295157641084126, 0.02004416061881576], [0.2442169460062327, 0.005121620940267622],
+                [0.2575974707774818, -0.011804108263402864], [0.2697217497724379, -0.028144044418960717],
+                [0.280078777295133, -0.041504438316388656], [0.28769677728837384, -0.05044430585302046]]
+
+
+def test_gaussian_smooth_matches_the_two_smoothers_it_replaced():
+    np.testing.assert_array_equal(gaussian_smooth(_SMOOTH_X, 1.5), _SMOOTH_HOLD)
+    np.testing.assert_array_equal(gaussian_smooth(_SMOOTH_X, 0.015, dt=0.01), _SMOOTH_HOLD)
+    taper = gaussian_smooth(_SMOOTH_X, 0.02, dt=0.01, ends="taper")
+    np.testing.assert_array_equal(taper, _SMOOTH_TAPER)
+    np.testing.assert_array_equal(taper[[0, -1]], _SMOOTH_X[[0, -1]])  # the ends are kept
+    with pytest.raises(ConfigError, match="ends"):
+        gaussian_smooth(_SMOOTH_X, 1.0, ends="mirror")
+
 def _limits(n, vel=2.0, acc=10.0, jerk=1000.0):
     return dict(lower=np.full(n, -3.0), upper=np.full(n, 3.0), vel=np.full(n, vel), acc=np.full(n, acc),
                 jerk=np.full(n, jerk))
