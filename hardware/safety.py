@@ -13,7 +13,7 @@ violation (it does not stop at the first):
 * ``smoothing``: the streamer's smoothing of the samples (Gaussian, ``smoothing_s``) moves
   no target more than the tolerance;
 * ``velocity`` / ``acceleration`` / ``jerk``: the episode smoothed and interpolated exactly
-  as the streamer does (C² spline, :class:`hardware.stream.SplineTrack`), sampled at 1 kHz (arm)
+  as the streamer does (C² spline, :class:`spider_deploy.trajectory.SplineTrack`), sampled at 1 kHz (arm)
   and 333 Hz (hand) of playback time with the ``speed`` scale, differentiated by backward
   differences, within ``limit_fraction`` of the spec's limits (FR3: position-dependent
   velocity limit);
@@ -58,7 +58,7 @@ import numpy as np
 
 from spider_deploy.errors import ConfigError
 from spider_deploy.robots.spec import RobotSpec
-from spider_deploy.trajectory import WRENCH_ESTIMATE_FILTER_S
+from spider_deploy.trajectory import WRENCH_ESTIMATE_FILTER_S, SplineTrack
 
 __all__ = [
     "FAULT_KINDS",
@@ -222,8 +222,6 @@ def preflight(
     Returns:
         the report (never raises for a violation).
     """
-    from hardware.stream import SplineTrack  # the streamer's own interpolation
-
     cfg = config
     V: list[Violation] = []
     checks: list[str] = []

@@ -19,7 +19,7 @@ import numpy as np
 
 from spider_deploy.errors import ConfigError
 
-__all__ = ["WRENCH_ESTIMATE_FILTER_S", "SmoothReport", "contact_force_on_robot", "cubic_spline", "first_order_lowpass", "gaussian_smooth",
+__all__ = ["WRENCH_ESTIMATE_FILTER_S", "SmoothReport", "SplineTrack", "contact_force_on_robot", "cubic_spline", "first_order_lowpass", "gaussian_smooth",
            "smooth_within_limits"]
 
 
@@ -101,6 +101,156 @@ def gaussian_smooth(x: np.ndarray, sigma: float, *, dt: float = 1.0,
         r = min(int(np.ceil(3.0 * s_i / dt)), d)
         out[i] = _gauss_weights(np.arange(-r, r + 1) * dt, s_i) @ x[i - r:i + r + 1]
     return out
+
+
+class SplineTrack:
+    """C² cubic spline through samples ``q`` (N, n) at uniform times ``t0 + k·dt``.
+
+    End conditions: clamped to ``qd0``/``qd1`` (n,) [units/s] when given, else natural.
+    ``smoothing_s`` > 0 first smooths the samples (Gaussian σ [s], the ends kept:
+    :func:`~spider_deploy.trajectory.gaussian_smooth` with ``ends="taper"``);
+    :attr:`deviation` is then the largest change per column. Outside ``[t0, t_end]`` the
+    end samples are held with zero velocity. Evaluation allocates nothing but the lists it
+    returns.
+    """
+
+    def __init__(self, t0: float, dt: float, q: np.ndarray,
+                 qd0: np.ndarray | None = None, qd1: np.ndarray | None = None,
+                 smoothing_s: float = 0.0) -> None:
+        q = np.asarray(q, dtype=float)
+        if q.ndim != 2 or q.shape[0] < 1:
+            raise ConfigError(f"SplineTrack: q must be (N, n) with N >= 1, got {q.shape}")
+        if not dt > 0:
+            raise ConfigError(f"SplineTrack: dt {dt} must be > 0")
+        if smoothing_s > 0:
+            qs = gaussian_smooth(q, smoothing_s, dt=dt, ends="taper")
+            self.deviation = np.abs(qs - q).max(axis=0)
+            q = qs
+        else:
+            self.deviation = np.zeros(q.shape[1])
+        self.t0, self.dt, self.n = float(t0), float(dt), q.shape[1]
+        N = q.shape[0]
+        self.t_end = self.t0 + (N - 1) * self.dt
+        self.q_first, self.q_last = q[0].copy(), q[-1].copy()
+        if N == 1:
+            self.coef = np.zeros((1, 4, self.n))
+            self.coef[0, 0] = q[0]
+            self.nseg = 1
+            self._init_scratch()
+            return
+        h = self.dt
+        M = self._second_derivatives(q, h, qd0, qd1)
+        a = q[:-1]
+        b = (q[1:] - q[:-1]) / h - h * (2 * M[:-1] + M[1:]) / 6.0
+        c = M[:-1] / 2.0
+        d = (M[1:] - M[:-1]) / (6.0 * h)
+        self.coef = np.ascontiguousarray(np.stack([a, b, c, d], axis=1))  # (N-1, 4, n)
+        self.nseg = N - 1
+        self._init_scratch()
+
+    def _init_scratch(self) -> None:
+        self._W = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 2.0, 0]])
+        self._Ws = self._W.copy()
+        self._out = np.zeros((3, self.n))
+        self._segs = list(self.coef)  # (4, n) views, one per segment: no view made per call
+
+    @staticmethod
+    def _second_derivatives(q: np.ndarray, h: float, qd0: np.ndarray | None, qd1: np.ndarray | None) -> np.ndarray:
+        N, n = q.shape
+        sub = np.ones(N)
+        diag = np.full(N, 4.0)
+        sup = np.ones(N)
+        rhs = np.zeros((N, n))
+        rhs[1:-1] = 6.0 / h**2 * (q[2:] - 2 * q[1:-1] + q[:-2])
+        if qd0 is not None:
+            diag[0], sup[0] = 2.0, 1.0
+            rhs[0] = 6.0 / h * ((q[1] - q[0]) / h - np.asarray(qd0, dtype=float))
+        else:
+            diag[0], sup[0], rhs[0] = 1.0, 0.0, 0.0
+        if qd1 is not None:
+            sub[-1], diag[-1] = 1.0, 2.0
+            rhs[-1] = 6.0 / h * (np.asarray(qd1, dtype=float) - (q[-1] - q[-2]) / h)
+        else:
+            sub[-1], diag[-1], rhs[-1] = 0.0, 1.0, 0.0
+        # Thomas algorithm, vectorized over the n columns
+        cp = np.zeros(N)
+        dp = np.zeros((N, n))
+        cp[0] = sup[0] / diag[0]
+        dp[0] = rhs[0] / diag[0]
+        for i in range(1, N):
+            den = diag[i] - sub[i] * cp[i - 1]
+            cp[i] = sup[i] / den if i < N - 1 else 0.0
+            dp[i] = (rhs[i] - sub[i] * dp[i - 1]) / den
+        M = np.zeros((N, n))
+        M[-1] = dp[-1]
+        for i in range(N - 2, -1, -1):
+            M[i] = dp[i] - cp[i] * M[i + 1]
+        return M
+
+    @property
+    def duration(self) -> float:
+        return self.t_end - self.t0
+
+    def eval(self, t: float, p: np.ndarray, v: np.ndarray, a: np.ndarray) -> None:
+        """Position, velocity, acceleration at time ``t`` [s] into ``p``, ``v``, ``a`` (n,)."""
+        if t >= self.t_end or t <= self.t0:
+            p[:] = self.q_last if t >= self.t_end else self.q_first
+            v[:] = 0.0
+            a[:] = 0.0
+            return
+        i = min(int((t - self.t0) / self.dt), self.nseg - 1)
+        u = t - (self.t0 + i * self.dt)
+        W = self._W  # rows: [1 u u² u³], [0 1 2u 3u²], [0 0 2 6u]
+        W[0, 1] = u
+        W[0, 2] = u * u
+        W[0, 3] = u * u * u
+        W[1, 2] = 2.0 * u
+        W[1, 3] = 3.0 * u * u
+        W[2, 3] = 6.0 * u
+        np.dot(W, self.coef[i], out=self._out)
+        p[:] = self._out[0]
+        v[:] = self._out[1]
+        a[:] = self._out[2]
+
+    def eval_scaled(self, t: float, s: float) -> list[list[float]]:
+        """``[p, s·v, s²·a]`` at time ``t`` [s] as fresh lists (time scale ``s``): the filter's input."""
+        t0 = self.t0
+        if t >= self.t_end or t <= t0:
+            return [(self.q_last if t >= self.t_end else self.q_first).tolist(), [0.0] * self.n, [0.0] * self.n]
+        i = int((t - t0) / self.dt)
+        if i >= self.nseg:
+            i = self.nseg - 1
+        u = t - (t0 + i * self.dt)
+        uu = u * u
+        ss = s * s
+        W = self._Ws
+        W[0, 1] = u
+        W[0, 2] = uu
+        W[0, 3] = uu * u
+        W[1, 1] = s
+        W[1, 2] = 2.0 * u * s
+        W[1, 3] = 3.0 * uu * s
+        W[2, 2] = 2.0 * ss
+        W[2, 3] = 6.0 * u * ss
+        return np.dot(W, self._segs[i], out=self._out).tolist()
+
+    def sample(self, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Vectorized (K, n) position, velocity, acceleration at times ``ts`` (K,)."""
+        ts = np.asarray(ts, dtype=float)
+        x = np.clip((ts - self.t0) / self.dt, 0.0, None)
+        i = np.minimum(x.astype(int), self.nseg - 1)
+        u = (np.clip(ts, self.t0, self.t_end) - (self.t0 + i * self.dt))[:, None]
+        c = self.coef[i]  # (K, 4, n)
+        p = c[:, 0] + u * (c[:, 1] + u * (c[:, 2] + u * c[:, 3]))
+        v = c[:, 1] + u * (2 * c[:, 2] + 3 * u * c[:, 3])
+        a = 2 * c[:, 2] + 6 * u * c[:, 3]
+        out = (ts >= self.t_end) | (ts <= self.t0)
+        if out.any():
+            p[ts >= self.t_end] = self.q_last
+            p[ts <= self.t0] = self.q_first
+            v[out] = 0.0
+            a[out] = 0.0
+        return p, v, a
 
 
 def cubic_spline(q: np.ndarray, dt: float, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
