@@ -8,6 +8,11 @@ solution asked the Panda's joints for up to 4x their velocity limit and the fing
 streamer's C² cubic spline) stays inside a fraction of the velocity, acceleration and jerk
 limits, moving them as little as it can: a smoothing spline with a jerk penalty, whose
 data weights are lowered around every remaining violation until none is left.
+
+The one C² cubic spline of the project is :class:`SplineTrack` (clamped or natural ends;
+the streamer evaluates it every 1 ms tick without allocating, the pre-flight checks and
+:func:`cubic_spline` sample it vectorized), and the one Gaussian smoother is
+:func:`gaussian_smooth` (ends held by padding, or kept by a tapering width).
 """
 
 from __future__ import annotations
@@ -234,8 +239,12 @@ class SplineTrack:
         W[2, 3] = 6.0 * u * ss
         return np.dot(W, self._segs[i], out=self._out).tolist()
 
-    def sample(self, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Vectorized (K, n) position, velocity, acceleration at times ``ts`` (K,)."""
+    def sample(self, ts: np.ndarray, *, rest_outside: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Vectorized (K, n) position, velocity, acceleration at times ``ts`` (K,) [s].
+
+        ``rest_outside``: at and beyond the ends the end samples held at rest, as
+        :meth:`eval`; False: times clamped into ``[t0, t_end]``, the spline's own
+        derivatives there."""
         ts = np.asarray(ts, dtype=float)
         x = np.clip((ts - self.t0) / self.dt, 0.0, None)
         i = np.minimum(x.astype(int), self.nseg - 1)
@@ -244,6 +253,8 @@ class SplineTrack:
         p = c[:, 0] + u * (c[:, 1] + u * (c[:, 2] + u * c[:, 3]))
         v = c[:, 1] + u * (2 * c[:, 2] + 3 * u * c[:, 3])
         a = 2 * c[:, 2] + 6 * u * c[:, 3]
+        if not rest_outside:
+            return p, v, a
         out = (ts >= self.t_end) | (ts <= self.t0)
         if out.any():
             p[ts >= self.t_end] = self.q_last
@@ -255,37 +266,9 @@ class SplineTrack:
 
 def cubic_spline(q: np.ndarray, dt: float, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Natural C² cubic spline through samples ``q`` (N, n) at times ``k·dt``, evaluated at
-    ``t`` (M,) [s] (clamped to the sample span): position, velocity, acceleration (M, n)."""
-    q = np.asarray(q, dtype=float)
-    N, n = q.shape
-    t = np.clip(np.asarray(t, dtype=float), 0.0, (N - 1) * dt)
-    if N < 3:
-        if N == 1:
-            return np.repeat(q, len(t), axis=0), np.zeros((len(t), n)), np.zeros((len(t), n))
-        v = (q[1] - q[0]) / dt
-        return q[0] + np.outer(t, v), np.repeat(v[None], len(t), axis=0), np.zeros((len(t), n))
-    # second derivatives M at the knots: tridiagonal (1, 4, 1) M = 6/dt² Δ²q, natural ends
-    rhs = 6.0 / dt**2 * (q[2:] - 2.0 * q[1:-1] + q[:-2])
-    m = N - 2
-    c = np.zeros(m)
-    d = np.zeros((m, n))
-    c[0], d[0] = 1.0 / 4.0, rhs[0] / 4.0
-    for i in range(1, m):  # Thomas algorithm
-        den = 4.0 - c[i - 1]
-        c[i] = 1.0 / den
-        d[i] = (rhs[i] - d[i - 1]) / den
-    M = np.zeros((N, n))
-    M[m] = d[m - 1]
-    for i in range(m - 2, -1, -1):
-        M[i + 1] = d[i] - c[i] * M[i + 2]
-    k = np.minimum((t / dt).astype(int), N - 2)
-    s = t - k * dt
-    a0, a1, m0, m1 = q[k], q[k + 1], M[k], M[k + 1]
-    s_, u = s[:, None], (dt - s)[:, None]
-    pos = m0 * u**3 / (6 * dt) + m1 * s_**3 / (6 * dt) + (a0 / dt - m0 * dt / 6) * u + (a1 / dt - m1 * dt / 6) * s_
-    vel = -m0 * u**2 / (2 * dt) + m1 * s_**2 / (2 * dt) - (a0 / dt - m0 * dt / 6) + (a1 / dt - m1 * dt / 6)
-    acc = m0 * u / dt + m1 * s_ / dt
-    return pos, vel, acc
+    ``t`` (M,) [s] (clamped to the sample span): position, velocity, acceleration (M, n).
+    The streamer's spline (:class:`SplineTrack`), with its own derivatives at the ends."""
+    return SplineTrack(0.0, dt, q).sample(t, rest_outside=False)
 
 
 def _banded_solve(diag_w: np.ndarray, lam: np.ndarray, rhs: np.ndarray, order: int) -> np.ndarray:
