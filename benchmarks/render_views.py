@@ -23,7 +23,7 @@ The recordings (what each image shows):
 * ``episode.rrd``: a synthetic franka_allegro joint-space episode (cosine moves of every
   joint from home; not a retargeting result) with the robot drawn from its MuJoCo model;
 * ``execution.rrd``: that episode dry-run on the MuJoCo twin through the real drivers
-  (``hardware.stream.dry_run``, lockstep), the execution log converted by ``log_execlog``
+  (``hardware.dry_run``, lockstep), the execution log converted by ``log_execlog``
   with the twin scene; plus ``execution_report.png``.
 """
 
@@ -122,7 +122,7 @@ def synthetic_episode():
 
 
 def build_episode_and_execution(out: Path) -> tuple[Path, Path]:
-    from hardware.stream import dry_run
+    from hardware import dry_run
     from hardware.twin.twin import build_twin_model
     from spider_deploy.formats import load_execlog, save_episode
     from spider_deploy.robots.models import load_model

@@ -20,7 +20,7 @@ worker thread. Measured:
 30 Hz on the worker), the most expensive worker option.
 
 ``--dry-run`` instead runs the REAL streamer on the MuJoCo twin in real time
-(``hardware.stream.dry_run(realtime=True)``, a 2 s franka_allegro episode) twice: with the
+(``hardware.dry_run(realtime=True)``, a 2 s franka_allegro episode) twice: with the
 plain execution log, and with :class:`~spider_deploy.viz.exec_log.ExecLogTee` (execution
 log + live Rerun recording incl. the twin scene in 3D), and compares the streamer's own
 tick compute time and period jitter [µs].
@@ -136,7 +136,7 @@ def _episode(seconds: float):
 
 
 def run_dry(seconds: float, with_rerun: bool, out_dir: Path) -> dict:
-    from hardware.stream import dry_run
+    from hardware import dry_run
     from hardware.twin.twin import build_twin_model
     from spider_deploy.formats import execlog as execlog_mod
     from spider_deploy.viz.exec_log import ExecLogTee

@@ -38,7 +38,8 @@ import time
 import numpy as np
 
 from hardware.franka.types import RobotState
-from hardware.stream import StreamConfig, Streamer, dry_run, episode_streamer_args
+from hardware.session import dry_run, episode_streamer_args
+from hardware.streamer import StreamConfig, Streamer
 from spider_deploy.formats import ModelIdentity
 from spider_deploy.formats.episode import Episode
 from spider_deploy.formats.execlog import ExecLogHeader, ExecLogWriter, load_execlog

@@ -16,18 +16,19 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from hardware.safety import PreflightConfig, PreflightReport, parse_fault_spec, preflight
-    from hardware.stream import DryRunResult, StreamConfig, StreamResult, dry_run, play
+    from hardware.session import DryRunResult, dry_run, play
+    from hardware.streamer import StreamConfig, StreamResult
 
 _FACE = {
     "PreflightConfig": "hardware.safety",
     "PreflightReport": "hardware.safety",
     "parse_fault_spec": "hardware.safety",
     "preflight": "hardware.safety",
-    "DryRunResult": "hardware.stream",
-    "StreamConfig": "hardware.stream",
-    "StreamResult": "hardware.stream",
-    "dry_run": "hardware.stream",
-    "play": "hardware.stream",
+    "DryRunResult": "hardware.session",
+    "StreamConfig": "hardware.streamer",
+    "StreamResult": "hardware.streamer",
+    "dry_run": "hardware.session",
+    "play": "hardware.session",
 }
 
 __all__ = [

@@ -9,18 +9,14 @@ import numpy as np
 import pytest
 from test_stream_standins import synthetic_episode
 
+from hardware.filters import FILTER_ERROR, FILTER_FINISHED, FILTER_LIMIT, JointFilter
 from hardware.franka.limits import JointMotionChecker
-from hardware.stream import (
-    FILTER_ERROR,
-    FILTER_FINISHED,
-    FILTER_LIMIT,
-    JointFilter,
-    SplineTrack,
-    StreamConfig,
-    dry_run,
-)
+from hardware.session import dry_run
+from hardware.streamer import StreamConfig
 from spider_deploy.formats.execlog import load_execlog
-from spider_deploy.robots.spec import PANDA, get_robot_spec
+from spider_deploy.robots.franka import PANDA
+from spider_deploy.robots.spec import get_robot_spec
+from spider_deploy.trajectory import SplineTrack
 
 ROBOT = get_robot_spec("franka_allegro")
 CFG = StreamConfig(install_signal_handlers=False)
@@ -200,7 +196,7 @@ def test_pause_and_resume(tmp_path):
         elif t_play >= 0.7:
             streamer.resume()
 
-    from hardware import stream as S
+    from hardware import streamer as S
 
     seen = {}
     orig = S.Streamer.__init__
@@ -251,7 +247,7 @@ def test_dry_run_refuses_an_episode_that_fails_preflight():
 def test_fr3_position_dependent_velocity_limits_in_a_dry_run(tmp_path):
     ep = synthetic_episode("fr3_allegro", duration=0.8, arm_amp=(0.1, -0.1, 0.1, 0.1, 0.1, -0.1, 0.1),
                            model_identity=("x", "0" * 64))
-    from hardware.stream import preflight_config_for
+    from hardware.session import preflight_config_for
 
     res = dry_run(ep, log_path=str(tmp_path / "fr3.npz"), config=CFG, start_arm_q=np.asarray(ep.q[0, :7]),
                   settle_s=0.05, preflight_config=preflight_config_for(CFG, check_model_identity=False))
@@ -293,7 +289,7 @@ def test_garbage_collector_is_paused_during_the_run_and_restored(monkeypatch):
     collector runs again; ``pause_gc=False`` leaves it alone."""
     import gc
 
-    from hardware import stream as S
+    from hardware import streamer as S
 
     ep = synthetic_episode(duration=0.6, arm_amp=(0.05,) * 7, hand_amp=0.1, model_identity="project")
     during = []

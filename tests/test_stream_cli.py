@@ -98,7 +98,7 @@ def test_bad_fault_spec_and_calibration_file(good, tmp_path, capsys):
 def test_play_asks_before_moving(good, monkeypatch, capsys):
     monkeypatch.setattr("builtins.input", lambda prompt="": "no")
     called = []
-    monkeypatch.setattr("hardware.stream.play", lambda *a, **k: called.append(1))
+    monkeypatch.setattr("hardware.session.play", lambda *a, **k: called.append(1))
     assert main(["play", str(good), "--arm", "franka:172.16.0.2", "--hand", "can:socketcan:can0"]) == 2
     out = capsys.readouterr()
     assert "pre-flight: OK" in out.out and "Type 'yes'" not in out.out and "nothing moved" in out.err

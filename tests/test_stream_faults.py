@@ -8,9 +8,10 @@ from test_stream_standins import synthetic_episode
 
 from hardware.franka.limits import JointMotionChecker
 from hardware.safety import FaultSpec
-from hardware.stream import StreamConfig, dry_run
+from hardware.session import dry_run
+from hardware.streamer import StreamConfig
 from spider_deploy.formats.execlog import load_execlog
-from spider_deploy.robots.spec import PANDA
+from spider_deploy.robots.franka import PANDA
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +80,7 @@ def test_arm_tracking_error_bound(episode, tmp_path):
 
     With Franka's default joint stiffness the 12 N push deflects the arm by 1.7 mrad (the
     unpushed episode tracks within 0.5 mrad), so the bound is 1 mrad."""
-    from hardware import stream as S
+    from hardware import streamer as S
 
     orig = S.Streamer.__init__
     pushed = {}

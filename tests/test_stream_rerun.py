@@ -15,7 +15,8 @@ from test_stream_standins import synthetic_episode
 
 from hardware import safety
 from hardware.safety import FaultSpec
-from hardware.stream import StreamConfig, dry_run
+from hardware.session import dry_run
+from hardware.streamer import StreamConfig
 from spider_deploy.commands.hw import add_dry_run_parser, add_play_parser, dry_run_main
 from spider_deploy.errors import ConfigError
 from spider_deploy.formats.episode import save_episode
@@ -180,7 +181,7 @@ def test_play_records_live_to_rerun(episode, tmp_path, monkeypatch):
     log and the live recording both hold every tick; the counters come back in the result."""
     from hardware.allegro import driver as allegro_driver
     from hardware.franka import libfranka_backend
-    from hardware.stream import play, twin_allegro
+    from hardware.session import play, twin_allegro
     from hardware.twin.franka_server import TwinFrankaServer
     from hardware.twin.twin import Twin, build_twin_model
     from spider_deploy.robots.spec import get_robot_spec

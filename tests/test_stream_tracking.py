@@ -12,17 +12,13 @@ from __future__ import annotations
 import numpy as np
 from test_stream_standins import synthetic_episode
 
-from hardware.stream import (
-    ARM_DT,
-    FILTER_ERROR,
-    FILTER_FINISHED,
-    JointFilter,
-    SplineTrack,
-    StreamConfig,
-    dry_run,
-)
+from hardware.filters import FILTER_ERROR, FILTER_FINISHED, JointFilter
+from hardware.session import dry_run
+from hardware.streamer import ARM_DT, StreamConfig
 from spider_deploy.formats.execlog import load_execlog
-from spider_deploy.robots.spec import PANDA, get_robot_spec
+from spider_deploy.robots.franka import PANDA
+from spider_deploy.robots.spec import get_robot_spec
+from spider_deploy.trajectory import SplineTrack
 
 ROBOT = get_robot_spec("franka_allegro")
 EP_DT = 0.005  # [s] the episodes' sample period
@@ -196,7 +192,7 @@ def test_log_dates_the_playback(tmp_path, monkeypatch):
         elif abs(t_play - 0.5) < 0.5 * ARM_DT:
             st.resume()
 
-    from hardware import stream as S
+    from hardware import streamer as S
 
     orig = S.Streamer.__init__
 

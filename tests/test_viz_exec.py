@@ -193,7 +193,7 @@ def test_log_execlog_file(tmp_path):
 def test_tee_with_the_real_streamer_on_the_twin(tmp_path, monkeypatch):
     """A lockstep dry-run whose streamer log is an ExecLogTee: the .rrd holds every tick the
     execution log holds, the phase events, and the twin's object pose."""
-    from hardware.stream import dry_run
+    from hardware import dry_run
     from spider_deploy.formats import Episode, load_execlog
     from spider_deploy.formats import execlog as execlog_mod
     from spider_deploy.robots.models import model_identity, robot_mjspec

@@ -1,0 +1,408 @@
+"""Dry-run and play: an episode through the streamer, on the MuJoCo twin or the real robot.
+
+:func:`dry_run` builds the twin (the Franka server, the emulated Allegro firmware on a
+virtual CAN bus: :func:`twin_allegro`), :func:`play` connects to the real Franka
+(pylibfranka) and Allegro (CAN); both refuse to move an episode that fails its pre-flight
+checks (:func:`preflight_config_for`: the checks that match a stream's settings), open the
+execution log, run the :class:`~hardware.streamer.Streamer` and always close the drivers
+and the log.
+
+Execution log: every tick goes to :class:`~spider_deploy.formats.execlog.ExecLogWriter`
+(commanded / measured arm and hand joints, twin object pose in a dry-run, compute time,
+overrun); phases, faults and the stop reason are events. The writer hands blocks to its
+I/O thread every 0.5 s and is always closed. :func:`dry_run` and :func:`play` can also
+record the run to Rerun while it goes on (``rerun=``: an ``.rrd`` file and/or a live
+viewer): an :class:`~spider_deploy.viz.exec_log.ExecLogTee` copies each tick into a ring
+buffer (a few µs on the control thread) and a worker thread writes batches, flushing the
+file every second; what the worker cannot keep up with is dropped from the recording and
+counted, never from the execution log.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from hardware.streamer import ARM_DT, StreamConfig, Streamer, StreamResult
+from spider_deploy.errors import ConfigError, SafetyError
+from spider_deploy.formats.execlog import run_speed
+from spider_deploy.robots.spec import RobotSpec
+
+__all__ = [
+    "DryRunResult",
+    "dry_run",
+    "episode_object_mass",
+    "episode_streamer_args",
+    "play",
+    "preflight_config_for",
+    "twin_allegro",
+]
+
+
+def episode_streamer_args(episode: Any) -> dict[str, Any]:
+    """The :class:`Streamer` arguments taken from an Episode (targets, names, timing)."""
+    q_exp = getattr(episode, "q_expected", None)
+    return dict(q_ref=np.asarray(episode.q), joint_names=tuple(episode.joint_names), dt=float(episode.dt),
+                t0=float(episode.times[0]), qd0=np.asarray(episode.qd[0]), qd1=np.asarray(episode.qd[-1]),
+                q_expected=None if q_exp is None else np.asarray(q_exp))
+
+
+def _log_header(episode: Any, robot: RobotSpec, mode: str, config: StreamConfig, has_object: bool) -> Any:
+    from spider_deploy.formats.execlog import ExecLogHeader
+
+    return ExecLogHeader(
+        episode_hash=episode.content_hash, robot_name=robot.name, model=episode.model, mode=mode,
+        arm_joint_names=robot.arm.joint_names if robot.arm else (), hand_joint_names=robot.hand.joint_names,
+        start_wall_time=time.time(), tick_dt=ARM_DT, has_object_pose=has_object,
+        config=json.dumps(dataclasses.asdict(config)),
+    )
+
+
+def _open_log(log_path: str, header: Any, *, overwrite: bool, rerun: Any, rerun_options: dict[str, Any],
+              episode: Any = None) -> Any:
+    """The streamer's log: an :class:`~spider_deploy.formats.execlog.ExecLogWriter` at
+    ``log_path``; with ``rerun`` (a :class:`~spider_deploy.viz.rr_util.RecordingTarget`,
+    or an ``.rrd`` path) an :class:`~spider_deploy.viz.exec_log.ExecLogTee` that also
+    records the run to Rerun while it goes on (off the control thread). The recording is
+    opened first: when it cannot be opened, nothing else is."""
+    from spider_deploy.formats.execlog import ExecLogWriter
+
+    if rerun is None:
+        return ExecLogWriter(log_path, header, overwrite=overwrite)
+    from spider_deploy.viz.exec_log import ExecLogTee, ExecutionRerunLogger
+
+    names = tuple(header.arm_joint_names) + tuple(header.hand_joint_names)
+    rl = ExecutionRerunLogger(rerun, names, **rerun_options)
+    try:
+        if episode is not None:
+            rl.set_reference(np.asarray(episode.times), np.asarray(episode.object_pose),
+                             speed=run_speed(header))
+        writer = ExecLogWriter(log_path, header, overwrite=overwrite)
+    except BaseException:
+        rl.close()
+        raise
+    return ExecLogTee(writer, rl)
+
+
+def _close_log(log: Any, exc: BaseException | None) -> dict[str, Any]:
+    """Close the streamer's log (``exc``: the exception that ended the run); the Rerun
+    logger's counters when the log was a tee ({} otherwise)."""
+    if log is None:
+        return {}
+    log.close(exc)
+    st = getattr(log, "rerun_stats", None)
+    return dataclasses.asdict(st) if st is not None else {}
+
+
+class _FirmwareDevice:
+    """Runs the emulated Allegro firmware inside each twin step (before mj_step)."""
+
+    def __init__(self, firmware: Any) -> None:
+        self.firmware = firmware
+
+    def pre_step(self, twin: Any) -> None:
+        self.firmware.step(twin.dt)
+
+    def post_step(self, twin: Any) -> None:
+        pass
+
+
+_channel_counter = [0]
+
+
+def twin_allegro(twin: Any, *, driver_config: Any = None) -> tuple[Any, Any, Callable[[], None]]:
+    """The emulated Allegro firmware on the twin's hand joints + the real driver on a fresh
+    virtual CAN channel. Returns ``(driver, firmware, close)``; the streamer starts the
+    driver (``begin()``, then spins it while the arm ticks the twin)."""
+    import can
+
+    from hardware.allegro.config import AllegroDriverConfig
+    from hardware.allegro.driver import AllegroDriver
+    from hardware.twin.allegro_firmware import AllegroFirmware
+    from hardware.twin.hand_plant import MujocoHandPlant
+
+    _channel_counter[0] += 1
+    channel = f"spider-twin-{id(twin):x}-{_channel_counter[0]}"
+    fw_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    plant = MujocoHandPlant(twin.model, twin.data, twin.hand_joint_names)
+    firmware = AllegroFirmware(fw_bus, plant, twin.clock)
+    device = _FirmwareDevice(firmware)
+    twin.add_device(device)
+    cfg = driver_config or AllegroDriverConfig(interface="virtual", channel=channel)
+    if cfg.channel != channel or cfg.interface != "virtual":
+        cfg = dataclasses.replace(cfg, interface="virtual", channel=channel)
+    driver = AllegroDriver(cfg, twin.clock)
+
+    def close() -> None:
+        try:
+            driver.close(raise_fault=False)
+        finally:
+            twin.remove_device(device)
+            fw_bus.shutdown()
+
+    return driver, firmware, close
+
+
+def preflight_config_for(config: StreamConfig, **overrides: Any) -> Any:
+    """The pre-flight settings that match a stream's (speed, smoothing, limit fraction)."""
+    from hardware.safety import PreflightConfig
+
+    kw = dict(speed=config.speed, smoothing_s=config.smoothing_s, limit_fraction=config.limit_fraction,
+              hand_period_s=ARM_DT * config.hand_period_ticks)
+    kw.update(overrides)
+    return PreflightConfig(**kw)
+
+
+def _require_preflight(episode: Any, robot: RobotSpec, config: StreamConfig, preflight_config: Any) -> Any:
+    from hardware.safety import preflight
+
+    rep = preflight(episode, robot, config=preflight_config or preflight_config_for(config))
+    if not rep.ok:
+        raise SafetyError("the episode fails its pre-flight checks; nothing moved.\n" + rep.to_text())
+    return rep
+
+
+def episode_object_mass(episode: Any) -> float | None:
+    """The object mass [kg] the episode was retargeted with (``metrics.scene.object_mass_kg``),
+    or None when the episode does not record it."""
+    try:
+        m = episode.metrics_data.get("scene", {}).get("object_mass_kg")
+    except (AttributeError, ValueError):
+        return None
+    return float(m) if isinstance(m, (int, float)) and m > 0 else None
+
+
+@dataclass
+class DryRunResult:
+    """A dry-run: the stream's result plus what the twin did with the object."""
+
+    stream: StreamResult
+    object_pos_err_final_m: float
+    object_pose_final: list[float]
+    server: dict[str, Any]
+    hand: dict[str, Any]
+    realtime: bool
+    wall_s: float
+    rerun: dict[str, Any] = field(default_factory=dict)  # live recording: counters (pushed, dropped ...)
+    recording_path: str | None = None
+
+    def report(self) -> dict[str, Any]:
+        """The dry-run report (JSON-ready)."""
+        s = self.stream
+        return {
+            "completed": s.completed,
+            "stop_reason": s.stop_reason,
+            "arm_track_err_max_rad": s.arm_track_err_max_rad,
+            "hand_track_err_max_rad": s.hand_track_err_max_rad,
+            "object_pos_err_final_m": self.object_pos_err_final_m,
+            "object_pose_final": self.object_pose_final,
+            "limit_violations": s.limit_violations,
+            "faults": s.faults,
+            "ticks": s.ticks,
+            "overruns": s.overruns,
+            "missed_cycles": s.missed_cycles,
+            "log_path": s.log_path,
+            "realtime": self.realtime,
+            "wall_s": self.wall_s,
+            "homing_s": s.homing_s,
+            "play_s": s.play_s,
+            "compute_us": s.compute_us,
+            "stream_compute_us": s.stream_compute_us,
+            "hand_io_us": s.hand_io_us,
+            "period_jitter_us": s.period_jitter_us,
+            "events": s.events,
+            "server": self.server,
+            "hand": self.hand,
+            "recording_path": self.recording_path,
+            "rerun": self.rerun,
+        }
+
+
+def dry_run(
+    episode: Any,
+    *,
+    log_path: str | None,
+    realtime: bool = False,
+    config: StreamConfig | None = None,
+    faults: Sequence[Any] = (),
+    dynamics: Any = None,
+    model: Any = None,
+    start_arm_q: np.ndarray | None = None,
+    hand_factory: Callable[[Any], tuple[Any, Any, Callable[[], None]]] | None = None,
+    settle_s: float = 0.3,
+    overwrite_log: bool = True,
+    check: bool = True,
+    preflight_config: Any = None,
+    rerun: Any = None,
+    rerun_scene: bool = False,
+    rerun_options: dict[str, Any] | None = None,
+) -> DryRunResult:
+    """Play ``episode`` on the twin through the real drivers (see the module docstring).
+
+    The twin starts with the arm at ``start_arm_q`` (default the spec's home), the hand
+    open and the object at the episode's first pose, and settles ``settle_s``; the
+    streamer then homes and plays. ``faults``: :class:`hardware.safety.FaultSpec` list.
+    ``hand_factory(twin) -> (hand_port, firmware_or_None, close)`` replaces the emulated
+    Allegro (tests). ``model``: the scene (default :func:`hardware.twin.twin.build_twin_model`).
+    ``check``: run the pre-flight checks first (``preflight_config``, default the stream's
+    settings) and raise :class:`~spider_deploy.errors.SafetyError` listing every violation.
+
+    ``rerun``: a :class:`~spider_deploy.viz.rr_util.RecordingTarget` (``.rrd`` file, live
+    viewer) or an ``.rrd`` path: the run is recorded to Rerun WHILE it goes on (needs
+    ``log_path``; :class:`~spider_deploy.viz.exec_log.ExecLogTee`): the control thread only
+    copies each tick into a ring buffer, a worker thread writes batches and flushes the
+    file every second, so a crash leaves a readable ``.rrd`` up to about then; ticks the
+    worker could not keep up with are dropped from the recording (never from the
+    execution log) and counted (``report()["rerun"]["dropped"]``). ``rerun_scene`` also
+    draws the twin (robot at the measured joints, object) in 3D, at 30 Hz;
+    ``rerun_options``: more :class:`~spider_deploy.viz.exec_log.ExecutionRerunLogger`
+    arguments.
+    """
+    from hardware.franka.driver import FrankaArm
+    from hardware.safety import FaultInjector
+    from hardware.twin.franka_server import TwinFrankaServer
+    from hardware.twin.twin import Twin, build_twin_model
+    from spider_deploy.robots.spec import get_robot_spec
+
+    robot = get_robot_spec(episode.robot_name)
+    config = StreamConfig() if config is None else config
+    if rerun is not None and log_path is None:
+        raise ConfigError("dry_run: a Rerun recording (rerun=...) is made alongside the execution log: give log_path")
+    if check:
+        _require_preflight(episode, robot, config, preflight_config)
+    if not realtime:  # nothing waits in lockstep: only a gross overrun is a fault
+        config = dataclasses.replace(config, compute_budget_s=max(config.compute_budget_s,
+                                                                  config.lockstep_compute_budget_s))
+    if model is None:
+        model = build_twin_model(
+            robot.name, table_height=float(episode.table_height), object_pose=np.asarray(episode.object_pose[0]),
+            object_vertices=episode.object_mesh_vertices, object_faces=episode.object_mesh_faces,
+            object_mass=episode_object_mass(episode))
+    twin = Twin(model, robot, realtime=realtime, dynamics=dynamics)
+    n_arm = len(robot.arm_joints)
+    twin.set_state(arm_q=np.asarray(robot.arm.home if start_arm_q is None else start_arm_q, dtype=float),
+                   hand_q=robot.home[n_arm:], object_pose=np.asarray(episode.object_pose[0]))
+    server = TwinFrankaServer(twin, flange_site=robot.flange_site)
+    hand, firmware, close_hand = (hand_factory or twin_allegro)(twin)
+    log = None
+    exc: BaseException | None = None
+    rerun_stats: dict[str, Any] = {}
+    t_wall = time.perf_counter()
+    try:
+        for _ in range(int(round(settle_s / ARM_DT))):
+            server.read_once()
+        injector = FaultInjector(list(faults), twin=twin, server=server, firmware=firmware,
+                                 push_body=robot.palm_site if robot.palm_site else None)
+        if log_path is not None:
+            ro = dict(rerun_options or {})
+            if rerun_scene:
+                ro.setdefault("model", model)
+                ro.setdefault("object_body", "object")
+            log = _open_log(log_path, _log_header(episode, robot, "dry-run", config, True), overwrite=overwrite_log,
+                            rerun=rerun, rerun_options=ro, episode=episode)
+        with FrankaArm(server) as arm:
+            streamer = Streamer(robot, arm=arm, hand=hand, config=config, log=log, observer=twin.object_pose,
+                                estop=injector.estop, hooks=[injector] if faults else [],
+                                clock_now=time.perf_counter,
+                                **episode_streamer_args(episode))
+            res = streamer.run()
+        # the object where the playback ended (the hand still holding: after run() nothing
+        # drives the twin's hand any more, and a held object would fall in the settle below)
+        obj_end = twin.object_pose().copy()
+        # let the arm come to rest holding
+        for _ in range(int(round(settle_s / ARM_DT))):
+            server.read_once()
+    except BaseException as err:
+        exc = err
+        raise
+    finally:
+        try:
+            close_hand()
+        finally:
+            rerun_stats = _close_log(log, exc)
+    obj = obj_end
+    err = float(np.linalg.norm(obj[:3] - np.asarray(episode.object_pose[-1, :3])))
+    hand_stats: dict[str, Any] = {}
+    stats_fn = getattr(hand, "stats", None)
+    if stats_fn is not None:
+        st = stats_fn()
+        hand_stats = dataclasses.asdict(st) if dataclasses.is_dataclass(st) else dict(st)
+        hand_stats = {k: v for k, v in hand_stats.items() if isinstance(v, (int, float, str, bool))}
+    srv = {"cycles": server.cycles, "missed_cycles": server.missed_total, "errors": server.errors.active(),
+           "error_detail": getattr(server, "error_detail", ""), "realtime_slip_s": server.realtime_lag_s}
+    return DryRunResult(res, err, [float(x) for x in obj], srv, hand_stats, realtime, time.perf_counter() - t_wall,
+                        rerun=rerun_stats, recording_path=_recording_path(rerun))
+
+
+def _recording_path(rerun: Any) -> str | None:
+    if rerun is None:
+        return None
+    p = getattr(rerun, "path", rerun)
+    return None if p is None else str(p)
+
+
+def play(
+    episode: Any,
+    *,
+    host: str,
+    can_interface: str,
+    can_channel: str,
+    log_path: str | None,
+    config: StreamConfig | None = None,
+    realtime_config: str = "enforce",
+    arm_config: Any = None,
+    hand_config: Any = None,
+    preflight_config: Any = None,
+    rerun: Any = None,
+    rerun_options: dict[str, Any] | None = None,
+) -> StreamResult:
+    """Stream ``episode`` to the real robot: Franka at ``host`` (pylibfranka), Allegro on
+    ``can_interface:can_channel``. The pre-flight checks run first (``preflight_config``,
+    default the stream's settings); a failure raises SafetyError before any connection.
+    Ask the operator before calling this (the CLI does).
+
+    Both drivers are context managers: whatever happens, the arm's motion is stopped, the
+    hand gets zero torque and servo off, and the execution log is closed. ``rerun``: a
+    live Rerun recording of the run, as in :func:`dry_run` (needs ``log_path``); its
+    counters go to the result's ``rerun`` attribute.
+    """
+    from hardware.allegro.config import AllegroDriverConfig
+    from hardware.allegro.driver import AllegroDriver
+    from hardware.franka.driver import FrankaArm, FrankaArmConfig
+    from hardware.franka.libfranka_backend import LibfrankaRobot
+    from spider_deploy.clock import WallClock
+    from spider_deploy.robots.spec import get_robot_spec
+
+    robot = get_robot_spec(episode.robot_name)
+    config = StreamConfig() if config is None else config
+    if rerun is not None and not log_path:
+        raise ConfigError("play: a Rerun recording (rerun=...) is made alongside the execution log: give log_path")
+    _require_preflight(episode, robot, config, preflight_config)
+    hcfg = hand_config or AllegroDriverConfig(interface=can_interface, channel=can_channel)
+    backend = LibfrankaRobot(host, realtime=realtime_config)
+    log = _open_log(log_path, _log_header(episode, robot, "play", config, False), overwrite=False,
+                    rerun=rerun, rerun_options=dict(rerun_options or {}), episode=None) if log_path else None
+    exc: BaseException | None = None
+    res: StreamResult | None = None
+    try:
+        hand = AllegroDriver(hcfg, WallClock())
+        with FrankaArm(backend, arm_config or FrankaArmConfig()) as arm:
+            try:
+                streamer = Streamer(robot, arm=arm, hand=hand, config=config, log=log,
+                                    clock_now=time.perf_counter, **episode_streamer_args(episode))
+                res = streamer.run()
+            finally:
+                hand.close(raise_fault=False)
+    except BaseException as err:
+        exc = err
+        raise
+    finally:
+        stats = _close_log(log, exc)
+    res.rerun = stats
+    return res
