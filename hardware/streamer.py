@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import dataclasses
 import gc
-import json
 import operator
 import signal
 import threading
@@ -68,7 +67,6 @@ __all__ = [
     "StreamConfig",
     "StreamResult",
     "Streamer",
-    "describe_result",
 ]
 
 ARM_DT = 0.001  # [s] Franka cycle
@@ -293,6 +291,15 @@ class Streamer:
         self.hand_cmd = np.zeros(16)
         self.hand_meas = np.zeros(16)
         self._nan7 = np.full(7, np.nan)
+        # what the tick reads, bound once
+        self._speed, self._ramp = config.speed, ARM_DT / config.pause_ramp_s
+        self._hand_period = period
+        self._hand_slots = [(k, ph, len(g)) for k, (ph, g) in enumerate(zip(self._hand_phases, groups, strict=True))]
+        self._arm_t0, self._arm_dur = self.arm_track.t0, self.arm_track.duration
+        self._arm_eval = self.arm_track.eval_scaled
+        self._check = self.checker.check
+        self._budget = config.compute_budget_s
+        self._arm_err_lim, self._err_ticks = config.arm_track_err_max_rad, config.track_err_ticks
 
     # --- control from other threads / callbacks -------------------------------------------
 
@@ -371,8 +378,17 @@ class Streamer:
             n += 1
 
     def _run(self) -> StreamResult:
-        cfg = self.config
-        arm, hand = self.arm, self.hand
+        self._begin()
+        while self.phase != _DONE and self._tick():
+            pass
+        return self._result()
+
+    # --- the run's phases: start, one tick (monitor, arm, hand, send, account), result -----
+
+    def _begin(self) -> None:
+        """Start: the hand driver running, joint-position control started, both filters at
+        the commanded / measured state; the first command is exactly the robot's ``q_d``."""
+        cfg, arm = self.config, self.arm
         self._start_hand()
         state = arm.start()
         q_c = np.asarray(state.q_d, dtype=float)
@@ -380,7 +396,7 @@ class Streamer:
         self.checker.reset(q_c)
         self.arm_filter.reset(q_c)
         self.arm_filter.set_fraction(cfg.homing_fraction, synchronized=True)
-        hq = _hand_q(hand.state())
+        hq = _hand_q(self.hand.state())
         self.hand_meas[:] = hq
         self.hand_filter.reset(np.clip(hq, self.hand_filter.lo, self.hand_filter.hi))
         self.hand_filter.set_fraction(cfg.homing_fraction, synchronized=True)
@@ -388,224 +404,242 @@ class Streamer:
         arm.write(self.q_cmd)  # first command: exactly q_d
         self.event("info", "stream", f"start: arm q_d {np.round(q_c, 4).tolist()}")
         self._enter(_HOME_HAND_OPEN)
-        compute: list[float] = []
-        hand_io: list[float] = []
-        self.tick_compute_s = compute  # per tick [s] (benchmarks)
-        self.tick_hand_io_s = hand_io
-        now = self._now
-        periods: list[float] = []
-        arm_err_max = hand_err_max = 0.0
-        arm_err_n = hand_err_n = 0
-        over_n = overruns = 0
-        t_prev = None
-        # everything the tick uses, bound once (a local is cheaper than an attribute lookup)
-        period_ticks = cfg.hand_period_ticks
-        hand_slots = [(k, ph, len(g)) for k, (ph, g) in enumerate(zip(self._hand_phases,
-                                                                           self.hand_filter.groups, strict=True))]
-        hand_leads = self._hand_leads
-        hand_tracks = self._hand_group_tracks
-        hand_open_g, hand_start_g, z16 = self._hand_open_g, self._hand_start_g, self._z16
-        ha_lim = cfg.hand_track_err_max_rad
-        shortfall = self.hand_shortfall
-        hand_exp = self._shortfall
-        aa_lim = cfg.arm_track_err_max_rad
-        err_ticks = cfg.track_err_ticks
-        budget, streak = cfg.compute_budget_s, cfg.overrun_streak
-        speed, ramp = cfg.speed, ARM_DT / cfg.pause_ramp_s
-        was_paused = False
-        af, hf = self.arm_filter, self.hand_filter
-        arm_track = self.arm_track
-        arm_t0, arm_dur = arm_track.t0, arm_track.duration
-        arm_eval = arm_track.eval_scaled
-        arm_start, z7 = self._arm_start, self._z7
-        q_cmd, hand_cmd, hand_meas = self.q_cmd, self.hand_cmd, self.hand_meas
-        check = self.checker.check
-        estop, hooks = self.estop, self.hooks
-        log, observer = self.log, self.observer
-        log_append = log.append if log is not None else None
-        arm_alive = True
-        while self.phase != _DONE:
-            if arm.read() != ARM_OK:
-                arm_alive = False
-                self._fault("arm", f"arm error: {arm.fault}", "arm_error")
-                break
-            t0 = now()
-            if arm.period_ms > 1:
-                self._resync(arm.state, arm.period_ms - 1)
-            if t_prev is not None:
-                periods.append(t0 - t_prev)
-            t_prev = t0
-            tick = self.tick = self.tick + 1
-            st = arm.state
-            # --- hand I/O and monitors --------------------------------------------------
-            hs = hand.spin_once()
-            t_io = now() - t0
-            hfault = hand.fault
-            if hfault is not None and self.phase != _STOP:
-                self._fault("hand", f"hand fault: {hfault}", "hand_fault")
-            elif hs is not None and int(hs) == 3 and self.phase != _STOP:  # SpinStatus.FAULT
-                self._fault("hand", "hand driver reports FAULT", "hand_fault")
-            e = _max_abs_diff(st.q, st.q_d)
-            if e > arm_err_max:
-                arm_err_max = e
-            if e > aa_lim:
-                arm_err_n += 1
-                if arm_err_n >= err_ticks and self.phase != _STOP:
-                    self._fault("stream", f"arm tracking error {e:.4f} rad exceeds {aa_lim} rad "
-                                f"for {arm_err_n} ticks", "tracking_error")
-            else:
-                arm_err_n = 0
-            if self._stop_request is not None and self.phase != _STOP:
-                reason = self._stop_request
-                self._fault("stream" if not reason.startswith("signal") else "signal", f"stop requested: {reason}", reason)
-            if estop is not None and self.phase != _STOP and estop():
-                self._fault("estop", "e-stop callback fired", "estop")
-            for h in hooks:
-                h(self, self.t_play)
-            # --- arm command -------------------------------------------------------------
-            ph = self.phase
-            arm_ph = ph  # the phase the arm filter ran in this tick (a hand fault below may stop)
+        self.tick_compute_s: list[float] = []  # per tick [s] (benchmarks)
+        self.tick_hand_io_s: list[float] = []
+        self._periods: list[float] = []
+        self._t_prev: float | None = None
+        self._arm_err_max = self._hand_err_max = 0.0
+        self._arm_err_n = self._hand_err_n = 0
+        self._over_n = self._overruns = 0
+        self._was_paused = False
+        self._arm_alive = True
+        self._log_append = self.log.append if self.log is not None else None
+
+    def _tick(self) -> bool:
+        """One robot cycle: wait for it, monitor, filter and send the arm's and the hand's
+        commands, change phase, log. False when the arm reported an error on reading (the
+        robot has stopped itself; nothing more is sent)."""
+        arm, now = self.arm, self._now
+        if arm.read() != ARM_OK:
+            self._arm_alive = False
+            self._fault("arm", f"arm error: {arm.fault}", "arm_error")
+            return False
+        t0 = now()
+        if arm.period_ms > 1:
+            self._resync(arm.state, arm.period_ms - 1)
+        if self._t_prev is not None:
+            self._periods.append(t0 - self._t_prev)
+        self._t_prev = t0
+        tick = self.tick = self.tick + 1
+        st = arm.state
+        hs = self.hand.spin_once()
+        t_io = now() - t0
+        hfault = self._monitor(st, hs)
+        ph = self.phase  # the phase the arm filter runs in this tick (a hand fault below may stop)
+        r = self._arm_step(ph)
+        t_io += self._hand_step(tick, ph, hfault)
+        self._send(ph, r)
+        self._account(tick, st, now() - t0, t_io)
+        return True
+
+    def _monitor(self, st: Any, hs: Any) -> Any:
+        """The tick's monitors (hand fault, arm tracking error, stop request, e-stop, hooks):
+        each one that fires starts the controlled stop. Returns the hand's fault or None."""
+        hfault = self.hand.fault
+        if hfault is not None and self.phase != _STOP:
+            self._fault("hand", f"hand fault: {hfault}", "hand_fault")
+        elif hs is not None and int(hs) == 3 and self.phase != _STOP:  # SpinStatus.FAULT
+            self._fault("hand", "hand driver reports FAULT", "hand_fault")
+        e = _max_abs_diff(st.q, st.q_d)
+        if e > self._arm_err_max:
+            self._arm_err_max = e
+        lim = self._arm_err_lim
+        if e > lim:
+            self._arm_err_n += 1
+            if self._arm_err_n >= self._err_ticks and self.phase != _STOP:
+                self._fault("stream", f"arm tracking error {e:.4f} rad exceeds {lim} rad "
+                            f"for {self._arm_err_n} ticks", "tracking_error")
+        else:
+            self._arm_err_n = 0
+        if self._stop_request is not None and self.phase != _STOP:
+            reason = self._stop_request
+            self._fault("stream" if not reason.startswith("signal") else "signal", f"stop requested: {reason}", reason)
+        estop = self.estop
+        if estop is not None and self.phase != _STOP and estop():
+            self._fault("estop", "e-stop callback fired", "estop")
+        for h in self.hooks:
+            h(self, self.t_play)
+        return hfault
+
+    def _arm_step(self, ph: int) -> int:
+        """The arm filter's update of this tick in phase ``ph`` (playback: the reference at
+        the scaled episode time; homing: the episode's start; stop: braking; else hold)
+        into :attr:`q_cmd`. Returns the filter's status."""
+        af = self.arm_filter
+        if ph == _PLAY or ph == _FINISH:
+            rate = self.rate
+            if self._paused is not self._was_paused:  # the log says when the playback time bends
+                self._was_paused = self._paused
+                self.event("info", "stream", PAUSE_EVENT if self._paused else RESUME_EVENT)
+            if self._paused:
+                if rate > 0.0:
+                    rate = self.rate = max(0.0, rate - self._ramp)
+            elif rate < 1.0:
+                rate = self.rate = min(1.0, rate + self._ramp)
+            s = self._speed * rate
+            self.t_play += ARM_DT
+            t_ep = self.t_ep = self.t_ep + s * ARM_DT
+            p, v, a = self._arm_eval(self._arm_t0 + t_ep, s)
+            r = af.track_lists(p, v, a)
+        elif ph == _HOME_ARM:
+            r = af.track(self._arm_start, self._z7, self._z7)
+        elif ph == _STOP:
+            r = af.brake() if self._arm_alive else FILTER_FINISHED
+        else:  # holding while the hand homes
+            r = af.track(af.q_list, self._z7, self._z7)
+        if r < 0:
+            if ph != _STOP:
+                self._fault("stream", f"arm filter: {af.error}", "filter_error")
+                r = af.brake()
+            if r < 0:  # even the stop failed: hold the last command (robot will judge)
+                af.reset(self.q_cmd, None, None)
+        self.q_cmd[:] = af.q_list
+        return r
+
+    def _hand_step(self, tick: int, ph: int, hfault: Any) -> float:
+        """The hand at 333 Hz: each filter group runs on its own tick of the period, the
+        driver calls on another, so that no single tick carries both (the target is
+        computed for the time it is sent); on the sending tick the tracking monitor.
+        Returns the time spent in the driver's calls [s]."""
+        hm = tick % self._hand_period
+        hf = self.hand_filter
+        for k, hph, ng in self._hand_slots:
+            if hm != hph:
+                continue
             if ph == _PLAY or ph == _FINISH:
-                rate = self.rate
-                if self._paused is not was_paused:  # the log says when the playback time bends
-                    was_paused = self._paused
-                    self.event("info", "stream", PAUSE_EVENT if was_paused else RESUME_EVENT)
-                if self._paused:
-                    if rate > 0.0:
-                        rate = self.rate = max(0.0, rate - ramp)
-                elif rate < 1.0:
-                    rate = self.rate = min(1.0, rate + ramp)
-                s = speed * rate
-                self.t_play += ARM_DT
-                t_ep = self.t_ep = self.t_ep + s * ARM_DT
-                p, v, a = arm_eval(arm_t0 + t_ep, s)
-                r = af.track_lists(p, v, a)
-            elif ph == _HOME_ARM:
-                r = af.track(arm_start, z7, z7)
-            elif ph == _STOP:
-                r = af.brake() if arm_alive else FILTER_FINISHED
-            else:  # holding while the hand homes
-                r = af.track(af.q_list, z7, z7)
-            if r < 0:
-                if ph != _STOP:
-                    self._fault("stream", f"arm filter: {af.error}", "filter_error")
-                    r = af.brake()
-                if r < 0:  # even the stop failed: hold the last command (robot will judge)
-                    af.reset(q_cmd, None, None)
-            q_cmd[:] = af.q_list
-            # --- hand (333 Hz): the filter runs on one tick of the period, the driver calls on
-            # another, so that no single tick carries both (the target is computed for the
-            # time it is sent)
-            hm = tick % period_ticks
-            for k, hph, ng in hand_slots:
-                if hm != hph:
-                    continue
-                if ph == _PLAY or ph == _FINISH:
-                    s = speed * self.rate
-                    tr = hand_tracks[k]
-                    p, v, a = tr.eval_scaled(tr.t0 + self.t_ep + hand_leads[k] * s, s)
-                    hr = hf.track_lists(k, p, v, a)
-                elif ph == _HOME_HAND_OPEN or ph == _HOME_ARM:
-                    hr = hf.track(k, hand_open_g[k], z16[:ng], z16[:ng])
-                elif ph == _HOME_HAND:
-                    hr = hf.track(k, hand_start_g[k], z16[:ng], z16[:ng])
-                else:
-                    continue
-                if hr < 0 and self.phase != _STOP:
-                    self._fault("stream", f"hand filter: {hf.error}", "filter_error")
-                self._hand_done = hf.done
-            if hm == 0:
-                if ph != _STOP:
-                    hand_cmd[:] = hf.q
-                    if hfault is None:
-                        try:
-                            t_a = now()
-                            hand.set_target(hand_cmd)
-                            t_io += now() - t_a
-                        except DriverError as err:
-                            self._fault("hand", f"hand set_target: {err}", "hand_fault")
-                t_a = now()
-                hst = hand.state()
-                t_io += now() - t_a
-                hand_meas[:] = _hand_q(hst)
-                if ph >= _HOME_HAND and ph != _STOP:
-                    hand_exp[:] = hand_cmd
-                    if shortfall is not None and (ph == _PLAY or ph == _FINISH):
-                        # a grasp presses by design: bound the deviation from the planned shortfall
-                        hand_exp -= shortfall.eval_scaled(shortfall.t0 + self.t_ep, 1.0)[0]
-                    e = _max_abs_diff(hand_meas, hand_exp)
-                    if e > hand_err_max:
-                        hand_err_max = e
-                    if e > ha_lim:
-                        hand_err_n += period_ticks
-                        if hand_err_n >= err_ticks and self.phase != _STOP:
-                            j = int(np.argmax(np.abs(hand_meas - hand_exp)))
-                            self._fault("stream", f"hand tracking error {e:.3f} rad on "
-                                        f"{self.robot.hand.joint_names[j]} exceeds {ha_lim} rad", "tracking_error")
-                    else:
-                        hand_err_n = 0
-            # --- robot's own check of what we send, then send --------------------------------
-            flags = check(q_cmd)
-            if flags:
-                self.violations += 1
-                if self.violations <= 10:
-                    self.event("error", "stream", f"limit violation in the command: {self.checker.describe(flags)}")
-            finished = False
-            ph = self.phase
-            # a stop is finished once the *braking* filter reports it (a fault raised after
-            # this tick's playback update must not end the motion while the arm moves)
-            if ph == _STOP and ((arm_ph == _STOP and r == FILTER_FINISHED) or not arm_alive):
-                finished = True
-            elif ph == _FINISH and r == FILTER_FINISHED and self._hand_done \
-                    and self.t_play - self._t_finish >= cfg.settle_s:
-                finished = True
-            if arm_alive and arm.write(q_cmd, finished=finished) != ARM_OK:
-                arm_alive = False
-                self._fault("arm", f"arm error on write: {arm.fault}", "arm_error")
-                finished = True
-            # --- phase transitions -------------------------------------------------------------
-            if finished:
-                self._enter(_DONE)
-            elif ph == _HOME_HAND_OPEN or ph == _HOME_ARM or ph == _HOME_HAND:
-                self._homing_step(ph, r)
-            elif ph == _PLAY and self.t_ep >= arm_dur:
-                self._t_finish = self.t_play
-                self._enter(_FINISH)
-            # --- log -----------------------------------------------------------------------
-            c = now() - t0
-            if c > budget:
-                over = True
-                overruns += 1
-                over_n += 1
-                if over_n >= streak and self.phase != _STOP and self.phase != _DONE:
-                    self._fault("stream", f"{over_n} consecutive ticks over the compute budget "
-                                f"{budget * 1e6:.0f} us (last {c * 1e6:.0f} us)", "overrun")
+                s = self._speed * self.rate
+                tr = self._hand_group_tracks[k]
+                p, v, a = tr.eval_scaled(tr.t0 + self.t_ep + self._hand_leads[k] * s, s)
+                hr = hf.track_lists(k, p, v, a)
+            elif ph == _HOME_HAND_OPEN or ph == _HOME_ARM:
+                z = self._z16[:ng]
+                hr = hf.track(k, self._hand_open_g[k], z, z)
+            elif ph == _HOME_HAND:
+                z = self._z16[:ng]
+                hr = hf.track(k, self._hand_start_g[k], z, z)
             else:
-                over = False
-                over_n = 0
-            compute.append(c)
-            hand_io.append(t_io)
-            if log_append is not None:
-                log_append(tick * ARM_DT, q_cmd, st.q, hand_cmd, hand_meas, compute_s=c, overrun=over,
-                           object_pose_twin=observer() if observer is not None else None)
-        # --- wrap up ---------------------------------------------------------------------------
-        completed = self._stop_reason == "completed"
+                continue
+            if hr < 0 and self.phase != _STOP:
+                self._fault("stream", f"hand filter: {hf.error}", "filter_error")
+            self._hand_done = hf.done
+        if hm != 0:
+            return 0.0
+        now, hand, hand_cmd, hand_meas = self._now, self.hand, self.hand_cmd, self.hand_meas
+        t_io = 0.0
+        if ph != _STOP:
+            hand_cmd[:] = hf.q
+            if hfault is None:
+                try:
+                    t_a = now()
+                    hand.set_target(hand_cmd)
+                    t_io += now() - t_a
+                except DriverError as err:
+                    self._fault("hand", f"hand set_target: {err}", "hand_fault")
+        t_a = now()
+        hst = hand.state()
+        t_io += now() - t_a
+        hand_meas[:] = _hand_q(hst)
+        if ph >= _HOME_HAND and ph != _STOP:
+            hand_exp = self._shortfall
+            hand_exp[:] = hand_cmd
+            shortfall = self.hand_shortfall
+            if shortfall is not None and (ph == _PLAY or ph == _FINISH):
+                # a grasp presses by design: bound the deviation from the planned shortfall
+                hand_exp -= shortfall.eval_scaled(shortfall.t0 + self.t_ep, 1.0)[0]
+            e = _max_abs_diff(hand_meas, hand_exp)
+            if e > self._hand_err_max:
+                self._hand_err_max = e
+            lim = self.config.hand_track_err_max_rad
+            if e > lim:
+                self._hand_err_n += self._hand_period
+                if self._hand_err_n >= self._err_ticks and self.phase != _STOP:
+                    j = int(np.argmax(np.abs(hand_meas - hand_exp)))
+                    self._fault("stream", f"hand tracking error {e:.3f} rad on "
+                                f"{self.robot.hand.joint_names[j]} exceeds {lim} rad", "tracking_error")
+            else:
+                self._hand_err_n = 0
+        return t_io
+
+    def _send(self, arm_ph: int, r: int) -> None:
+        """The robot's own check of the arm command, the command sent (``motion_finished``
+        once the stop or the finish is complete), then the phase transitions. ``arm_ph``,
+        ``r``: the phase the arm filter ran in this tick and its status."""
+        q_cmd = self.q_cmd
+        flags = self._check(q_cmd)
+        if flags:
+            self.violations += 1
+            if self.violations <= 10:
+                self.event("error", "stream", f"limit violation in the command: {self.checker.describe(flags)}")
+        finished = False
+        ph = self.phase
+        # a stop is finished once the *braking* filter reports it (a fault raised after
+        # this tick's playback update must not end the motion while the arm moves)
+        if ph == _STOP and ((arm_ph == _STOP and r == FILTER_FINISHED) or not self._arm_alive):
+            finished = True
+        elif ph == _FINISH and r == FILTER_FINISHED and self._hand_done \
+                and self.t_play - self._t_finish >= self.config.settle_s:
+            finished = True
+        if self._arm_alive and self.arm.write(q_cmd, finished=finished) != ARM_OK:
+            self._arm_alive = False
+            self._fault("arm", f"arm error on write: {self.arm.fault}", "arm_error")
+            finished = True
+        if finished:
+            self._enter(_DONE)
+        elif ph == _HOME_HAND_OPEN or ph == _HOME_ARM or ph == _HOME_HAND:
+            self._homing_step(ph, r)
+        elif ph == _PLAY and self.t_ep >= self._arm_dur:
+            self._t_finish = self.t_play
+            self._enter(_FINISH)
+
+    def _account(self, tick: int, st: Any, c: float, t_io: float) -> None:
+        """The tick's compute time ``c`` [s] against the budget (a streak of overruns is a
+        fault), and the tick to the execution log."""
+        cfg = self.config
+        if c > self._budget:
+            over = True
+            self._overruns += 1
+            self._over_n += 1
+            if self._over_n >= cfg.overrun_streak and self.phase != _STOP and self.phase != _DONE:
+                self._fault("stream", f"{self._over_n} consecutive ticks over the compute budget "
+                            f"{self._budget * 1e6:.0f} us (last {c * 1e6:.0f} us)", "overrun")
+        else:
+            over = False
+            self._over_n = 0
+        self.tick_compute_s.append(c)
+        self.tick_hand_io_s.append(t_io)
+        if self._log_append is not None:
+            obs = self.observer
+            self._log_append(tick * ARM_DT, self.q_cmd, st.q, self.hand_cmd, self.hand_meas, compute_s=c,
+                             overrun=over, object_pose_twin=obs() if obs is not None else None)
+
+    def _result(self) -> StreamResult:
+        """Wrap-up: the run's result (the stop reason, counters, timing statistics)."""
         self.event("info", "stream", f"done: {self._stop_reason}")
-        res = StreamResult(
-            completed=completed, stop_reason=self._stop_reason, ticks=self.tick, overruns=overruns,
-            missed_cycles=self.missed_cycles,
-            limit_violations=self.violations, arm_track_err_max_rad=arm_err_max,
-            hand_track_err_max_rad=hand_err_max, faults=list(self.faults), events=list(self.events),
-            compute_us=_stats_us(compute), period_jitter_us=_jitter_us(periods),
+        compute, hand_io, arm = self.tick_compute_s, self.tick_hand_io_s, self.arm
+        return StreamResult(
+            completed=self._stop_reason == "completed", stop_reason=self._stop_reason, ticks=self.tick,
+            overruns=self._overruns, missed_cycles=self.missed_cycles,
+            limit_violations=self.violations, arm_track_err_max_rad=self._arm_err_max,
+            hand_track_err_max_rad=self._hand_err_max, faults=list(self.faults), events=list(self.events),
+            compute_us=_stats_us(compute), period_jitter_us=_jitter_us(self._periods),
             stream_compute_us=_stats_us([c - h for c, h in zip(compute, hand_io, strict=True)]),
             hand_io_us=_stats_us(hand_io),
             homing_s=self._phase_time.get("homing", 0.0), play_s=self.t_play,
             stop_s=self._phase_time.get("stop", 0.0),
-            log_path=str(getattr(log, "path", "")) or None,
+            log_path=str(getattr(self.log, "path", "")) or None,
             arm_q_final=[float(x) for x in (arm.state.q if arm.state is not None else self._nan7)],
             hand_q_final=[float(x) for x in self.hand_meas],
         )
-        return res
 
     # --- phases -----------------------------------------------------------------------------
 
@@ -716,8 +750,3 @@ def _jitter_us(periods: list[float]) -> dict[str, float]:
     j = np.abs(p - ARM_DT) * 1e6
     return {"p50": float(np.percentile(j, 50)), "p99": float(np.percentile(j, 99)), "max": float(j.max()),
             "period_min_us": float(p.min() * 1e6), "period_p50_us": float(np.percentile(p, 50) * 1e6)}
-
-
-def describe_result(res: StreamResult) -> str:
-    """A short human-readable summary line."""
-    return json.dumps({k: v for k, v in res.to_dict().items() if k not in ("events", "faults")}, default=float)
