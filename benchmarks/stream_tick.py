@@ -39,7 +39,8 @@ import numpy as np
 
 from hardware.franka.types import RobotState
 from hardware.session import dry_run, episode_streamer_args
-from hardware.streamer import StreamConfig, Streamer
+from hardware.stream_types import StreamConfig
+from hardware.streamer import Streamer
 from spider_deploy.formats import ModelIdentity
 from spider_deploy.formats.episode import Episode
 from spider_deploy.formats.execlog import ExecLogHeader, ExecLogWriter, load_execlog

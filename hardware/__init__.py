@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from hardware.safety import PreflightConfig, PreflightReport, parse_fault_spec, preflight
     from hardware.session import DryRunResult, dry_run, play
-    from hardware.streamer import StreamConfig, StreamResult
+    from hardware.stream_types import StreamConfig, StreamResult
 
 _FACE = {
     "PreflightConfig": "hardware.safety",
@@ -25,8 +25,8 @@ _FACE = {
     "parse_fault_spec": "hardware.safety",
     "preflight": "hardware.safety",
     "DryRunResult": "hardware.session",
-    "StreamConfig": "hardware.streamer",
-    "StreamResult": "hardware.streamer",
+    "StreamConfig": "hardware.stream_types",
+    "StreamResult": "hardware.stream_types",
     "dry_run": "hardware.session",
     "play": "hardware.session",
 }

@@ -29,7 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from hardware.streamer import ARM_DT, StreamConfig, Streamer, StreamResult
+from hardware.stream_types import ARM_DT, StreamConfig, StreamResult
+from hardware.streamer import Streamer
 from spider_deploy.errors import ConfigError, SafetyError
 from spider_deploy.formats.execlog import run_speed
 from spider_deploy.robots.spec import RobotSpec

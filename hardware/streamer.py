@@ -29,7 +29,7 @@ interface), the hand holds or releases (``hand_on_stop``), then the motion is fi
 After an arm error the robot has already stopped itself; only the hand is handled.
 
 Execution log: every tick goes to the ``log`` (an
-:class:`~hardware.logsink.ExecLogSink`: commanded / measured arm and hand joints, twin
+:class:`~hardware.stream_types.ExecLogSink`: commanded / measured arm and hand joints, twin
 object pose when an ``observer`` is given, compute time, overrun); phases, faults and the
 stop reason are events.
 
@@ -41,126 +41,26 @@ signal handlers are to be installed); :meth:`request_stop`, :meth:`pause`,
 
 from __future__ import annotations
 
-import dataclasses
 import gc
 import operator
 import signal
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol
+from typing import Any
 
 import numpy as np
 
 from hardware.filters import FILTER_FINISHED, GroupedFilter, JointFilter
 from hardware.franka.driver import ARM_OK, FrankaArm
 from hardware.franka.limits import JointMotionChecker
+from hardware.stream_types import ARM_DT, HandPort, StreamConfig, StreamResult, jitter_us, stats_us
 from spider_deploy.errors import ConfigError, DriverError, SafetyError
 from spider_deploy.formats.execlog import PAUSE_EVENT, RESUME_EVENT
 from spider_deploy.robots.spec import RobotSpec
 from spider_deploy.trajectory import SplineTrack
 
-__all__ = [
-    "ARM_DT",
-    "HandPort",
-    "StreamConfig",
-    "StreamResult",
-    "Streamer",
-]
-
-ARM_DT = 0.001  # [s] Franka cycle
-
-
-# --- configuration and result -----------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class StreamConfig:
-    """Streamer settings. Fractions are of the robot's limits; times [s]; angles [rad]."""
-
-    speed: float = 1.0  # time scale of the playback (0.5 = half speed)
-    smoothing_s: float = 0.01  # Gaussian σ [s] applied to the episode's samples before the spline
-    limit_fraction: float = 0.9  # of velocity / acceleration / jerk used by the filters
-    position_margin_rad: float = 0.01  # kept from the arm's joint limits by its filter
-    hand_position_margin_rad: float = 0.0  # the hand driver clamps to the joint range itself
-    homing_fraction: float = 0.2  # of the limits during homing
-    homing_tolerance_rad: float = 1e-3  # below this a homing phase is skipped
-    settle_s: float = 0.05  # rest at the end of each homing phase and of the playback
-    arm_track_err_max_rad: float = 0.1  # |q - q_d| bound (measured vs commanded)
-    hand_track_err_max_rad: float = 0.4  # |q - target| bound of the hand
-    track_err_ticks: int = 20  # consecutive ticks above a bound before the fault
-    compute_budget_s: float = 3e-4  # per tick (libfranka's ≈ 300 µs), wall time
-    lockstep_compute_budget_s: float = 5e-3  # in a lockstep dry-run (no deadline: a shared machine's slack)
-    overrun_streak: int = 20  # consecutive ticks over budget → fault
-    pause_ramp_s: float = 0.3  # rate ramp of pause / resume
-    hand_on_stop: Literal["hold", "release"] = "hold"
-    hand_period_ticks: int = 3  # hand update every 3 ms (333 Hz)
-    hand_start_timeout_s: float = 2.0
-    install_signal_handlers: bool = True
-    # Python's cyclic garbage collector paused for the run: a collection pass lands on a
-    # random tick and costs 0.1-1 ms there (the loop itself makes no reference cycles: its
-    # arrays are freed by reference counting); collected once the run has ended
-    pause_gc: bool = True
-
-    def __post_init__(self) -> None:
-        if not (0 < self.speed <= 2.0):
-            raise ConfigError(f"StreamConfig.speed {self.speed} must be in (0, 2]")
-        if not 0 <= self.smoothing_s <= 0.2:
-            raise ConfigError(f"StreamConfig.smoothing_s {self.smoothing_s} must be in [0, 0.2] s")
-        for k in ("limit_fraction", "homing_fraction"):
-            v = getattr(self, k)
-            if not 0 < v <= 1:
-                raise ConfigError(f"StreamConfig.{k} {v} must be in (0, 1]")
-        if self.hand_period_ticks < 1 or self.track_err_ticks < 1 or self.overrun_streak < 1:
-            raise ConfigError("StreamConfig: hand_period_ticks, track_err_ticks and overrun_streak must be >= 1")
-
-
-@dataclass
-class StreamResult:
-    """What a run did. Times [s], errors [rad]."""
-
-    completed: bool
-    stop_reason: str
-    ticks: int = 0
-    overruns: int = 0
-    missed_cycles: int = 0  # robot cycles without our command (extrapolated by the robot)
-    limit_violations: int = 0
-    arm_track_err_max_rad: float = 0.0
-    hand_track_err_max_rad: float = 0.0
-    faults: list[dict[str, Any]] = field(default_factory=list)
-    events: list[dict[str, Any]] = field(default_factory=list)
-    compute_us: dict[str, float] = field(default_factory=dict)  # whole tick, hand I/O included
-    stream_compute_us: dict[str, float] = field(default_factory=dict)  # without the hand driver calls
-    hand_io_us: dict[str, float] = field(default_factory=dict)  # spin_once + set_target + state
-    period_jitter_us: dict[str, float] = field(default_factory=dict)
-    homing_s: float = 0.0
-    play_s: float = 0.0
-    stop_s: float = 0.0
-    log_path: str | None = None
-    arm_q_final: list[float] = field(default_factory=list)
-    hand_q_final: list[float] = field(default_factory=list)
-    rerun: dict[str, Any] = field(default_factory=dict)  # live Rerun recording's counters (play)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-
-class HandPort(Protocol):
-    """What the streamer needs from the hand driver (:class:`hardware.allegro.driver.AllegroDriver`)."""
-
-    @property
-    def fault(self) -> Any: ...
-
-    def spin_once(self, timeout: float = 0.0) -> int: ...
-
-    def set_target(self, q: np.ndarray, qd_ff: np.ndarray | None = None) -> Any: ...
-
-    def state(self) -> Any: ...
-
-    def hold(self) -> None: ...
-
-    def release(self) -> None: ...
+__all__ = ["Streamer"]
 
 
 def _hand_q(state: Any) -> np.ndarray:
@@ -184,7 +84,7 @@ class Streamer:
         qd0, qd1: episode velocities at the first / last sample (n,), optional.
         arm: an opened :class:`~hardware.franka.driver.FrankaArm`.
         hand: a hand port (the Allegro driver), already started (``begin()``) or running.
-        log: an :class:`~spider_deploy.formats.execlog.ExecLogWriter` (or None).
+        log: the execution log (:class:`~hardware.stream_types.ExecLogSink`), or None.
         observer: returns the twin's object pose (7,) each tick (dry-run), or None.
         estop: polled every tick; returning True triggers a controlled stop.
         hooks: called every tick as ``hook(streamer, t_play)`` (fault injection, tests).
@@ -208,7 +108,7 @@ class Streamer:
         t0: float = 0.0,
         qd0: np.ndarray | None = None,
         qd1: np.ndarray | None = None,
-        config: StreamConfig = StreamConfig(),
+        config: StreamConfig | None = None,
         log: Any = None,
         observer: Callable[[], np.ndarray] | None = None,
         estop: Callable[[], bool] | None = None,
@@ -219,6 +119,7 @@ class Streamer:
     ) -> None:
         if robot.arm is None:
             raise ConfigError(f"Streamer: robot {robot.name} has no arm; streaming drives a Franka + Allegro")
+        config = StreamConfig() if config is None else config
         self.robot, self.config = robot, config
         self.arm, self.hand, self.log = arm, hand, log
         self.observer, self.estop, self.hooks = observer, estop, list(hooks)
@@ -234,11 +135,12 @@ class Streamer:
         q_ref = np.asarray(q_ref, dtype=float)
         if not np.isfinite(q_ref).all():
             raise SafetyError("Streamer: episode targets contain NaN/inf (run the pre-flight checks)")
-        sm = config.smoothing_s
-        self.arm_track = SplineTrack(t0, dt, q_ref[:, ia], None if qd0 is None else np.asarray(qd0)[ia],
-                                     None if qd1 is None else np.asarray(qd1)[ia], smoothing_s=sm)
-        self.hand_track = SplineTrack(t0, dt, q_ref[:, ih], None if qd0 is None else np.asarray(qd0)[ih],
-                                      None if qd1 is None else np.asarray(qd1)[ih], smoothing_s=sm)
+
+        def track(cols: np.ndarray) -> SplineTrack:  # the episode's columns ``cols``, smoothed
+            return SplineTrack(t0, dt, q_ref[:, cols], None if qd0 is None else np.asarray(qd0)[cols],
+                               None if qd1 is None else np.asarray(qd1)[cols], smoothing_s=config.smoothing_s)
+
+        self.arm_track, self.hand_track = track(ia), track(ih)
         la, lh = robot.arm.as_arrays(), robot.hand.as_arrays()
         vfn = robot.arm.velocity_limits if robot.arm.position_dependent_velocity else None
         m = config.position_margin_rad
@@ -251,9 +153,7 @@ class Streamer:
         groups = [np.asarray(g) for g in np.array_split(np.arange(16), n_groups)]
         self.hand_filter = GroupedFilter(groups, ARM_DT * period, lh["lower"], lh["upper"], lh["vel"],
                                           lh["acc"], lh["jerk"], config.hand_position_margin_rad)
-        self._hand_group_tracks = [
-            SplineTrack(t0, dt, q_ref[:, ih[g]], None if qd0 is None else np.asarray(qd0)[ih[g]],
-                        None if qd1 is None else np.asarray(qd1)[ih[g]], smoothing_s=sm) for g in groups]
+        self._hand_group_tracks = [track(ih[g]) for g in groups]
         # tick phase (tick % period) on which each group is filtered, and its lead to the send
         self._hand_phases = [(k + 1) % period for k in range(n_groups)]
         self._hand_leads = [((-ph) % period) * ARM_DT for ph in self._hand_phases]
@@ -342,7 +242,10 @@ class Streamer:
             gc.freeze()  # what exists now is never scanned during the run
             gc.disable()
         try:
-            return self._run()
+            self._begin()
+            while self.phase != _DONE and self._tick():
+                pass
+            return self._result()
         finally:
             if gc_paused:
                 gc.enable()
@@ -376,12 +279,6 @@ class Streamer:
             self.arm.read_idle()
             hand.spin_once()
             n += 1
-
-    def _run(self) -> StreamResult:
-        self._begin()
-        while self.phase != _DONE and self._tick():
-            pass
-        return self._result()
 
     # --- the run's phases: start, one tick (monitor, arm, hand, send, account), result -----
 
@@ -631,9 +528,9 @@ class Streamer:
             overruns=self._overruns, missed_cycles=self.missed_cycles,
             limit_violations=self.violations, arm_track_err_max_rad=self._arm_err_max,
             hand_track_err_max_rad=self._hand_err_max, faults=list(self.faults), events=list(self.events),
-            compute_us=_stats_us(compute), period_jitter_us=_jitter_us(self._periods),
-            stream_compute_us=_stats_us([c - h for c, h in zip(compute, hand_io, strict=True)]),
-            hand_io_us=_stats_us(hand_io),
+            compute_us=stats_us(compute), period_jitter_us=jitter_us(self._periods),
+            stream_compute_us=stats_us([c - h for c, h in zip(compute, hand_io, strict=True)]),
+            hand_io_us=stats_us(hand_io),
             homing_s=self._phase_time.get("homing", 0.0), play_s=self.t_play,
             stop_s=self._phase_time.get("stop", 0.0),
             log_path=str(getattr(self.log, "path", "")) or None,
@@ -733,20 +630,3 @@ class Streamer:
 def _max_abs_diff(a: np.ndarray, b: np.ndarray) -> float:
     """max |a - b| of two small arrays (cheaper on floats than three numpy calls)."""
     return max(map(abs, map(operator.sub, a.tolist(), b.tolist())))
-
-
-def _stats_us(xs: list[float]) -> dict[str, float]:
-    if not xs:
-        return {}
-    a = np.asarray(xs) * 1e6
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-            "max": float(a.max()), "mean": float(a.mean())}
-
-
-def _jitter_us(periods: list[float]) -> dict[str, float]:
-    if not periods:
-        return {}
-    p = np.asarray(periods)
-    j = np.abs(p - ARM_DT) * 1e6
-    return {"p50": float(np.percentile(j, 50)), "p99": float(np.percentile(j, 99)), "max": float(j.max()),
-            "period_min_us": float(p.min() * 1e6), "period_p50_us": float(np.percentile(p, 50) * 1e6)}

@@ -12,7 +12,7 @@ from test_stream_standins import synthetic_episode
 from hardware.filters import FILTER_ERROR, FILTER_FINISHED, FILTER_LIMIT, JointFilter
 from hardware.franka.limits import JointMotionChecker
 from hardware.session import dry_run
-from hardware.streamer import StreamConfig
+from hardware.stream_types import StreamConfig
 from spider_deploy.formats.execlog import load_execlog
 from spider_deploy.robots.spec import PANDA, get_robot_spec
 from spider_deploy.trajectory import SplineTrack

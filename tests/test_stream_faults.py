@@ -9,7 +9,7 @@ from test_stream_standins import synthetic_episode
 from hardware.franka.limits import JointMotionChecker
 from hardware.safety import FaultSpec
 from hardware.session import dry_run
-from hardware.streamer import StreamConfig
+from hardware.stream_types import StreamConfig
 from spider_deploy.formats.execlog import load_execlog
 from spider_deploy.robots.spec import PANDA
 

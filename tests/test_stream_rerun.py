@@ -16,7 +16,7 @@ from test_stream_standins import synthetic_episode
 from hardware import safety
 from hardware.safety import FaultSpec
 from hardware.session import dry_run
-from hardware.streamer import StreamConfig
+from hardware.stream_types import StreamConfig
 from spider_deploy.commands.hw import add_dry_run_parser, add_play_parser, dry_run_main
 from spider_deploy.errors import ConfigError
 from spider_deploy.formats.episode import save_episode

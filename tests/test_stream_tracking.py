@@ -14,7 +14,7 @@ from test_stream_standins import synthetic_episode
 
 from hardware.filters import FILTER_ERROR, FILTER_FINISHED, JointFilter
 from hardware.session import dry_run
-from hardware.streamer import ARM_DT, StreamConfig
+from hardware.stream_types import ARM_DT, StreamConfig
 from spider_deploy.formats.execlog import load_execlog
 from spider_deploy.robots.spec import PANDA, get_robot_spec
 from spider_deploy.trajectory import SplineTrack
