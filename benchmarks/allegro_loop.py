@@ -34,7 +34,7 @@ from hardware.allegro import protocol as P
 from hardware.twin.allegro_firmware import HandTwin
 from hardware.twin.hand_plant import build_hand_model
 from spider_deploy.clock import SimClock
-from spider_deploy.robots.spec import ALLEGRO_V4_RIGHT as SPEC
+from spider_deploy.robots.allegro import ALLEGRO_V4_RIGHT as SPEC
 
 MOVING = ("index_j1", "index_j2", "index_j3", "middle_j1", "middle_j2", "middle_j3")
 AMPLITUDE = (0.8, 0.9, 0.7, 0.8, 0.9, 0.7)  # [rad]

@@ -20,8 +20,8 @@ import mujoco
 import numpy as np
 
 from spider_deploy.robots import get_robot_spec, robot_names
+from spider_deploy.robots.fidelity import kinematic_fidelity
 from spider_deploy.robots.models import (
-    kinematic_fidelity,
     load_model,
     pinocchio_model,
     pinocchio_q_indices,

@@ -30,7 +30,7 @@ from hardware.twin.hand_plant import MujocoHandPlant, build_hand_model, hand_spe
 from spider_deploy.clock import SimClock
 from spider_deploy.config import from_dict
 from spider_deploy.errors import ConfigError, DriverError, SafetyError
-from spider_deploy.robots.spec import ALLEGRO_V4_RIGHT as SPEC
+from spider_deploy.robots.allegro import ALLEGRO_V4_RIGHT as SPEC
 
 LIM = SPEC.as_arrays()
 NAMES = SPEC.joint_names

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from hardware.allegro import protocol as P
 from spider_deploy.errors import FormatError
-from spider_deploy.robots.spec import ALLEGRO_V4_RIGHT
+from spider_deploy.robots.allegro import ALLEGRO_V4_RIGHT
 
 
 def frame(arb: int, hexdata: str = "", remote: bool = False, extended: bool = False) -> can.Message:

@@ -23,8 +23,8 @@ from hardware.allegro import AllegroDriver, AllegroDriverConfig
 from hardware.twin.allegro_firmware import FirmwareConfig, HandTwin, hand_home
 from spider_deploy.clock import SimClock
 from spider_deploy.errors import ConfigError
+from spider_deploy.robots.allegro import ALLEGRO_V4_RIGHT as SPEC
 from spider_deploy.robots.models import robot_mjspec
-from spider_deploy.robots.spec import ALLEGRO_V4_RIGHT as SPEC
 
 NAMES = SPEC.joint_names
 INDEX = [NAMES.index(f"index_j{j}") for j in range(4)]

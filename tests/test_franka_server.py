@@ -10,7 +10,7 @@ from test_stream_standins import make_twin
 from hardware.franka.limits import JointMotionChecker
 from hardware.franka.types import ControllerMode, FrankaError, JointPositions, RobotMode
 from hardware.twin.franka_server import MISSED_CYCLES_LIMIT, TwinFrankaServer
-from spider_deploy.robots.spec import FR3, PANDA
+from spider_deploy.robots.franka import FR3, PANDA
 
 
 @pytest.fixture

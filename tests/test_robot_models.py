@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 
 from spider_deploy.errors import ConfigError
+from spider_deploy.robots import fidelity as F
 from spider_deploy.robots import models as M
-from spider_deploy.robots.spec import MountTransform, get_robot_spec
+from spider_deploy.robots.spec import MountTransform, get_robot_spec, robot_names
 
-ROBOTS = ("franka_allegro", "fr3_allegro", "allegro_floating")
+ROBOTS = robot_names()  # every registered robot (spider_deploy.robots.registry)
 ARM_ROBOTS = ("franka_allegro", "fr3_allegro")
 
 
@@ -47,7 +48,7 @@ def test_joint_and_actuator_order_is_spec_order(robot):
     assert list(m.actuator_trnid[:, 0]) == list(range(rs.n_joints))
     assert list(m.jnt_qposadr) == list(range(rs.n_joints)) and m.nq == m.nv == rs.n_joints
     assert set(_sites(rs)) <= {m.site(i).name for i in range(m.nsite)}
-    assert {m.geom(n).name for n in M.FINGERTIP_GEOMS} == set(M.FINGERTIP_GEOMS)
+    assert {m.geom(n).name for n in rs.hand.fingertip_geoms} == set(rs.hand.fingertip_geoms)
     np.testing.assert_array_equal(m.key("home").qpos, rs.home)
 
 
@@ -97,7 +98,7 @@ def test_collision_geometry_is_primitives_and_modest(robot):
     allowed = {mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_SPHERE}
     assert {int(t) for t in m.geom_type} <= {int(t) for t in allowed}
     assert m.ngeom <= 36
-    for name in M.FINGERTIP_GEOMS:
+    for name in get_robot_spec(robot).hand.fingertip_geoms:
         g = m.geom(name)
         assert g.type[0] == mujoco.mjtGeom.mjGEOM_SPHERE and g.condim[0] == 4
         assert g.size[0] == pytest.approx(0.012) and g.friction[0] >= 1.0
@@ -128,7 +129,7 @@ def test_flange_and_palm_at_zero_configuration(robot):
 
 @pytest.mark.parametrize("robot", ROBOTS)
 def test_kinematic_fidelity_vs_menagerie(robot, menagerie_root):
-    r = M.kinematic_fidelity(robot, n_configs=1000, seed=0)
+    r = F.kinematic_fidelity(robot, n_configs=1000, seed=0)
     print(f"\n{robot} vs Menagerie ({r.get('arm_reference', '-')}, {r['hand_reference']}), 1000 configs: "
           f"flange {r.get('flange_pos_max', float('nan')):.2e} m / {r.get('flange_rot_max_deg', float('nan')):.2e} deg, "
           f"fingertips {r['fingertip_max']:.2e} m")
@@ -142,8 +143,8 @@ def test_kinematic_fidelity_vs_menagerie(robot, menagerie_root):
 
 def test_kinematic_fidelity_detects_a_wrong_mount_convention(menagerie_root, monkeypatch):
     """The comparison is not vacuous: shifting the documented hand-base offset by 2 mm shows up."""
-    monkeypatch.setattr(M, "HAND_BASE_TO_BASE_LINK", (0.0, 0.0, 0.097))
-    r = M.kinematic_fidelity("allegro_floating", n_configs=20)
+    monkeypatch.setattr(F, "HAND_BASE_TO_BASE_LINK", (0.0, 0.0, 0.097))
+    r = F.kinematic_fidelity("allegro_floating", n_configs=20)
     assert r["fingertip_max"] == pytest.approx(0.002, abs=1e-9)
 
 

@@ -11,7 +11,7 @@ from hardware.safety import FaultSpec
 from hardware.session import dry_run
 from hardware.stream_types import StreamConfig
 from spider_deploy.formats.execlog import load_execlog
-from spider_deploy.robots.spec import PANDA
+from spider_deploy.robots.franka import PANDA
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,8 @@ from typing import Literal
 import numpy as np
 
 from spider_deploy.errors import ConfigError
-from spider_deploy.robots.spec import ALLEGRO_V4_RIGHT, HandSpec
+from spider_deploy.robots.allegro import ALLEGRO_V4_RIGHT
+from spider_deploy.robots.spec import HandSpec
 
 __all__ = [
     "GEAR_COULOMB_FRICTION_NM",

@@ -94,7 +94,8 @@ from hardware.allegro.config import AllegroDriverConfig
 from hardware.allegro.gravity import GravityModel
 from spider_deploy.clock import Clock
 from spider_deploy.errors import ConfigError, DeviceTimeout, DriverError, SafetyError
-from spider_deploy.robots.spec import ALLEGRO_V4_RIGHT, FINGERS, HandSpec
+from spider_deploy.robots.allegro import ALLEGRO_V4_RIGHT, FINGERS
+from spider_deploy.robots.spec import HandSpec
 
 __all__ = [
     "AllegroBusError",

@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 
 from spider_deploy.errors import ConfigError
-from spider_deploy.robots.spec import ALLEGRO_V4_RIGHT
+from spider_deploy.robots.allegro import ALLEGRO_V4_RIGHT
 
 __all__ = ["GravityModel", "MujocoGravityModel"]
 

@@ -39,7 +39,7 @@ from typing import Literal
 import can
 
 from spider_deploy.errors import FormatError
-from spider_deploy.robots.spec import ALLEGRO_V4_RIGHT
+from spider_deploy.robots.allegro import ALLEGRO_V4_RIGHT
 
 __all__ = [
     "FINGER_MSG_IDS",

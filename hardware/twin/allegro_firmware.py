@@ -55,7 +55,8 @@ from hardware.allegro.config import (
 from hardware.twin.hand_plant import HandPlant, MujocoHandPlant, build_hand_model
 from spider_deploy.clock import Clock, SimClock
 from spider_deploy.errors import ConfigError, DriverError
-from spider_deploy.robots.spec import ALLEGRO_V4_RIGHT, get_robot_spec
+from spider_deploy.robots.allegro import ALLEGRO_V4_RIGHT
+from spider_deploy.robots.spec import get_robot_spec
 
 __all__ = [
     "AllegroFirmware",

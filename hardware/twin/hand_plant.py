@@ -26,7 +26,8 @@ import mujoco
 import numpy as np
 
 from spider_deploy.errors import ConfigError
-from spider_deploy.robots.spec import ALLEGRO_V4_RIGHT, FINGERS, FINGERTIP_SITES, HandSpec
+from spider_deploy.robots.allegro import ALLEGRO_V4_RIGHT, FINGERS, FINGERTIP_SITES
+from spider_deploy.robots.spec import HandSpec
 
 __all__ = ["HandPlant", "MujocoHandPlant", "build_hand_model", "default_hand_model", "hand_spec"]
 

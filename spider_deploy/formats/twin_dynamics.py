@@ -16,10 +16,9 @@ from dataclasses import dataclass
 
 from spider_deploy.config import from_dict
 from spider_deploy.errors import ConfigError, FormatError
+from spider_deploy.robots.franka import FRANKA_DEFAULT_JOINT_DAMPING, FRANKA_DEFAULT_JOINT_STIFFNESS
 
 __all__ = [
-    "FRANKA_DEFAULT_JOINT_DAMPING",
-    "FRANKA_DEFAULT_JOINT_STIFFNESS",
     "TWIN_DYNAMICS_FORMAT",
     "TwinDynamics",
     "load_twin_dynamics",
@@ -27,13 +26,6 @@ __all__ = [
 ]
 
 TWIN_DYNAMICS_FORMAT = "spider-twin-dynamics/1"
-
-#: Stiffness of the Franka's internal joint impedance controller when the user sets none
-#: [N·m/rad] (7,): libfranka ``Robot::setJointImpedance`` default.
-FRANKA_DEFAULT_JOINT_STIFFNESS = (3000.0, 3000.0, 3000.0, 2500.0, 2500.0, 2000.0, 2000.0)
-#: Damping of the emulated controller [N·m·s/rad] (7,) (not published by Franka; see
-#: :class:`TwinDynamics`).
-FRANKA_DEFAULT_JOINT_DAMPING = (150.0, 150.0, 150.0, 100.0, 40.0, 30.0, 30.0)
 
 @dataclass(frozen=True)
 class TwinDynamics:

@@ -89,10 +89,7 @@ assets carry the prefix ``allegro_``; arm links are renamed ``<arm>_link0..7``.
 
 from __future__ import annotations
 
-import functools
 import hashlib
-import json
-import math
 import os
 import pathlib
 import re
@@ -103,12 +100,13 @@ from typing import TYPE_CHECKING, Any, Literal
 import mujoco
 import numpy as np
 
+from spider_deploy import geometry as geo
 from spider_deploy.errors import ConfigError
+from spider_deploy.robots._mjcf import new_spec, read_asset, set_joint_limits, snap
+from spider_deploy.robots.registry import model_module
 from spider_deploy.robots.spec import (
-    FINGERS,
     ArmSpec,
     HandSpec,
-    JointSpec,
     MountTransform,
     RobotSpec,
     get_robot_spec,
@@ -119,19 +117,17 @@ if TYPE_CHECKING:  # pragma: no cover
 
 __all__ = [
     "ACTUATIONS",
-    "FINGERTIP_GEOMS",
-    "HAND_BASE_TO_BASE_LINK",
-    "MENAGERIE_PANDA_ATTACHMENT_IN_FLANGE",
     "SOURCES",
     "Actuation",
     "Source",
-    "kinematic_fidelity",
     "load_model",
+    "menagerie_spec",
     "model_identity",
     "palm_pose_to_wrist_qpos",
     "pinocchio_model",
     "pinocchio_q_indices",
     "robot_mjspec",
+    "strip_menagerie",
     "wrist_qpos_to_palm_pose",
 ]
 
@@ -142,40 +138,8 @@ SOURCES: tuple[str, ...] = ("own", "menagerie")
 
 ASSETS = pathlib.Path(__file__).resolve().with_name("assets")
 
-#: Position [m] of the Allegro URDF ``base_link`` (Menagerie ``palm`` body) frame in the
-#: hand base frame; the two frames have the same orientation.
-HAND_BASE_TO_BASE_LINK: tuple[float, float, float] = (0.0, 0.0, 0.095)
-
-#: Orientation (w, x, y, z) of Menagerie panda's ``attachment_site`` in the ``flange`` frame
-#: (same origin): a rotation of 135° about z.
-MENAGERIE_PANDA_ATTACHMENT_IN_FLANGE: tuple[float, float, float, float] = (
-    math.cos(3 * math.pi / 8), 0.0, 0.0, math.sin(3 * math.pi / 8))
-
-#: Names of the fingertip collision geoms (spheres in the own model), FINGERS order.
-FINGERTIP_GEOMS: tuple[str, ...] = tuple(f"{f}_tip_pad" for f in FINGERS)
-
-_MENAGERIE_ARM = {"panda": ("franka_emika_panda", "panda_nohand"), "fr3": ("franka_fr3", "fr3")}
-# Orientation of each Menagerie arm's attachment_site in the flange frame (FR3's has none).
-_MENAGERIE_ATTACHMENT = {"panda": MENAGERIE_PANDA_ATTACHMENT_IN_FLANGE, "fr3": (1.0, 0.0, 0.0, 0.0)}
-_MENAGERIE_HAND = ("wonik_allegro", "right_hand")
-_MENAGERIE_FINGER = {"ff": "index", "mf": "middle", "rf": "ring", "th": "thumb"}
-_MENAGERIE_PREFIX = "allegro_"
-_PWM_SCALE_KEY = "v4"  # ALLEGRO_V4_RIGHT is a v4 hand: full scale 1200 PWM
-
 
 # --- small maths ------------------------------------------------------------------------
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of (..., 4) quaternions (w, x, y, z)."""
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], axis=-1)
 
 
 def _axis_quat(angle: np.ndarray, axis: int) -> np.ndarray:
@@ -183,22 +147,6 @@ def _axis_quat(angle: np.ndarray, axis: int) -> np.ndarray:
     q[..., 0] = np.cos(0.5 * angle)
     q[..., 1 + axis] = np.sin(0.5 * angle)
     return q
-
-
-def _quat_to_mat(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
-
-
-def _snap(v: Any) -> list[float]:
-    """Round away float noise (cos 90° = 6e-17) so the XML stays readable and stable."""
-    a = np.asarray(v, dtype=float)
-    a = np.where(np.abs(a) < 1e-12, 0.0, a)
-    return [float(x) for x in a.ravel()]
 
 
 # --- virtual wrist ----------------------------------------------------------------------
@@ -214,7 +162,7 @@ def wrist_qpos_to_palm_pose(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     q = np.asarray(q, dtype=float)
     if q.shape[-1:] != (6,):
         raise ConfigError(f"wrist qpos must have shape (..., 6), got {q.shape}")
-    quat = _quat_mul(_quat_mul(_axis_quat(q[..., 3], 0), _axis_quat(q[..., 4], 1)), _axis_quat(q[..., 5], 2))
+    quat = geo.quat_multiply(geo.quat_multiply(_axis_quat(q[..., 3], 0), _axis_quat(q[..., 4], 1)), _axis_quat(q[..., 5], 2))
     return q[..., :3].copy(), quat
 
 
@@ -248,7 +196,7 @@ def palm_pose_to_wrist_qpos(
     norm = np.linalg.norm(quat, axis=-1, keepdims=True)
     if np.any(~np.isfinite(norm)) or np.any(norm < 1e-9):
         raise ConfigError("quat contains a zero-norm or non-finite quaternion")
-    R = _quat_to_mat(quat / norm)
+    R = geo.quat_to_matrix(quat / norm)
     a = np.arctan2(-R[..., 1, 2], R[..., 2, 2])
     b = np.arctan2(R[..., 0, 2], np.hypot(R[..., 1, 2], R[..., 2, 2]))
     c = np.arctan2(-R[..., 0, 1], R[..., 0, 0])
@@ -283,196 +231,31 @@ def palm_pose_to_wrist_qpos(
 # --- assets -----------------------------------------------------------------------------
 
 
-@functools.cache
-def _asset(name: str) -> dict[str, Any]:
-    path = ASSETS / name
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise ConfigError(f"robot asset {path} unreadable: {err}") from err
-
-
-def _box_inertia(m: float, half: np.ndarray) -> np.ndarray:
-    a, b, c = (2 * np.asarray(half, float)) ** 2
-    return m / 12.0 * np.array([b + c, a + c, a + b])
-
-
-def _combine(parts: list[tuple[float, np.ndarray, np.ndarray]]) -> tuple[float, np.ndarray, list[float]]:
-    """Mass, COM and full inertia [ixx iyy izz ixy ixz iyz] about the COM of rigid parts.
-
-    Each part: (mass, COM (3,), principal moments (3,) about its COM, axes = body axes).
-    """
-    mass = sum(p[0] for p in parts)
-    com = sum(p[0] * np.asarray(p[1], float) for p in parts) / mass
-    inertia = np.zeros((3, 3))
-    for m, c, diag in parts:
-        d = np.asarray(c, float) - com
-        inertia += np.diag(diag) + m * (d @ d * np.eye(3) - np.outer(d, d))
-    return mass, com, [inertia[0, 0], inertia[1, 1], inertia[2, 2], inertia[0, 1], inertia[0, 2], inertia[1, 2]]
-
-
-# --- building blocks --------------------------------------------------------------------
-
-
 def _check_choice(field: str, value: str, valid: tuple[str, ...]) -> None:
     if value not in valid:
         raise ConfigError(f"{field}={value!r} is not one of {list(valid)}")
 
 
-def _new_spec(name: str, timestep: float) -> mujoco.MjSpec:
-    spec = mujoco.MjSpec()
-    spec.modelname = name
-    spec.compiler.degree = False  # every angle here is in radians
-    spec.compiler.autolimits = True
-    spec.option.timestep = timestep
-    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
-    return spec
-
-
-def _set_joint_limits(joint: mujoco.MjsJoint, js: JointSpec, dyn: dict[str, float], gravcomp: bool) -> None:
-    joint.name = js.name
-    joint.range = [js.lower, js.upper]
-    joint.limited = mujoco.mjtLimited.mjLIMITED_TRUE
-    joint.actfrcrange = [-js.torque, js.torque]
-    joint.actfrclimited = mujoco.mjtLimited.mjLIMITED_TRUE
-    joint.actgravcomp = gravcomp
-    joint.armature = dyn["armature"]
-    joint.damping = [dyn["damping"], 0.0, 0.0]  # MuJoCo 4: linear term + polynomial terms
-    joint.frictionloss = dyn.get("frictionloss", 0.0)
-
-
-def _add_geom_box(body: mujoco.MjsBody, name: str, center: Any, half: Any, rgba: list[float], contact: dict[str, Any]) -> None:
-    body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, pos=_snap(center), size=_snap(half),
-                  rgba=rgba, condim=contact["condim"], friction=contact["friction"], mass=0.0)
-
-
-def _add_arm(spec: mujoco.MjSpec, arm_spec: ArmSpec) -> mujoco.MjsBody:
-    """Arm links ``<arm>_link0..7`` under the worldbody; returns link7 (with site ``flange``)."""
-    data = _asset("franka_arm.json")
-    if arm_spec.name not in data["arms"]:
-        raise ConfigError(f"no model data for arm {arm_spec.name!r} in franka_arm.json; known: {list(data['arms'])}")
-    arm = data["arms"][arm_spec.name]
-    col = data["collision"]
-    white, grey = [0.95, 0.95, 0.95, 1.0], [0.35, 0.35, 0.37, 1.0]
-    contact = {"condim": 3, "friction": col["friction"]}
-    parent = spec.worldbody
-    body = None
-    for i in range(8):
-        if i == 0:
-            pos, quat = [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]
-        else:
-            a, d, alpha = data["kinematics"]["dh_a_d_alpha"][i - 1]
-            pos = _snap([a, -d * math.sin(alpha), d * math.cos(alpha)])
-            quat = _snap([math.cos(alpha / 2), math.sin(alpha / 2), 0.0, 0.0])
-        body = parent.add_body(name=f"{arm_spec.name}_link{i}", pos=pos, quat=quat)
-        link = arm["links"][i]
-        body.explicitinertial = True
-        body.mass = link["mass"]
-        body.ipos = link["pos"]
-        if "fullinertia" in link:
-            body.fullinertia = link["fullinertia"]
-        else:
-            body.inertia = link["diaginertia"]
-            body.iquat = link["iquat"]
-        if i > 0:
-            body.gravcomp = 1.0
-            joint = body.add_joint(type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0.0, 0.0, 1.0])
-            dyn = {k: arm[k][i - 1] for k in ("armature", "damping", "frictionloss")}
-            _set_joint_limits(joint, arm_spec.joints[i - 1], dyn, gravcomp=True)
-        prims = col["links"][i]
-        for k, (p0, p1, r) in enumerate(prims.get("capsules", [])):
-            body.add_geom(name=f"{body.name}_capsule{k}", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
-                          fromto=_snap(list(p0) + list(p1)), size=[r, 0.0, 0.0],
-                          rgba=white if i else grey, mass=0.0, **contact)
-        for k, (c, h) in enumerate(prims.get("boxes", [])):
-            _add_geom_box(body, f"{body.name}_box{k}", c, h, grey if i == 0 else white, contact)
-        parent = body
-    a, d, alpha = data["kinematics"]["flange_a_d_alpha"]
-    body.add_site(name="flange", pos=_snap([a, -d * math.sin(alpha), d * math.cos(alpha)]),
-                  quat=_snap([math.cos(alpha / 2), math.sin(alpha / 2), 0.0, 0.0]))
-    return body
-
-
-def _flange_in_link7() -> tuple[np.ndarray, np.ndarray]:
-    a, d, alpha = _asset("franka_arm.json")["kinematics"]["flange_a_d_alpha"]
-    return (np.array([a, -d * math.sin(alpha), d * math.cos(alpha)]),
-            np.array([math.cos(alpha / 2), math.sin(alpha / 2), 0.0, 0.0]))
-
-
-def _mount_in_link7(mount: MountTransform) -> tuple[list[float], list[float]]:
-    fpos, fquat = _flange_in_link7()
-    pos = fpos + _quat_to_mat(fquat) @ np.asarray(mount.pos, float)
-    quat = _quat_mul(fquat, np.asarray(mount.quat, float))
-    return _snap(pos), _snap(quat / np.linalg.norm(quat))
-
-
-def _add_hand(spec: mujoco.MjSpec, rs: RobotSpec, parent: mujoco.MjsBody, pos: list[float], quat: list[float]) -> mujoco.MjsBody:
-    """Own Allegro model under ``parent``; body ``palm`` = hand base frame at pos/quat."""
-    data = _asset("allegro_v4_right.json")
-    dyn = data["joint"]
-    black, white = [0.2, 0.2, 0.2, 1.0], [0.9, 0.9, 0.9, 1.0]
-    c_link, c_tip = data["contact"]["link"], data["contact"]["tip"]
-    palm = parent.add_body(name="palm", pos=pos, quat=quat)
-    center, half = data["palm"]["box"]
-    m, com, inertia = _combine([(data["palm"]["mass"], np.array(center), _box_inertia(data["palm"]["mass"], half))])
-    palm.explicitinertial, palm.mass, palm.ipos, palm.fullinertia = True, m, _snap(com), inertia
-    _add_geom_box(palm, "palm_box", center, half, black, c_link)
-    palm.add_site(name=rs.palm_site, pos=[0.0, 0.0, 0.0])
-    tip = data["fingertip"]
-    for f, finger in enumerate(FINGERS):
-        fd = data["fingers"][finger]
-        body = palm
-        for j, part in enumerate(("base", "proximal", "medial", "distal")):
-            if j == 0:
-                body = body.add_body(name=f"{finger}_{part}", pos=fd["base_pos"], quat=fd["base_quat"])
-            else:
-                body = body.add_body(name=f"{finger}_{part}", pos=fd["offsets"][j - 1])
-            joint = body.add_joint(type=mujoco.mjtJoint.mjJNT_HINGE, axis=[float(x) for x in fd["axes"][j]])
-            _set_joint_limits(joint, rs.hand.joints[rs.hand.can_index(f, j)], dyn, gravcomp=False)
-            center, half = fd["boxes"][j]
-            _add_geom_box(body, f"{finger}_{part}_box", center, half, black, c_link)
-            parts = [(fd["masses"][j], np.array(center, float), _box_inertia(fd["masses"][j], half))]
-            if part == "distal":
-                r = tip["radius"]
-                body.add_geom(name=FINGERTIP_GEOMS[f], type=mujoco.mjtGeom.mjGEOM_SPHERE, pos=fd["tip"],
-                              size=[r, 0.0, 0.0], rgba=white, condim=c_tip["condim"],
-                              friction=c_tip["friction"], mass=0.0)
-                body.add_site(name=rs.fingertip_sites[f], pos=fd["tip"])
-                parts.append((tip["mass"], np.array(fd["tip"], float), np.full(3, 0.4 * tip["mass"] * r * r)))
-            m, com, inertia = _combine(parts)
-            body.explicitinertial, body.mass, body.ipos, body.fullinertia = True, m, _snap(com), inertia
-    for a, b in data.get("exclude", []):
-        spec.add_exclude(bodyname1=a, bodyname2=b)
-    return palm
-
-
 def _add_wrist_joints(palm: mujoco.MjsBody, rs: RobotSpec) -> None:
-    gains = _asset("virtual_wrist.json")
+    gains = read_asset(ASSETS / "virtual_wrist.json")
     for k, js in enumerate(rs.wrist_joints):
         kind = "slide" if k < 3 else "hinge"
         joint = palm.add_joint(type=mujoco.mjtJoint.mjJNT_SLIDE if k < 3 else mujoco.mjtJoint.mjJNT_HINGE,
                                axis=[float(i == k % 3) for i in range(3)])
-        _set_joint_limits(joint, js, gains[kind], gravcomp=True)
+        set_joint_limits(joint, js, gains[kind], gravcomp=True)
 
 
 def _servo_gains(rs: RobotSpec) -> list[tuple[float, float, float]]:
     """(kp, kv, force limit) per joint in ``rs.joint_names`` order, for position servos."""
     out: list[tuple[float, float, float]] = []
-    wrist = _asset("virtual_wrist.json")
+    wrist = read_asset(ASSETS / "virtual_wrist.json")
     for k, js in enumerate(rs.wrist_joints):
         g = wrist["slide" if k < 3 else "hinge"]
         out.append((g["kp"], g["kv"], js.torque))
     if rs.arm:
-        imp = _asset("franka_arm.json")["joint_impedance"]
-        out += [(imp["kp"][i], imp["kv"][i], js.torque) for i, js in enumerate(rs.arm.joints)]
-    out += _hand_servo_gains(rs.hand)
+        out += model_module(rs.arm).servo_gains(rs.arm)
+    out += rs.hand.servo_gains()
     return out
-
-
-def _hand_servo_gains(hand: HandSpec) -> list[tuple[float, float, float]]:
-    nm_per_pwm = hand.max_joint_torque / hand.pwm_full_scale[_PWM_SCALE_KEY]
-    return [(hand.kp_pwm_per_rad * nm_per_pwm, hand.kd_pwm_s_per_rad * nm_per_pwm,
-             min(js.torque, cap * nm_per_pwm)) for js, cap in zip(hand.joints, hand.pwm_caps, strict=True)]
 
 
 def _finish(spec: mujoco.MjSpec, rs: RobotSpec, palm: mujoco.MjsBody, hand_mass: float, palm_mass: float,
@@ -500,34 +283,28 @@ def _finish(spec: mujoco.MjSpec, rs: RobotSpec, palm: mujoco.MjsBody, hand_mass:
             act.forcerange = [-fmax, fmax]
             ctrl_home[i] = home[i]
         else:
-            tmax = rs.hand.max_joint_torque if is_hand else js.torque
+            tmax = js.torque
             act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
             act.biastype = mujoco.mjtBias.mjBIAS_NONE
             act.gainprm = [1.0] + [0.0] * 9
             act.ctrlrange = [-tmax, tmax]
             act.forcerange = [-tmax, tmax]
-    spec.add_key(name="home", qpos=_snap(home), ctrl=_snap(ctrl_home))
-
-
-def _own_hand_masses() -> tuple[float, float]:
-    data = _asset("allegro_v4_right.json")
-    palm = data["palm"]["mass"]
-    total = palm + sum(sum(fd["masses"]) + data["fingertip"]["mass"] for fd in data["fingers"].values())
-    return total, palm
+    spec.add_key(name="home", qpos=snap(home), ctrl=snap(ctrl_home))
 
 
 def _build_own(rs: RobotSpec, mount: MountTransform, hand_actuation: str, arm_actuation: str, timestep: float) -> mujoco.MjSpec:
-    spec = _new_spec(rs.name, timestep)
+    spec = new_spec(rs.name, timestep)
+    hand = model_module(rs.hand)
     if rs.arm:
-        link7 = _add_arm(spec, rs.arm)
-        pos, quat = _mount_in_link7(mount)
-        palm = _add_hand(spec, rs, link7, pos, quat)
-        for a, b in _asset("franka_arm.json").get("exclude", []):
-            spec.add_exclude(bodyname1=f"{rs.arm.name}_{a}", bodyname2=f"{rs.arm.name}_{b}")
+        arm = model_module(rs.arm)
+        last = arm.build_own(spec, rs.arm)
+        pos, quat = arm.mount_frame(mount)
+        palm = hand.build_own(spec, rs, last, pos, quat)
+        arm.add_excludes(spec, rs.arm)
     else:
-        palm = _add_hand(spec, rs, spec.worldbody, [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
+        palm = hand.build_own(spec, rs, spec.worldbody, [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
         _add_wrist_joints(palm, rs)
-    total, palm_mass = _own_hand_masses()
+    total, palm_mass = hand.own_masses()
     _finish(spec, rs, palm, total, palm_mass, hand_actuation, arm_actuation)
     return spec
 
@@ -535,7 +312,9 @@ def _build_own(rs: RobotSpec, mount: MountTransform, hand_actuation: str, arm_ac
 # --- Menagerie-based reference build ------------------------------------------------------
 
 
-def _menagerie_spec(robot: str, entry: str) -> mujoco.MjSpec:
+def menagerie_spec(robot: str, entry: str) -> mujoco.MjSpec:
+    """Menagerie's model ``robot``/``entry`` as a spec with absolute asset paths (the
+    ``mujoco-menagerie`` package, which reads ``MENAGERIE_ROOT``)."""
     try:
         import mujoco_menagerie
     except ImportError as err:
@@ -556,85 +335,36 @@ def _menagerie_spec(robot: str, entry: str) -> mujoco.MjSpec:
     return spec
 
 
-def _strip_menagerie(spec: mujoco.MjSpec) -> None:
+def strip_menagerie(spec: mujoco.MjSpec) -> None:
+    """Remove Menagerie's actuators and keyframes (the project adds its own)."""
     for act in list(spec.actuators):
         spec.delete(act)
     for key in list(spec.keys):
         spec.delete(key)
 
 
-def _build_menagerie(rs: RobotSpec, mount: MountTransform, hand_actuation: str, arm_actuation: str, timestep: float) -> mujoco.MjSpec:
-    hand = _menagerie_spec(*_MENAGERIE_HAND)
-    _strip_menagerie(hand)
-    hand_dyn = _asset("allegro_v4_right.json")["joint"]
-    hand_joints = [j for j in hand.joints]
-    if len(hand_joints) != 16:
-        raise ConfigError(f"Menagerie {_MENAGERIE_HAND}: expected 16 joints, found {len(hand_joints)}")
-    for joint in hand_joints:
-        m = re.fullmatch(r"(ff|mf|rf|th)j([0-3])", joint.name)
-        if not m:
-            raise ConfigError(f"Menagerie {_MENAGERIE_HAND}: unexpected joint {joint.name!r}")
-        f = FINGERS.index(_MENAGERIE_FINGER[m.group(1)])
-        _set_joint_limits(joint, rs.hand.joints[rs.hand.can_index(f, int(m.group(2)))], hand_dyn, gravcomp=False)
-    # Re-frame the palm body onto the hand base frame: move its contents by HAND_BASE_TO_BASE_LINK.
-    palm = hand.body("palm")
-    off = np.asarray(HAND_BASE_TO_BASE_LINK)
-    palm.pos, palm.quat = [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]
-    for child in list(palm.geoms) + list(palm.bodies):
-        child.pos = _snap(np.asarray(child.pos) + off)
-    palm.add_site(name=rs.palm_site, pos=[0.0, 0.0, 0.0])
-    tip = _asset("allegro_v4_right.json")
-    for short, finger in _MENAGERIE_FINGER.items():
-        f = FINGERS.index(finger)
-        tip_body = hand.body(f"{short}_tip")
-        tip_body.add_site(name=rs.fingertip_sites[f], pos=tip["fingers"][finger]["tip"])
-        pads = [g for g in tip_body.geoms if g.contype or g.conaffinity]
-        if len(pads) != 1:
-            raise ConfigError(f"Menagerie {_MENAGERIE_HAND}: expected one fingertip collision geom in {tip_body.name}")
-        pads[0].name = FINGERTIP_GEOMS[f]
+def _menagerie_builder(part: HandSpec | ArmSpec) -> Any:
+    build = getattr(model_module(part), "build_menagerie", None)
+    if build is None:
+        raise ConfigError(f"{part.name}: no Menagerie reference model (its model module {part.model} has no "
+                          "build_menagerie)")
+    return build
 
+
+def _build_menagerie(rs: RobotSpec, mount: MountTransform, hand_actuation: str, arm_actuation: str, timestep: float) -> mujoco.MjSpec:
+    hand, prefix = _menagerie_builder(rs.hand)(rs)
     if rs.arm:
-        if rs.arm.name not in _MENAGERIE_ARM:
-            raise ConfigError(f"no Menagerie model for arm {rs.arm.name!r}; known: {list(_MENAGERIE_ARM)}")
-        spec = _menagerie_spec(*_MENAGERIE_ARM[rs.arm.name])
-        _strip_menagerie(spec)
-        spec.modelname = f"{rs.name}_menagerie"
-        spec.compiler.degree = False
-        spec.option.timestep = timestep
-        spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
-        spec.option.impratio = 1.0  # as the own model; scenes choose their solver settings
-        arm_dyn = _asset("franka_arm.json")["arms"][rs.arm.name]
-        joints = list(spec.joints)
-        if len(joints) != 7:
-            raise ConfigError(f"Menagerie arm {rs.arm.name}: expected 7 joints, found {len(joints)}")
-        for i, joint in enumerate(joints):
-            dyn = {k: arm_dyn[k][i] for k in ("armature", "damping", "frictionloss")}
-            _set_joint_limits(joint, rs.arm.joints[i], dyn, gravcomp=True)
-            joint.parent.gravcomp = 1.0
-        links = [joints[0].parent.parent] + [j.parent for j in joints]
-        old = [b.name for b in links]
-        for i, b in enumerate(links):
-            b.name = f"{rs.arm.name}_link{i}"
-        for ex in spec.excludes:
-            if ex.bodyname1 in old:
-                ex.bodyname1 = f"{rs.arm.name}_link{old.index(ex.bodyname1)}"
-            if ex.bodyname2 in old:
-                ex.bodyname2 = f"{rs.arm.name}_link{old.index(ex.bodyname2)}"
-        fpos, fquat = _flange_in_link7()
-        links[7].add_site(name="flange", pos=_snap(fpos), quat=_snap(fquat))
-        pos, quat = _mount_in_link7(mount)
-        hand_frame = links[7].add_frame(pos=pos, quat=quat)
+        spec, hand_frame = _menagerie_builder(rs.arm)(rs, timestep, mount)
     else:
-        spec = _new_spec(f"{rs.name}_menagerie", timestep)
+        spec = new_spec(f"{rs.name}_menagerie", timestep)
         hand_frame = spec.worldbody.add_frame()
-    spec.attach(hand, frame=hand_frame, prefix=_MENAGERIE_PREFIX)
+    spec.attach(hand, frame=hand_frame, prefix=prefix)
     # attach prefixes every name of the hand; give joints and sites their spec names back.
+    keep = {*rs.joint_names, rs.palm_site, *rs.fingertip_sites, *rs.hand.fingertip_geoms}
     for el in list(spec.joints) + list(spec.sites) + list(spec.geoms):
-        if el.name.startswith(_MENAGERIE_PREFIX) and (
-            el.name[len(_MENAGERIE_PREFIX):] in rs.joint_names
-            or el.name[len(_MENAGERIE_PREFIX):] in (rs.palm_site, *rs.fingertip_sites, *FINGERTIP_GEOMS)):
-            el.name = el.name[len(_MENAGERIE_PREFIX):]
-    palm = spec.body(_MENAGERIE_PREFIX + "palm")
+        if el.name.startswith(prefix) and el.name[len(prefix):] in keep:
+            el.name = el.name[len(prefix):]
+    palm = spec.body(prefix + "palm")
     if not rs.arm:
         _add_wrist_joints(palm, rs)
     model = spec.compile()
@@ -749,8 +479,8 @@ def pinocchio_model(robot: str, **kw: Any) -> pinocchio.Model:
         b = compiled.body(body.name)
         body.explicitinertial = True
         body.mass = float(b.mass[0])
-        body.ipos = _snap(b.ipos)
-        body.iquat = _snap(b.iquat)
+        body.ipos = snap(b.ipos)
+        body.iquat = snap(b.iquat)
         body.inertia = [float(x) for x in b.inertia]
         body.fullinertia = [float("nan")] + [0.0] * 5
     spec.compile()
@@ -777,7 +507,7 @@ def _flatten_frames(xml: str) -> str:
                 raise ConfigError(f"cannot fold MJCF frame with attributes {sorted(el.attrib)}")
             fpos, fquat = floats(el, "pos", [0, 0, 0]), floats(el, "quat", [1, 0, 0, 0])
             fquat = fquat / np.linalg.norm(fquat)
-            R = _quat_to_mat(fquat)
+            R = geo.quat_to_matrix(fquat)
             for k, child in enumerate(list(el)):
                 if child.tag not in ("body", "site", "geom", "camera", "light"):
                     raise ConfigError(f"cannot fold an MJCF frame holding <{child.tag}>")
@@ -790,7 +520,7 @@ def _flatten_frames(xml: str) -> str:
                     child.set("fromto", " ".join(repr(float(x)) for x in np.concatenate([fpos + R @ ft[:3], fpos + R @ ft[3:]])))
                 else:
                     child.set("pos", " ".join(repr(float(x)) for x in fpos + R @ floats(child, "pos", [0, 0, 0])))
-                    child.set("quat", " ".join(repr(float(x)) for x in _quat_mul(fquat, floats(child, "quat", [1, 0, 0, 0]))))
+                    child.set("quat", " ".join(repr(float(x)) for x in geo.quat_multiply(fquat, floats(child, "quat", [1, 0, 0, 0]))))
                 if "childclass" in el.attrib and "class" not in child.attrib and "childclass" not in child.attrib:
                     child.set("childclass", el.get("childclass"))
                 parent.insert(i + k, child)
@@ -828,100 +558,3 @@ def pinocchio_q_indices(model: pinocchio.Model, robot: str, names: tuple[str, ..
     if missing:
         raise ConfigError(f"joint(s) {missing} not in the pinocchio model; it has {sorted(lut)}")
     return np.array([lut[n] for n in names], dtype=int)
-
-
-def _rot_angle(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
-    """Angle [rad] of Ra^T Rb for (..., 3, 3) rotation matrices."""
-    cos = (np.einsum("...ij,...ij->...", Ra, Rb) - 1.0) / 2.0
-    return np.arccos(np.clip(cos, -1.0, 1.0))
-
-
-def kinematic_fidelity(robot: str = "franka_allegro", *, n_configs: int = 1000, seed: int = 0) -> dict[str, Any]:
-    """Compare the own model's kinematics with MuJoCo Menagerie's, at random configurations.
-
-    Draws ``n_configs`` joint vectors uniformly within the spec limits (``seed``) and
-    compares, loading the Menagerie files directly (not through ``source="menagerie"``):
-
-    * arm robots: the ``flange`` site against Menagerie's ``attachment_site`` of the same arm
-      (orientation corrected by the documented constant; a robot whose Menagerie arm is not
-      installed, e.g. FR3, is compared with the Panda's, whose DH table it shares);
-    * every robot: each fingertip site in the ``palm`` frame against the Menagerie right
-      hand's fingertip point (the origin of its fingertip visual geom, 0.0267 m / 0.0423 m
-      along the distal link) in Menagerie's palm frame moved by :data:`HAND_BASE_TO_BASE_LINK`.
-
-    Returns ``n_configs``, ``flange_pos_max`` [m], ``flange_rot_max_deg`` [°],
-    ``fingertip_max`` [m], ``fingertip_max_by_site`` {site: m}, ``arm_reference``,
-    ``hand_reference``. Raises ``ConfigError`` when the Menagerie models are unavailable.
-    """
-    if not (isinstance(n_configs, int) and n_configs > 0):
-        raise ConfigError(f"n_configs {n_configs!r} must be a positive integer")
-    rs = get_robot_spec(robot)
-    own = load_model(robot)
-    od = mujoco.MjData(own)
-    lim = rs.limits()
-    rng = np.random.default_rng(seed)
-    q = rng.uniform(lim["lower"], lim["upper"], size=(n_configs, rs.n_joints))
-    out: dict[str, Any] = {"robot": robot, "n_configs": n_configs}
-
-    if rs.arm:
-        arm_name = rs.arm.name
-        try:
-            ref_spec = _menagerie_spec(*_MENAGERIE_ARM[arm_name])
-        except ConfigError:
-            arm_name = "panda"
-            ref_spec = _menagerie_spec(*_MENAGERIE_ARM["panda"])
-        ref = ref_spec.compile()
-        rd = mujoco.MjData(ref)
-        site = ref.site("attachment_site").id
-        fix = _quat_to_mat(np.asarray(_MENAGERIE_ATTACHMENT[arm_name]))
-        flange = own.site("flange").id
-        arm_q = own.jnt_qposadr[[own.joint(n).id for n in rs.arm.joint_names]]
-        ref_q = ref.jnt_qposadr[[ref.joint(i).id for i in range(7)]]
-        dpos, drot = np.zeros(n_configs), np.zeros(n_configs)
-        for k in range(n_configs):
-            od.qpos[:] = q[k]
-            rd.qpos[ref_q] = q[k, : len(arm_q)]
-            mujoco.mj_kinematics(own, od)
-            mujoco.mj_kinematics(ref, rd)
-            dpos[k] = np.linalg.norm(od.site_xpos[flange] - rd.site_xpos[site])
-            drot[k] = _rot_angle(od.site_xmat[flange].reshape(3, 3) @ fix, rd.site_xmat[site].reshape(3, 3))
-        out.update(flange_pos_max=float(dpos.max()), flange_rot_max_deg=float(np.degrees(drot.max())),
-                   arm_reference="/".join(_MENAGERIE_ARM[arm_name]))
-
-    hand_spec = _menagerie_spec(*_MENAGERIE_HAND)
-    tips = {}
-    for short, finger in _MENAGERIE_FINGER.items():
-        body = hand_spec.body(f"{short}_tip")
-        meshes = [g for g in body.geoms if g.type == mujoco.mjtGeom.mjGEOM_MESH]
-        if len(meshes) != 1:
-            raise ConfigError(f"Menagerie {_MENAGERIE_HAND}: expected one fingertip visual mesh in {body.name}")
-        tips[finger] = (body.name, np.array(meshes[0].pos, dtype=float))
-    ref = hand_spec.compile()
-    rd = mujoco.MjData(ref)
-    palm_ref = ref.body("palm").id
-    ref_adr, own_adr = [], []
-    for f, finger in enumerate(FINGERS):
-        short = [k for k, v in _MENAGERIE_FINGER.items() if v == finger][0]
-        for j in range(4):
-            ref_adr.append(ref.jnt_qposadr[ref.joint(f"{short}j{j}").id])
-            own_adr.append(own.jnt_qposadr[own.joint(rs.hand.joints[rs.hand.can_index(f, j)].name).id])
-    palm_own = own.site(rs.palm_site).id
-    offset = np.asarray(HAND_BASE_TO_BASE_LINK)
-    worst = dict.fromkeys(rs.fingertip_sites, 0.0)
-    for k in range(n_configs):
-        od.qpos[:] = q[k]
-        rd.qpos[ref_adr] = q[k, own_adr]
-        mujoco.mj_kinematics(own, od)
-        mujoco.mj_kinematics(ref, rd)
-        Rp, pp = od.site_xmat[palm_own].reshape(3, 3), od.site_xpos[palm_own]
-        Rr, pr = rd.xmat[palm_ref].reshape(3, 3), rd.xpos[palm_ref]
-        for f, finger in enumerate(FINGERS):
-            site = rs.fingertip_sites[f]
-            mine = Rp.T @ (od.site_xpos[own.site(site).id] - pp)
-            bid = ref.body(tips[finger][0]).id
-            point = rd.xpos[bid] + rd.xmat[bid].reshape(3, 3) @ tips[finger][1]
-            theirs = Rr.T @ (point - pr) + offset
-            worst[site] = max(worst[site], float(np.linalg.norm(mine - theirs)))
-    out.update(fingertip_max=max(worst.values()), fingertip_max_by_site=worst,
-               hand_reference="/".join(_MENAGERIE_HAND))
-    return out

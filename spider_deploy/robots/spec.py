@@ -1,29 +1,26 @@
-"""Robot specs: the one source of truth for joint names, limits, actuators and CAN order.
+"""Robot specs: the types every robot's facts are written in.
 
-Everything else (MJCF builders, IK, pre-flight checks, drivers, the twin) reads these
-objects; nothing re-types a limit. Units: rad, rad/s, rad/s², rad/s³, N·m, m.
-
-Sources: ``shared/docs/HARDWARE.md`` (Franka Panda/FR3 datasheet tables, Allegro v4
-manual and public drivers). Where the vendors give no figure (Allegro acceleration and
-jerk), the value is the project's own streaming limit and says so in ``source``.
+A hand (:class:`HandSpec`), an arm (:class:`ArmSpec`) and a whole robot
+(:class:`RobotSpec`, an optional arm carrying a hand, or a hand on a virtual wrist) hold
+joint names and limits; everything else (MJCF builders, IK, pre-flight checks, drivers,
+the twin) reads them, and nothing re-types a limit. Units: rad, rad/s, rad/s², rad/s³,
+N·m, m. The robots themselves live one folder each (:mod:`spider_deploy.robots.allegro`,
+:mod:`spider_deploy.robots.franka`) and are found by name through
+:mod:`spider_deploy.robots.registry`.
 """
 
 from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from spider_deploy.errors import ConfigError
 
 __all__ = [
-    "ALLEGRO_V4_RIGHT",
-    "FINGERS",
-    "FINGERTIP_SITES",
-    "FR3",
-    "PANDA",
+    "VIRTUAL_WRIST",
     "ArmSpec",
     "HandSpec",
     "JointSpec",
@@ -60,7 +57,10 @@ class JointSpec:
 
 @dataclass(frozen=True)
 class ArmSpec:
-    """A 7-DoF Franka arm (Panda / FER or FR3)."""
+    """An arm: its joints (base to flange), Cartesian limits and home pose.
+
+    ``model``: the module that builds its MJCF (see :mod:`spider_deploy.robots.registry`).
+    """
 
     name: str
     joints: tuple[JointSpec, ...]
@@ -75,6 +75,7 @@ class ArmSpec:
     home: tuple[float, ...] = (0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398)
     position_dependent_velocity: bool = False  # FR3: q̇_max depends on q (see velocity_limits)
     source: str = ""
+    model: str = ""  # module building the MJCF (registry docs)
 
     @property
     def joint_names(self) -> tuple[str, ...]:
@@ -117,48 +118,54 @@ def _arrays(joints: tuple[JointSpec, ...]) -> dict[str, np.ndarray]:
     }
 
 
-FINGERS: tuple[str, ...] = ("index", "middle", "ring", "thumb")  # CAN finger order 0..3
-FINGERTIP_SITES: tuple[str, ...] = tuple(f"{f}_tip" for f in FINGERS)
-
-
 @dataclass(frozen=True)
 class HandSpec:
-    """Allegro Hand v4 (right). ``joints`` are in CAN order: finger 0..3, joint 0..3."""
+    """A hand: its joints (in the order its driver and every array use) and its fingers.
+
+    ``fingers``: finger names, in the order of :attr:`fingertip_sites` (``<finger>_tip``)
+    and :attr:`fingertip_geoms` (``<finger>_tip_pad``, the fingertip collision geoms).
+    ``model``: the module that builds its MJCF (see :mod:`spider_deploy.robots.registry`).
+    A vendor's hand subclasses this with its bus facts (e.g.
+    :class:`spider_deploy.robots.allegro.AllegroHandSpec`).
+    """
 
     name: str
     joints: tuple[JointSpec, ...]
-    pwm_caps: tuple[int, ...]  # per joint, CAN order [PWM counts]
-    pwm_full_scale: dict[str, int] = field(default_factory=lambda: {"v4": 1200, "v3": 800})
-    max_joint_torque: float = 0.70  # [N·m] at full PWM scale
-    gear_ratio: float = 369.0
-    counts_to_rad: float = 333.3 / 65536.0 * math.pi / 180.0  # position scale [rad/count]
-    loop_rate_hz: float = 333.0
-    position_period_ms: int = 3
-    kp_pwm_per_rad: float = 4000.0  # public driver gain [PWM/rad]
-    kd_pwm_s_per_rad: float = 200.0  # public driver range 150..300 [PWM·s/rad]
+    fingers: tuple[str, ...] = ()
     side: str = "right"
-    version: str = "v4"  # selects pwm_full_scale
     source: str = ""
+    model: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.fingers:
+            raise ConfigError(f"hand {self.name}: needs its finger names")
+        names = [j.name for j in self.joints]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"hand {self.name}: joint names repeat: {names}")
 
     @property
     def joint_names(self) -> tuple[str, ...]:
         return tuple(j.name for j in self.joints)
 
     @property
-    def pwm_scale(self) -> int:
-        """PWM counts at normalized torque 1.0 for this hand's :attr:`version`."""
-        return self.pwm_full_scale[self.version]
+    def fingertip_sites(self) -> tuple[str, ...]:
+        return tuple(f"{f}_tip" for f in self.fingers)
 
-    def can_index(self, finger: int, joint: int) -> int:
-        """Index into :attr:`joints` of joint ``joint`` (0..3) of CAN finger ``finger`` (0..3)."""
-        if not (0 <= finger < 4 and 0 <= joint < 4):
-            raise ConfigError(f"finger {finger} / joint {joint}: both must be in 0..3")
-        return 4 * finger + joint
+    @property
+    def fingertip_geoms(self) -> tuple[str, ...]:
+        return tuple(f"{f}_tip_pad" for f in self.fingers)
+
+    def open_pose(self) -> np.ndarray:
+        """The hand open (n_joints,) [rad]: each joint at 0 moved into its range."""
+        return np.array([min(max(0.0, j.lower), j.upper) for j in self.joints])
+
+    def servo_gains(self) -> list[tuple[float, float, float]]:
+        """``(kp [N·m/rad], kv [N·m·s/rad], force limit [N·m])`` per joint of the position
+        servo that models the hand's own joint loop (its driver's gains)."""
+        raise ConfigError(f"hand {self.name}: its spec gives no servo gains")
 
     def as_arrays(self) -> dict[str, np.ndarray]:
-        a = _arrays(self.joints)
-        a["pwm_caps"] = np.array(self.pwm_caps, dtype=float)
-        return a
+        return _arrays(self.joints)
 
 
 @dataclass(frozen=True)
@@ -198,7 +205,10 @@ class RobotSpec:
     mount: MountTransform = MountTransform()
     palm_site: str = "palm"
     flange_site: str | None = "flange"
-    fingertip_sites: tuple[str, ...] = FINGERTIP_SITES
+
+    @property
+    def fingertip_sites(self) -> tuple[str, ...]:
+        return self.hand.fingertip_sites
 
     @property
     def arm_joints(self) -> tuple[JointSpec, ...]:
@@ -242,85 +252,14 @@ class RobotSpec:
             parts.append(np.zeros(len(self.wrist_joints)))
         if self.arm:
             parts.append(np.array(self.arm.home))
-        parts.append(_hand_open(self.hand))
+        parts.append(self.hand.open_pose())
         return np.concatenate(parts)
 
 
-def _hand_open(hand: HandSpec) -> np.ndarray:
-    q = np.zeros(len(hand.joints))
-    for i, j in enumerate(hand.joints):
-        q[i] = min(max(0.0, j.lower), j.upper)
-    # thumb base must sit inside its range (0.263..1.396): use its lower end plus a margin
-    q[hand.can_index(3, 0)] = hand.joints[hand.can_index(3, 0)].lower + 0.2
-    return q
-
-
-# --- Franka ---------------------------------------------------------------------------
-
-_PANDA_Q = [(-2.8973, 2.8973), (-1.7628, 1.7628), (-2.8973, 2.8973), (-3.0718, -0.0698),
-            (-2.8973, 2.8973), (-0.0175, 3.7525), (-2.8973, 2.8973)]
-_PANDA_V = [2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61]
-_PANDA_A = [15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0]
-_PANDA_J = [7500.0, 3750.0, 5000.0, 6250.0, 7500.0, 10000.0, 10000.0]
-_TORQUE = [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]
-
-PANDA = ArmSpec(
-    name="panda",
-    joints=tuple(
-        JointSpec(f"panda_joint{i + 1}", lo, hi, v, a, j, t)
-        for i, ((lo, hi), v, a, j, t) in enumerate(zip(_PANDA_Q, _PANDA_V, _PANDA_A, _PANDA_J, _TORQUE, strict=True))
-    ),
-    source="Franka Panda (FER) datasheet limits, via shared/docs/HARDWARE.md",
-)
-
-_FR3_Q = [(-2.7437, 2.7437), (-1.7837, 1.7837), (-2.9007, 2.9007), (-3.0421, -0.1518),
-          (-2.8065, 2.8065), (0.5445, 4.5169), (-3.0159, 3.0159)]
-_FR3_V = [2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26]
-
-FR3 = ArmSpec(
-    name="fr3",
-    joints=tuple(
-        JointSpec(f"fr3_joint{i + 1}", lo, hi, v, 10.0, 5000.0, t)
-        for i, ((lo, hi), v, t) in enumerate(zip(_FR3_Q, _FR3_V, _TORQUE, strict=True))
-    ),
-    home=(0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398),
-    position_dependent_velocity=True,
-    source="Franka Research 3 datasheet limits, via shared/docs/HARDWARE.md",
-)
-
-# --- Allegro v4 right -----------------------------------------------------------------
-
-_ALLEGRO_Q = {
-    "index": [(-0.47, 0.47), (-0.196, 1.61), (-0.174, 1.709), (-0.227, 1.618)],
-    "thumb": [(0.263, 1.396), (-0.105, 1.163), (-0.189, 1.644), (-0.162, 1.719)],
-}
-_ALLEGRO_PWM = {"index": (375, 675, 450, 285), "thumb": (525, 405, 270, 270)}
-# Allegro: the vendor gives 7 rad/s; acceleration and jerk are this project's streaming
-# limits (a finger closes 1.5 rad in ~0.3 s at these figures), not vendor figures.
-_ALLEGRO_VEL, _ALLEGRO_ACC, _ALLEGRO_JERK = 7.0, 100.0, 5000.0
-
-
-def _allegro_joints() -> tuple[JointSpec, ...]:
-    out = []
-    for f in FINGERS:
-        table = _ALLEGRO_Q["thumb" if f == "thumb" else "index"]
-        for j, (lo, hi) in enumerate(table):
-            out.append(JointSpec(f"{f}_j{j}", lo, hi, _ALLEGRO_VEL, _ALLEGRO_ACC, _ALLEGRO_JERK, 0.70))
-    return tuple(out)
-
-
-ALLEGRO_V4_RIGHT = HandSpec(
-    name="allegro_v4_right",
-    joints=_allegro_joints(),
-    pwm_caps=tuple(c for f in FINGERS for c in _ALLEGRO_PWM["thumb" if f == "thumb" else "index"]),
-    source="Allegro Hand v4 manual and public drivers, via shared/docs/HARDWARE.md; "
-    "acc/jerk are project streaming limits",
-)
-
-# Virtual wrist of allegro_floating: 3 world-aligned slides, then 3 hinges, each about the
-# palm's axis as rotated by the hinges before it: R_palm = Rx(q3) · Ry(q4) · Rz(q5)
-# (intrinsic x-y-z angles), p_palm = q[0:3].
-_WRIST = (
+#: Virtual 6-DoF wrist of a floating hand (``allegro_floating``): 3 world-aligned slides,
+#: then 3 hinges, each about the palm's axis as rotated by the hinges before it:
+#: R_palm = Rx(q3) · Ry(q4) · Rz(q5) (intrinsic x-y-z angles), p_palm = q[0:3].
+VIRTUAL_WRIST = (
     JointSpec("wrist_x", -2.0, 2.0, 2.0, 20.0, 2000.0, 200.0),
     JointSpec("wrist_y", -2.0, 2.0, 2.0, 20.0, 2000.0, 200.0),
     JointSpec("wrist_z", -1.0, 2.0, 2.0, 20.0, 2000.0, 200.0),
@@ -329,22 +268,16 @@ _WRIST = (
     JointSpec("wrist_rz", -2 * math.pi, 2 * math.pi, 4.0, 40.0, 4000.0, 20.0),
 )
 
-_ROBOTS = {
-    "franka_allegro": RobotSpec(name="franka_allegro", arm=PANDA, hand=ALLEGRO_V4_RIGHT),
-    "fr3_allegro": RobotSpec(name="fr3_allegro", arm=FR3, hand=ALLEGRO_V4_RIGHT),
-    "allegro_floating": RobotSpec(
-        name="allegro_floating", hand=ALLEGRO_V4_RIGHT, wrist_joints=_WRIST, flange_site=None
-    ),
-}
-
 
 def robot_names() -> tuple[str, ...]:
-    return tuple(_ROBOTS)
+    """Names of the registered robots (:mod:`spider_deploy.robots.registry`)."""
+    from spider_deploy.robots import registry
+
+    return registry.robot_names()
 
 
 def get_robot_spec(name: str) -> RobotSpec:
     """The spec of robot ``name``; unknown names list the valid ones."""
-    try:
-        return _ROBOTS[name]
-    except KeyError:
-        raise ConfigError(f"unknown robot {name!r}; valid: {list(_ROBOTS)}") from None
+    from spider_deploy.robots import registry
+
+    return registry.robot(name)

@@ -1,0 +1,1 @@
+"""Robots defined by tests only (they prove the registry's seam)."""
