@@ -8,7 +8,6 @@ figure, the Rerun recording) are the commands' business: this module imports no 
 
 from __future__ import annotations
 
-import json
 import pathlib
 from dataclasses import dataclass, field
 from typing import Any
@@ -84,10 +83,9 @@ def retarget_to_files(demo: str | pathlib.Path, episode: str | pathlib.Path, *,
     files.artifacts["kinematic reference"] = kp if cached is not None else save_kinref(out.kinref, kp)
     files.artifacts["placement"] = save_placement(out.prepared.placement, episode.with_name(episode.stem + ".placement.json"))
     if report is not None:
-        rp = pathlib.Path(report)
-        rp.parent.mkdir(parents=True, exist_ok=True)
-        rp.write_text(json.dumps(out.report, indent=2, sort_keys=True))
-        files.artifacts["report"] = rp
+        from spider_deploy.files import write_json_atomic
+
+        files.artifacts["report"] = write_json_atomic(report, out.report, sort_keys=True)
     return files
 
 

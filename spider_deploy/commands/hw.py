@@ -110,9 +110,9 @@ def _run_preflight(episode: Any, args: argparse.Namespace) -> Any:
 
 def _write_json(path: str | None, data: dict) -> None:
     if path:
-        p = pathlib.Path(path)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+        from spider_deploy.files import write_json_atomic
+
+        write_json_atomic(path, data, default=_json_default)
 
 
 def _json_default(o: Any) -> Any:

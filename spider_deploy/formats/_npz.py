@@ -21,7 +21,6 @@ import io
 import os
 import pathlib
 import re
-import tempfile
 import time
 import zipfile
 from collections.abc import Iterable, Mapping
@@ -407,33 +406,24 @@ def _savez_yielding(f: Any, arrays: Mapping[str, np.ndarray]) -> None:
 
 def write_npz_atomic(path: PathLike, entries: Mapping[str, Any], *, compress: bool = True,
                      fsync: bool = True, cooperative: bool = False) -> pathlib.Path:
-    """Write ``entries`` as an ``.npz`` to ``path`` atomically (tmp file + rename).
+    """Write ``entries`` as an ``.npz`` to ``path`` atomically
+    (:func:`spider_deploy.files.atomic_write`: a new temporary file in the target folder,
+    never through a link, fsync, rename).
 
     Values: str (0-d unicode), sequences of str (1-d unicode), numeric/bool arrays.
-    The temporary file lives in the target directory and is removed on failure.
+    The temporary file is removed on failure.
     ``cooperative`` (uncompressed only): yield the GIL between entries, for writers on a
     background thread beside a real-time loop.
     """
+    from spider_deploy.files import atomic_write
+
     path = pathlib.Path(path)
     arrays = {k: _to_entry(k, v) for k, v in entries.items()}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            if cooperative and not compress:
-                _savez_yielding(f, arrays)
-            else:
-                (np.savez_compressed if compress else np.savez)(f, **arrays)
-            f.flush()
-            if fsync:
-                os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic_write(path, fsync=fsync) as f:
+        if cooperative and not compress:
+            _savez_yielding(f, arrays)
+        else:
+            (np.savez_compressed if compress else np.savez)(f, **arrays)
     return path
 
 

@@ -4,12 +4,16 @@
 "demo_table_height": .., "source": .., "score": {..}}``, lengths in metres, yaw in radians.
 Written by ``retarget`` next to the episode (``EPISODE.placement.json``) and read back by
 ``retarget --placement``. The search that chooses one is :mod:`retarget.placement`.
+
+Limits: the file at most 1 MiB of UTF-8 JSON (no NaN / Infinity); ``x``, ``y``,
+``table_height`` and ``demo_table_height`` within ±:data:`MAX_OFFSET_M` = 10 m.
+Written atomically (:func:`spider_deploy.files.write_json_atomic`: a new temporary file,
+never through a link, then a rename).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import pathlib
@@ -25,6 +29,7 @@ from spider_deploy.errors import ConfigError, FormatError
 __all__ = ["PLACEMENT_FORMAT", "Placement", "load_placement", "save_placement"]
 
 PLACEMENT_FORMAT = "spider-deploy/placement/1"
+MAX_OFFSET_M = 10.0  # [m]
 
 
 @dataclass(frozen=True)
@@ -51,8 +56,10 @@ class Placement:
     def __post_init__(self) -> None:
         for k in ("yaw", "x", "y", "table_height", "demo_table_height"):
             v = getattr(self, k)
-            if not isinstance(v, (int, float)) or not math.isfinite(v):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ConfigError(f"Placement.{k}: expected a finite number, got {v!r}")
+            if k != "yaw" and abs(v) > MAX_OFFSET_M:
+                raise ConfigError(f"Placement.{k}: {v:g} m is outside the limits [-{MAX_OFFSET_M:g}, {MAX_OFFSET_M:g}] m")
             object.__setattr__(self, k, float(v))
 
     @property
@@ -77,21 +84,19 @@ class Placement:
 
 
 def save_placement(placement: Placement, path: str | os.PathLike) -> pathlib.Path:
-    """Write ``placement`` as JSON (atomically). Returns the path."""
-    p = pathlib.Path(path)
-    tmp = p.with_suffix(p.suffix + ".tmp")
-    tmp.write_text(json.dumps(placement.to_dict(), indent=2, sort_keys=True))
-    os.replace(tmp, p)
-    return p
+    """Write ``placement`` as JSON atomically (a new temporary file in the folder, never
+    through a link, fsync, rename). Returns the path."""
+    from spider_deploy.files import write_json_atomic
+
+    return write_json_atomic(path, placement.to_dict(), sort_keys=True)
 
 
 def load_placement(path: str | os.PathLike) -> Placement:
     """Read a placement file; unknown keys and a wrong ``format`` raise :class:`FormatError`."""
+    from spider_deploy.files import read_json_file
+
     p = pathlib.Path(path)
-    try:
-        data = json.loads(p.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise FormatError(f"{p}: cannot read placement JSON ({err})") from err
+    data = read_json_file(p, what="placement file")
     if not isinstance(data, dict):
         raise FormatError(f"{p}: placement must be a JSON object, got {type(data).__name__}")
     fmt = data.pop("format", None)

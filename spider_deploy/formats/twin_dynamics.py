@@ -3,12 +3,15 @@
 ``{"format": "spider-twin-dynamics/1", "comment": "...", <TwinDynamics fields>}``; a field
 left out keeps the model's value. Read by ``dry-run --twin-calibration`` and written by
 calibration (:func:`save_twin_dynamics`). Unknown keys are refused, naming them.
+
+The file is at most 1 MiB of UTF-8 JSON (no NaN / Infinity); it is written atomically
+(:func:`spider_deploy.files.write_json_atomic`: a new temporary file, never through a
+link, then a rename).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import pathlib
@@ -79,13 +82,10 @@ def load_twin_dynamics(path: str | pathlib.Path) -> TwinDynamics:
     Unknown keys are refused (naming them). Raises FormatError for a missing file, bad JSON
     or a wrong format tag; ConfigError for a bad field.
     """
+    from spider_deploy.files import read_json_file
+
     p = pathlib.Path(path)
-    try:
-        data = json.loads(p.read_text())
-    except FileNotFoundError as err:
-        raise FormatError(f"twin calibration file {p} not found") from err
-    except json.JSONDecodeError as err:
-        raise FormatError(f"twin calibration file {p}: invalid JSON ({err})") from err
+    data = read_json_file(p, what="twin calibration file")
     if not isinstance(data, dict):
         raise FormatError(f"twin calibration file {p}: expected a JSON object")
     fmt = data.pop("format", None)
@@ -96,10 +96,9 @@ def load_twin_dynamics(path: str | pathlib.Path) -> TwinDynamics:
 
 
 def save_twin_dynamics(dynamics: TwinDynamics, path: str | os.PathLike, *, comment: str = "") -> pathlib.Path:
-    """Write ``dynamics`` as a twin-dynamics file (atomically: temporary file + rename)."""
-    p = pathlib.Path(path)
+    """Write ``dynamics`` as a twin-dynamics file atomically (a new temporary file in the
+    folder, never through a link, fsync, rename). Returns the path."""
+    from spider_deploy.files import write_json_atomic
+
     data = {"format": TWIN_DYNAMICS_FORMAT, "comment": comment, **dataclasses.asdict(dynamics)}
-    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True))
-    os.replace(tmp, p)
-    return p
+    return write_json_atomic(path, data, sort_keys=True)

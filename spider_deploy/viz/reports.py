@@ -178,9 +178,11 @@ def _save(fig, path: str | Path) -> Path:
     p = Path(path)
     if p.suffix.lower() != ".png":
         raise FormatError(f"report figure {str(p)!r}: must end in .png")
-    p.parent.mkdir(parents=True, exist_ok=True)
     FigureCanvasAgg(fig)
-    fig.savefig(p, dpi=_DPI)
+    from spider_deploy.files import atomic_write
+
+    with atomic_write(p) as f:  # a new temporary file, renamed when complete: never half a PNG
+        fig.savefig(f, dpi=_DPI, format="png")
     return p
 
 
