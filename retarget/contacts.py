@@ -21,6 +21,7 @@ import numpy as np
 
 from spider_deploy import geometry as geo
 from spider_deploy.errors import ConfigError, FormatError
+from spider_deploy.formats.demo import FINGER_NAMES
 from spider_deploy.mesh import MeshSDF
 
 __all__ = [
@@ -36,7 +37,7 @@ __all__ = [
     "robot_grasps",
 ]
 
-FINGERS = ("thumb", "index", "middle", "ring", "pinky")
+FINGERS = FINGER_NAMES  # the human hand's fingers, in the demo format's order
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ import numpy as np
 import rerun as rr
 
 from spider_deploy.errors import FormatError
+from spider_deploy.formats.demo import FINGER_NAMES
 from spider_deploy.geometry import wxyz_to_xyzw
 from spider_deploy.viz.rr_util import (
     EVENTS,
@@ -40,7 +41,7 @@ from spider_deploy.viz.scene_log import vertex_normals
 
 __all__ = ["FINGER_COLORS", "DemoLogStats", "bone_strips", "demo_focus", "log_demo"]
 
-FINGERS = ("thumb", "index", "middle", "ring", "pinky")
+FINGERS = FINGER_NAMES  # the human hand's fingers, in the demo format's order
 FINGER_COLORS = ((230, 120, 30), (40, 160, 60), (40, 110, 220), (160, 60, 200), (200, 170, 30))
 _WRIST_COLOR = (90, 90, 90)
 _CONTACT_COLOR = (230, 30, 30)
