@@ -115,7 +115,7 @@ def test_joint_and_slice():
         (dict(metrics={"x": float("nan")}), r"field 'metrics' is not valid JSON without NaN"),
         (dict(variations="[1, 2]"), r"field 'variations' must be a JSON object"),
         (dict(seeds=np.array([1.5])), r"field 'seeds' has dtype float64, expected an integer dtype"),
-        (dict(dt=0.0), r"field 'dt' is 0, expected a value > 0"),
+        (dict(dt=0.0), r"field 'dt' is 0 s, outside the limits \[0.0001, 0.1\] s"),
         (dict(object_mesh_faces=np.array([[0, 1, 9]])), r"field 'object_mesh_faces' vertex index 9"),
         (dict(qd=np.full((101, 23), np.nan)), r"field 'qd' has a non-finite value nan at index \(0, 0\)"),
     ],

@@ -18,11 +18,14 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import io
+import math
 import os
 import pathlib
 import re
+import struct
 import time
 import zipfile
+import zlib
 from collections.abc import Iterable, Mapping
 from typing import Any
 
@@ -48,6 +51,12 @@ __all__ = [
 PathLike = str | os.PathLike
 
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
+
+
+def _one_line(err: BaseException) -> str:
+    """An exception's message on one line (a reader's error never spans lines)."""
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text if len(text) <= 200 else text[:197] + "..."
 
 
 def _fmt_shape(shape: Iterable[Any]) -> str:
@@ -86,13 +95,15 @@ def check_array(
     kind: str = "f",
     finite: bool = True,
     min_len: Mapping[str, int] | None = None,
+    max_len: Mapping[str, int] | None = None,
 ) -> np.ndarray:
     """Validate one array field and return it as a fresh C-contiguous array.
 
     ``kind``: ``'f'`` any real number (returned as float64), ``'i'`` integers (returned as
     int64; floats are refused), ``'b'`` booleans (bools or 0/1 integers, returned as bool).
     ``shape`` entries are ints (fixed) or names bound through ``dims``. ``min_len`` gives
-    lower bounds for symbolic dims (e.g. ``{"T": 2}``).
+    lower bounds for symbolic dims (e.g. ``{"T": 2}``), ``max_len`` upper bounds (a format's
+    limits, e.g. ``{"T": 100_000}``).
     """
     if value is None:
         raise FormatError(f"{where}: field '{field}' is missing")
@@ -131,6 +142,11 @@ def check_array(
             raise FormatError(
                 f"{where}: field '{field}' has shape {_fmt_shape(arr.shape)}: axis {axis} ({want}) "
                 f"must be at least {lo}"
+            )
+        hi = (max_len or {}).get(want)
+        if hi is not None and got > hi:
+            raise FormatError(
+                f"{where}: field '{field}' has shape {_fmt_shape(arr.shape)}: {want}={got} is above the limit of {hi}"
             )
         dims.bind(want, got, field)
     if kind == "b":
@@ -259,27 +275,149 @@ class ModelIdentity:
 # --- reading --------------------------------------------------------------------------
 
 
+#: Most fields (archive members) one ``.npz`` may hold.
+MAX_FIELDS = 4096
+#: Largest array one field may declare [bytes] (1 GiB); the formats bound their dimensions
+#: more tightly (frames, joints, vertices: see each format's ``LIMITS``).
+MAX_FIELD_BYTES = 1024**3
+#: Largest text field (a unicode array) [bytes]: 16 MiB.
+MAX_TEXT_BYTES = 16 * 1024**2
+_ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")
+_NPY_MAGIC = b"\x93NUMPY"
+_READ_ERRORS = (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, struct.error,
+                NotImplementedError, OverflowError, KeyError, UnicodeDecodeError)
+
+
+@dataclasses.dataclass(frozen=True)
+class Declared:
+    """What an ``.npy`` member's header declares, read before any data is."""
+
+    shape: tuple[int, ...]
+    dtype: np.dtype
+    nbytes: int
+
+
+def _human_bytes(n: float) -> str:
+    for unit in ("bytes", "kB", "MB", "GB", "TB", "PB"):
+        if n < 1000 or unit == "PB":
+            return f"{n:.0f} {unit}" if unit == "bytes" else f"{n:.1f} {unit}"
+        n /= 1000
+    return f"{n:.1f} EB"  # pragma: no cover
+
+
 class NpzReader:
     """Safe, checking reader of one ``.npz`` file (a context manager).
 
     Every getter raises :class:`FormatError` naming the file and the field. Keys that no
     getter asks for are never loaded (unknown keys are ignored).
+
+    Before anything is loaded, the file must be a regular file (a FIFO or a device is
+    refused at once, :func:`spider_deploy.files.open_input_file`) holding a zip archive,
+    and every member's ``.npy`` header is read: an object or structured dtype, a shape
+    that needs more bytes than the member holds (truncated or forged), more than
+    :data:`MAX_FIELD_BYTES` (:data:`MAX_TEXT_BYTES` for text) or a dimension above the
+    format's ``caps`` (``{"T": 100_000, ...}``, checked by :meth:`array` and :meth:`bound`)
+    is refused before a byte of it is allocated.
     """
 
-    def __init__(self, path: PathLike) -> None:
+    def __init__(self, path: PathLike, *, caps: Mapping[str, int] | None = None) -> None:
+        from spider_deploy.files import open_input_file
+
         self.path = pathlib.Path(path)
         self.where = self.path.name
+        self.caps = dict(caps or {})
+        self._fh = open_input_file(self.path, what="file")
         try:
-            self._npz = np.load(self.path, allow_pickle=False)
-        except FileNotFoundError as err:
-            raise FormatError(f"{self.path}: no such file") from err
-        except IsADirectoryError as err:
-            raise FormatError(f"{self.path}: is a directory, expected an .npz file") from err
-        except (ValueError, OSError, zipfile.BadZipFile, EOFError) as err:
-            raise FormatError(f"{self.where}: not a readable .npz archive ({err})") from err
-        if not isinstance(self._npz, np.lib.npyio.NpzFile):
-            raise FormatError(f"{self.where}: holds a single array, expected an .npz archive of named fields")
-        self.keys = frozenset(self._npz.files)
+            head = self._fh.read(6)
+            self._fh.seek(0)
+            if not head:
+                raise FormatError(f"{self.where}: is empty (0 bytes), expected an .npz archive")
+            if head.startswith(_NPY_MAGIC):
+                raise FormatError(f"{self.where}: holds a single array (.npy), expected an .npz archive of named fields")
+            if not head.startswith(_ZIP_MAGIC):
+                raise FormatError(f"{self.where}: not a readable .npz archive (no zip signature)")
+            try:
+                self._zip = zipfile.ZipFile(self._fh)
+            except _READ_ERRORS as err:
+                raise FormatError(f"{self.where}: not a readable .npz archive ({_one_line(err)})") from err
+            infos = self._zip.infolist()
+            if len(infos) > MAX_FIELDS:
+                raise FormatError(f"{self.where}: holds {len(infos)} fields, above the limit of {MAX_FIELDS}")
+            self._members = {(i.filename[:-4] if i.filename.endswith(".npy") else i.filename): i for i in infos}
+            self.keys = frozenset(self._members)
+            self._declared: dict[str, Declared | str] = {}
+        except BaseException:
+            self._fh.close()
+            raise
+
+    def declared(self, key: str) -> Declared:
+        """The shape, dtype and size field ``key``'s header declares (read, not loaded).
+
+        Raises :class:`FormatError` when the header is damaged, the dtype is an object or
+        structured one, or the declared size is above the limits or beyond the member.
+        """
+        if key not in self._members:
+            raise FormatError(f"{self.where}: field '{key}' is missing")
+        got = self._declared.get(key)
+        if got is None:
+            got = self._declared[key] = self._read_header(key)
+        if isinstance(got, str):
+            raise FormatError(got)
+        return got
+
+    def _read_header(self, key: str) -> Declared | str:
+        info = self._members[key]
+        w = f"{self.where}: field '{key}'"
+        if not info.filename.endswith(".npy"):
+            return f"{w} is not an .npy array member"
+        try:
+            with self._zip.open(info) as fp:
+                version = np.lib.format.read_magic(fp)
+                if version == (1, 0):
+                    shape, _, dtype = np.lib.format.read_array_header_1_0(fp)
+                elif version == (2, 0):
+                    shape, _, dtype = np.lib.format.read_array_header_2_0(fp)
+                else:
+                    return f"{w} is an .npy of version {version}, expected 1.0 or 2.0"
+                header_len = fp.tell()
+        except _READ_ERRORS as err:
+            return f"{w} has a damaged .npy header ({_one_line(err)})"
+        if dtype.hasobject:
+            return (f"{w} is an object array (pickled Python objects); refused: only numeric and "
+                    "unicode arrays are allowed")
+        if dtype.kind == "V" or dtype.fields is not None or dtype.subdtype is not None:
+            return f"{w} has a structured dtype {dtype}; only numeric and unicode arrays are allowed"
+        if any(d < 0 for d in shape):
+            return f"{w} declares a negative dimension in shape {_fmt_shape(shape)}"
+        count = math.prod(shape)
+        nbytes = count * dtype.itemsize
+        what = f"{w} declares shape {_fmt_shape(shape)} {dtype} ({_human_bytes(nbytes)})"
+        limit = MAX_TEXT_BYTES if dtype.kind in "SU" else MAX_FIELD_BYTES
+        if nbytes > limit:
+            return f"{what}, above the limit of {_human_bytes(limit)} per field"
+        if header_len + nbytes > info.file_size:
+            return (f"{what} but holds {_human_bytes(max(info.file_size - header_len, 0))}: "
+                    "the file is truncated or damaged")
+        return Declared(tuple(int(d) for d in shape), dtype, int(nbytes))
+
+    def bound(self, shapes: Mapping[str, tuple[int | str, ...]]) -> None:
+        """Check the declared shapes of the fields in ``shapes`` (those present) before any
+        is loaded: the number of axes, fixed sizes, and symbolic sizes against ``caps``.
+        Symbolic sizes shared between fields are checked when the fields are loaded."""
+        for key, shape in shapes.items():
+            if key in self.keys:
+                self._check_declared(key, shape)
+
+    def _check_declared(self, key: str, shape: tuple[int | str, ...]) -> Declared:
+        d = self.declared(key)
+        w = f"{self.where}: field '{key}'"
+        if len(d.shape) != len(shape) or any(isinstance(s, int) and s != g for s, g in zip(shape, d.shape, strict=False)):
+            raise FormatError(f"{w} has shape {_fmt_shape(d.shape)}, expected {_fmt_shape(shape)}")
+        for got, want in zip(d.shape, shape, strict=True):
+            cap = self.caps.get(want) if isinstance(want, str) else None
+            if cap is not None and got > cap:
+                raise FormatError(f"{w} has shape {_fmt_shape(d.shape)}: {want}={got} is above the limit of {cap}")
+        return d
 
     def __enter__(self) -> NpzReader:
         return self
@@ -288,29 +426,30 @@ class NpzReader:
         self.close()
 
     def close(self) -> None:
-        self._npz.close()
+        self._zip.close()
+        self._fh.close()
 
     def has(self, key: str) -> bool:
         return key in self.keys
 
     def raw(self, key: str) -> np.ndarray:
-        """The stored array of a required ``key``; object arrays are refused without unpickling."""
-        if key not in self.keys:
-            raise FormatError(f"{self.where}: field '{key}' is missing")
+        """The stored array of a required ``key``, its header checked first (:meth:`declared`);
+        object arrays are refused without unpickling; any damage is a :class:`FormatError`."""
+        self.declared(key)
         try:
-            return self._npz[key]
-        except ValueError as err:
-            if "allow_pickle" in str(err) or "Object arrays" in str(err):
-                raise FormatError(
-                    f"{self.where}: field '{key}' is an object array (pickled Python objects); refused: "
-                    "only numeric and unicode arrays are allowed"
-                ) from err
-            raise FormatError(f"{self.where}: field '{key}' cannot be read ({err})") from err
-        except (OSError, zipfile.BadZipFile, EOFError) as err:
-            raise FormatError(f"{self.where}: field '{key}' cannot be read ({err})") from err
+            with self._zip.open(self._members[key]) as fp:
+                return np.lib.format.read_array(fp, allow_pickle=False)
+        except _READ_ERRORS as err:
+            raise FormatError(f"{self.where}: field '{key}' cannot be read ({_one_line(err)})") from err
 
     def string(self, key: str) -> str:
         """A required 0-d unicode string field."""
+        d = self.declared(key)
+        if d.dtype.kind != "U" or d.shape != ():
+            raise FormatError(
+                f"{self.where}: field '{key}' has dtype {d.dtype} and shape {_fmt_shape(d.shape)}, "
+                "expected a unicode string of shape ()"
+            )
         a = self.raw(key)
         if a.dtype.kind != "U" or a.ndim != 0:
             raise FormatError(
@@ -323,8 +462,10 @@ class NpzReader:
         """An optional 0-d unicode string field (``default`` when absent)."""
         return self.string(key) if key in self.keys else default
 
-    def names(self, key: str, *, count: int | None = None) -> tuple[str, ...]:
-        """A required 1-d unicode array of unique, non-empty names."""
+    def names(self, key: str, *, count: int | None = None, dim: str | None = None) -> tuple[str, ...]:
+        """A required 1-d unicode array of unique, non-empty names (``dim``: the symbolic size
+        its length is capped by, see ``caps``)."""
+        self._check_declared(key, (dim or "_names",))
         a = self.raw(key)
         if a.dtype.kind != "U" and not (a.size == 0 and a.ndim == 1):
             raise FormatError(f"{self.where}: field '{key}' has dtype {a.dtype}, expected unicode strings")
@@ -332,6 +473,7 @@ class NpzReader:
 
     def text_list(self, key: str, dims: Dims, dim: str) -> tuple[str, ...]:
         """A 1-d unicode array (values may repeat or be empty), length bound to ``dim``."""
+        self._check_declared(key, (dim,))
         a = self.raw(key)
         if a.ndim != 1 or (a.dtype.kind != "U" and a.size):
             raise FormatError(
@@ -348,6 +490,7 @@ class NpzReader:
 
     def scalar(self, key: str, *, positive: bool = False) -> float:
         """A required finite 0-d real number (``positive``: must be > 0)."""
+        self._check_declared(key, ())
         x = float(check_array(self.where, key, self.raw(key), ()))
         if positive and not x > 0:
             raise FormatError(f"{self.where}: field '{key}' is {x:g}, expected a value > 0")
@@ -355,8 +498,11 @@ class NpzReader:
 
     def array(self, key: str, shape: tuple[int | str, ...], dims: Dims | None = None, *,
               kind: str = "f", min_len: Mapping[str, int] | None = None) -> np.ndarray:
-        """A required, checked array field (see :func:`check_array`)."""
-        return check_array(self.where, key, self.raw(key), shape, dims, kind=kind, min_len=min_len)
+        """A required, checked array field (see :func:`check_array`); its declared shape is
+        checked against ``shape`` and the reader's ``caps`` before it is loaded."""
+        self._check_declared(key, shape)
+        return check_array(self.where, key, self.raw(key), shape, dims, kind=kind, min_len=min_len,
+                           max_len=self.caps)
 
     def array_or_none(self, key: str, shape: tuple[int | str, ...], dims: Dims | None = None, *,
                       kind: str = "f", min_len: Mapping[str, int] | None = None) -> np.ndarray | None:

@@ -25,12 +25,21 @@ keypoints by :func:`palm_frame_from_keypoints`):
 
 For a SPIDER file ``wrist_frame == "spider"``: the wrist pose is taken as stored, in the
 convention of SPIDER's own preprocessing, and is not re-expressed.
+
+**Limits** (checked from the file's headers before any array is loaded, and on every
+:class:`Demo`; a value outside them is a :class:`FormatError` naming the field and the
+limit): ``fps`` in [:data:`MIN_FPS`, :data:`MAX_FPS`] = [1, 1000] Hz; T frames in
+[2, :data:`MAX_FRAMES` = 100 000] and ``T / fps`` at most :data:`MAX_DURATION_S` = 600 s;
+at most :data:`MAX_OBJECTS` = 16 objects; a mesh of at most :data:`MAX_VERTICES` =
+100 000 vertices and :data:`MAX_FACES` = 200 000 triangles (an OBJ file at most
+:data:`MAX_OBJ_BYTES` = 64 MiB).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import os
 import pathlib
 from collections.abc import Sequence
@@ -68,6 +77,17 @@ __all__ = [
 ]
 
 HOI_FORMAT = "hoi-npz/1"
+MIN_FPS, MAX_FPS = 1.0, 1000.0  # [Hz]
+MAX_FRAMES = 100_000
+MAX_DURATION_S = 600.0  # [s] T / fps
+MAX_OBJECTS = 16
+MAX_VERTICES = 100_000
+MAX_FACES = 200_000
+MAX_OBJ_BYTES = 64 * 1024**2
+#: the symbolic sizes above, as the readers' caps (``NpzReader(caps=...)``, ``check_array(max_len=...)``)
+LIMITS: dict[str, int] = {"T": MAX_FRAMES, "K": MAX_OBJECTS, "V": MAX_VERTICES, "F": MAX_FACES,
+                          **{f"V{k}": MAX_VERTICES for k in range(MAX_OBJECTS)},
+                          **{f"F{k}": MAX_FACES for k in range(MAX_OBJECTS)}}
 FINGER_NAMES = ("thumb", "index", "middle", "ring", "pinky")
 MANO21_NAMES = ("wrist",) + tuple(
     f"{f}_{j}"
@@ -144,10 +164,17 @@ def bone_lengths(demo: Demo | np.ndarray) -> np.ndarray:
     return series.mean(axis=0) if series.ndim == 3 else series
 
 
+def _check_fps(where: str, field: str, fps: float) -> float:
+    """``fps`` [Hz] within [MIN_FPS, MAX_FPS] (a tiny rate would make a demo of days)."""
+    if not (math.isfinite(fps) and MIN_FPS <= fps <= MAX_FPS):
+        raise FormatError(f"{where}: field '{field}' is {fps:g} Hz, outside the limits [{MIN_FPS:g}, {MAX_FPS:g}] Hz")
+    return float(fps)
+
+
 def _check_mesh(where: str, vfield: str, ffield: str, v: Any, f: Any, dims: Dims, vdim: str, fdim: str,
                 ) -> tuple[np.ndarray, np.ndarray]:
-    V = check_array(where, vfield, v, (vdim, 3), dims, min_len={vdim: 3})
-    F = check_array(where, ffield, f, (fdim, 3), dims, kind="i", min_len={fdim: 1})
+    V = check_array(where, vfield, v, (vdim, 3), dims, min_len={vdim: 3}, max_len={vdim: MAX_VERTICES})
+    F = check_array(where, ffield, f, (fdim, 3), dims, kind="i", min_len={fdim: 1}, max_len={fdim: MAX_FACES})
     bad = (F < 0) | (F >= V.shape[0])
     if bad.any():
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
@@ -198,8 +225,14 @@ class Demo:
         fps = check_array(w, "fps", self.fps, ())
         if not fps > 0:
             raise FormatError(f"{w}: field 'fps' is {float(fps):g}, expected a value > 0")
+        fps = _check_fps(w, "fps", float(fps))
         dims = Dims()
-        wrist = check_array(w, "wrist_pose", self.wrist_pose, ("T", 7), dims, min_len={"T": 2})
+        wrist = check_array(w, "wrist_pose", self.wrist_pose, ("T", 7), dims, min_len={"T": 2}, max_len=LIMITS)
+        if wrist.shape[0] / fps > MAX_DURATION_S:
+            raise FormatError(
+                f"{w}: {wrist.shape[0]} frames at {fps:g} Hz last {wrist.shape[0] / fps:.6g} s, above the limit "
+                f"of {MAX_DURATION_S:g} s (fields 'fps' and 'wrist_pose')"
+            )
         tips = check_array(w, "fingertips", self.fingertips, ("T", 5, 3), dims)
         obj = check_array(w, "object_pose", self.object_pose, ("T", 7), dims)
         wrist[:, 3:] = geo.quat_continuous(check_unit_quat(w, "wrist_pose", wrist[:, 3:]))
@@ -365,11 +398,11 @@ def load_hoi_npz(path: PathLike, object_index: int = 0) -> Demo:
     quaternions (within 1e-3, then renormalised), integer faces within range, non-empty
     meshes, string fields. Unknown keys are ignored. Raises :class:`FormatError`.
     """
-    with NpzReader(path) as r:
+    with NpzReader(path, caps=LIMITS) as r:
         w = r.where
         r.expect_format(HOI_FORMAT)
         dims = Dims()
-        fps = r.scalar("fps", positive=True)
+        fps = _check_fps(w, "fps", r.scalar("fps", positive=True))
         kp = r.array_or_none("right_keypoints", ("T", 21, 3), dims, min_len={"T": 2})
         r.array_or_none("left_keypoints", ("T", 21, 3), dims, min_len={"T": 2})
         pose = r.array("object_pose", ("K", "T", 7), dims, min_len={"K": 1, "T": 2})
@@ -378,6 +411,7 @@ def load_hoi_npz(path: PathLike, object_index: int = 0) -> Demo:
         names = r.names("object_names", count=K)
         meshes = []
         for k in range(K):
+            r.bound({f"object_{k}_vertices": (f"V{k}", 3), f"object_{k}_faces": (f"F{k}", 3)})
             V = r.raw(f"object_{k}_vertices")
             F = r.raw(f"object_{k}_faces")
             meshes.append(_check_mesh(w, f"object_{k}_vertices", f"object_{k}_faces", V, F, dims, f"V{k}", f"F{k}"))
@@ -434,14 +468,19 @@ def save_hoi_npz(demo: Demo, path: PathLike) -> pathlib.Path:
 
 def load_obj_mesh(path: PathLike) -> tuple[np.ndarray, np.ndarray]:
     """Vertices (V, 3) and triangles (F, 3) int32 of a Wavefront OBJ file (polygons fanned)."""
+    from spider_deploy.files import open_input_file
+
     p = pathlib.Path(path)
     verts: list[list[float]] = []
     faces: list[list[int]] = []
-    try:
-        text = p.read_text(errors="replace")
-    except OSError as err:
-        raise FormatError(f"{p}: cannot read mesh ({err})") from err
+    with open_input_file(p, what="mesh", max_bytes=MAX_OBJ_BYTES) as f:
+        try:
+            text = f.read().decode("utf-8", errors="replace")
+        except OSError as err:
+            raise FormatError(f"{p}: cannot read mesh ({err})") from err
     for ln, line in enumerate(text.splitlines(), 1):
+        if len(verts) > MAX_VERTICES or len(faces) > MAX_FACES:
+            raise FormatError(f"{p.name}: more than {MAX_VERTICES} vertices or {MAX_FACES} triangles (the limits)")
         parts = line.split()
         if not parts:
             continue
@@ -486,7 +525,8 @@ def load_spider_keypoints(
     w = p.name
     if isinstance(fps, bool) or not isinstance(fps, (int, float, np.floating)) or not np.isfinite(fps) or fps <= 0:
         raise FormatError(f"{w}: fps {fps!r} must be a finite number > 0 (SPIDER files do not store it)")
-    with NpzReader(p) as r:
+    _check_fps(w, "fps", float(fps))
+    with NpzReader(p, caps=LIMITS) as r:
         dims = Dims()
         wrist = r.array("qpos_wrist_right", ("T", 7), dims, min_len={"T": 2})
         fingers = r.array("qpos_finger_right", ("T", 5, 7), dims)

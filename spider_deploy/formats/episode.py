@@ -38,6 +38,14 @@ key                      shape        meaning
                                       from ``q`` where a finger presses the object — the
                                       streamer's tracking monitor compares with it
 ======================== ============ =====================================================
+
+**Limits** (checked from the file's headers before any array is loaded, and on every
+:class:`Episode`; outside them is a :class:`FormatError` naming the field and the limit):
+``dt`` in [:data:`MIN_DT`, :data:`MAX_DT`] = [0.1 ms, 100 ms]; N samples at most
+:data:`MAX_SAMPLES` = 200 000 and ``times[-1] - times[0]`` at most :data:`MAX_DURATION_S`
+= 600 s (the streamer interpolates at 1 kHz: a day-long episode would fill the memory);
+at most :data:`MAX_JOINTS` = 64 joints, 16 fingertips, 64 contact links, 1024 seeds; a
+mesh of at most 100 000 vertices and 200 000 triangles.
 """
 
 from __future__ import annotations
@@ -75,6 +83,20 @@ EPISODE_FORMAT = "spider-deploy/episode/1"
 PathLike = str | os.PathLike
 _W = "Episode"
 _DT_RTOL = 1e-6  # allowed deviation of a time step from dt, relative to dt
+MIN_DT, MAX_DT = 1e-4, 0.1  # [s]
+MAX_SAMPLES = 200_000
+MAX_DURATION_S = 600.0  # [s]
+MAX_JOINTS = 64
+#: the symbolic sizes' limits (``NpzReader(caps=...)``, ``check_array(max_len=...)``)
+LIMITS: dict[str, int] = {"N": MAX_SAMPLES, "n": MAX_JOINTS, "n_tips": 16, "L": 64, "S": 1024,
+                          "V": 100_000, "F": 200_000}
+#: every array field's shape (what the headers are checked against before loading)
+_SHAPES: dict[str, tuple[int | str, ...]] = {
+    "dt": (), "times": ("N",), "joint_names": ("n",), "q": ("N", "n"), "qd": ("N", "n"), "tau_ff": ("N", "n"),
+    "object_pose": ("N", 7), "tip_names": ("n_tips",), "tip_contact": ("N", "n_tips"), "contact_links": ("L",),
+    "contact_wrench": ("N", "L", 6), "placement": (7,), "table_height": (), "seeds": ("S",),
+    "object_mesh_vertices": ("V", 3), "object_mesh_faces": ("F", 3), "q_expected": ("N", "n"),
+}
 
 
 def canonical_json(where: str, field: str, value: str | Mapping[str, Any],
@@ -143,8 +165,8 @@ class Episode:
         if not isinstance(self.model, ModelIdentity):
             raise FormatError(f"{w}: field 'model' must be a ModelIdentity, got {type(self.model).__name__}")
         dt = float(check_array(w, "dt", self.dt, ()))
-        if not dt > 0:
-            raise FormatError(f"{w}: field 'dt' is {dt:g}, expected a value > 0")
+        if not MIN_DT <= dt <= MAX_DT:
+            raise FormatError(f"{w}: field 'dt' is {dt:g} s, outside the limits [{MIN_DT:g}, {MAX_DT:g}] s")
         dims = Dims()
         names = check_names(w, "joint_names", self.joint_names)
         dims.bind("n", len(names), "joint_names")
@@ -152,8 +174,15 @@ class Episode:
         dims.bind("n_tips", len(tips), "tip_names")
         links = check_names(w, "contact_links", self.contact_links)
         dims.bind("L", len(links), "contact_links")
-        times = check_array(w, "times", self.times, ("N",), dims, min_len={"N": 1})
+        for field, dim in (("joint_names", "n"), ("tip_names", "n_tips"), ("contact_links", "L")):
+            if dims.get(dim) > LIMITS[dim]:  # type: ignore[operator]
+                raise FormatError(f"{w}: field '{field}' has {dims.get(dim)} names, above the limit of {LIMITS[dim]}")
+        times = check_array(w, "times", self.times, ("N",), dims, min_len={"N": 1}, max_len=LIMITS)
         check_strictly_increasing(w, "times", times)
+        if times[-1] - times[0] > MAX_DURATION_S:
+            raise FormatError(
+                f"{w}: field 'times' spans {times[-1] - times[0]:.6g} s, above the limit of {MAX_DURATION_S:g} s"
+            )
         if times.size > 1:
             err = np.abs(np.diff(times) - dt)
             if err.max() > _DT_RTOL * dt:
@@ -172,7 +201,7 @@ class Episode:
         pl = check_array(w, "placement", self.placement, (7,))
         pl[3:] = check_unit_quat(w, "placement", pl[3:])
         table = float(check_array(w, "table_height", self.table_height, ()))
-        seeds = check_array(w, "seeds", self.seeds, ("S",), dims, kind="i")
+        seeds = check_array(w, "seeds", self.seeds, ("S",), dims, kind="i", max_len=LIMITS)
         if (seeds < 0).any():
             raise FormatError(f"{w}: field 'seeds' value {int(seeds[seeds < 0][0])} is negative, expected >= 0")
         prov = canonical_json(w, "provenance", self.provenance, required=("demo_hash", "tool_version"))
@@ -183,8 +212,10 @@ class Episode:
         if (self.object_mesh_vertices is None) != (self.object_mesh_faces is None):
             raise FormatError(f"{w}: fields 'object_mesh_vertices' and 'object_mesh_faces' must be given together")
         if self.object_mesh_vertices is not None:
-            verts = check_array(w, "object_mesh_vertices", self.object_mesh_vertices, ("V", 3), dims, min_len={"V": 3})
-            faces = check_array(w, "object_mesh_faces", self.object_mesh_faces, ("F", 3), dims, kind="i", min_len={"F": 1})
+            verts = check_array(w, "object_mesh_vertices", self.object_mesh_vertices, ("V", 3), dims, min_len={"V": 3},
+                                max_len=LIMITS)
+            faces = check_array(w, "object_mesh_faces", self.object_mesh_faces, ("F", 3), dims, kind="i",
+                                min_len={"F": 1}, max_len=LIMITS)
             bad = (faces < 0) | (faces >= verts.shape[0])
             if bad.any():
                 idx = tuple(int(i) for i in np.argwhere(bad)[0])
@@ -325,18 +356,19 @@ def save_episode(episode: Episode, path: PathLike) -> pathlib.Path:
 
 def load_episode(path: PathLike) -> Episode:
     """Load and validate an episode file (unknown keys ignored)."""
-    with NpzReader(path) as r:
+    with NpzReader(path, caps=LIMITS) as r:
         w = r.where
         r.expect_format(EPISODE_FORMAT)
+        r.bound(_SHAPES)
         try:
             model = ModelIdentity(r.string("model_name"), r.string("model_sha256"))
         except FormatError as err:
             raise FormatError(f"{w}: {err}") from err
         fields: dict[str, Any] = dict(
             dt=r.raw("dt"),
-            joint_names=r.names("joint_names"),
-            tip_names=r.names("tip_names"),
-            contact_links=r.names("contact_links"),
+            joint_names=r.names("joint_names", dim="n"),
+            tip_names=r.names("tip_names", dim="n_tips"),
+            contact_links=r.names("contact_links", dim="L"),
             robot_name=r.string("robot_name"),
             model=model,
             variations=r.string("variations"),

@@ -46,6 +46,11 @@ key                   shape      meaning
 ``event_t``           (E,)       [s] event times; ``event_level``/``event_source``/``event_text`` (E,)
 ``complete``          ()         bool: closed normally (False: recovered after a crash)
 ===================== ========== ==============================================================
+
+**Limits** (from the headers before any array is loaded, and on every :class:`ExecLog`):
+at most :data:`MAX_TICKS` = 4 000 000 ticks (over an hour at 1 kHz), 16 arm and 32 hand
+joints, :data:`MAX_EVENTS` = 1 000 000 events and :data:`MAX_CHUNKS` = 100 000 chunks in
+a parts directory; ``tick_dt`` in [10 µs, 1 s].
 """
 
 from __future__ import annotations
@@ -101,6 +106,17 @@ EVENT_LEVELS = ("debug", "info", "warning", "error", "fault")
 EXEC_MODES = ("dry-run", "play")
 PathLike = str | os.PathLike
 _CHUNK_RE = re.compile(r"^chunk_(\d{6})\.npz$")
+MAX_TICKS = 4_000_000
+MAX_EVENTS = 1_000_000
+MAX_CHUNKS = 100_000
+MIN_TICK_DT, MAX_TICK_DT = 1e-5, 1.0  # [s]
+#: the symbolic sizes' limits (``NpzReader(caps=...)``, ``check_array(max_len=...)``)
+LIMITS: dict[str, int] = {"N": MAX_TICKS, "na": 16, "nh": 32, "E": MAX_EVENTS}
+_SHAPES: dict[str, tuple[int | str, ...]] = {
+    "t": ("N",), "arm_q_cmd": ("N", "na"), "arm_q_meas": ("N", "na"), "hand_q_cmd": ("N", "nh"),
+    "hand_q_meas": ("N", "nh"), "object_pose_twin": ("N", 7), "compute_s": ("N",), "overrun": ("N",),
+    "event_t": ("E",), "event_level": ("E",), "event_source": ("E",), "event_text": ("E",),
+}
 
 #: Event texts of the streamer (source ``stream``) that fix the playback's time line: the
 #: start of the playback, and a pause / resume of it (the rate ramps to 0 / back to 1).
@@ -167,12 +183,15 @@ class ExecLogHeader:
             raise FormatError(f"{w}: field 'mode' is {self.mode!r}, expected one of {list(EXEC_MODES)}")
         arm = check_names(w, "arm_joint_names", self.arm_joint_names)
         hand = check_names(w, "hand_joint_names", self.hand_joint_names)
+        for field, names, dim in (("arm_joint_names", arm, "na"), ("hand_joint_names", hand, "nh")):
+            if len(names) > LIMITS[dim]:
+                raise FormatError(f"{w}: field '{field}' has {len(names)} names, above the limit of {LIMITS[dim]}")
         if set(arm) & set(hand):
             raise FormatError(f"{w}: joints {sorted(set(arm) & set(hand))} are in both arm and hand names")
         t0 = float(check_array(w, "start_wall_time", self.start_wall_time, ()))
         dt = float(check_array(w, "tick_dt", self.tick_dt, ()))
-        if not dt > 0:
-            raise FormatError(f"{w}: field 'tick_dt' is {dt:g}, expected a value > 0")
+        if not MIN_TICK_DT <= dt <= MAX_TICK_DT:
+            raise FormatError(f"{w}: field 'tick_dt' is {dt:g} s, outside the limits [{MIN_TICK_DT:g}, {MAX_TICK_DT:g}] s")
         if not isinstance(self.has_object_pose, (bool, np.bool_)):
             raise FormatError(f"{w}: field 'has_object_pose' must be a bool")
         s = object.__setattr__
@@ -206,8 +225,8 @@ class ExecLogHeader:
                 robot_name=r.string("robot_name"),
                 model=ModelIdentity(r.string("model_name"), r.string("model_sha256")),
                 mode=r.string("mode"),
-                arm_joint_names=r.names("arm_joint_names"),
-                hand_joint_names=r.names("hand_joint_names"),
+                arm_joint_names=r.names("arm_joint_names", dim="na"),
+                hand_joint_names=r.names("hand_joint_names", dim="nh"),
                 start_wall_time=r.scalar("start_wall_time"),
                 tick_dt=r.scalar("tick_dt"),
                 has_object_pose=bool(r.array("has_object_pose", (), kind="b")),
@@ -243,7 +262,7 @@ class ExecLog:
         w = "ExecLog"
         h = self.header
         dims = Dims(na=len(h.arm_joint_names), nh=len(h.hand_joint_names))
-        t = check_array(w, "t", self.t, ("N",), dims)
+        t = check_array(w, "t", self.t, ("N",), dims, max_len=LIMITS)
         bad = np.flatnonzero(np.diff(t) <= 0)
         if bad.size:
             i = int(bad[0]) + 1
@@ -259,7 +278,7 @@ class ExecLog:
             arrays["object_pose_twin"] = obj
         elif self.object_pose_twin is not None:
             raise FormatError(f"{w}: field 'object_pose_twin' given but the header says has_object_pose=False")
-        arrays["event_t"] = check_array(w, "event_t", self.event_t, ("E",), dims)
+        arrays["event_t"] = check_array(w, "event_t", self.event_t, ("E",), dims, max_len=LIMITS)
         for k in ("event_level", "event_source", "event_text"):
             v = tuple(getattr(self, k))
             if len(v) != dims.get("E") or not all(isinstance(s, str) for s in v):
@@ -310,6 +329,7 @@ class ExecLog:
 
 
 def _read_rows(r: NpzReader, header: ExecLogHeader, dims: Dims) -> dict[str, Any]:
+    r.bound(_SHAPES)
     out: dict[str, Any] = {}
     for k in _ROW_FIELDS:
         if k == "object_pose_twin" and not header.has_object_pose:
@@ -322,7 +342,7 @@ def _read_rows(r: NpzReader, header: ExecLogHeader, dims: Dims) -> dict[str, Any
 
 
 def _load_consolidated(path: pathlib.Path) -> ExecLog:
-    with NpzReader(path) as r:
+    with NpzReader(path, caps=LIMITS) as r:
         r.expect_format(EXECLOG_FORMAT)
         header = ExecLogHeader._read(r)
         fields = _read_rows(r, header, Dims())
@@ -338,16 +358,30 @@ def _load_parts(parts: pathlib.Path, *, complete: bool) -> ExecLog:
     hp = parts / "header.npz"
     if not hp.is_file():
         raise FormatError(f"{parts}: no header.npz: not an execution-log parts directory")
-    with NpzReader(hp) as r:
+    with NpzReader(hp, caps=LIMITS) as r:
         r.expect_format(_HEADER_FORMAT)
         header = ExecLogHeader._read(r)
-    chunks = sorted((int(m.group(1)), f) for f in parts.iterdir() if (m := _CHUNK_RE.match(f.name)))
+    chunks = []
+    for f in parts.iterdir():
+        if (m := _CHUNK_RE.match(f.name)):
+            chunks.append((int(m.group(1)), f))
+            if len(chunks) > MAX_CHUNKS:
+                raise FormatError(f"{parts.name}: more than {MAX_CHUNKS} chunks, the limit")
+    chunks.sort()
     for expect, (idx, f) in enumerate(chunks):
         if idx != expect:
             raise FormatError(f"{parts}: chunk {expect:06d} is missing (found {f.name})")
+    ticks = events = 0
+    for _, f in chunks:  # the sizes the chunks declare, before any is loaded
+        with NpzReader(f, caps=LIMITS) as r:
+            ticks += r.declared("t").shape[0] if r.has("t") and r.declared("t").shape else 0
+            events += r.declared("event_t").shape[0] if r.has("event_t") and r.declared("event_t").shape else 0
+    if ticks > MAX_TICKS or events > MAX_EVENTS:
+        raise FormatError(f"{parts.name}: its chunks declare {ticks} ticks and {events} events, above the limits "
+                          f"of {MAX_TICKS} ticks and {MAX_EVENTS} events")
     cols: dict[str, list[Any]] = {k: [] for k in _ROW_FIELDS + ("event_t", "event_level", "event_source", "event_text")}
     for _, f in chunks:
-        with NpzReader(f) as r:
+        with NpzReader(f, caps=LIMITS) as r:
             r.expect_format(_CHUNK_FORMAT)
             part = _read_rows(r, header, Dims())
         for k, v in part.items():

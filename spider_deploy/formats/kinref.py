@@ -23,6 +23,10 @@ key                 shape       meaning
 
 All poses here are in the robot base frame (the scene world); ``placement`` maps demo-world
 points into it: ``p_base = R(q) p_demo + xyz``.
+
+**Limits** (from the headers before loading, and on every :class:`KinematicReference`):
+at most :data:`MAX_FRAMES` = 200 000 frames spanning at most :data:`MAX_DURATION_S` =
+600 s, 64 joints and 64 residual terms.
 """
 
 from __future__ import annotations
@@ -56,6 +60,12 @@ __all__ = ["KINREF_FORMAT", "KinematicReference", "load_kinref", "save_kinref"]
 KINREF_FORMAT = "spider-deploy/kinref/1"
 PathLike = str | os.PathLike
 _W = "KinematicReference"
+MAX_FRAMES = 200_000
+MAX_DURATION_S = 600.0  # [s]
+#: the symbolic sizes' limits (``NpzReader(caps=...)``, ``check_array(max_len=...)``)
+LIMITS: dict[str, int] = {"T": MAX_FRAMES, "n": 64, "R": 64}
+_SHAPES: dict[str, tuple[int | str, ...]] = {"times": ("T",), "qpos": ("T", "n"), "ik_residuals": ("T", "R"),
+                                             "object_pose": ("T", 7)}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -92,8 +102,15 @@ class KinematicReference:
         dims.bind("n", len(names), "joint_names")
         rnames = check_names(w, "residual_names", self.residual_names)
         dims.bind("R", len(rnames), "residual_names")
-        times = check_array(w, "times", self.times, ("T",), dims, min_len={"T": 1})
+        for field, dim in (("joint_names", "n"), ("residual_names", "R")):
+            if dims.get(dim) > LIMITS[dim]:  # type: ignore[operator]
+                raise FormatError(f"{w}: field '{field}' has {dims.get(dim)} names, above the limit of {LIMITS[dim]}")
+        times = check_array(w, "times", self.times, ("T",), dims, min_len={"T": 1}, max_len=LIMITS)
         check_strictly_increasing(w, "times", times)
+        if times[-1] - times[0] > MAX_DURATION_S:
+            raise FormatError(
+                f"{w}: field 'times' spans {times[-1] - times[0]:.6g} s, above the limit of {MAX_DURATION_S:g} s"
+            )
         qpos = check_array(w, "qpos", self.qpos, ("T", "n"), dims)
         res = check_array(w, "ik_residuals", self.ik_residuals, ("T", "R"), dims)
         if (res < 0).any():
@@ -175,9 +192,10 @@ def save_kinref(ref: KinematicReference, path: PathLike) -> pathlib.Path:
 
 def load_kinref(path: PathLike) -> KinematicReference:
     """Load and validate a kinematic reference file (unknown keys ignored)."""
-    with NpzReader(path) as r:
+    with NpzReader(path, caps=LIMITS) as r:
         w = r.where
         r.expect_format(KINREF_FORMAT)
+        r.bound(_SHAPES)
         try:
             model = ModelIdentity(r.string("model_name"), r.string("model_sha256"))
         except FormatError as err:
@@ -185,12 +203,12 @@ def load_kinref(path: PathLike) -> KinematicReference:
         fields = dict(
             robot_name=r.string("robot_name"),
             model=model,
-            joint_names=r.names("joint_names"),
+            joint_names=r.names("joint_names", dim="n"),
             times=r.raw("times"),
             qpos=r.raw("qpos"),
             placement=r.raw("placement"),
             demo_hash=r.string("demo_hash"),
-            residual_names=r.names("residual_names"),
+            residual_names=r.names("residual_names", dim="R"),
             ik_residuals=r.raw("ik_residuals"),
             object_pose=r.raw("object_pose") if r.has("object_pose") else None,
             provenance=r.string("provenance"),
