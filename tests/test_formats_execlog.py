@@ -170,8 +170,8 @@ def test_bad_rows_are_refused(tmp_path):
     w2.append(1.0, *rows(1)[1:])
     with pytest.raises(FormatError, match=r"field 't' is not strictly increasing: 1 at tick 1 after 1"):
         w2.close()
-    with pytest.raises(FormatError, match="exists; pass overwrite=True"):
-        ExecLogWriter(tmp_path / "b.npz", header())
+    with pytest.raises(FormatError, match="the parts of an unfinished execution log"):
+        ExecLogWriter(tmp_path / "b.npz", header())  # its parts stay (never deleted)
     with pytest.raises(FormatError, match="event level 'loud'"):
         ExecLogWriter(tmp_path / "c.npz", header(), background=False).event(0.0, "loud", "x", "y")
     with pytest.raises(FormatError, match="field 'mode' is 'run'"):

@@ -123,6 +123,38 @@ def _json_default(o: Any) -> Any:
     return str(o)
 
 
+def _guard_paths(args: argparse.Namespace, outputs: list[tuple[str, Any]] = (), *, log: str | None = None,
+                 keep_log: bool = False) -> None:
+    """Every input and output path checked before any work (:func:`spider_deploy.files.check_outputs`):
+    an output that exists needs ``--force`` and is never an input; the log's ``.parts``
+    directory (what a killed run left) is never replaced, nor (``keep_log``) the log; a
+    demo given as the episode adds the episode made from it (``<demo>.episode.npz``, its
+    placement and kinematic reference, as :func:`load_episode_or_demo` writes them)."""
+    from spider_deploy.files import check_input_file, check_outputs
+    from spider_deploy.formats.execlog import parts_dir
+    from spider_deploy.formats.sniff import file_kind, is_demo
+
+    inputs = [check_input_file(args.episode, what="episode")]
+    if getattr(args, "twin_calibration", None):
+        inputs.append(check_input_file(args.twin_calibration, what="--twin-calibration"))
+    outs = list(outputs)
+    keep: dict[str, str] = {}
+    if log is not None:
+        rrd = None if args.no_rrd else (args.rrd or pathlib.Path(log).with_suffix(".rrd"))
+        outs += [("--log", log), ("--log's parts directory", parts_dir(log)), ("--rrd", rrd)]
+        keep["--log's parts directory"] = (f"the log of an unfinished run: open it with `spider-deploy view "
+                                           f"{parts_dir(log)}` or choose another --log")
+        if keep_log:
+            keep["--log"] = "the record of a run on the robot: choose another --log"
+    if outs and is_demo(file_kind(args.episode)):
+        ep = pathlib.Path(args.episode).with_name(pathlib.Path(args.episode).stem + ".episode.npz")
+        outs += [("the episode made from the demo", ep),
+                 ("its placement", ep.with_name(ep.stem + ".placement.json")),
+                 ("its kinematic reference", ep.with_name(ep.stem + ".kinref.npz"))]
+    check_outputs(outs, inputs=inputs, force=getattr(args, "force", False), keep=keep,
+                  may_exist=("its kinematic reference",))
+
+
 # --- check -----------------------------------------------------------------------------
 
 
@@ -141,6 +173,7 @@ def add_check_parser(subparsers: Any) -> argparse.ArgumentParser:
 def check_main(args: argparse.Namespace) -> int:
     from spider_deploy.formats.episode import load_episode
 
+    _guard_paths(args)
     episode = load_episode(args.episode)
     report = _run_preflight(episode, args)
     print(json.dumps(report.to_dict(), indent=2, default=_json_default) if args.json else report.to_text())
@@ -158,6 +191,8 @@ def add_dry_run_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, help="frame rate of a SPIDER keypoints demo (that layout stores none)")
     p.add_argument("--log", required=True, help="execution log to write (.npz)")
     p.add_argument("--report", required=True, help="dry-run report to write (.json)")
+    p.add_argument("--force", action="store_true",
+                   help="replace outputs that exist (never an input, never a killed run's .parts log)")
     p.add_argument("--realtime", action="store_true", help="pace the twin by the wall clock (default lockstep)")
     p.add_argument("--fault", default=None, metavar="SPEC",
                    help="inject faults: KIND@SECONDS[,...] with KIND in hand, collision, comm, track, "
@@ -214,6 +249,8 @@ def dry_run_main(args: argparse.Namespace) -> int:
     from hardware import dry_run, parse_fault_spec
     from spider_deploy.formats.twin_dynamics import load_twin_dynamics
 
+    _guard_paths(args, [("--report", args.report), ("--report's figure", pathlib.Path(args.report).with_suffix(".png"))],
+                 log=args.log)
     faults = parse_fault_spec(args.fault)
     dynamics = load_twin_dynamics(args.twin_calibration) if args.twin_calibration else None
     episode = load_episode_or_demo(args.episode, fps=args.fps)
@@ -225,7 +262,7 @@ def dry_run_main(args: argparse.Namespace) -> int:
                                   "log_path": None, "arm_track_err_max_rad": None,
                                   "hand_track_err_max_rad": None, "object_pos_err_final_m": None})
         return EXIT_REFUSED
-    res = dry_run(episode, log_path=args.log, realtime=args.realtime, config=_stream_config(args),
+    res = dry_run(episode, log_path=args.log, realtime=args.realtime, config=_stream_config(args), overwrite_log=args.force,
                   faults=faults, dynamics=dynamics, preflight_config=_preflight_config(args),
                   rerun=_rerun_target(args, args.log), rerun_scene=args.rerun_scene)
     rep = res.report()
@@ -282,6 +319,8 @@ def add_play_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--yes", action="store_true", help="do not ask before moving")
     p.add_argument("--log", default=None, help="execution log (default: <episode>.execlog.npz)")
     p.add_argument("--report", default=None, help="run report (.json)")
+    p.add_argument("--force", action="store_true",
+                   help="replace a report or recording that exists (never an input, never a log)")
     p.add_argument("--realtime-config", choices=("enforce", "ignore"), default="enforce",
                    help="libfranka real-time check (default enforce: needs a PREEMPT_RT kernel)")
     p.add_argument("--hand-on-stop", choices=("hold", "release"), default="hold")
@@ -295,6 +334,8 @@ def play_main(args: argparse.Namespace, input_fn: Any = None) -> int:
 
     host = _parse_arm(args.arm)
     iface, channel = _parse_hand(args.hand)
+    log_path = args.log or str(pathlib.Path(args.episode).with_suffix(".execlog.npz"))
+    _guard_paths(args, [("--report", args.report)], log=log_path, keep_log=True)
     episode = load_episode_or_demo(args.episode, fps=args.fps)
     report = _run_preflight(episode, args)
     print(report.to_text())
@@ -311,7 +352,6 @@ def play_main(args: argparse.Namespace, input_fn: Any = None) -> int:
         if answer.strip() != "yes":
             print("not confirmed: nothing moved", file=sys.stderr)
             return EXIT_REFUSED
-    log_path = args.log or str(pathlib.Path(args.episode).with_suffix(".execlog.npz"))
     target = _rerun_target(args, log_path)
     t0 = time.time()
     res = play(episode, host=host, can_interface=iface, can_channel=channel, log_path=log_path,

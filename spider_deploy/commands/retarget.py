@@ -45,6 +45,8 @@ def add_retarget_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("demo", help="demo file (HOI-npz v1), or 'default' for the embedded default demo")
     p.add_argument("-o", "--output", required=True, type=pathlib.Path, help="episode file to write (.npz)")
     p.add_argument("--report", type=pathlib.Path, help="JSON report to write (a PNG figure goes next to it)")
+    p.add_argument("--force", action="store_true",
+                   help="replace outputs that exist (the episode, its placement, the report; never an input)")
     p.add_argument("--robot", default="franka_allegro", choices=[r for r in robot_names()], help="robot (default %(default)s)")
     p.add_argument("--backend", default="cpu", choices=["cpu", "warp"], help="rollout backend (default %(default)s)")
     p.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="optimizer preset (default %(default)s)")
@@ -219,9 +221,33 @@ def _figure(out, path: pathlib.Path) -> pathlib.Path:
                            f"({r['backend']}, {r['preset']})")
 
 
+def _guard_paths(args: argparse.Namespace) -> None:
+    """Every input and output path checked before any work (:func:`spider_deploy.files.check_outputs`):
+    outputs that exist need ``--force`` and are never an input; the kinematic reference is a
+    cache (reused when it fits, else replaced) but must load as one."""
+    from spider_deploy.files import check_input_file, check_outputs
+
+    inputs = [] if str(args.demo) == "default" else [check_input_file(args.demo, what="demo")]
+    if args.placement is not None:
+        inputs.append(check_input_file(args.placement, what="--placement"))
+    ep = args.output
+    kinref = args.kinref or ep.with_name(ep.stem + ".kinref.npz")
+    check_outputs([("-o/--output", ep), ("the placement file", ep.with_name(ep.stem + ".placement.json")),
+                   ("--kinref", kinref), ("--report", args.report),
+                   ("--report's figure", args.report.with_suffix(".png") if args.report else None),
+                   ("--recording", args.recording)],
+                  inputs=inputs, force=args.force, may_exist=("--kinref",))
+    if (kinref.exists() or kinref.is_symlink()) and not args.force:  # a cache, but one: a damaged file is not silently replaced
+        from spider_deploy.formats.kinref import load_kinref
+
+        load_kinref(check_input_file(kinref, what="--kinref"))
+
+
 def retarget_main(args: argparse.Namespace) -> int:
     """Run the ``retarget`` command; returns the exit code (see the module docstring)."""
     from rich.console import Console
+
+    _guard_paths(args)
 
     overrides = _overrides(args.set)
     if args.object_density is not None:

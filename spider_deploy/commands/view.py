@@ -1,7 +1,11 @@
 """``spider-deploy view FILE``: open a demo, episode or execution log in Rerun.
 
 A file that is not an ``.rrd`` is turned into one first (next to it, or ``-o``) by
-:func:`spider_deploy.viz.recordings.build_recording`. Then the recording is opened in a
+:func:`spider_deploy.viz.recordings.build_recording`, written atomically (a temporary
+file in the folder, renamed when complete); an ``.rrd`` that exists is replaced only with
+``--force``, and never when it is the file viewed. An execution log is opened as its
+``.npz`` or, after a killed run, as the ``.parts`` directory it left (``view L`` also
+finds ``L.parts`` when ``L`` was never consolidated). Then the recording is opened in a
 local viewer when there is a display (or ``--spawn``), streamed to ``--connect ADDR``,
 and/or summarised in the terminal (``--summary``: entities, timelines, row counts).
 """
@@ -29,6 +33,7 @@ def add_view_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("file", type=Path, help="demo / episode / execution log / .rrd")
     p.add_argument("-o", "--out", type=Path, default=None,
                    help="where to write the .rrd (default: FILE with the suffix .rrd)")
+    p.add_argument("--force", action="store_true", help="replace the .rrd if it exists (never the file viewed)")
     p.add_argument("--spawn", action="store_true", help="open a local viewer even without a detected display")
     p.add_argument("--no-viewer", action="store_true", help="only write the .rrd (and --summary)")
     p.add_argument("--connect", metavar="ADDR", default=None,
@@ -102,8 +107,44 @@ def _send_rrd(rrd: Path, addr: str) -> None:
     rec.disconnect()
 
 
+def _input_path(path: Path) -> Path:
+    """The file to open: ``path``, or the ``.parts`` directory a killed run left for it."""
+    from spider_deploy.files import check_input_file
+    from spider_deploy.formats.execlog import parts_dir
+
+    if path.is_dir():
+        if not path.name.endswith(".parts"):
+            raise FormatError(f"{path}: is a directory that is not an execution log's .parts directory")
+        return path
+    if not path.exists() and parts_dir(path).is_dir():
+        return parts_dir(path)
+    return check_input_file(path, what="file")
+
+
+def _write_recording(path: Path, rrd: Path, args: argparse.Namespace) -> tuple[str, list[str]]:
+    """:func:`build_recording` into a new temporary file beside ``rrd``, renamed over it when
+    complete (a failed or killed conversion leaves ``rrd`` as it was)."""
+    import tempfile
+
+    rrd.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{rrd.stem}.", suffix=".tmp.rrd", dir=rrd.parent)
+    os.close(fd)
+    try:
+        out = build_recording(path, Path(tmp), episode_path=args.episode, robot_model=args.robot_model, fps=args.fps)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, rrd)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return out
+
+
 def view_main(args: argparse.Namespace) -> int:
-    path: Path = args.file
+    from spider_deploy.files import check_input_file, check_outputs
+
+    path: Path = _input_path(args.file)
+    if args.episode is not None:
+        check_input_file(args.episode, what="--episode")
     kind = detect_kind(path)
     if kind == "rrd":
         rrd = path
@@ -117,8 +158,9 @@ def view_main(args: argparse.Namespace) -> int:
             rrd = base.with_suffix(".rrd")
         if rrd.suffix != ".rrd":
             raise ConfigError(f"view: --out {str(rrd)!r} must end in .rrd")
-        kind, notes = build_recording(path, rrd, episode_path=args.episode, robot_model=args.robot_model,
-                                      fps=args.fps)
+        check_outputs([("--out" if args.out is not None else "the recording", rrd)],
+                      inputs=[path, args.episode] if path.is_file() else [args.episode], force=args.force)
+        kind, notes = _write_recording(path, rrd, args)
         print(f"wrote {rrd} ({kind}, {rrd.stat().st_size / 1024:.0f} KiB)")
         for n in notes:
             print(f"  note: {n}")

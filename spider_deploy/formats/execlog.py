@@ -94,6 +94,7 @@ __all__ = [
     "ExecLogHeader",
     "ExecLogWriter",
     "load_execlog",
+    "log_path_of",
     "playback_times",
     "recover_execlog",
     "run_speed",
@@ -404,15 +405,28 @@ def _load_parts(parts: pathlib.Path, *, complete: bool) -> ExecLog:
         raise FormatError(f"{parts.name}: {err}") from err
 
 
+def log_path_of(path: PathLike) -> pathlib.Path:
+    """The log path ``path`` stands for: ``L`` for ``L`` itself or for its ``L.parts`` directory."""
+    p = pathlib.Path(path)
+    if p.name.endswith(".parts") and p.is_dir():
+        return p.with_name(p.name[: -len(".parts")])
+    return p
+
+
 def load_execlog(path: PathLike) -> ExecLog:
     """Load an execution log: the consolidated file, else its crash-left parts directory.
 
-    From a parts directory the result has ``complete=False``. A consolidated file wins
-    over a parts directory left beside it (consolidation writes the file first).
+    ``path`` is the log ``L`` or its parts directory ``L.parts`` (what a killed run
+    leaves). From a parts directory the result has ``complete=False``. A consolidated file
+    wins over a parts directory left beside it (consolidation writes the file first).
     """
-    p = pathlib.Path(path)
+    p = log_path_of(path)
     if p.is_file():
         return _load_consolidated(p)
+    if p.exists():
+        from spider_deploy.files import check_input_file
+
+        check_input_file(p, what="execution log")  # a FIFO, a device, a directory: refused
     parts = parts_dir(p)
     if parts.is_dir():
         return _load_parts(parts, complete=False)
@@ -420,8 +434,9 @@ def load_execlog(path: PathLike) -> ExecLog:
 
 
 def recover_execlog(path: PathLike) -> pathlib.Path:
-    """Consolidate a parts directory left by a crash into ``<path>`` (``complete=False``)."""
-    p = pathlib.Path(path)
+    """Consolidate a parts directory left by a crash into ``<path>`` (``complete=False``);
+    ``path`` is the log ``L`` or its ``L.parts`` directory. Returns ``L``."""
+    p = log_path_of(path)
     parts = parts_dir(p)
     if p.is_file():
         if parts.is_dir():
@@ -458,7 +473,10 @@ class ExecLogWriter:
     ``flush_every_s`` [s]: the longest time rows stay only in memory (measured with
     ``clock``, default :func:`time.monotonic`). ``block_rows``: rows per preallocated block
     (a full block is handed off at once). ``background``: write chunks on a private I/O
-    thread (default) or synchronously in ``append``. ``overwrite``: replace an existing log.
+    thread (default) or synchronously in ``append``. ``overwrite``: replace an existing
+    (consolidated) log. A parts directory ``<path>.parts`` is never removed, whatever
+    ``overwrite`` says: it is what a killed run left (open it with :func:`load_execlog`,
+    consolidate it with :func:`recover_execlog`), so a writer refuses to start beside one.
     """
 
     def __init__(
@@ -482,12 +500,17 @@ class ExecLogWriter:
         self.path = pathlib.Path(path)
         self.parts = parts_dir(self.path)
         self.header = header
-        if self.path.exists() or self.parts.exists():
+        if os.path.lexists(self.parts):
+            raise FormatError(
+                f"{self.parts}: the parts of an unfinished execution log (a killed run) are there; they are "
+                f"never deleted: open them with `spider-deploy view {self.parts}`, or move them away"
+            )
+        if os.path.lexists(self.path):
             if not overwrite:
-                raise FormatError(f"{self.path}: execution log (or its parts directory) exists; pass overwrite=True")
-            if self.parts.exists():
-                shutil.rmtree(self.parts)
-            self.path.unlink(missing_ok=True)
+                raise FormatError(f"{self.path}: execution log exists; pass overwrite=True (--force)")
+            if self.path.is_dir():
+                raise FormatError(f"{self.path}: is a directory, expected an execution log file")
+            self.path.unlink()
         self.parts.mkdir(parents=True)
         self._fsync = fsync
         write_npz_atomic(self.parts / "header.npz", {"format": _HEADER_FORMAT, **header._entries()},
