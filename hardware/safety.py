@@ -100,7 +100,18 @@ class PreflightConfig:
     contact_force_fraction: float = 1.0
     contact_force_filter_s: float = WRENCH_ESTIMATE_FILTER_S  # the robot's estimate (as the twin's)
 
+    #: the safe range of every margin, tolerance and period: (field, low, high, low included).
+    #: A negative margin or clearance would pass real violations; NaN fails every range.
+    RANGES = (("position_margin_rad", 0.0, 0.5, True), ("hand_position_margin_rad", 0.0, 0.5, True),
+              ("smoothing_s", 0.0, 0.5, True), ("smoothing_tolerance_arm_rad", 0.0, 0.5, False),
+              ("smoothing_tolerance_hand_rad", 0.0, 0.5, False), ("tip_clearance_m", 0.0, 0.5, True),
+              ("flange_clearance_m", 0.0, 0.5, True), ("hand_period_s", 0.0, 0.1, False))
+
     def __post_init__(self) -> None:
+        for name, lo, hi, closed in self.RANGES:
+            v = getattr(self, name)
+            if not ((lo <= v if closed else lo < v) and v <= hi):
+                raise ConfigError(f"PreflightConfig.{name} {v} must be in {'[' if closed else '('}{lo:g}, {hi:g}]")
         if not 0 < self.contact_force_fraction <= 1:
             raise ConfigError(f"PreflightConfig.contact_force_fraction {self.contact_force_fraction} must be in (0, 1]")
         if self.contact_force_limit_n is not None and (len(self.contact_force_limit_n) != 3

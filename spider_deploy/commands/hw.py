@@ -65,6 +65,22 @@ def _add_preflight_args(p: argparse.ArgumentParser) -> None:
                    help="skip the model identity check (the episode's model sha256 vs the project's)")
 
 
+#: the pre-flight options' safe ranges: (option, attribute, low, high, low included, unit)
+_OPTION_RANGES = (("--speed", "speed", 0.0, 2.0, False, ""), ("--smoothing", "smoothing", 0.0, 0.5, True, " s"),
+                  ("--position-margin", "position_margin", 0.0, 0.5, True, " rad"),
+                  ("--hand-position-margin", "hand_position_margin", 0.0, 0.5, True, " rad"),
+                  ("--limit-fraction", "limit_fraction", 0.0, 1.0, False, ""))
+
+
+def _check_options(args: argparse.Namespace) -> None:
+    """The pre-flight options within their safe ranges, before any file is read: a negative
+    margin or a fraction above 1 would let real limit violations pass."""
+    for opt, attr, lo, hi, closed, unit in _OPTION_RANGES:
+        v = getattr(args, attr)
+        if not ((lo <= v if closed else lo < v) and v <= hi):
+            raise ConfigError(f"{opt} {v:g}: outside the safe range {'[' if closed else '('}{lo:g}, {hi:g}]{unit}")
+
+
 def _preflight_config(args: argparse.Namespace) -> Any:
     from hardware import PreflightConfig
 
@@ -134,6 +150,7 @@ def _guard_paths(args: argparse.Namespace, outputs: list[tuple[str, Any]] = (), 
     from spider_deploy.formats.execlog import parts_dir
     from spider_deploy.formats.sniff import file_kind, is_demo
 
+    _check_options(args)
     inputs = [check_input_file(args.episode, what="episode")]
     if getattr(args, "twin_calibration", None):
         inputs.append(check_input_file(args.twin_calibration, what="--twin-calibration"))
