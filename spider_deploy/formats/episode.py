@@ -37,7 +37,20 @@ key                      shape        meaning
                                       the robot to reach (its simulated motion): differs
                                       from ``q`` where a finger presses the object — the
                                       streamer's tracking monitor compares with it
+``content_sha256``       ()           sha256 of every other entry (:attr:`Episode.content_hash`,
+                                      independent of compression), written by
+                                      :func:`save_episode` and verified by :func:`load_episode`
 ======================== ============ =====================================================
+
+**Integrity.** :func:`load_episode` recomputes ``content_sha256`` from what it loaded and
+refuses a file whose content differs (a column swapped, a value or a name edited, a
+robot relabelled): the checksum is not a signature — whoever rewrites a field can
+rewrite it too — but no accident and no edit by a tool that does not know it passes.
+A file without ``content_sha256`` (written before the field existed) is refused by
+default, naming the field; ``load_episode(path, require_checksum=False)`` loads it (and
+:func:`save_episode` then writes it with its checksum). For a robot the project knows
+(:func:`spider_deploy.robots.spec.robot_names`), ``joint_names`` must be the spec's joint
+order exactly: columns are never matched to joints by a permutation.
 
 **Limits** (checked from the file's headers before any array is loaded, and on every
 :class:`Episode`; outside them is a :class:`FormatError` naming the field and the limit):
@@ -169,6 +182,7 @@ class Episode:
             raise FormatError(f"{w}: field 'dt' is {dt:g} s, outside the limits [{MIN_DT:g}, {MAX_DT:g}] s")
         dims = Dims()
         names = check_names(w, "joint_names", self.joint_names)
+        _check_joint_order(w, self.robot_name, names)
         dims.bind("n", len(names), "joint_names")
         tips = check_names(w, "tip_names", self.tip_names)
         dims.bind("n_tips", len(tips), "tip_names")
@@ -315,6 +329,30 @@ class Episode:
         )
 
 
+def _check_joint_order(where: str, robot_name: str, names: tuple[str, ...]) -> None:
+    """For a robot the project knows, ``names`` must be its spec's joint order exactly."""
+    try:
+        from spider_deploy.robots.spec import get_robot_spec, robot_names
+    except ImportError:  # pragma: no cover - the spec is part of the base
+        return
+    if robot_name not in robot_names():
+        return
+    spec = tuple(get_robot_spec(robot_name).joint_names)
+    if names != spec:
+        if sorted(names) == sorted(spec):
+            i = next(k for k, (a, b) in enumerate(zip(names, spec, strict=True)) if a != b)
+            raise FormatError(
+                f"{where}: field 'joint_names' is not the {robot_name} joint order: column {i} is {names[i]!r}, "
+                f"expected {spec[i]!r} (columns are never reordered by name)"
+            )
+        missing = [n for n in spec if n not in names]
+        extra = [n for n in names if n not in spec]
+        raise FormatError(
+            f"{where}: field 'joint_names' does not match robot {robot_name!r}: missing {missing[:4]}, "
+            f"unknown {extra[:4]} ({len(names)} names, the robot has {len(spec)})"
+        )
+
+
 def _entries(e: Episode) -> dict[str, object]:
     out: dict[str, object] = {
         "format": EPISODE_FORMAT,
@@ -348,14 +386,19 @@ def _entries(e: Episode) -> dict[str, object]:
 
 
 def save_episode(episode: Episode, path: PathLike) -> pathlib.Path:
-    """Write ``episode`` atomically (validated at construction). Returns the path."""
+    """Write ``episode`` atomically (validated at construction) with its ``content_sha256``.
+    Returns the path."""
     if not isinstance(episode, Episode):
         raise FormatError(f"save_episode: expected an Episode, got {type(episode).__name__}")
-    return write_npz_atomic(path, _entries(episode))
+    return write_npz_atomic(path, {**_entries(episode), "content_sha256": episode.content_hash})
 
 
-def load_episode(path: PathLike) -> Episode:
-    """Load and validate an episode file (unknown keys ignored)."""
+def load_episode(path: PathLike, *, require_checksum: bool = True) -> Episode:
+    """Load and validate an episode file (unknown keys ignored) and verify its checksum.
+
+    ``require_checksum``: refuse a file without ``content_sha256`` (written before the field
+    existed); False loads it unverified. A checksum that does not match is always refused.
+    """
     with NpzReader(path, caps=LIMITS) as r:
         w = r.where
         r.expect_format(EPISODE_FORMAT)
@@ -383,8 +426,21 @@ def load_episode(path: PathLike) -> Episode:
             fields["object_mesh_faces"] = r.raw("object_mesh_faces")
         if r.has("q_expected"):
             fields["q_expected"] = r.raw("q_expected")
+        stored = check_sha256(w, "content_sha256", r.string("content_sha256")) if r.has("content_sha256") else None
     try:
-        return Episode(**fields)
+        ep = Episode(**fields)
     except FormatError as err:
         raise FormatError(f"{w}: {err}") from err
+    if stored is None:
+        if require_checksum:
+            raise FormatError(
+                f"{w}: field 'content_sha256' is missing (a file written before episodes carried a checksum): "
+                "re-export it, or load it with load_episode(path, require_checksum=False) and save it again"
+            )
+    elif stored != ep.content_hash:
+        raise FormatError(
+            f"{w}: field 'content_sha256' {stored[:12]}… does not match the content ({ep.content_hash[:12]}…): "
+            "the file was changed after it was written (a field edited, a column swapped)"
+        )
+    return ep
 
