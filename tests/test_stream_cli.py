@@ -97,9 +97,11 @@ def test_bad_fault_spec_and_calibration_file(good, tmp_path, capsys):
 
 def test_play_asks_before_moving(good, monkeypatch, capsys):
     monkeypatch.setattr("builtins.input", lambda prompt="": "no")
+    monkeypatch.setattr("sys.stdin.isatty", lambda: True)  # a terminal that answers "no"
     called = []
     monkeypatch.setattr("hardware.session.play", lambda *a, **k: called.append(1))
-    assert main(["play", str(good), "--arm", "franka:172.16.0.2", "--hand", "can:socketcan:can0"]) == 2
+    assert main(["play", str(good), "--robot", "franka_allegro", "--arm", "franka:172.16.0.2",
+                 "--hand", "can:socketcan:can0"]) == 2
     out = capsys.readouterr()
     assert "pre-flight: OK" in out.out and "Type 'yes'" not in out.out and "nothing moved" in out.err
     assert not called
@@ -109,16 +111,17 @@ def test_play_yes_without_pylibfranka_fails_cleanly(good, monkeypatch, tmp_path,
     import sys
 
     monkeypatch.setitem(sys.modules, "pylibfranka", None)
-    rc = main(["play", str(good), "--arm", "franka:172.16.0.2", "--hand", "can:virtual:nohand", "--yes",
+    rc = main(["play", str(good), "--robot", "franka_allegro", "--arm", "franka:172.16.0.2", "--hand", "can:virtual:nohand", "--yes",
                "--log", str(tmp_path / "p.npz")])
     assert rc == 2
     assert "pylibfranka" in capsys.readouterr().err
 
 
 def test_play_argument_forms(good, capsys):
-    assert main(["play", str(good), "--arm", "ur5:1.2.3.4", "--hand", "can:socketcan:can0", "--yes"]) == 2
+    assert main(["play", str(good), "--robot", "franka_allegro", "--arm", "ur5:1.2.3.4", "--hand", "can:socketcan:can0", "--yes"]) == 2
     assert "franka:HOST" in capsys.readouterr().err
-    assert main(["play", str(good), "--arm", "franka:1.2.3.4", "--hand", "socketcan:can0", "--yes"]) == 2
+    assert main(["play", str(good), "--robot", "franka_allegro", "--arm", "franka:1.2.3.4", "--hand", "socketcan:can0",
+                 "--yes"]) == 2
     assert "can:INTERFACE:CHANNEL" in capsys.readouterr().err
 
 

@@ -138,10 +138,10 @@ def test_cli_recording_options(tmp_path):
     assert _rerun_target(a, a.log) == RecordingTarget(path=tmp_path / "l.rrd")
     a = _parse(add_dry_run_parser, ["dry-run", "ep.npz", "--log", "l.npz", "--report", "r.json", "--no-rrd"])
     assert _rerun_target(a, a.log) is None
-    a = _parse(add_play_parser, ["play", "ep.npz", "--arm", "franka:h", "--hand", "can:virtual:x", "--no-rrd",
+    a = _parse(add_play_parser, ["play", "ep.npz", "--robot", "franka_allegro", "--arm", "franka:h", "--hand", "can:virtual:x", "--no-rrd",
                                  "--rerun-connect", "127.0.0.1:9876"])
     assert _rerun_target(a, "x.npz") == RecordingTarget(path=None, connect="127.0.0.1:9876")
-    a = _parse(add_play_parser, ["play", "ep.npz", "--arm", "franka:h", "--hand", "can:virtual:x",
+    a = _parse(add_play_parser, ["play", "ep.npz", "--robot", "franka_allegro", "--arm", "franka:h", "--hand", "can:virtual:x",
                                  "--rrd", str(tmp_path / "p.rrd"), "--rerun-spawn"])
     assert _rerun_target(a, "x.npz") == RecordingTarget(path=tmp_path / "p.rrd", spawn=True)
     with pytest.raises(ConfigError, match="--log"):

@@ -120,7 +120,9 @@ def _run_preflight(episode: Any, args: argparse.Namespace) -> Any:
     from hardware import preflight
     from spider_deploy.robots.spec import get_robot_spec
 
-    robot = get_robot_spec(episode.robot_name)
+    # the robot named on the command line (play requires it), not the file's own claim: an
+    # episode for another robot is refused by the model-identity check
+    robot = get_robot_spec(getattr(args, "robot", None) or episode.robot_name)
     return preflight(episode, robot, config=_preflight_config(args))
 
 
@@ -183,6 +185,7 @@ def add_check_parser(subparsers: Any) -> argparse.ArgumentParser:
                               "lists every violation.")
     p.add_argument("episode", help="episode .npz")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--robot", default=None, help="the robot to check against (default: the one the episode names)")
     _add_preflight_args(p)
     return p
 
@@ -206,6 +209,8 @@ def add_dry_run_parser(subparsers: Any) -> argparse.ArgumentParser:
                               "the real Franka/Allegro drivers: homing, playback, controlled stop on faults.")
     p.add_argument("episode", help="episode .npz (or a demo .npz, retargeted first)")
     p.add_argument("--fps", type=float, help="frame rate of a SPIDER keypoints demo (that layout stores none)")
+    p.add_argument("--robot", default=None,
+                   help="the robot the episode must be for (default: the one the episode names)")
     p.add_argument("--log", required=True, help="execution log to write (.npz)")
     p.add_argument("--report", required=True, help="dry-run report to write (.json)")
     p.add_argument("--force", action="store_true",
@@ -331,9 +336,14 @@ def add_play_parser(subparsers: Any) -> argparse.ArgumentParser:
                               "playback at 1 kHz / 333 Hz and a controlled stop on any fault or Ctrl-C.")
     p.add_argument("episode", help="episode .npz (or a demo .npz, retargeted first)")
     p.add_argument("--fps", type=float, help="frame rate of a SPIDER keypoints demo (that layout stores none)")
+    p.add_argument("--robot", required=True,
+                   help="the robot being moved (e.g. franka_allegro for a Panda, fr3_allegro for an FR3): the "
+                   "episode must be for it; its limits are the ones checked, never the file's own claim")
     p.add_argument("--arm", required=True, metavar="franka:HOST", help="the Franka's FCI address")
     p.add_argument("--hand", required=True, metavar="can:INTERFACE:CHANNEL", help="the Allegro's CAN bus")
-    p.add_argument("--yes", action="store_true", help="do not ask before moving")
+    p.add_argument("--yes", action="store_true",
+                   help="do not ask before moving (without it the confirmation needs a terminal: piped input "
+                   "never confirms)")
     p.add_argument("--log", default=None, help="execution log (default: <episode>.execlog.npz)")
     p.add_argument("--report", default=None, help="run report (.json)")
     p.add_argument("--force", action="store_true",
@@ -358,9 +368,13 @@ def play_main(args: argparse.Namespace, input_fn: Any = None) -> int:
     print(report.to_text())
     if not report.ok:
         return EXIT_REFUSED
-    print(f"About to move the Franka at {host} and the Allegro on {iface}:{channel}: homing from the "
+    print(f"About to move the {args.robot} Franka at {host} and the Allegro on {iface}:{channel}: homing from the "
           f"measured pose to the episode's start, then {episode.duration / args.speed:.1f} s of playback.")
     if not args.yes:
+        if input_fn is None and not sys.stdin.isatty():  # `echo yes | play` never confirms
+            print("not confirmed: nothing moved (the confirmation needs a terminal, and stdin is not one; "
+                  "pass --yes to confirm without one)", file=sys.stderr)
+            return EXIT_REFUSED
         ask = input_fn if input_fn is not None else input
         try:
             answer = ask("Type 'yes' to move the robot: ")
