@@ -9,7 +9,9 @@ Three measurements (``python benchmarks/stream_tick.py [--seconds S] [--json OUT
    (``isolated_cpu``, which leaves out preemption by other processes).
    ``isolated_rerun`` / ``isolated_rerun_cpu``: the same with the live Rerun recording
    (:class:`~spider_deploy.viz.exec_log.ExecLogTee`: execution log + ``.rrd`` written by
-   a worker thread while the loop runs), with the recording's counters (dropped ticks).
+   a worker thread while the loop runs; in the dry-runs the log sink
+   :class:`~spider_deploy.viz.exec_log.LiveRecording`), with the recording's counters
+   (dropped ticks).
 2. ``lockstep``: a dry-run on the twin in lockstep (real Allegro driver on the virtual
    CAN bus + emulated firmware): per-tick compute with and without the hand driver's calls.
 3. ``realtime``: the same dry-run paced by the wall clock at 1 kHz: period jitter
@@ -180,8 +182,13 @@ def bench_twin(seconds: float, tmp: str, realtime: bool, rerun: bool = False, ro
     load = os.getloadavg()[0]
     ep = smooth_episode(robot, seconds)
     name = os.path.join(tmp, f"twin_{realtime}_{rerun}")
+    sink = None
+    if rerun:
+        from spider_deploy.viz.exec_log import LiveRecording
+
+        sink = LiveRecording(name + ".rrd")
     r = dry_run(ep, log_path=name + ".npz", realtime=realtime, config=StreamConfig(install_signal_handlers=False, pause_gc=pause_gc),
-                rerun=name + ".rrd" if rerun else None)
+                log_sink=sink)
     rep = r.report()
     keep = ("completed", "stop_reason", "ticks", "overruns", "missed_cycles", "limit_violations", "compute_us",
             "stream_compute_us", "hand_io_us", "period_jitter_us", "wall_s")

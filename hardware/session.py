@@ -10,12 +10,12 @@ and the log.
 Execution log: every tick goes to :class:`~spider_deploy.formats.execlog.ExecLogWriter`
 (commanded / measured arm and hand joints, twin object pose in a dry-run, compute time,
 overrun); phases, faults and the stop reason are events. The writer hands blocks to its
-I/O thread every 0.5 s and is always closed. :func:`dry_run` and :func:`play` can also
-record the run to Rerun while it goes on (``rerun=``: an ``.rrd`` file and/or a live
-viewer): an :class:`~spider_deploy.viz.exec_log.ExecLogTee` copies each tick into a ring
-buffer (a few µs on the control thread) and a worker thread writes batches, flushing the
-file every second; what the worker cannot keep up with is dropped from the recording and
-counted, never from the execution log.
+I/O thread every 0.5 s and is always closed. The caller may pass its own sink instead
+(``log_sink=``, a :class:`~hardware.stream_types.LogSinkFactory`): the commands pass
+:class:`spider_deploy.viz.exec_log.LiveRecording`, which also records the run to Rerun while
+it goes on (an ``.rrd`` file and/or a live viewer; off the control thread: what its worker
+cannot keep up with is dropped from the recording and counted, never from the execution
+log).
 """
 
 from __future__ import annotations
@@ -29,10 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from hardware.stream_types import ARM_DT, StreamConfig, StreamResult
+from hardware.stream_types import ARM_DT, ExecLogSink, LogSinkFactory, StreamConfig, StreamResult
 from hardware.streamer import Streamer
 from spider_deploy.errors import ConfigError, SafetyError
-from spider_deploy.formats.execlog import run_speed
 from spider_deploy.robots.spec import RobotSpec
 
 __all__ = [
@@ -40,6 +39,7 @@ __all__ = [
     "dry_run",
     "episode_object_mass",
     "episode_streamer_args",
+    "execlog_writer",
     "play",
     "preflight_config_for",
     "twin_allegro",
@@ -65,40 +65,24 @@ def _log_header(episode: Any, robot: RobotSpec, mode: str, config: StreamConfig,
     )
 
 
-def _open_log(log_path: str, header: Any, *, overwrite: bool, rerun: Any, rerun_options: dict[str, Any],
-              episode: Any = None) -> Any:
-    """The streamer's log: an :class:`~spider_deploy.formats.execlog.ExecLogWriter` at
-    ``log_path``; with ``rerun`` (a :class:`~spider_deploy.viz.rr_util.RecordingTarget`,
-    or an ``.rrd`` path) an :class:`~spider_deploy.viz.exec_log.ExecLogTee` that also
-    records the run to Rerun while it goes on (off the control thread). The recording is
-    opened first: when it cannot be opened, nothing else is."""
+def execlog_writer(path: str, header: Any, *, overwrite: bool, episode: Any = None, model: Any = None) -> Any:
+    """The default :class:`~hardware.stream_types.LogSinkFactory`: the execution log alone
+    (an :class:`~spider_deploy.formats.execlog.ExecLogWriter`)."""
     from spider_deploy.formats.execlog import ExecLogWriter
 
-    if rerun is None:
-        return ExecLogWriter(log_path, header, overwrite=overwrite)
-    from spider_deploy.viz.exec_log import ExecLogTee, ExecutionRerunLogger
-
-    names = tuple(header.arm_joint_names) + tuple(header.hand_joint_names)
-    rl = ExecutionRerunLogger(rerun, names, **rerun_options)
-    try:
-        if episode is not None:
-            rl.set_reference(np.asarray(episode.times), np.asarray(episode.object_pose),
-                             speed=run_speed(header))
-        writer = ExecLogWriter(log_path, header, overwrite=overwrite)
-    except BaseException:
-        rl.close()
-        raise
-    return ExecLogTee(writer, rl)
+    return ExecLogWriter(path, header, overwrite=overwrite)
 
 
-def _close_log(log: Any, exc: BaseException | None) -> dict[str, Any]:
-    """Close the streamer's log (``exc``: the exception that ended the run); the Rerun
-    logger's counters when the log was a tee ({} otherwise)."""
+def _close_log(log: ExecLogSink | None, exc: BaseException | None) -> dict[str, Any]:
+    """Close the streamer's log (``exc``: the exception that ended the run); the counters
+    of a sink that recorded the run elsewhere too (its ``rerun_stats``; {} otherwise)."""
     if log is None:
         return {}
     log.close(exc)
     st = getattr(log, "rerun_stats", None)
-    return dataclasses.asdict(st) if st is not None else {}
+    if st is None:
+        return {}
+    return dataclasses.asdict(st) if dataclasses.is_dataclass(st) else dict(st)
 
 
 class _FirmwareDevice:
@@ -240,9 +224,7 @@ def dry_run(
     overwrite_log: bool = True,
     check: bool = True,
     preflight_config: Any = None,
-    rerun: Any = None,
-    rerun_scene: bool = False,
-    rerun_options: dict[str, Any] | None = None,
+    log_sink: LogSinkFactory | None = None,
 ) -> DryRunResult:
     """Play ``episode`` on the twin through the real drivers (see the module docstring).
 
@@ -254,16 +236,12 @@ def dry_run(
     ``check``: run the pre-flight checks first (``preflight_config``, default the stream's
     settings) and raise :class:`~spider_deploy.errors.SafetyError` listing every violation.
 
-    ``rerun``: a :class:`~spider_deploy.viz.rr_util.RecordingTarget` (``.rrd`` file, live
-    viewer) or an ``.rrd`` path: the run is recorded to Rerun WHILE it goes on (needs
-    ``log_path``; :class:`~spider_deploy.viz.exec_log.ExecLogTee`): the control thread only
-    copies each tick into a ring buffer, a worker thread writes batches and flushes the
-    file every second, so a crash leaves a readable ``.rrd`` up to about then; ticks the
-    worker could not keep up with are dropped from the recording (never from the
-    execution log) and counted (``report()["rerun"]["dropped"]``). ``rerun_scene`` also
-    draws the twin (robot at the measured joints, object) in 3D, at 30 Hz;
-    ``rerun_options``: more :class:`~spider_deploy.viz.exec_log.ExecutionRerunLogger`
-    arguments.
+    ``log_sink``: opens the execution log at ``log_path`` (a
+    :class:`~hardware.stream_types.LogSinkFactory`, called with this episode and the twin's
+    model; default :func:`execlog_writer`, the log alone). The commands pass
+    :class:`spider_deploy.viz.exec_log.LiveRecording`: the run is recorded to Rerun WHILE it
+    goes on, and the recording's counters (``report()["rerun"]``: ticks pushed, logged,
+    dropped ...) and path (``report()["recording_path"]``) come back in the result.
     """
     from hardware.franka.driver import FrankaArm
     from hardware.safety import FaultInjector
@@ -273,8 +251,8 @@ def dry_run(
 
     robot = get_robot_spec(episode.robot_name)
     config = StreamConfig() if config is None else config
-    if rerun is not None and log_path is None:
-        raise ConfigError("dry_run: a Rerun recording (rerun=...) is made alongside the execution log: give log_path")
+    if log_sink is not None and log_path is None:
+        raise ConfigError("dry_run: a log sink (log_sink=...) writes the execution log: give log_path")
     if check:
         _require_preflight(episode, robot, config, preflight_config)
     if not realtime:  # nothing waits in lockstep: only a gross overrun is a fault
@@ -301,12 +279,8 @@ def dry_run(
         injector = FaultInjector(list(faults), twin=twin, server=server, firmware=firmware,
                                  push_body=robot.palm_site if robot.palm_site else None)
         if log_path is not None:
-            ro = dict(rerun_options or {})
-            if rerun_scene:
-                ro.setdefault("model", model)
-                ro.setdefault("object_body", "object")
-            log = _open_log(log_path, _log_header(episode, robot, "dry-run", config, True), overwrite=overwrite_log,
-                            rerun=rerun, rerun_options=ro, episode=episode)
+            log = (log_sink or execlog_writer)(log_path, _log_header(episode, robot, "dry-run", config, True),
+                                               overwrite=overwrite_log, episode=episode, model=model)
         with FrankaArm(server) as arm:
             streamer = Streamer(robot, arm=arm, hand=hand, config=config, log=log, observer=twin.object_pose,
                                 estop=injector.estop, hooks=[injector] if faults else [],
@@ -338,14 +312,7 @@ def dry_run(
     srv = {"cycles": server.cycles, "missed_cycles": server.missed_total, "errors": server.errors.active(),
            "error_detail": getattr(server, "error_detail", ""), "realtime_slip_s": server.realtime_lag_s}
     return DryRunResult(res, err, [float(x) for x in obj], srv, hand_stats, realtime, time.perf_counter() - t_wall,
-                        rerun=rerun_stats, recording_path=_recording_path(rerun))
-
-
-def _recording_path(rerun: Any) -> str | None:
-    if rerun is None:
-        return None
-    p = getattr(rerun, "path", rerun)
-    return None if p is None else str(p)
+                        rerun=rerun_stats, recording_path=getattr(log_sink, "recording_path", None))
 
 
 def play(
@@ -360,8 +327,7 @@ def play(
     arm_config: Any = None,
     hand_config: Any = None,
     preflight_config: Any = None,
-    rerun: Any = None,
-    rerun_options: dict[str, Any] | None = None,
+    log_sink: LogSinkFactory | None = None,
 ) -> StreamResult:
     """Stream ``episode`` to the real robot: Franka at ``host`` (pylibfranka), Allegro on
     ``can_interface:can_channel``. The pre-flight checks run first (``preflight_config``,
@@ -369,9 +335,10 @@ def play(
     Ask the operator before calling this (the CLI does).
 
     Both drivers are context managers: whatever happens, the arm's motion is stopped, the
-    hand gets zero torque and servo off, and the execution log is closed. ``rerun``: a
-    live Rerun recording of the run, as in :func:`dry_run` (needs ``log_path``); its
-    counters go to the result's ``rerun`` attribute.
+    hand gets zero torque and servo off, and the execution log is closed. ``log_sink``:
+    opens the execution log, as in :func:`dry_run` (called without an episode or a model:
+    the robot has no twin object); a live recording's counters go to the result's
+    ``rerun`` attribute.
     """
     from hardware.allegro.config import AllegroDriverConfig
     from hardware.allegro.driver import AllegroDriver
@@ -382,13 +349,13 @@ def play(
 
     robot = get_robot_spec(episode.robot_name)
     config = StreamConfig() if config is None else config
-    if rerun is not None and not log_path:
-        raise ConfigError("play: a Rerun recording (rerun=...) is made alongside the execution log: give log_path")
+    if log_sink is not None and not log_path:
+        raise ConfigError("play: a log sink (log_sink=...) writes the execution log: give log_path")
     _require_preflight(episode, robot, config, preflight_config)
     hcfg = hand_config or AllegroDriverConfig(interface=can_interface, channel=can_channel)
     backend = LibfrankaRobot(host, realtime=realtime_config)
-    log = _open_log(log_path, _log_header(episode, robot, "play", config, False), overwrite=False,
-                    rerun=rerun, rerun_options=dict(rerun_options or {}), episode=None) if log_path else None
+    log = (log_sink or execlog_writer)(log_path, _log_header(episode, robot, "play", config, False),
+                                       overwrite=False) if log_path else None
     exc: BaseException | None = None
     res: StreamResult | None = None
     try:

@@ -1,22 +1,30 @@
-"""The streamer's settings and result, and the port it drives the hand through.
+"""The streamer's settings and result, and the ports it talks through.
 
 :class:`StreamConfig` (frozen: fractions of the robot's limits, times [s], angles [rad]),
 :class:`StreamResult` (what one run did, with its timing statistics: :func:`stats_us`,
-:func:`jitter_us`), :class:`HandPort` (what the :class:`~hardware.streamer.Streamer`
-calls on the hand driver); :data:`ARM_DT`, the tick.
+:func:`jitter_us`), :data:`ARM_DT` (the tick); the ports: :class:`HandPort` (what the
+:class:`~hardware.streamer.Streamer` calls on the hand driver), :class:`ExecLogSink` (where
+it writes the run) and :class:`LogSinkFactory` (how :func:`~hardware.session.dry_run` and
+:func:`~hardware.session.play` open that sink: the execution log by default; the commands
+pass one that also records the run live to Rerun, so that nothing in ``hardware`` imports
+the views).
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
 
 from spider_deploy.errors import ConfigError
 
-__all__ = ["ARM_DT", "HandPort", "StreamConfig", "StreamResult", "jitter_us", "stats_us"]
+if TYPE_CHECKING:
+    from spider_deploy.formats.execlog import ExecLogHeader
+
+__all__ = ["ARM_DT", "ExecLogSink", "HandPort", "LogSinkFactory", "StreamConfig", "StreamResult", "jitter_us",
+           "stats_us"]
 
 ARM_DT = 0.001  # [s] Franka cycle: the streamer's tick
 
@@ -108,6 +116,41 @@ class HandPort(Protocol):
 
     def release(self) -> None: ...
 
+
+
+class ExecLogSink(Protocol):
+    """Where the streamer writes a run: an
+    :class:`~spider_deploy.formats.execlog.ExecLogWriter`, or a sink around one that also
+    sends the run elsewhere (the commands' live Rerun recording). ``append`` is called on
+    the control thread every tick and must not block; ``close`` once, by the session, with
+    the exception that ended the run (or None).
+
+    A sink that records the run elsewhere too may carry ``rerun_stats`` once closed (a
+    dataclass or dict of counters: ticks pushed, logged, dropped ...); the session reports
+    it as the run's ``rerun`` counters.
+    """
+
+    def append(self, t: float, arm_q_cmd: np.ndarray, arm_q_meas: np.ndarray, hand_q_cmd: np.ndarray,
+               hand_q_meas: np.ndarray, *, compute_s: float = 0.0, overrun: bool = False,
+               object_pose_twin: np.ndarray | None = None) -> None: ...
+
+    def event(self, t: float, level: str, source: str, text: str) -> None: ...
+
+    def close(self, exc: BaseException | None = None) -> None: ...
+
+
+class LogSinkFactory(Protocol):
+    """Opens the execution log of one run at ``path`` [.npz] with ``header``; called once
+    per run, after the pre-flight checks passed and before anything moves.
+
+    ``episode``: the episode whose object track a recording may compare the twin's object
+    with (a dry-run; None on the robot); ``model``: the twin's ``MjModel`` (a dry-run; None
+    on the robot). A factory whose sinks record elsewhere too may name where:
+    ``recording_path`` (str or None), reported as the run's ``recording_path``.
+    """
+
+    def __call__(self, path: str, header: ExecLogHeader, *, overwrite: bool, episode: Any = None,
+                 model: Any = None) -> ExecLogSink: ...
 
 def stats_us(xs: list[float]) -> dict[str, float]:
     """p50, p99, max and mean of times ``xs`` [s], in µs ({} for none)."""

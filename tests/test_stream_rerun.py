@@ -21,6 +21,7 @@ from spider_deploy.commands.hw import add_dry_run_parser, add_play_parser, dry_r
 from spider_deploy.errors import ConfigError
 from spider_deploy.formats.episode import save_episode
 from spider_deploy.formats.execlog import load_execlog
+from spider_deploy.viz.exec_log import LiveRecording
 from spider_deploy.viz.rr_util import RecordingTarget
 from spider_deploy.viz.rrd_read import read_column, read_rrd
 
@@ -41,7 +42,7 @@ def _ep_time(rrd, entity=JOINT, component="Scalars:scalars"):
 def test_fault_dry_run_rrd_holds_the_fault_and_every_tick_up_to_it(episode, tmp_path):
     log, rrd = tmp_path / "f.npz", tmp_path / "f.rrd"
     res = dry_run(episode, log_path=str(log), config=CFG, faults=[FaultSpec("estop", 0.2)],
-                  start_arm_q=np.asarray(episode.q[0, :7]), settle_s=0.05, rerun=rrd)
+                  start_arm_q=np.asarray(episode.q[0, :7]), settle_s=0.05, log_sink=LiveRecording(rrd))
     rep = res.report()
     assert rep["stop_reason"] == "estop" and rep["recording_path"] == str(rrd)
     L = load_execlog(log)
@@ -77,7 +78,8 @@ def test_crash_mid_run_leaves_a_readable_rrd_and_a_complete_log(episode, tmp_pat
     log, rrd = tmp_path / "c.npz", tmp_path / "c.rrd"
     with pytest.raises(RuntimeError, match="driver exploded"):
         dry_run(episode, log_path=str(log), config=CFG, faults=[FaultSpec("estop", 5.0)],
-                start_arm_q=np.asarray(episode.q[0, :7]), settle_s=0.05, rerun=RecordingTarget(path=rrd))
+                start_arm_q=np.asarray(episode.q[0, :7]), settle_s=0.05,
+                log_sink=LiveRecording(RecordingTarget(path=rrd)))
     L = load_execlog(log)
     assert L.complete and any("driver exploded" in e[3] for e in L.events)
     t, _ = _ep_time(rrd)
@@ -197,7 +199,7 @@ def test_play_records_live_to_rerun(episode, tmp_path, monkeypatch):
     log, rrd = tmp_path / "p.npz", tmp_path / "p.rrd"
     try:
         res = play(episode, host="twin", can_interface="virtual", can_channel="x", log_path=str(log), config=CFG,
-                   rerun=RecordingTarget(path=rrd))
+                   log_sink=LiveRecording(RecordingTarget(path=rrd)))
     finally:
         close_hand()
     assert res.completed and res.limit_violations == 0

@@ -4,7 +4,7 @@
   exit 0 when they pass, 2 with every violation listed when not.
 * ``dry-run EPISODE --log LOG --report REPORT.json [--realtime] [--fault SPEC]``: the
   pre-flight report, then the episode on the MuJoCo twin through the real drivers
-  (:func:`hardware.stream.dry_run`); the report JSON holds ``completed``, ``stop_reason``,
+  (:func:`hardware.dry_run`); the report JSON holds ``completed``, ``stop_reason``,
   ``arm_track_err_max_rad``, ``hand_track_err_max_rad``, ``object_pos_err_final_m``,
   ``limit_violations``, ``faults``, ``ticks``, ``overruns``, ``log_path`` and more.
   Exit 0 when completed, 1 after a controlled stop, 2 when refused.
@@ -16,9 +16,10 @@
 first (the ``retarget`` command's options), the episode saved beside it
 (``<demo>.episode.npz``), and the run goes on with it.
 
-Both record the run to Rerun WHILE it goes on (:class:`spider_deploy.viz.exec_log.ExecLogTee`,
-off the control thread): by default to ``<log>.rrd`` (``--rrd FILE``, ``--no-rrd``), and
-to a live viewer with ``--rerun-connect HOST:PORT`` or ``--rerun-spawn``.
+Both record the run to Rerun WHILE it goes on (the log sink they pass down,
+:class:`spider_deploy.viz.exec_log.LiveRecording`, off the control thread): by default to
+``<log>.rrd`` (``--rrd FILE``, ``--no-rrd``), and to a live viewer with
+``--rerun-connect HOST:PORT`` or ``--rerun-spawn``.
 """
 
 from __future__ import annotations
@@ -253,6 +254,17 @@ def _rerun_target(args: argparse.Namespace, log_path: str | None) -> Any:
     return RecordingTarget(path=path, connect=args.rerun_connect, spawn=bool(args.rerun_spawn))
 
 
+def _log_sink(args: argparse.Namespace, log_path: str | None) -> Any:
+    """The run's log sink (:class:`hardware.LogSinkFactory`): the execution log with the Rerun
+    recording the options ask for, written while the run goes on; None: the log alone."""
+    target = _rerun_target(args, log_path)
+    if target is None:
+        return None
+    from spider_deploy.viz.exec_log import LiveRecording
+
+    return LiveRecording(target, scene=bool(getattr(args, "rerun_scene", False)))
+
+
 def _execution_views(args: argparse.Namespace, episode: Any, rep: dict) -> None:
     """The PNG figure of the execution log next to the report (the Rerun recording was
     written during the run)."""
@@ -286,7 +298,7 @@ def dry_run_main(args: argparse.Namespace) -> int:
         return EXIT_REFUSED
     res = dry_run(episode, log_path=args.log, realtime=args.realtime, config=_stream_config(args), overwrite_log=args.force,
                   faults=faults, dynamics=dynamics, preflight_config=_preflight_config(args),
-                  rerun=_rerun_target(args, args.log), rerun_scene=args.rerun_scene)
+                  log_sink=_log_sink(args, args.log))
     rep = res.report()
     rep["preflight"] = report.to_dict()
     rep["episode"] = str(args.episode)
@@ -383,15 +395,15 @@ def play_main(args: argparse.Namespace, input_fn: Any = None) -> int:
         if answer.strip() != "yes":
             print("not confirmed: nothing moved", file=sys.stderr)
             return EXIT_REFUSED
-    target = _rerun_target(args, log_path)
+    sink = _log_sink(args, log_path)
     t0 = time.time()
     res = play(episode, host=host, can_interface=iface, can_channel=channel, log_path=log_path,
                config=_stream_config(args), realtime_config=args.realtime_config,
-               preflight_config=_preflight_config(args), rerun=target)
+               preflight_config=_preflight_config(args), log_sink=sink)
     rep = res.to_dict()
     rep["preflight"] = report.to_dict()
     rep["wall_start"] = t0
-    rep["recording_path"] = str(target.path) if target is not None and target.path is not None else None
+    rep["recording_path"] = None if sink is None else sink.recording_path
     _write_json(args.report, rep)
     print(f"play: {res.stop_reason}, {res.ticks} ticks, limit violations {res.limit_violations}; log {log_path}")
     _print_rerun(rep)

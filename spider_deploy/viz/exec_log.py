@@ -58,7 +58,7 @@ from spider_deploy.viz.rr_util import (
 )
 from spider_deploy.viz.scene_log import SceneLogger, model_focus
 
-__all__ = ["LEVELS", "ExecLogTee", "ExecutionRerunLogger", "LoggerStats", "log_execlog"]
+__all__ = ["LEVELS", "ExecLogTee", "ExecutionRerunLogger", "LiveRecording", "LoggerStats", "log_execlog"]
 
 LEVELS = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR", "CRITICAL")
 _LEVEL_ALIASES = {"WARNING": "WARN", "FAULT": "CRITICAL", "FATAL": "CRITICAL"}
@@ -609,6 +609,49 @@ class ExecLogTee:
     def __exit__(self, exc_type, exc, tb) -> None:
         self.close(exc)
 
+
+class LiveRecording:
+    """A log sink factory for :func:`hardware.dry_run` / :func:`hardware.play`
+    (``log_sink=``): each run's execution log AND a live Rerun recording of it, an
+    :class:`ExecLogTee` over the :class:`~spider_deploy.formats.execlog.ExecLogWriter` and
+    an :class:`ExecutionRerunLogger` with the header's arm + hand joints.
+
+    Args:
+        target: ``.rrd`` path or :class:`RecordingTarget` (file and/or live viewer).
+        scene: also draw the twin (the robot at the measured joints, the object) in 3D, at
+            30 Hz, when the run has a twin model (a dry-run).
+        options: more :class:`ExecutionRerunLogger` arguments.
+
+    With an episode (a dry-run) the recording also holds the episode's object track, on the
+    playback's time line. The recording is opened first: when it cannot be opened, nothing
+    else is. :attr:`recording_path`: the ``.rrd`` file (None: a viewer only).
+    """
+
+    def __init__(self, target: RecordingTarget | str | Path, *, scene: bool = False, **options) -> None:
+        self.target, self.scene, self.options = target, scene, options
+
+    @property
+    def recording_path(self) -> str | None:
+        p = getattr(self.target, "path", self.target)
+        return None if p is None else str(p)
+
+    def __call__(self, path, header, *, overwrite: bool, episode=None, model=None) -> ExecLogTee:
+        from spider_deploy.formats.execlog import ExecLogWriter
+
+        names = tuple(header.arm_joint_names) + tuple(header.hand_joint_names)
+        opts = dict(self.options)
+        if self.scene and model is not None:
+            opts.setdefault("model", model)
+            opts.setdefault("object_body", "object")
+        rl = ExecutionRerunLogger(self.target, names, **opts)
+        try:
+            if episode is not None:
+                rl.set_reference(np.asarray(episode.times), np.asarray(episode.object_pose), speed=run_speed(header))
+            writer = ExecLogWriter(path, header, overwrite=overwrite)
+        except BaseException:
+            rl.close()
+            raise
+        return ExecLogTee(writer, rl)
 
 def log_execlog(rec: rr.RecordingStream, log, *, model=None, object_body: str | None = None,
                 episode=None) -> int:
