@@ -8,7 +8,7 @@ import pytest
 
 from spider_deploy.cli import _COMMANDS, build_parser, main
 
-BUILT = {"demo", "retarget", "check", "dry-run", "play", "hand", "view", "batch"}
+BUILT = {"demo", "retarget", "check", "dry-run", "play", "hand", "view", "batch", "calibrate"}
 
 
 @pytest.mark.parametrize("name", [c.name for c in _COMMANDS])
@@ -20,9 +20,14 @@ def test_every_command_has_help(name, capsys):
     assert out.startswith("usage: spider-deploy " + name)
 
 
-def test_unbuilt_command_says_so_and_exits_2(capsys):
-    # calibration has no implementation yet: it must refuse, not pretend
-    assert main(["calibrate"]) == 2
+def test_unbuilt_command_says_so_and_exits_2(capsys, monkeypatch):
+    # a command whose module does not exist yet must refuse, not pretend
+    import spider_deploy.cli as cli
+
+    later = cli._Command("later", "a command not built yet", "spider_deploy.commands.not_there", "add_later_parser",
+                         "later_main", "issue 99")
+    monkeypatch.setattr(cli, "_COMMANDS", cli._COMMANDS + (later,))
+    assert main(["later"]) == 2
     err = capsys.readouterr().err
     assert "not built yet" in err and "nothing was done" in err
 

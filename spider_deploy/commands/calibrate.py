@@ -1,0 +1,168 @@
+"""``spider-deploy calibrate ...``: measurements → calibration files (parse, call, print).
+
+* ``calibrate table --points POINTS.json -o calib.json``: the table frame from marks whose
+  base coordinates were measured; ``--interactive --marks MARKS.json --arm twin|franka:HOST``
+  measures them with the arm (jog or hand-guide to each mark, ``record``).
+* ``calibrate show calib.json``: the file's sections, residuals and ages.
+
+An output that exists and is a calibration of the same robot keeps its other sections
+(the table section is replaced); one of another robot is refused. Exit 0 on success, 2
+when refused (degenerate marks, bad files), as every command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+from typing import Any
+
+from spider_deploy.errors import ConfigError
+
+__all__ = ["add_calibrate_parser", "calibrate_main"]
+
+EXIT_OK = 0
+
+
+def add_calibrate_parser(subparsers: Any) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("calibrate", help="fit the twin / world frame to what the robot did",
+                              description="Calibration: the table frame, the hand's joint offsets and mount, "
+                              "and the twin's dynamics, written to versioned, validated files.")
+    sub = p.add_subparsers(dest="calibrate_command", metavar="WHAT", required=True)
+
+    t = sub.add_parser("table", help="table / object frame from N >= 3 marks",
+                       description="Register the table frame in the robot base frame from marks (least squares, "
+                       "residual per mark; degenerate sets refused).")
+    t.add_argument("--points", metavar="POINTS.json",
+                   help='marks with both coordinates: {"points": [{"name", "table_xyz", "base_xyz"}, ...]} [m]')
+    t.add_argument("--interactive", action="store_true",
+                   help="measure the marks with the arm (jog or hand-guide to each, then 'record')")
+    t.add_argument("--marks", metavar="MARKS.json", help="interactive: the marks to measure (name, table_xyz)")
+    t.add_argument("--arm", default="twin", metavar="twin|franka:HOST", help="interactive: the arm (default twin)")
+    t.add_argument("--hand", default=None, metavar="can:IFACE:CHANNEL",
+                   help="interactive on the robot: the Allegro (read for a fingertip tool)")
+    t.add_argument("--tool", default="flange", help="what touches the marks: flange or a fingertip site "
+                   "(index_tip, ...; its pad touches from above) (default flange)")
+    t.add_argument("--save-points", metavar="FILE", help="interactive: also write the measured POINTS.json")
+    t.add_argument("--robot", default="franka_allegro", help="the robot (default franka_allegro)")
+    t.add_argument("--max-residual-mm", type=float, default=3.0,
+                   help="refuse a mark this far off the fitted frame (default 3 mm)")
+    t.add_argument("-o", "--output", required=True, metavar="calib.json", help="calibration file to write")
+    t.set_defaults(_calibrate_main=table_main)
+
+    s = sub.add_parser("show", help="print a calibration file's sections, residuals and ages")
+    s.add_argument("file")
+    s.set_defaults(_calibrate_main=show_main)
+    return p
+
+
+def calibrate_main(args: argparse.Namespace) -> int:
+    return int(args._calibrate_main(args))
+
+
+def _read_json(path: str, what: str) -> Any:
+    from spider_deploy.files import read_json_file
+
+    return read_json_file(path, what=what)
+
+
+def _existing(path: str, robot: str) -> Any:
+    """The calibration at ``path`` to update (same robot), or a new one."""
+    from spider_deploy.formats.calibration import Calibration, load_calibration
+
+    p = pathlib.Path(path)
+    if not p.exists():
+        return Calibration(robot_name=robot)
+    cal = load_calibration(p)
+    if cal.robot_name != robot:
+        raise ConfigError(f"{p} is a calibration of {cal.robot_name}, not {robot}: write another file")
+    return cal
+
+
+def table_main(args: argparse.Namespace) -> int:
+    from calibration.frames import TableFitConfig, marks_from_dict
+    from calibration.table import register_table
+    from spider_deploy.formats.calibration import describe_calibration, save_calibration
+
+    cfg = TableFitConfig(max_residual_m=args.max_residual_mm * 1e-3)
+    if args.interactive == bool(args.points):
+        raise ConfigError("calibrate table: give --points POINTS.json, or --interactive --marks MARKS.json")
+    cal = _existing(args.output, args.robot)
+    if args.points:
+        marks = marks_from_dict(_read_json(args.points, "points file"), where=args.points)
+    else:
+        if not args.marks:
+            raise ConfigError("calibrate table --interactive needs --marks MARKS.json (names and table_xyz)")
+        todo = marks_from_dict(_read_json(args.marks, "marks file"), where=args.marks, need_base=False)
+        marks = _interactive_marks(args, todo, cfg)
+        if args.save_points:
+            from spider_deploy.files import write_json_atomic
+
+            write_json_atomic(args.save_points, {"points": [
+                {"name": m.name, "table_xyz": list(m.table_xyz), "base_xyz": list(m.base_xyz)} for m in marks]})
+    fit, section = register_table(marks, tool=args.tool, config=cfg)
+    cal = cal.with_section(table=section)
+    save_calibration(cal, args.output)
+    for n, r in zip(fit.names, fit.residuals_m, strict=True):
+        print(f"  {n:<12} residual {r * 1e3:7.3f} mm")
+    print("\n".join(describe_calibration(cal)))
+    print(f"wrote {args.output}")
+    return EXIT_OK
+
+
+def _interactive_marks(args: argparse.Namespace, todo: list, cfg: Any) -> list:
+    from calibration.probe import ArmProbe, ToolKinematics, tool_for
+    from calibration.table import record_marks
+    from spider_deploy.robots import get_robot_spec
+
+    robot = get_robot_spec(args.robot)
+    tool = tool_for(robot, args.tool)
+    read_line = getattr(args, "_read_line", None) or input
+    if args.arm == "twin":
+        from calibration.rig import POINTING_HAND_Q, TwinRig
+
+        with TwinRig(robot.name, hand_q=None if args.tool == "flange" else POINTING_HAND_Q) as rig:
+            rig.hold(0.2)
+            kin = ToolKinematics(robot, tool, hand_q=rig.hand_q)
+            probe = ArmProbe(rig.arm, kin, on_cycle=rig.spin)
+            return record_marks(probe, todo, read_line, print, config=cfg)
+    kind, _, host = args.arm.partition(":")
+    if kind != "franka" or not host:
+        raise ConfigError(f"--arm {args.arm!r}: expected 'twin' or franka:HOST")
+    from hardware.franka.driver import FrankaArm
+    from hardware.franka.libfranka_backend import LibfrankaRobot
+
+    hand = None
+    if args.tool != "flange":
+        if not args.hand:
+            raise ConfigError(f"--tool {args.tool} on the robot needs --hand can:IFACE:CHANNEL (the fingertip "
+                              "depends on the hand's joints)")
+        from hardware.allegro.config import AllegroDriverConfig, parse_can_arg
+        from hardware.allegro.driver import AllegroDriver
+        from spider_deploy.clock import WallClock
+
+        kind_h, _, rest = args.hand.partition(":")
+        if kind_h != "can":
+            raise ConfigError(f"--hand {args.hand!r}: expected can:IFACE:CHANNEL")
+        iface, channel = parse_can_arg(rest)
+        hand = AllegroDriver(AllegroDriverConfig(interface=iface, channel=channel), WallClock())
+    try:
+        if hand is not None:
+            hand.open()
+            hand.start_thread()
+            hand.hold()
+        with FrankaArm(LibfrankaRobot(host)) as arm:
+            kin = ToolKinematics(robot, tool, hand_q=(lambda: hand.state().q) if hand is not None else None)
+            return record_marks(ArmProbe(arm, kin), todo, read_line, print, config=cfg)
+    finally:
+        if hand is not None:
+            hand.close(raise_fault=False)
+
+
+def show_main(args: argparse.Namespace) -> int:
+    from spider_deploy.formats.calibration import describe_calibration, load_calibration
+
+    cal = load_calibration(args.file)
+    print("\n".join(describe_calibration(cal)))
+    sys.stdout.flush()
+    return EXIT_OK
