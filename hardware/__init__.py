@@ -4,9 +4,16 @@ The face the commands call (names load lazily, so ``import hardware`` stays chea
 driver subpackages load without the streamer):
 
 * :func:`preflight` + :class:`PreflightConfig` -- every limit checked before anything moves;
+  :func:`preflight_config_for` -- the checks that match a stream's settings;
 * :func:`dry_run` -- the episode on the MuJoCo twin through the real drivers;
 * :func:`play` -- the episode on the real Franka + Allegro;
-* :class:`StreamConfig`, :func:`parse_fault_spec` -- the streamer's settings, injected faults.
+* :class:`StreamConfig`, :func:`parse_fault_spec` -- the streamer's settings, injected faults;
+* :class:`LogSinkFactory`, :class:`ExecLogSink` -- how a caller gives the run its own
+  execution log sink (the commands: one that records to Rerun while the run goes on).
+
+Modules: ``safety`` (pre-flight, faults), ``session`` (dry-run, play), ``streamer`` (the
+1 kHz loop), ``filters`` (ruckig), ``stream_types`` (settings, result, ports), ``allegro/``,
+``franka/``, ``twin/``.
 """
 
 from __future__ import annotations
@@ -16,8 +23,8 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from hardware.safety import PreflightConfig, PreflightReport, parse_fault_spec, preflight
-    from hardware.session import DryRunResult, dry_run, play
-    from hardware.stream_types import StreamConfig, StreamResult
+    from hardware.session import DryRunResult, dry_run, play, preflight_config_for
+    from hardware.stream_types import ExecLogSink, LogSinkFactory, StreamConfig, StreamResult
 
 _FACE = {
     "PreflightConfig": "hardware.safety",
@@ -25,14 +32,19 @@ _FACE = {
     "parse_fault_spec": "hardware.safety",
     "preflight": "hardware.safety",
     "DryRunResult": "hardware.session",
-    "StreamConfig": "hardware.stream_types",
-    "StreamResult": "hardware.stream_types",
     "dry_run": "hardware.session",
     "play": "hardware.session",
+    "preflight_config_for": "hardware.session",
+    "ExecLogSink": "hardware.stream_types",
+    "LogSinkFactory": "hardware.stream_types",
+    "StreamConfig": "hardware.stream_types",
+    "StreamResult": "hardware.stream_types",
 }
 
 __all__ = [
     "DryRunResult",
+    "ExecLogSink",
+    "LogSinkFactory",
     "PreflightConfig",
     "PreflightReport",
     "StreamConfig",
@@ -41,6 +53,7 @@ __all__ = [
     "parse_fault_spec",
     "play",
     "preflight",
+    "preflight_config_for",
 ]
 
 

@@ -155,12 +155,17 @@ class Violation:
 
 @dataclass
 class PreflightReport:
-    """Result of :func:`preflight`: ``ok`` when no check failed."""
+    """Result of :func:`preflight`: ``ok`` when no check failed. ``episode_hash`` (the
+    checked episode's :attr:`~spider_deploy.formats.episode.Episode.content_hash`) and
+    ``config`` say what it is a report of: the streamer moves an episode only with a passing
+    report of that episode for its own settings."""
 
     ok: bool
     violations: list[Violation]
     checks: list[str]
     summary: dict[str, Any] = field(default_factory=dict)
+    episode_hash: str = ""
+    config: PreflightConfig | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {"ok": self.ok, "checks": list(self.checks), "summary": dict(self.summary),
@@ -234,6 +239,8 @@ def preflight(
         the report (never raises for a violation).
     """
     cfg = config
+    # what the report is of (an episode without a hash lets nothing move: it matches none)
+    of = {"episode_hash": getattr(episode, "content_hash", ""), "config": cfg}
     V: list[Violation] = []
     checks: list[str] = []
     names = list(episode.joint_names)
@@ -261,7 +268,7 @@ def preflight(
     if missing:
         V.append(Violation("model_identity", "joint_names", None, None, "", None,
                            detail=f"episode lacks joint(s) {missing}"))
-        return PreflightReport(False, V, checks, summary)
+        return PreflightReport(False, V, checks, summary, **of)
     idx = np.array([names.index(n) for n in robot.joint_names])
     q = q[:, idx]
     jn = robot.joint_names
@@ -277,7 +284,7 @@ def preflight(
             V.append(Violation("nonfinite", f"{fname} {subj}", None, None, "", float(times[k]),
                                count=int(bad.sum()), detail=f"{int(bad.sum())} non-finite value(s), first at t={times[k]:.3f} s"))
     if any(v.check == "nonfinite" for v in V):
-        return PreflightReport(False, V, checks, summary)
+        return PreflightReport(False, V, checks, summary, **of)
 
     # positions with margin
     checks.append("position")
@@ -337,7 +344,7 @@ def preflight(
         checks.append("contact_load")
         V += _contact_load(episode, times, cfg)
     summary["violations"] = len(V)
-    return PreflightReport(not V, V, checks, summary)
+    return PreflightReport(not V, V, checks, summary, **of)
 
 
 def _contact_load(episode: Any, times: np.ndarray, cfg: PreflightConfig) -> list[Violation]:

@@ -25,7 +25,7 @@ import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -34,7 +34,11 @@ from hardware.streamer import Streamer
 from spider_deploy.errors import ConfigError, SafetyError
 from spider_deploy.robots.spec import RobotSpec
 
+if TYPE_CHECKING:
+    from hardware.safety import PreflightConfig, PreflightReport
+
 __all__ = [
+    "STREAM_PREFLIGHT_FIELDS",
     "DryRunResult",
     "dry_run",
     "episode_object_mass",
@@ -134,23 +138,61 @@ def twin_allegro(twin: Any, *, driver_config: Any = None) -> tuple[Any, Any, Cal
     return driver, firmware, close
 
 
-def preflight_config_for(config: StreamConfig, **overrides: Any) -> Any:
-    """The pre-flight settings that match a stream's (speed, smoothing, limit fraction)."""
+#: the pre-flight settings that a stream's settings fix (:func:`preflight_config_for`)
+STREAM_PREFLIGHT_FIELDS = ("speed", "smoothing_s", "limit_fraction", "hand_period_s")
+
+
+def preflight_config_for(config: StreamConfig, **overrides: Any) -> PreflightConfig:
+    """The pre-flight settings that check an episode for a stream with ``config`` (the one
+    place they are mapped): its speed, smoothing, limit fraction and hand period
+    (:data:`STREAM_PREFLIGHT_FIELDS`); ``overrides``: the checks' own settings (margins,
+    tolerances, ``check_model_identity`` ...), never those four."""
     from hardware.safety import PreflightConfig
 
-    kw = dict(speed=config.speed, smoothing_s=config.smoothing_s, limit_fraction=config.limit_fraction,
-              hand_period_s=ARM_DT * config.hand_period_ticks)
-    kw.update(overrides)
-    return PreflightConfig(**kw)
+    fixed = sorted(set(overrides) & set(STREAM_PREFLIGHT_FIELDS))
+    if fixed:
+        raise ConfigError(f"preflight_config_for: {fixed} follow the stream's settings (StreamConfig), "
+                          "they cannot be overridden")
+    return PreflightConfig(speed=config.speed, smoothing_s=config.smoothing_s, limit_fraction=config.limit_fraction,
+                           hand_period_s=ARM_DT * config.hand_period_ticks, **overrides)
 
 
-def _require_preflight(episode: Any, robot: RobotSpec, config: StreamConfig, preflight_config: Any) -> Any:
+def _require_preflight(episode: Any, robot: RobotSpec, config: StreamConfig, preflight_config: Any,
+                       report: PreflightReport | None) -> PreflightReport:
+    """The passing pre-flight report that lets ``episode`` move on ``robot`` with the stream
+    settings ``config``: ``report`` when given (the checks the caller ran and showed), else
+    the checks run now with ``preflight_config`` (default :func:`preflight_config_for`).
+
+    Raises :class:`~spider_deploy.errors.SafetyError` (nothing has moved) when the checks
+    fail, when ``report`` is of another episode or robot, or when the checks are (or were)
+    of other stream settings than ``config``'s."""
     from hardware.safety import preflight
 
-    rep = preflight(episode, robot, config=preflight_config or preflight_config_for(config))
-    if not rep.ok:
-        raise SafetyError("the episode fails its pre-flight checks; nothing moved.\n" + rep.to_text())
-    return rep
+    want = preflight_config_for(config)
+    if report is not None:
+        why = []
+        if report.episode_hash != episode.content_hash:
+            why.append(f"it is of episode {report.episode_hash[:12] or '(none)'}…, not of this one "
+                       f"({episode.content_hash[:12]}…)")
+        if report.summary.get("robot") != robot.name:
+            why.append(f"it is for robot {report.summary.get('robot')!r}, not {robot.name!r}")
+        if report.config is None:
+            why.append("it does not say its settings")
+        elif preflight_config is not None and report.config != preflight_config:
+            why.append("its settings are not preflight_config")
+        if why:
+            raise SafetyError("the pre-flight report given is not this run's: " + "; ".join(why) + "; nothing moved")
+    cfg = report.config if report is not None else (preflight_config or want)
+    other = [f"{f} {getattr(cfg, f)} (the stream's: {getattr(want, f)})" for f in STREAM_PREFLIGHT_FIELDS
+             if getattr(cfg, f) != getattr(want, f)]
+    if other:
+        raise SafetyError("the pre-flight checks are of other stream settings than the run's: " + ", ".join(other)
+                          + "; nothing moved")
+    if report is None:
+        report = preflight(episode, robot, config=cfg)
+    if not report.ok:
+        raise SafetyError("the episode fails its pre-flight checks; nothing moved.\n" + report.to_text())
+    return report
 
 
 def episode_object_mass(episode: Any) -> float | None:
@@ -223,7 +265,8 @@ def dry_run(
     settle_s: float = 0.3,
     overwrite_log: bool = True,
     check: bool = True,
-    preflight_config: Any = None,
+    preflight_config: PreflightConfig | None = None,
+    preflight_report: PreflightReport | None = None,
     log_sink: LogSinkFactory | None = None,
 ) -> DryRunResult:
     """Play ``episode`` on the twin through the real drivers (see the module docstring).
@@ -233,8 +276,11 @@ def dry_run(
     streamer then homes and plays. ``faults``: :class:`hardware.safety.FaultSpec` list.
     ``hand_factory(twin) -> (hand_port, firmware_or_None, close)`` replaces the emulated
     Allegro (tests). ``model``: the scene (default :func:`hardware.twin.twin.build_twin_model`).
-    ``check``: run the pre-flight checks first (``preflight_config``, default the stream's
-    settings) and raise :class:`~spider_deploy.errors.SafetyError` listing every violation.
+    ``check``: nothing moves without a passing pre-flight report of this episode for these
+    stream settings: ``preflight_report`` (the checks the caller already ran, e.g. to show
+    them: they are not run twice), else the checks run first (``preflight_config``, default
+    :func:`preflight_config_for`); a failing or foreign report raises
+    :class:`~spider_deploy.errors.SafetyError` (listing every violation).
 
     ``log_sink``: opens the execution log at ``log_path`` (a
     :class:`~hardware.stream_types.LogSinkFactory`, called with this episode and the twin's
@@ -254,7 +300,7 @@ def dry_run(
     if log_sink is not None and log_path is None:
         raise ConfigError("dry_run: a log sink (log_sink=...) writes the execution log: give log_path")
     if check:
-        _require_preflight(episode, robot, config, preflight_config)
+        _require_preflight(episode, robot, config, preflight_config, preflight_report)
     if not realtime:  # nothing waits in lockstep: only a gross overrun is a fault
         config = dataclasses.replace(config, compute_budget_s=max(config.compute_budget_s,
                                                                   config.lockstep_compute_budget_s))
@@ -326,13 +372,16 @@ def play(
     realtime_config: str = "enforce",
     arm_config: Any = None,
     hand_config: Any = None,
-    preflight_config: Any = None,
+    preflight_config: PreflightConfig | None = None,
+    preflight_report: PreflightReport | None = None,
     log_sink: LogSinkFactory | None = None,
 ) -> StreamResult:
     """Stream ``episode`` to the real robot: Franka at ``host`` (pylibfranka), Allegro on
-    ``can_interface:can_channel``. The pre-flight checks run first (``preflight_config``,
-    default the stream's settings); a failure raises SafetyError before any connection.
-    Ask the operator before calling this (the CLI does).
+    ``can_interface:can_channel``. Nothing connects without a passing pre-flight report of
+    this episode for these settings: ``preflight_report`` (the one shown to the operator),
+    else the checks run first (``preflight_config``, default :func:`preflight_config_for`);
+    a failure raises SafetyError before any connection. Ask the operator before calling
+    this (the CLI does).
 
     Both drivers are context managers: whatever happens, the arm's motion is stopped, the
     hand gets zero torque and servo off, and the execution log is closed. ``log_sink``:
@@ -351,7 +400,7 @@ def play(
     config = StreamConfig() if config is None else config
     if log_sink is not None and not log_path:
         raise ConfigError("play: a log sink (log_sink=...) writes the execution log: give log_path")
-    _require_preflight(episode, robot, config, preflight_config)
+    _require_preflight(episode, robot, config, preflight_config, preflight_report)
     hcfg = hand_config or AllegroDriverConfig(interface=can_interface, channel=can_channel)
     backend = LibfrankaRobot(host, realtime=realtime_config)
     log = (log_sink or execlog_writer)(log_path, _log_header(episode, robot, "play", config, False),

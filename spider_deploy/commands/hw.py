@@ -16,6 +16,7 @@
 first (the ``retarget`` command's options), the episode saved beside it
 (``<demo>.episode.npz``), and the run goes on with it.
 
+The pre-flight report printed is the one the run is allowed by (the checks run once).
 Both record the run to Rerun WHILE it goes on (the log sink they pass down,
 :class:`spider_deploy.viz.exec_log.LiveRecording`, off the control thread): by default to
 ``<log>.rrd`` (``--rrd FILE``, ``--no-rrd``), and to a live viewer with
@@ -83,11 +84,13 @@ def _check_options(args: argparse.Namespace) -> None:
 
 
 def _preflight_config(args: argparse.Namespace) -> Any:
-    from hardware import PreflightConfig
+    """The pre-flight settings of the options: the stream's (:func:`hardware.preflight_config_for`)
+    and the checks' own margins."""
+    from hardware import preflight_config_for
 
-    return PreflightConfig(speed=args.speed, smoothing_s=args.smoothing, position_margin_rad=args.position_margin,
-                           hand_position_margin_rad=args.hand_position_margin,
-                           limit_fraction=args.limit_fraction, check_model_identity=not args.no_model_check)
+    return preflight_config_for(_stream_config(args), position_margin_rad=args.position_margin,
+                                hand_position_margin_rad=args.hand_position_margin,
+                                check_model_identity=not args.no_model_check)
 
 
 def _stream_config(args: argparse.Namespace, **kw: Any) -> Any:
@@ -297,8 +300,7 @@ def dry_run_main(args: argparse.Namespace) -> int:
                                   "hand_track_err_max_rad": None, "object_pos_err_final_m": None})
         return EXIT_REFUSED
     res = dry_run(episode, log_path=args.log, realtime=args.realtime, config=_stream_config(args), overwrite_log=args.force,
-                  faults=faults, dynamics=dynamics, preflight_config=_preflight_config(args),
-                  log_sink=_log_sink(args, args.log))
+                  faults=faults, dynamics=dynamics, preflight_report=report, log_sink=_log_sink(args, args.log))
     rep = res.report()
     rep["preflight"] = report.to_dict()
     rep["episode"] = str(args.episode)
@@ -399,7 +401,7 @@ def play_main(args: argparse.Namespace, input_fn: Any = None) -> int:
     t0 = time.time()
     res = play(episode, host=host, can_interface=iface, can_channel=channel, log_path=log_path,
                config=_stream_config(args), realtime_config=args.realtime_config,
-               preflight_config=_preflight_config(args), log_sink=sink)
+               preflight_report=report, log_sink=sink)
     rep = res.to_dict()
     rep["preflight"] = report.to_dict()
     rep["wall_start"] = t0
