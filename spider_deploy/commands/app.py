@@ -91,13 +91,15 @@ def run_demo(out: str | pathlib.Path, *, seed: int = 0, preset: str = "cpu",
     if not _stage(run, "retarget", retarget_stage) and "episode" not in a:
         return run
 
+    checked: dict[str, Any] = {}  # the check stage's report: the dry-run moves with it (checks run once)
+
     def check_stage() -> str:
         from hardware import preflight
         from spider_deploy.formats import load_episode
         from spider_deploy.robots.spec import get_robot_spec
 
         ep = load_episode(a["episode"])
-        rep = preflight(ep, get_robot_spec(ep.robot_name))
+        rep = checked["report"] = preflight(ep, get_robot_spec(ep.robot_name))
         p = out / "check.json"
         p.write_text(json.dumps(rep.to_dict(), indent=2, default=str))
         a["pre-flight report"] = p
@@ -114,7 +116,7 @@ def run_demo(out: str | pathlib.Path, *, seed: int = 0, preset: str = "cpu",
         from spider_deploy.viz.reports import execlog_figure
 
         ep = load_episode(a["episode"])
-        res = dry_run(ep, log_path=str(out / "execution.npz"))
+        res = dry_run(ep, log_path=str(out / "execution.npz"), preflight_report=checked["report"])
         rep = res.report()
         p = out / "dry_run_report.json"
         p.write_text(json.dumps(rep, indent=2, default=str))
