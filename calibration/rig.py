@@ -12,6 +12,10 @@ encoder offsets, :attr:`~hardware.twin.allegro_firmware.FirmwareConfig.encoder_o
 
 A context manager: closing stops the hand (zero torque, servo off) and shuts the bus down.
 
+:class:`HandFixture` is the plate an operator presses the fingers onto for the joint-offset
+calibration: a stiff spring-damper pulling the twin's hand joints to a reference pose
+(with an optional seating error per placement) while engaged.
+
 :class:`ScriptedOperator` plays the operator of an interactive table registration on the
 twin: it knows where the marks really are (a frame the test or benchmark chose), looks
 at the tool in the twin and types what an operator would (lift, move over the mark aiming
@@ -38,7 +42,7 @@ from spider_deploy.errors import DeviceTimeout
 from spider_deploy.formats.twin_dynamics import TwinDynamics
 from spider_deploy.robots import get_robot_spec
 
-__all__ = ["POINTING_HAND_Q", "ScriptedOperator", "TwinRig"]
+__all__ = ["POINTING_HAND_Q", "HandFixture", "ScriptedOperator", "TwinRig"]
 
 #: Allegro pose [rad] (16,) CAN order for touching marks with the index pad: index nearly
 #: straight, middle and ring curled, thumb folded in (only the index pad reaches the table).
@@ -121,6 +125,10 @@ class TwinRig:
             self.server.read_once()
             self.hand.spin_once()
 
+    def advance(self, seconds: float) -> None:
+        """Same as :meth:`hold` (the ``advance`` of the offset calibration)."""
+        self.hold(seconds)
+
     def hand_q(self) -> np.ndarray:
         """The hand joints the driver measures [rad] (16,) (offsets applied)."""
         return self.hand.state().q
@@ -141,6 +149,43 @@ class TwinRig:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class HandFixture:
+    """A fixture holding the twin's hand in ``pose`` [rad] (16,) while engaged (a twin device).
+
+    ``stiffness`` [N·m/rad] and ``damping`` [N·m·s/rad] per joint: 20 and 0.4 hold a finger
+    within about a milliradian of the pose against gravity and gear friction (the joint's
+    armature keeps this explicit spring stable at 1 kHz). ``seating_sigma_rad``: each
+    :meth:`engage` seats the hand with this much random error per joint (how repeatably an
+    operator presses it onto the plate).
+    """
+
+    def __init__(self, rig: TwinRig, pose: np.ndarray, *, stiffness: float = 20.0, damping: float = 0.4,
+                 seating_sigma_rad: float = 0.0, seed: int = 0) -> None:
+        self.rig, self.pose = rig, np.asarray(pose, float)
+        self.k, self.d, self.sigma = stiffness, damping, seating_sigma_rad
+        self.rng = np.random.default_rng(seed)
+        self.engaged = False
+        self._target = self.pose.copy()
+        rig.twin.add_device(self)
+
+    def engage(self, _trial: int = 0) -> None:
+        self._target = self.pose + self.sigma * self.rng.standard_normal(self.pose.shape)
+        self.engaged = True
+
+    def release(self, _trial: int = 0) -> None:
+        self.engaged = False
+
+    def pre_step(self, twin: Twin) -> None:
+        if not self.engaged:
+            return
+        d = twin.data
+        q, qd = d.qpos[twin.hand_qadr], d.qvel[twin.hand_dadr]
+        d.qfrc_applied[twin.hand_dadr] += self.k * (self._target - q) - self.d * qd
+
+    def post_step(self, twin: Twin) -> None:
+        pass
 
 
 class ScriptedOperator:

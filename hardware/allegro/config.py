@@ -88,6 +88,12 @@ class AllegroDriverConfig:
 
     Watchdog: a finger without an accepted position frame for more than
     ``watchdog_periods`` periods faults the driver.
+
+    Encoder zeros: ``joint_offset_rad`` (empty = none, else 16 values in CAN order) is what
+    each joint's encoder reads at the joint's true zero (a calibration's
+    ``joint_offsets.offsets_rad``); the driver reports and controls
+    ``q = encoder - offset``, so limits, targets and the plausibility checks all apply to
+    the corrected positions.
     """
 
     interface: str = "virtual"
@@ -125,6 +131,7 @@ class AllegroDriverConfig:
     log_path: str | None = None
     jitter_window: int = 4096
     thread_poll_s: float = 0.001
+    joint_offset_rad: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if not 0 <= self.device_id <= 3:
@@ -159,6 +166,12 @@ class AllegroDriverConfig:
             raise ConfigError(f"AllegroDriverConfig.jump_velocity_factor {self.jump_velocity_factor} must be >= 1")
         if self.pwm_global_cap is not None and not 0 < self.pwm_global_cap <= 32767:
             raise ConfigError(f"AllegroDriverConfig.pwm_global_cap {self.pwm_global_cap} out of range 1..32767")
+        if len(self.joint_offset_rad) not in (0, 16) or any(not math.isfinite(x) for x in self.joint_offset_rad):
+            raise ConfigError(f"AllegroDriverConfig.joint_offset_rad: {len(self.joint_offset_rad)} values "
+                              f"{self.joint_offset_rad}; give none or 16 finite values [rad] in CAN order")
+        if any(abs(x) > 0.5 for x in self.joint_offset_rad):
+            raise ConfigError(f"AllegroDriverConfig.joint_offset_rad {self.joint_offset_rad}: an encoder offset "
+                              "beyond 0.5 rad is a wiring or calibration error")
         if self.jitter_window < 16:
             raise ConfigError(f"AllegroDriverConfig.jitter_window {self.jitter_window} must be >= 16")
         if self.log_path is not None and not self.log_path.lower().endswith((".blf", ".log", ".asc", ".csv")):

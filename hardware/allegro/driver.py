@@ -345,6 +345,8 @@ class AllegroDriver:
         jv = self._vmax * config.jump_velocity_factor
         self._jump_v = [jv[4 * f: 4 * f + 4].tolist() for f in range(4)]
         self._c2r = spec.counts_to_rad
+        off = np.asarray(config.joint_offset_rad, dtype=float) if config.joint_offset_rad else np.zeros(16)
+        self._off_f = [off[4 * f: 4 * f + 4].tolist() for f in range(4)]  # encoder zero offsets [rad]
         self._period = config.period_s
         self._tau_max = spec.max_joint_torque
         self._fric_c = config.friction_coulomb_nm / self._tau_max  # normalized torque
@@ -604,7 +606,8 @@ class AllegroDriver:
         self._seen(f, now)
         c2r = self._c2r
         c = m.counts
-        q4 = [c[0] * c2r, c[1] * c2r, c[2] * c2r, c[3] * c2r]
+        o = self._off_f[f]
+        q4 = [c[0] * c2r - o[0], c[1] * c2r - o[1], c[2] * c2r - o[2], c[3] * c2r - o[3]]
         lo, hi = self._lo_f[f], self._hi_f[f]
         for j in range(4):
             if q4[j] < lo[j] or q4[j] > hi[j]:

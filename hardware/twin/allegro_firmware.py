@@ -98,6 +98,7 @@ class FirmwareConfig:
     palm_over_temperature_c: float = 70.0
     imu_scale: float = 16384.0  # int16 per unit quaternion component (Q14, the twin's choice)
     accept_set_period_dlc: tuple[int, ...] = (6, 8)
+    encoder_offset_rad: tuple[float, ...] = ()  # (16,) CAN order: the encoders read q + offset
 
     def __post_init__(self) -> None:
         if not 0 <= self.device_id <= 3:
@@ -107,6 +108,8 @@ class FirmwareConfig:
             raise ConfigError(f"FirmwareConfig.accept_set_period_dlc {self.accept_set_period_dlc}: subset of (6, 8)")
         if not 0.0 <= self.throttle_factor <= 1.0:
             raise ConfigError(f"FirmwareConfig.throttle_factor {self.throttle_factor} out of range 0..1")
+        if len(self.encoder_offset_rad) not in (0, 16):
+            raise ConfigError(f"FirmwareConfig.encoder_offset_rad: {len(self.encoder_offset_rad)} values, give 0 or 16")
         if self.thermal_time_constant_s <= 0 or self.comm_timeout_s <= 0:
             raise ConfigError("FirmwareConfig: thermal_time_constant_s and comm_timeout_s must be > 0")
 
@@ -369,7 +372,10 @@ class AllegroFirmware:
             self._send(P.Status(self.status_byte(), device_id=self.device_id), now, "status")
 
     def _counts(self) -> list[int]:
-        q = self.plant.q() * self._counts_per_rad
+        q = self.plant.q()
+        if self.config.encoder_offset_rad:  # a planted zero error of the encoders (calibration tests)
+            q = q + np.asarray(self.config.encoder_offset_rad)
+        q = q * self._counts_per_rad
         return np.minimum(np.maximum(np.rint(q), P.INT16_MIN), P.INT16_MAX).astype(int).tolist()
 
     def _position(self, finger: int, counts: list[int] | None = None) -> P.Position:

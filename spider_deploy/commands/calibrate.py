@@ -3,6 +3,11 @@
 * ``calibrate table --points POINTS.json -o calib.json``: the table frame from marks whose
   base coordinates were measured; ``--interactive --marks MARKS.json --arm twin|franka:HOST``
   measures them with the arm (jog or hand-guide to each mark, ``record``).
+* ``calibrate offsets --hand can:IFACE:CHANNEL|twin -o calib.json``: the Allegro's encoder
+  zero offsets from ``--trials`` placements of the hand in a reference pose (``--reference
+  flat``: fingers pressed flat on a plate, thumb at its base stop); the operator is asked to
+  place and lift the hand; ``twin`` emulates the plate (``--twin-plant-seed N`` plants random
+  offsets of up to 0.1 rad on the twin's encoders and reports how well they come back).
 * ``calibrate show calib.json``: the file's sections, residuals and ages.
 
 An output that exists and is a calibration of the same robot keeps its other sections
@@ -49,6 +54,22 @@ def add_calibrate_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="refuse a mark this far off the fitted frame (default 3 mm)")
     t.add_argument("-o", "--output", required=True, metavar="calib.json", help="calibration file to write")
     t.set_defaults(_calibrate_main=table_main)
+
+    o = sub.add_parser("offsets", help="the Allegro's encoder zero offsets from a reference pose",
+                       description="Encoder zero offsets of the hand joints from repeated placements in a known "
+                       "pose (servos released, fingers held by a plate); the driver applies them.")
+    o.add_argument("--hand", required=True, metavar="can:IFACE:CHANNEL|twin", help="the hand")
+    o.add_argument("--reference", default="flat",
+                   help="reference pose: 'flat' (fingers flat on a plate, thumb at its base stop) or a JSON file "
+                   "{joint name: rad} (default flat)")
+    o.add_argument("--trials", type=int, default=3, help="placements in the pose (default 3)")
+    o.add_argument("--max-spread-mrad", type=float, default=10.0,
+                   help="refuse a joint whose offset varies more than this over the trials (default 10 mrad)")
+    o.add_argument("--robot", default="franka_allegro", help="the robot (default franka_allegro)")
+    o.add_argument("--twin-plant-seed", type=int, default=None, metavar="N",
+                   help="twin only: plant random encoder offsets (up to 0.1 rad, seed N) and report the recovery")
+    o.add_argument("-o", "--output", required=True, metavar="calib.json", help="calibration file to write")
+    o.set_defaults(_calibrate_main=offsets_main)
 
     s = sub.add_parser("show", help="print a calibration file's sections, residuals and ages")
     s.add_argument("file")
@@ -157,6 +178,68 @@ def _interactive_marks(args: argparse.Namespace, todo: list, cfg: Any) -> list:
     finally:
         if hand is not None:
             hand.close(raise_fault=False)
+
+
+def offsets_main(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from calibration.offsets import OffsetConfig, measure_offsets, reference_pose
+    from spider_deploy.formats.calibration import describe_calibration, save_calibration
+    from spider_deploy.robots import get_robot_spec
+
+    robot = get_robot_spec(args.robot)
+    cfg = OffsetConfig(n_trials=args.trials, max_spread_rad=args.max_spread_mrad * 1e-3)
+    lim = robot.hand.as_arrays()
+    pose = args.reference if args.reference in ("flat",) else _read_json(args.reference, "reference pose file")
+    ref = reference_pose(pose, robot.hand.joint_names, lim["lower"], lim["upper"])
+    ref_name = args.reference if isinstance(pose, str) else pathlib.Path(args.reference).name
+    cal = _existing(args.output, robot.name)
+    planted = None
+    if args.hand == "twin":
+        from calibration.rig import HandFixture, TwinRig
+        from hardware.twin.allegro_firmware import FirmwareConfig
+
+        fw = FirmwareConfig()
+        if args.twin_plant_seed is not None:
+            planted = np.random.default_rng(args.twin_plant_seed).uniform(-0.1, 0.1, len(ref))
+            fw = FirmwareConfig(encoder_offset_rad=tuple(float(x) for x in planted))
+        with TwinRig(robot.name, firmware=fw) as rig:
+            rig.hold(0.3)
+            fixture = HandFixture(rig, ref, seating_sigma_rad=0.5e-3, seed=args.twin_plant_seed or 0)
+            section = measure_offsets(rig.hand, ref, place=fixture.engage, remove=fixture.release,
+                                      advance=rig.advance, config=cfg, reference_name=ref_name)
+    else:
+        import time
+
+        from hardware.allegro.config import AllegroDriverConfig, parse_can_arg
+        from hardware.allegro.driver import AllegroDriver
+        from spider_deploy.clock import WallClock
+
+        kind, _, rest = args.hand.partition(":")
+        if kind != "can":
+            raise ConfigError(f"--hand {args.hand!r}: expected can:IFACE:CHANNEL or twin")
+        iface, channel = parse_can_arg(rest)
+        read_line = getattr(args, "_read_line", None) or input
+        with AllegroDriver(AllegroDriverConfig(interface=iface, channel=channel), WallClock()) as hand:
+            hand.start_thread()
+            hand.hold()
+            section = measure_offsets(
+                hand, ref, config=cfg, reference_name=ref_name, advance=time.sleep,
+                place=lambda k: read_line(f"trial {k + 1}/{cfg.n_trials}: the servos will be released; press the "
+                                          f"hand into the '{ref_name}' pose and hold it, then press Enter "),
+                remove=lambda k: read_line("lift the hand out of the pose, press Enter "))
+    cal = cal.with_section(joint_offsets=section)
+    save_calibration(cal, args.output)
+    for n, o, r in zip(section.joint_names, section.offsets_rad, section.repeatability_rad, strict=True):
+        line = f"  {n:<10} offset {o:+.4f} rad  repeatability {r:.4f} rad"
+        if planted is not None:
+            line += f"  planted {planted[section.joint_names.index(n)]:+.4f} (error {o - planted[section.joint_names.index(n)]:+.5f})"
+        print(line)
+    if planted is not None:
+        print(f"largest recovery error {np.max(np.abs(np.array(section.offsets_rad) - planted)):.5f} rad")
+    print("\n".join(describe_calibration(cal)))
+    print(f"wrote {args.output}")
+    return EXIT_OK
 
 
 def show_main(args: argparse.Namespace) -> int:
