@@ -253,8 +253,17 @@ class ArmProbe:
         self.arm.robot.automatic_error_recovery()
         self.arm.close()
 
-    def jog(self, delta: np.ndarray) -> np.ndarray:
-        """Move the touching point by ``delta`` [m] (3,) in the base frame, orientation held.
+    def joints(self, cycles: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Arm joints [rad] (7,) averaged over ``cycles`` idle reads, and the hand joints [rad]
+        (16,) the kinematics uses (the hand driver's, when it reads them)."""
+        n = cycles or self.config.measure_cycles
+        q = np.mean([self.q() for _ in range(n)], axis=0)
+        return q, self.kin.hand_q()
+
+    def jog(self, delta: np.ndarray, rotation: np.ndarray | None = None) -> np.ndarray:
+        """Move the touching point by ``delta`` [m] (3,) in the base frame, orientation held,
+        or turned by ``rotation`` (a rotation vector [rad] (3,) in the base frame, about
+        the touching point).
 
         Returns the measured touching point after the move and ``settle_s``. Raises
         ConfigError for a step beyond ``max_step_m``, SafetyError for an unreachable
@@ -264,16 +273,27 @@ class ArmProbe:
         if delta.shape != (3,) or not np.all(np.isfinite(delta)):
             raise ConfigError(f"jog step {delta!r}: expected 3 finite numbers [m]")
         dist = float(np.linalg.norm(delta))
+        rot = np.zeros(3) if rotation is None else np.asarray(rotation, float)
+        if rot.shape != (3,) or not np.all(np.isfinite(rot)):
+            raise ConfigError(f"jog rotation {rotation!r}: expected a rotation vector of 3 finite numbers [rad]")
+        if np.linalg.norm(rot) > 0.35:
+            raise ConfigError(f"jog rotation {math.degrees(float(np.linalg.norm(rot))):.1f} deg exceeds 20 deg; "
+                              "turn in smaller steps")
         if dist > self.config.max_step_m + 1e-12:
             raise ConfigError(f"jog step {dist * 1e3:.1f} mm exceeds the {self.config.max_step_m * 1e3:.0f} mm "
                               "limit of one move; jog in smaller steps")
-        if dist == 0.0:
+        if dist == 0.0 and not rot.any():
             return self.measure(1)[0]
         kin = self.kin
         arm = self.arm
         q0 = np.asarray(self._idle().q_d, float)  # the robot holds its commanded pose
         p0, R0 = kin.frame(q0)
         p0[2] -= kin.tool.probe_radius_m
+        if rot.any():
+            from spider_deploy.geometry import quat_exp, quat_to_matrix
+
+            R0 = quat_to_matrix(quat_exp(rot)) @ R0
+            dist = max(dist, float(np.linalg.norm(rot)) * 0.1)  # as if a point 10 cm out moved
         q1 = kin.ik(q0, p0 + delta, R0, tol=self.config.ik_tolerance_m, iterations=self.config.ik_iterations)
         T = max(quintic_duration(q1 - q0, self._vel, self._acc, self._jerk), dist / self.config.tool_speed_m_s,
                 self.config.min_duration_s)

@@ -65,19 +65,28 @@ class TwinRig:
             replaced by the rig's virtual channel.
         dynamics: twin dynamics parameters.
         model: the twin's scene (default :func:`~hardware.twin.twin.build_twin_model`).
+        mount: the hand's real mount on the twin (a :class:`MountTransform`; default the
+            spec's): the scene is then the robot and the table, no object.
     """
 
     def __init__(self, robot_name: str = "franka_allegro", *, table_height: float = 0.0,
                  arm_q: np.ndarray | None = None, hand_q: np.ndarray | None = None,
                  firmware: FirmwareConfig | None = None, driver: AllegroDriverConfig | None = None,
-                 dynamics: TwinDynamics | None = None, model: Any = None,
+                 dynamics: TwinDynamics | None = None, model: Any = None, mount: Any = None,
                  arm_config: FrankaArmConfig | None = None) -> None:
         self.robot = get_robot_spec(robot_name)
         r = self.robot
         n_arm = len(r.arm_joints)
+        if model is None and mount is not None:  # the hand mounted otherwise than the spec says
+            from hardware.twin.twin import TWIN_DT
+            from spider_deploy.scene import TableSpec, build_scene
+
+            model = build_scene(r.name, None, table=TableSpec(height=table_height), arm_actuation="torque",
+                                hand_actuation="torque", timestep=TWIN_DT, mount=mount).spec.compile()
         self.model = model if model is not None else build_twin_model(r.name, table_height=table_height,
                                                                       object_pose=_AWAY)
-        self.twin = Twin(self.model, r, dynamics=dynamics)
+        has_object = any(self.model.body(i).name == "object" for i in range(self.model.nbody))
+        self.twin = Twin(self.model, r, dynamics=dynamics, object_body="object" if has_object else None)
         self.hand_q0 = np.asarray(r.home[n_arm:] if hand_q is None else hand_q, float)
         obj = _AWAY if self.twin.object_body >= 0 else None
         self.twin.set_state(arm_q=np.asarray(r.arm.home if arm_q is None else arm_q, float),  # type: ignore[union-attr]

@@ -8,6 +8,9 @@
   flat``: fingers pressed flat on a plate, thumb at its base stop); the operator is asked to
   place and lift the hand; ``twin`` emulates the plate (``--twin-plant-seed N`` plants random
   offsets of up to 0.1 rad on the twin's encoders and reports how well they come back).
+* ``calibrate mount -o calib.json``: the hand mount section — the spec's adapter, or with
+  ``--touches TOUCHES.json`` checked against fingertip touches of points (each touch's
+  residual; refused beyond ``--max-residual-mm``), and with ``--fit`` fitted to them.
 * ``calibrate show calib.json``: the file's sections, residuals and ages.
 
 An output that exists and is a calibration of the same robot keeps its other sections
@@ -22,7 +25,9 @@ import pathlib
 import sys
 from typing import Any
 
-from spider_deploy.errors import ConfigError
+import numpy as np
+
+from spider_deploy.errors import ConfigError, FormatError
 
 __all__ = ["add_calibrate_parser", "calibrate_main"]
 
@@ -71,6 +76,19 @@ def add_calibrate_parser(subparsers: Any) -> argparse.ArgumentParser:
     o.add_argument("-o", "--output", required=True, metavar="calib.json", help="calibration file to write")
     o.set_defaults(_calibrate_main=offsets_main)
 
+    m = sub.add_parser("mount", help="the flange -> palm transform: default, checked or fitted from touches",
+                       description="The hand mount (flange -> palm) stored in the calibration file: the robot "
+                       "spec's adapter, checked against fingertip touches, or fitted to them.")
+    m.add_argument("--touches", metavar="TOUCHES.json",
+                   help='{"touches": [{"site": "index_tip", "arm_q": [7], "hand_q": [16], "point": "P", '
+                   '"base_xyz": [x, y, z] (optional: unknown points are fitted too)}, ...]}')
+    m.add_argument("--fit", action="store_true", help="fit the mount to the touches (else only check it)")
+    m.add_argument("--max-residual-mm", type=float, default=1.0,
+                   help="a check refuses a touch this far off (default 1 mm)")
+    m.add_argument("--robot", default="franka_allegro", help="the robot (default franka_allegro)")
+    m.add_argument("-o", "--output", required=True, metavar="calib.json", help="calibration file to write")
+    m.set_defaults(_calibrate_main=mount_main)
+
     s = sub.add_parser("show", help="print a calibration file's sections, residuals and ages")
     s.add_argument("file")
     s.set_defaults(_calibrate_main=show_main)
@@ -115,7 +133,7 @@ def table_main(args: argparse.Namespace) -> int:
         if not args.marks:
             raise ConfigError("calibrate table --interactive needs --marks MARKS.json (names and table_xyz)")
         todo = marks_from_dict(_read_json(args.marks, "marks file"), where=args.marks, need_base=False)
-        marks = _interactive_marks(args, todo, cfg)
+        marks = _interactive_marks(args, todo, cfg, cal.hand_mount.transform if cal.hand_mount else None)
         if args.save_points:
             from spider_deploy.files import write_json_atomic
 
@@ -131,7 +149,7 @@ def table_main(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _interactive_marks(args: argparse.Namespace, todo: list, cfg: Any) -> list:
+def _interactive_marks(args: argparse.Namespace, todo: list, cfg: Any, mount: Any) -> list:
     from calibration.probe import ArmProbe, ToolKinematics, tool_for
     from calibration.table import record_marks
     from spider_deploy.robots import get_robot_spec
@@ -144,7 +162,7 @@ def _interactive_marks(args: argparse.Namespace, todo: list, cfg: Any) -> list:
 
         with TwinRig(robot.name, hand_q=None if args.tool == "flange" else POINTING_HAND_Q) as rig:
             rig.hold(0.2)
-            kin = ToolKinematics(robot, tool, hand_q=rig.hand_q)
+            kin = ToolKinematics(robot, tool, hand_q=rig.hand_q, mount=mount)
             probe = ArmProbe(rig.arm, kin, on_cycle=rig.spin)
             return record_marks(probe, todo, read_line, print, config=cfg)
     kind, _, host = args.arm.partition(":")
@@ -173,7 +191,8 @@ def _interactive_marks(args: argparse.Namespace, todo: list, cfg: Any) -> list:
             hand.start_thread()
             hand.hold()
         with FrankaArm(LibfrankaRobot(host)) as arm:
-            kin = ToolKinematics(robot, tool, hand_q=(lambda: hand.state().q) if hand is not None else None)
+            kin = ToolKinematics(robot, tool, hand_q=(lambda: hand.state().q) if hand is not None else None,
+                                 mount=mount)
             return record_marks(ArmProbe(arm, kin), todo, read_line, print, config=cfg)
     finally:
         if hand is not None:
@@ -181,8 +200,6 @@ def _interactive_marks(args: argparse.Namespace, todo: list, cfg: Any) -> list:
 
 
 def offsets_main(args: argparse.Namespace) -> int:
-    import numpy as np
-
     from calibration.offsets import OffsetConfig, measure_offsets, reference_pose
     from spider_deploy.formats.calibration import describe_calibration, save_calibration
     from spider_deploy.robots import get_robot_spec
@@ -237,6 +254,70 @@ def offsets_main(args: argparse.Namespace) -> int:
         print(line)
     if planted is not None:
         print(f"largest recovery error {np.max(np.abs(np.array(section.offsets_rad) - planted)):.5f} rad")
+    print("\n".join(describe_calibration(cal)))
+    print(f"wrote {args.output}")
+    return EXIT_OK
+
+
+def _touches(path: str) -> list:
+    from calibration.mount import MountTouch
+
+    data = _read_json(path, "touches file")
+    if not isinstance(data, dict) or set(data) != {"touches"} or not isinstance(data["touches"], list):
+        raise FormatError(f"touches file {path}: expected {{\"touches\": [...]}}")
+    out = []
+    for i, t in enumerate(data["touches"]):
+        w = f"touches file {path}: touches[{i}]"
+        if not isinstance(t, dict):
+            raise FormatError(f"{w}: expected an object")
+        extra = sorted(set(t) - {"site", "arm_q", "hand_q", "point", "base_xyz"})
+        if extra:
+            raise FormatError(f"{w}: unknown key(s) {extra}")
+        try:
+            arm, hand = [float(x) for x in t["arm_q"]], [float(x) for x in t["hand_q"]]
+            base = None if t.get("base_xyz") is None else tuple(float(x) for x in t["base_xyz"])
+            if len(arm) != 7 or len(hand) != 16 or (base is not None and len(base) != 3):
+                raise ValueError("arm_q needs 7 values, hand_q 16, base_xyz 3")
+            out.append(MountTouch(str(t["site"]), tuple(arm), tuple(hand), str(t["point"]), base))  # type: ignore[arg-type]
+        except (KeyError, TypeError, ValueError) as err:
+            raise FormatError(f"{w}: {err}") from err
+    return out
+
+
+def mount_main(args: argparse.Namespace) -> int:
+    from calibration.mount import check_mount, default_mount, fit_mount, mount_calibration
+    from spider_deploy.formats.calibration import describe_calibration, save_calibration
+    from spider_deploy.robots import get_robot_spec
+
+    robot = get_robot_spec(args.robot)
+    cal = _existing(args.output, robot.name)
+    if not args.touches:
+        if args.fit:
+            raise ConfigError("calibrate mount --fit needs --touches TOUCHES.json")
+        section = default_mount(robot)
+    else:
+        touches = _touches(args.touches)
+        current = cal.hand_mount.transform if cal.hand_mount is not None else robot.mount
+        if args.fit:
+            fit = fit_mount(robot, touches, start=current)
+            for i, (b, a) in enumerate(zip(fit.residuals_before_m, fit.residuals_m, strict=True)):
+                print(f"  touch {i:<3} {touches[i].site:<11} residual {b * 1e3:7.3f} mm before, {a * 1e3:7.3f} mm fitted")
+            print(f"mount ({', '.join(f'{x:.5f}' for x in fit.mount.pos)}) m, std "
+                  f"{np.linalg.norm(fit.std_translation_m) * 1e3:.3f} mm / {np.degrees(np.linalg.norm(fit.std_rotation_rad)):.3f} deg")
+            section = mount_calibration(touches, fit.mount, fit.residuals_m, fit.points)
+        else:
+            res = check_mount(robot, current, touches)
+            for i, r in enumerate(res):
+                print(f"  touch {i:<3} {touches[i].site:<11} residual {r * 1e3:7.3f} mm")
+            worst = int(np.argmax(res))
+            if res[worst] > args.max_residual_mm * 1e-3:
+                raise ConfigError(f"touch {worst} ({touches[worst].site} on {touches[worst].point}) is "
+                                  f"{res[worst] * 1e3:.2f} mm off with the current mount (limit {args.max_residual_mm} "
+                                  "mm): fit it (--fit) or check the touches")
+            section = mount_calibration(touches, current, res, {t.point: np.asarray(t.base_xyz) for t in touches
+                                                                 if t.base_xyz is not None} or None)
+    cal = cal.with_section(hand_mount=section)
+    save_calibration(cal, args.output)
     print("\n".join(describe_calibration(cal)))
     print(f"wrote {args.output}")
     return EXIT_OK
