@@ -229,7 +229,10 @@ def _guard_paths(args: argparse.Namespace) -> None:
 
     inputs = [] if str(args.demo) == "default" else [check_input_file(args.demo, what="demo")]
     if args.placement is not None:
+        from spider_deploy.formats.placement import load_placement
+
         inputs.append(check_input_file(args.placement, what="--placement"))
+        load_placement(args.placement)  # a bad placement is refused now, not inside the pipeline
     ep = args.output
     kinref = args.kinref or ep.with_name(ep.stem + ".kinref.npz")
     check_outputs([("-o/--output", ep), ("the placement file", ep.with_name(ep.stem + ".placement.json")),
@@ -243,11 +246,33 @@ def _guard_paths(args: argparse.Namespace) -> None:
         load_kinref(check_input_file(kinref, what="--kinref"))
 
 
+#: the shortest stretch of a demo retargeting takes [s]: shorter ones (a demo of a few
+#: frames, ``--duration 0.001``) broke inside the pipeline's 0.1-0.3 s contact and
+#: feasibility windows, so they are refused before any work
+MIN_RETARGET_S = 0.5
+
+
+def _check_duration(args: argparse.Namespace) -> None:
+    """``--duration`` and the demo's own length at least :data:`MIN_RETARGET_S`."""
+    from spider_deploy.errors import ConfigError, FormatError
+
+    if args.duration is not None and not args.duration >= MIN_RETARGET_S:
+        raise ConfigError(f"--duration {args.duration:g} s: retargeting needs at least {MIN_RETARGET_S:g} s of the demo")
+    if str(args.demo) != "default":
+        from retarget.files import load_demo_arg
+
+        d = load_demo_arg(str(args.demo), args.seed, fps=getattr(args, "fps", None))
+        if d.duration < MIN_RETARGET_S:
+            raise FormatError(f"{args.demo}: the demo lasts {d.duration:.3g} s ({d.n_frames} frames at {d.fps:g} Hz); "
+                              f"retargeting needs at least {MIN_RETARGET_S:g} s")
+
+
 def retarget_main(args: argparse.Namespace) -> int:
     """Run the ``retarget`` command; returns the exit code (see the module docstring)."""
     from rich.console import Console
 
     _guard_paths(args)
+    _check_duration(args)
 
     overrides = _overrides(args.set)
     if args.object_density is not None:
