@@ -17,11 +17,16 @@ Presets:
   (one seed each, the pipeline's reference) both a 2-world variation set and the
   guidance curriculum made the result worse at this budget, so they are opt-in here
   (``variations={"n_variations": 2}``, ``guidance={"enabled": True}``).
-* ``ci``: tiny, for tests and smoke runs (16 samples, short horizon, 3 iterations).
+* ``ci``: tiny, for tests and smoke runs (16 samples, short horizon, 3 iterations, one
+  thread).
+
+Threads: ``n_threads`` None (every preset but ``ci``) runs the CPU backend on every core
+the process may use (:func:`usable_cores`); results do not depend on the count.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -38,7 +43,17 @@ __all__ = [
     "VariationConfig",
     "WeightingConfig",
     "preset",
+    "usable_cores",
 ]
+
+
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity mask: a container's or taskset's
+    share, not the machine's count), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # no affinity API (macOS, Windows)
+        return max(1, os.cpu_count() or 1)
 
 
 def _positive(obj, *names: str) -> None:
@@ -308,7 +323,9 @@ class OptimizerConfig:
             cost's units (mean per-step cost ≈ metres of object error), checked only in
             guidance-free iterations.
         seed: noise seed (same seed → same result).
-        n_threads: worker threads of the CPU backend.
+        n_threads: worker threads of the CPU backend; None (default): every core this
+            process may run on (:func:`usable_cores`); 0 runs the rollouts on the calling
+            thread. The results do not depend on it (bit-identical for any count).
         commit_limit_fraction, commit_cutoff_hz: the tick's committed controls are
             smoothed to within this fraction of the joints' velocity / acceleration / jerk
             limits (continuing the controls already executed; smoothing spline with this
@@ -324,7 +341,7 @@ class OptimizerConfig:
     min_iterations: int = 1
     tolerance: float = 1e-3
     seed: int = 0
-    n_threads: int = 2
+    n_threads: int | None = None
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     weighting: WeightingConfig = field(default_factory=WeightingConfig)
     cost: CostWeights = field(default_factory=CostWeights)
@@ -352,8 +369,14 @@ class OptimizerConfig:
                 f"OptimizerConfig.min_iterations {self.min_iterations} must be in 1..max_iterations "
                 f"({self.max_iterations})"
             )
-        if self.n_threads < 0:
-            raise ConfigError(f"OptimizerConfig.n_threads must be >= 0, got {self.n_threads}")
+        if self.n_threads is not None and self.n_threads < 0:
+            raise ConfigError(f"OptimizerConfig.n_threads must be >= 0 (or None: every usable core), "
+                              f"got {self.n_threads}")
+
+    @property
+    def threads(self) -> int:
+        """The CPU backend's worker threads: ``n_threads``, or every usable core when None."""
+        return usable_cores() if self.n_threads is None else int(self.n_threads)
 
     def steps(self, seconds: float, dt: float, what: str) -> int:
         n = round(seconds / dt)

@@ -147,6 +147,11 @@ class PipelineConfig:
             would exceed this [s]. None (default): always refine a divergent stretch, so the
             result never depends on the machine's speed (determinism by seed).
         optimize: False runs only the IK-only baseline (the episode then holds it).
+        threads: worker threads of the CPU backend (None: the preset's ``n_threads``,
+            which is every usable core unless the preset fixes it); the report's
+            ``threads`` records what ran. The result does not depend on it.
+        device: the Warp device of the ``warp`` backend (``"cpu"``, ``"cuda:0"``; None:
+            Warp's default device). Only ``None`` or ``"cpu"`` with the ``cpu`` backend.
         export_limit_fraction, export_cutoff_hz: the optimized controls are what the
             robot is sent, and sampled controls are noisy: before export they are smoothed
             to within this fraction of the joint velocity / acceleration / jerk limits
@@ -179,6 +184,8 @@ class PipelineConfig:
     refine_guidance: float = 2.0
     refine_budget_s: float | None = None
     optimize: bool = True
+    threads: int | None = None
+    device: str | None = None
     export_limit_fraction: float = 0.8
     export_cutoff_hz: float = 8.0
     export_rest_s: float = 0.1
@@ -199,6 +206,11 @@ class PipelineConfig:
             raise ConfigError(f"PipelineConfig.export_rest_s {self.export_rest_s} must be >= 0")
         if not self.export_cutoff_hz > 0:
             raise ConfigError(f"PipelineConfig.export_cutoff_hz {self.export_cutoff_hz} must be > 0")
+        if self.threads is not None and self.threads < 1:
+            raise ConfigError(f"PipelineConfig.threads {self.threads} must be >= 1 (or None: every usable core)")
+        if self.backend == "cpu" and self.device not in (None, "cpu"):
+            raise ConfigError(f"PipelineConfig.device {self.device!r}: the cpu backend runs on the host only "
+                              f"(a device is for the warp backend)")
 
     def optimizer_config(self):
         """The optimizer config: the preset with the seed and overrides applied."""
@@ -207,6 +219,8 @@ class PipelineConfig:
         cfg = preset(self.preset)
         changes = dict(self.optimizer_overrides)
         changes.setdefault("seed", self.seed)
+        if self.threads is not None:
+            changes["n_threads"] = self.threads
         cfg = cfg_replace(cfg, **changes)
         var = cfg_replace(cfg.variations, seed=self.seed)
         return cfg_replace(cfg, variations=var)
@@ -511,7 +525,8 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     elif config.optimize:
         _stage(progress, "optimize")
         phys = optimize_physics(problem, inputs, opt_cfg, backend=config.backend,
-                                feasibility=config.feasibility, refine=config.refine,
+                                backend_kwargs=_backend_kwargs(config), feasibility=config.feasibility,
+                                refine=config.refine,
                                 refine_guidance=config.refine_guidance, refine_budget_s=config.refine_budget_s,
                                 started=t_start, progress=progress)
         result, refinement = phys.result, phys.refinement
@@ -556,6 +571,9 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     report = _report(prep, config, final_metrics, ik_metrics, feas, result, refinement, timings, wall, sim_steps,
                      t_opt)
     report["export"] = _json_safe(export)
+    report["threads"] = _threads_record(config, opt_cfg)
+    if config.backend == "warp":
+        report["device"] = config.device
     # the push of the plan's contacts on the robot as its collision reflex sees it (the
     # pre-flight's contact_load check compares it with the arm's Cartesian thresholds)
     from spider_deploy.trajectory import WRENCH_ESTIMATE_FILTER_S, contact_force_on_robot
@@ -586,6 +604,21 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     return RetargetOutput(episode=episode, report=report, kinref=kinref, prepared=prep, result=result,
                           ik_only=ik_rep, final=final_rep, ik_only_metrics=ik_metrics, metrics=final_metrics,
                           feasibility=feas, plan=plan_out)
+
+
+def _backend_kwargs(config: PipelineConfig) -> dict:
+    """Constructor options of the configured backend beyond the optimizer config."""
+    if config.backend == "warp" and config.device is not None:
+        return {"device": config.device}
+    return {}
+
+
+def _threads_record(config: PipelineConfig, opt_cfg) -> dict:
+    """The report's ``threads``: what the CPU backend ran with and why."""
+    from retarget.config import preset, usable_cores
+
+    return {"cpu_backend": opt_cfg.threads if config.backend == "cpu" else None, "requested": config.threads,
+            "preset_n_threads": preset(config.preset).n_threads, "usable_cores": usable_cores()}
 
 
 def _arm_lead(prep: Prepared) -> tuple[list[str], np.ndarray]:

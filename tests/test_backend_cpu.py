@@ -207,6 +207,46 @@ def test_guidance_off_is_bit_identical_to_scene_without_guidance():
         assert not np.array_equal(a.rollout(u, guidance_scale=1.0).costs, b.rollout(u).costs)
 
 
+def test_window_gate_is_ignored_without_guidance_actuators():
+    """A window carries the demo's contact flags whether or not the model has guidance
+    (presets turn it off; the refinement turns it on for the same problem): a model
+    without guidance actuators takes it and rolls out exactly like one whose guidance is
+    at 0; a model with guidance needs one gate column per actuator."""
+    from retarget.backends.base import guidance_gate
+
+    p = pinch_problem(guidance=True)
+    off = C.replace(small_cfg(), guidance={"enabled": False})
+    with CpuBackend(p, off) as a, CpuBackend(p, small_cfg()) as b:
+        assert a.rm.n_guides == 0 and b.rm.n_guides == 2
+        win = p.window(40, a.horizon)
+        assert win.guidance_gate.shape == (a.horizon, 2) and win.guidance_gate.any()
+        for be in (a, b):
+            be.set_tick(win)
+        u = random_controls(a, p, seed=5, start=40)
+        np.testing.assert_array_equal(a.rollout(u).costs, b.rollout(u, guidance_scale=0.0).costs)
+    assert guidance_gate(win, 0, win.horizon).shape == (win.horizon, 0)
+    np.testing.assert_array_equal(guidance_gate(win, 2, win.horizon), win.guidance_gate)
+    with pytest.raises(ConfigError, match="3 guidance actuators"):
+        guidance_gate(win, 3, win.horizon)
+    with pytest.raises(ConfigError, match="horizon"):
+        guidance_gate(win, 2, win.horizon + 1)
+
+
+def test_threads_default_to_every_usable_core():
+    import os
+
+    from retarget.config import usable_cores
+
+    assert usable_cores() == len(os.sched_getaffinity(0))
+    p = pinch_problem()
+    with CpuBackend(p, C.replace(small_cfg(), n_threads=None)) as be:
+        assert be.n_threads == usable_cores()
+    with CpuBackend(p, small_cfg(n_threads=1)) as be:
+        assert be.n_threads == 1
+    with pytest.raises(ConfigError, match="n_threads"):
+        small_cfg(n_threads=-1)
+
+
 def test_bad_inputs_raise_config_errors():
     p = pinch_problem()
     with make_backend("cpu", p, small_cfg()) as be:

@@ -50,7 +50,7 @@ from retarget.backends.warp import (
     buffer_sizes,
     retarget_batch,
 )
-from retarget.config import preset
+from retarget.config import PRESETS, preset
 from retarget.optimizer import optimize
 from retarget.problem import RetargetProblem, SimState
 from retarget.robust import VariationSet
@@ -234,6 +234,27 @@ def test_rollout_returns_agree_with_cpu_backend(compiled, guidance_scale):
                 np.testing.assert_allclose(a.terms[k], v, rtol=RTOL, atol=ATOL, err_msg=f"{k}, window {start}")
             # not vacuous: samples and variations really differ, by far more than the tolerance
             assert np.ptp(b.costs) > 100 * ATOL
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_every_preset_runs_on_both_backends(compiled, name):
+    """Each preset's guidance and variation settings (a shorter window and fewer samples)
+    on a problem with contact flags: its windows carry the gate whether or not the preset's
+    model has guidance actuators, both backends take them, roll out and execute, and agree
+    with guidance at 0."""
+    p = grip_problem()
+    base = preset(name)
+    cfg = C.replace(base, n_samples=4, horizon=0.2, tick=0.1, n_threads=1)
+    with warp(p, cfg, variations=None) as wb, cpu(p, cfg, variations=None) as cb:
+        assert wb.n_variations == cb.n_variations == base.variations.n_variations
+        assert wb.rm.n_guides == cb.rm.n_guides == (2 if base.guidance.enabled else 0)
+        a, b = _agreement(wb, cb, p, 50, 0.0, seed=1)
+        np.testing.assert_allclose(a.costs, b.costs, rtol=RTOL, atol=ATOL)
+        g = wb.rollout(controls(wb, p, 50, seed=2), guidance_scale=0.5)
+        assert np.all(np.isfinite(g.costs))
+        for be in (wb, cb):
+            tr = be.step_nominal(p.window(50, be.horizon).ctrl_ref[:10])
+            assert np.all(np.isfinite(tr.qpos))
 
 
 def test_contact_tip_cost_term_agrees_with_cpu_backend(compiled):

@@ -119,9 +119,9 @@ def test_cli_writes_every_artifact(tmp_path, short_run):
     pl = save_placement(short_run.prepared.placement, tmp_path / "pl.json")
     ep = tmp_path / "out" / "episode.npz"
     rp = tmp_path / "out" / "report.json"
-    args = parser.parse_args(["retarget", "default", "-o", str(ep), "--report", str(rp), "--preset", "ci",
-                              "--duration", "0.3", "--placement", str(pl), "--no-refine", "--quiet",
-                              "--set", "targets.grip_depth=0.015"])
+    argv = ["retarget", "default", "-o", str(ep), "--report", str(rp), "--preset", "ci", "--duration", "0.3",
+            "--placement", str(pl), "--no-refine", "--quiet", "--set", "targets.grip_depth=0.015"]
+    args = parser.parse_args(argv)
     code = retarget_main(args)
     rep = json.loads(rp.read_text())
     assert code == (0 if rep["success_spider"] else 1)
@@ -132,7 +132,7 @@ def test_cli_writes_every_artifact(tmp_path, short_run):
     assert rep["timings_s"]["ik_cached"] is False
     # a second run reuses the cached kinematic reference (same demo, model, clock, settings)
     q1 = load_episode(ep).q
-    code2 = retarget_main(args)
+    code2 = retarget_main(parser.parse_args([*argv, "--force"]))  # the outputs exist now
     rep2 = json.loads(rp.read_text())
     assert rep2["timings_s"]["ik_cached"] is True and code2 == code
     np.testing.assert_allclose(load_episode(ep).q, q1, atol=1e-12)  # the same episode from the cache

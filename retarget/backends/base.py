@@ -51,6 +51,7 @@ __all__ = [
     "RolloutModel",
     "RolloutResult",
     "build_rollout_model",
+    "guidance_gate",
     "object_contacts",
 ]
 
@@ -336,6 +337,30 @@ def build_rollout_model(problem: RetargetProblem, cost: CostWeights, guidance: G
         table_force_adr=sadr(f"{_SENSOR_PREFIX}table_force") if touch else -1,
         table_force_allow=float(m.body_subtreemass[ob] * np.linalg.norm(m.opt.gravity)) if touch else 0.0,
     )
+
+
+def guidance_gate(window: TickWindow, n_guides: int, horizon: int) -> np.ndarray:
+    """The window's guidance gate as a backend with ``n_guides`` guidance actuators drives
+    them: (horizon, n_guides) in [0, 1].
+
+    A window carries the demo's contact flags, one column per fingertip, whether or not
+    the rollout model has guidance (presets turn guidance off, the refinement turns it
+    on for the same problem), so a model without guidance actuators ignores them: the
+    result has 0 columns. A model with guidance needs one column per actuator.
+
+    Raises:
+        ConfigError: the window's horizon is not ``horizon``, or the model has guidance
+            and the gate's column count differs from ``n_guides``.
+    """
+    if window.horizon != horizon:
+        raise ConfigError(f"TickWindow horizon {window.horizon} != backend horizon {horizon}")
+    gate = np.asarray(window.guidance_gate, dtype=float)
+    if n_guides == 0:
+        return np.zeros((horizon, 0))
+    if gate.ndim != 2 or gate.shape != (horizon, n_guides):
+        raise ConfigError(f"TickWindow.guidance_gate has shape {gate.shape}, the model has {n_guides} guidance "
+                          f"actuators: expected ({horizon}, {n_guides})")
+    return gate
 
 
 @dataclass(frozen=True)

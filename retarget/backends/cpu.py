@@ -32,6 +32,7 @@ from retarget.backends.base import (
     RolloutModel,
     RolloutResult,
     build_rollout_model,
+    guidance_gate,
     object_contacts,
 )
 from retarget.config import OptimizerConfig
@@ -51,7 +52,8 @@ class CpuBackend:
         cfg: optimizer config (horizon, samples, threads, cost, guidance, variations).
         variations: the variation set; default ``sample_variations(cfg.variations)``.
         n_samples: S (default ``cfg.n_samples``); horizon: H in steps (default from cfg).
-        nthread: worker threads (default ``cfg.n_threads``).
+        nthread: worker threads (default ``cfg.threads``: ``cfg.n_threads``, or every usable
+            core when that is None).
     """
 
     def __init__(
@@ -82,7 +84,9 @@ class CpuBackend:
         S, V, H = self.n_samples, self.n_variations, self.horizon
         B = S * V
         self._model_list = [self._models[v] for v in range(V) for _ in range(S)]
-        nthread = cfg.n_threads if nthread is None else nthread
+        nthread = cfg.threads if nthread is None else nthread
+        #: worker threads of the rollout pool (0: the calling thread)
+        self.n_threads = int(nthread)
         self._pool: mujoco.rollout.Rollout | None = mujoco.rollout.Rollout(nthread=nthread)
         self._datas = [mujoco.MjData(m) for _ in range(max(1, nthread))]
         self._chunk = max(1, B // (max(1, nthread) * 10))
@@ -160,15 +164,8 @@ class CpuBackend:
 
     def set_tick(self, window: TickWindow) -> None:
         """Load the references of this tick."""
-        if window.horizon != self.horizon:
-            raise ConfigError(f"TickWindow horizon {window.horizon} != backend horizon {self.horizon}")
-        if self.rm.n_guides and window.guidance_gate.shape[1] != self.rm.n_guides:
-            raise ConfigError(
-                f"TickWindow.guidance_gate has {window.guidance_gate.shape[1]} columns, "
-                f"the model has {self.rm.n_guides} guidance actuators"
-            )
+        self._gate = guidance_gate(window, self.rm.n_guides, self.horizon)
         self._window = window
-        self._gate = window.guidance_gate if self.rm.n_guides else np.zeros((self.horizon, 0))
 
     def _fill_controls(self, controls: np.ndarray, guidance_scale: float) -> None:
         S, H = self.n_samples, self.horizon

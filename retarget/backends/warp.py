@@ -65,6 +65,7 @@ from retarget.backends.base import (
     RolloutModel,
     RolloutResult,
     build_rollout_model,
+    guidance_gate,
     object_contacts,
 )
 from retarget.config import OptimizerConfig
@@ -618,18 +619,13 @@ class WarpBatch:
 
     def set_tick(self, g: int, window: TickWindow) -> None:
         """Load demo g's references of this tick."""
-        if window.horizon != self.horizon:
-            raise ConfigError(f"TickWindow horizon {window.horizon} != backend horizon {self.horizon}")
-        nt = self.rm.n_guides
-        if window.guidance_gate.shape[1] not in (0, nt):
-            raise ConfigError(f"TickWindow.guidance_gate has {window.guidance_gate.shape[1]} columns, "
-                              f"the model has {nt} guidance actuators")
+        gate = guidance_gate(window, self.rm.n_guides, self.horizon)
         with self._lock, wp.ScopedDevice(self._device):
             self._check_open()
             self._groups[g].window = window
             for k, n in self._ref_shapes.items():
-                src = getattr(window, k, None)
-                if src is None or (k == "guidance_gate" and src.shape[1] != nt):
+                src = gate if k == "guidance_gate" else getattr(window, k, None)
+                if src is None:
                     src = np.zeros((self.horizon, n))
                 self._ref_h[k].numpy()[g] = np.asarray(src).reshape(self.horizon, n)
                 wp.copy(self._ref[k], self._ref_h[k])

@@ -4,6 +4,7 @@
 
     spider-deploy retarget DEMO -o EPISODE.npz --report REPORT.json \\
         [--robot franka_allegro|allegro_floating] [--backend cpu|warp] [--preset NAME] [--seed N]
+        [--threads N] [--device DEV]
 
 ``DEMO`` is a demo file (HOI-npz v1) or ``default`` (the embedded default demo). Besides the
 episode it writes the kinematic-reference file (``--kinref``, default ``EPISODE.kinref.npz``);
@@ -51,6 +52,10 @@ def add_retarget_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--backend", default="cpu", choices=["cpu", "warp"], help="rollout backend (default %(default)s)")
     p.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="optimizer preset (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="optimizer and variation seed (default %(default)s)")
+    p.add_argument("--threads", type=int, metavar="N",
+                   help="worker threads of the cpu backend (default: every core this process may use; "
+                   "the result does not depend on it)")
+    p.add_argument("--device", help="Warp device of the warp backend, e.g. cpu or cuda:0 (default: Warp's default)")
     p.add_argument("--placement", type=pathlib.Path, help="placement file (JSON) instead of the automatic search")
     p.add_argument("--kinref", type=pathlib.Path,
                    help="kinematic-reference file: reused when it exists and fits, else written (default EPISODE.kinref.npz)")
@@ -287,6 +292,10 @@ def retarget_main(args: argparse.Namespace) -> int:
         overrides["refine"] = False
     if args.refine_budget is not None:
         overrides["refine_budget_s"] = args.refine_budget
+    if args.threads is not None:
+        overrides["threads"] = args.threads
+    if args.device is not None:
+        overrides["device"] = args.device
     console = Console(stderr=True)
     command = "spider-deploy retarget " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "spider-deploy retarget"
     t0 = time.perf_counter()
