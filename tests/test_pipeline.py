@@ -119,7 +119,7 @@ def test_cli_writes_every_artifact(tmp_path, short_run):
     pl = save_placement(short_run.prepared.placement, tmp_path / "pl.json")
     ep = tmp_path / "out" / "episode.npz"
     rp = tmp_path / "out" / "report.json"
-    argv = ["retarget", "default", "-o", str(ep), "--report", str(rp), "--preset", "ci", "--duration", "0.3",
+    argv = ["retarget", "default", "-o", str(ep), "--report", str(rp), "--preset", "ci", "--duration", "0.5",
             "--placement", str(pl), "--no-refine", "--quiet", "--set", "targets.grip_depth=0.015"]
     args = parser.parse_args(argv)
     code = retarget_main(args)
@@ -128,7 +128,7 @@ def test_cli_writes_every_artifact(tmp_path, short_run):
     assert ep.is_file() and (tmp_path / "out" / "episode.kinref.npz").is_file()
     assert (tmp_path / "out" / "episode.placement.json").is_file() and rp.with_suffix(".png").is_file()
     assert load_kinref(tmp_path / "out" / "episode.kinref.npz").robot_name == "franka_allegro"
-    assert rep["frames"] == 10 and rep["preset"] == "ci"
+    assert rep["frames"] == 16 and rep["preset"] == "ci"
     assert rep["timings_s"]["ik_cached"] is False
     # a second run reuses the cached kinematic reference (same demo, model, clock, settings)
     q1 = load_episode(ep).q

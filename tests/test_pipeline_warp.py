@@ -1,6 +1,6 @@
 """``spider-deploy retarget --backend warp`` end to end through the CLI, on Warp's CPU device.
 
-Short (0.3 s of the default demo) with the ci preset, once as it is (guidance on) and once
+Short (0.5 s of the default demo) with the ci preset, once as it is (guidance on) and once
 with guidance off as the cpu preset has it: a model without guidance actuators then gets
 windows whose gate holds the demo's contact flags (this crashed the Warp backend at its
 first tick). MuJoCo Warp's kernels compile once per machine (cached in ``~/.cache/warp``).
@@ -24,7 +24,7 @@ wp.config.quiet = True
 def test_retarget_cli_with_the_warp_backend_on_the_cpu_device(tmp_path, capsys, guidance):
     ep, rp = tmp_path / "ep.npz", tmp_path / "rep.json"
     argv = ["retarget", "default", "-o", str(ep), "--report", str(rp), "--backend", "warp", "--device", "cpu",
-            "--preset", "ci", "--duration", "0.3", "--no-refine", "--quiet"]
+            "--preset", "ci", "--duration", "0.5", "--no-refine", "--quiet"]
     if guidance == "off":
         argv += ["--set", 'optimizer_overrides={"guidance": {"enabled": false}}']
     code = main(argv)
@@ -32,7 +32,7 @@ def test_retarget_cli_with_the_warp_backend_on_the_cpu_device(tmp_path, capsys, 
     assert rep["backend"] == "warp" and rep["preset"] == "ci" and rep["device"] == "cpu"
     assert rep["optimizer"]["config"]["guidance"]["enabled"] is (guidance == "on")
     assert rep["sim_steps"] > 0 and rep["optimizer"]["iterations"] >= 1
-    assert rep["object_pos_err_mean_m"] < 0.01  # 0.3 s of rest: the object stays where it is
+    assert rep["object_pos_err_mean_m"] < 0.01  # 0.5 s of rest: the object stays where it is
     assert code == (0 if rep["success_spider"] else 1)
     e = load_episode(ep)
     assert e.q.shape[1] == 23 and np.all(np.isfinite(e.q))
@@ -40,5 +40,5 @@ def test_retarget_cli_with_the_warp_backend_on_the_cpu_device(tmp_path, capsys, 
 
 def test_cpu_backend_refuses_a_device(tmp_path, capsys):
     code = main(["retarget", "default", "-o", str(tmp_path / "ep.npz"), "--device", "cuda:0", "--preset", "ci",
-                 "--duration", "0.3", "--quiet"])
+                 "--duration", "0.5", "--quiet"])
     assert code == 2 and "device" in capsys.readouterr().err
