@@ -348,11 +348,11 @@ def convex_decomposition(vertices: np.ndarray, faces: np.ndarray, *, threshold: 
     if not pieces:
         raise FormatError("convex_decomposition: CoACD returned no pieces")
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+        from spider_deploy.files import atomic_write
+
         arrays = {"n": np.array(len(pieces))}
         for i, pc in enumerate(pieces):
             arrays[f"v{i}"], arrays[f"f{i}"] = pc.vertices, pc.faces
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
+        with atomic_write(path) as f:  # a new temporary file (never a planted link), then a rename
+            np.savez(f, **arrays)
     return pieces

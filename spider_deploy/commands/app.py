@@ -16,7 +16,6 @@ It ends with a table naming every artifact. Exit code 0 when every stage succeed
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import sys
 import time
@@ -100,8 +99,9 @@ def run_demo(out: str | pathlib.Path, *, seed: int = 0, preset: str = "cpu",
 
         ep = load_episode(a["episode"])
         rep = checked["report"] = preflight(ep, get_robot_spec(ep.robot_name))
-        p = out / "check.json"
-        p.write_text(json.dumps(rep.to_dict(), indent=2, default=str))
+        from spider_deploy.files import write_json_atomic
+
+        p = write_json_atomic(out / "check.json", rep.to_dict(), default=str)
         a["pre-flight report"] = p
         if not rep.ok:
             raise RuntimeError(rep.to_text())
@@ -118,8 +118,9 @@ def run_demo(out: str | pathlib.Path, *, seed: int = 0, preset: str = "cpu",
         ep = load_episode(a["episode"])
         res = dry_run(ep, log_path=str(out / "execution.npz"), preflight_report=checked["report"])
         rep = res.report()
-        p = out / "dry_run_report.json"
-        p.write_text(json.dumps(rep, indent=2, default=str))
+        from spider_deploy.files import write_json_atomic
+
+        p = write_json_atomic(out / "dry_run_report.json", rep, default=str)
         a["execution log"] = out / "execution.npz"
         a["dry-run report"] = p
         log = load_execlog(a["execution log"])
