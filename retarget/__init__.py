@@ -3,7 +3,8 @@
 The face the commands call (names load lazily, so ``import retarget`` stays cheap):
 
 * :func:`retarget_to_files` -- a demo file → episode, kinematic reference, placement and
-  report files (:mod:`retarget.files`);
+  report files (:mod:`retarget.files`); :func:`retarget_group_to_files` -- the same for
+  several demos whose physics stages share MuJoCo Warp launches (:mod:`retarget.group`);
 * :func:`retarget` -- a loaded demo → :class:`RetargetOutput` in memory
   (:mod:`retarget.pipeline`), configured by :class:`PipelineConfig`;
 * :data:`PRESETS` -- the optimizer presets by name (:mod:`retarget.config`).
@@ -16,13 +17,19 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from retarget.config import PRESETS
-    from retarget.files import RetargetFiles, load_demo_arg, retarget_to_files
+    from retarget.files import (
+        RetargetFiles,
+        load_demo_arg,
+        retarget_group_to_files,
+        retarget_to_files,
+    )
     from retarget.pipeline import PipelineConfig, RetargetOutput, retarget
 
 _FACE = {
     "RetargetFiles": "retarget.files",
     "load_demo_arg": "retarget.files",
     "retarget_to_files": "retarget.files",
+    "retarget_group_to_files": "retarget.files",
     "PipelineConfig": "retarget.pipeline",
     "RetargetOutput": "retarget.pipeline",
     "retarget": "retarget.pipeline",
@@ -36,6 +43,7 @@ __all__ = [
     "RetargetOutput",
     "load_demo_arg",
     "retarget",
+    "retarget_group_to_files",
     "retarget_to_files",
 ]
 

@@ -38,7 +38,8 @@ from retarget.problem import RetargetProblem, SimState
 from spider_deploy.config import replace as cfg_replace
 from spider_deploy.errors import ConfigError, FormatError
 
-__all__ = ["PhysicsInputs", "PhysicsOutcome", "ctrl_range", "optimize_physics", "score", "state_at", "sub_problem"]
+__all__ = ["FirstPass", "PhysicsInputs", "PhysicsOutcome", "RefinementPlan", "check_first_pass", "ctrl_range",
+           "finish_physics", "optimize_physics", "plan_refinement", "score", "state_at", "sub_problem"]
 
 _LIMIT_KEYS = ("lower", "upper", "vel", "acc", "jerk")
 
@@ -262,50 +263,107 @@ def optimize_physics(problem: RetargetProblem, inputs: PhysicsInputs, opt_cfg, *
     sim_steps = int(result.rollout_steps)
     t_opt = time.perf_counter() - t0
     stage("feasibility")
+    first = check_first_pass(problem, inputs, result, feasibility)
+    elapsed = time.perf_counter() - started
+    plan = plan_refinement(problem, first, opt_cfg, t_opt, refine=refine, refine_guidance=refine_guidance,
+                           refine_budget_s=refine_budget_s, elapsed_s=elapsed)
+    res2 = None
+    if plan is not None:
+        t0 = time.perf_counter()
+        stage("refine", tuple(first.refinement["segment_s"]))
+        res2 = _run(plan.problem, plan.config, backend, progress, commit, kw, wrap_backend)
+        results.append(res2)
+        sim_steps += int(res2.rollout_steps)
+        t_opt += time.perf_counter() - t0
+        first.refinement["wall_s"] = time.perf_counter() - t0
+    return finish_physics(problem, inputs, first, plan, res2, results=results, sim_steps=sim_steps, optimize_s=t_opt)
+
+
+@dataclass(frozen=True, eq=False)
+class FirstPass:
+    """The first optimizer pass replayed and checked (:func:`check_first_pass`)."""
+
+    ctrl: np.ndarray
+    replay: Replay
+    metrics: TrackingMetrics
+    feasibility: FeasibilityReport
+    refinement: dict
+
+
+@dataclass(frozen=True, eq=False)
+class RefinementPlan:
+    """The re-optimization of the first divergent stretch (:func:`plan_refinement`):
+    rows ``start`` .. ``end`` − 1 of the problem as ``problem`` (starting from the first
+    pass's replayed state), optimized with ``config`` (stronger guidance)."""
+
+    problem: RetargetProblem
+    config: object  # retarget.config.OptimizerConfig
+    start: int
+    end: int
+
+
+def check_first_pass(problem: RetargetProblem, inputs: PhysicsInputs, result, feasibility: FeasibilityConfig) -> FirstPass:
+    """Replay the first pass's controls in the plain scene, evaluate and check them."""
     rep = replay(problem, result.ctrl)
     metrics = inputs.evaluate(rep)
     obj_err = np.linalg.norm(rep.object_pose[:, :3] - problem.object_ref[:, :3], axis=1)
     feas = check_feasibility(rep, problem, inputs.torque_limits, obj_err, feasibility)
-    ctrl = result.ctrl
     refinement: dict = {"attempted": False,
                         "replay_object_deviation_m": float(np.abs(rep.object_pose[:, :3]
                                                                   - result.object_pose[:, :3]).max())}
-    elapsed = time.perf_counter() - started
-    if refine and feas.divergent_segments:
-        a_s, b_s = feas.divergent_segments[0]
-        tick_rows = opt_cfg.tick_steps(problem.dt)
-        a = max(0, int(round(a_s / problem.dt)) - tick_rows)
-        e = min(problem.n_rows, int(round(b_s / problem.dt)) + 2 * tick_rows)
-        # the refinement costs about its share of the first optimization
-        estimate = t_opt * (e - a) / max(problem.n_rows, 1)
-        refinement.update(segment_s=[a_s, b_s], rows=[a, e], estimate_s=estimate)
-        budget_ok = refine_budget_s is None or elapsed + estimate <= refine_budget_s
-        if a < e - 2 and budget_ok:
-            refinement.update(attempted=True)
-            g = opt_cfg.guidance
-            k = refine_guidance
-            if k > 0:  # guidance on in the refinement, also where the preset leaves it off
-                strong = cfg_replace(g, enabled=True, force_weight_ratio=g.force_weight_ratio * k,
-                                     stiffness=g.stiffness * k, max_force=g.max_force * k,
-                                     release_fraction=min(1.0, g.release_fraction + 0.25))
-            else:
-                strong = cfg_replace(g, enabled=False)
-            rcfg = cfg_replace(opt_cfg, guidance=strong)
-            t0 = time.perf_counter()
-            stage("refine", (a_s, b_s))
-            sub = sub_problem(problem, a, e, state_at(rep, problem, a))
-            res2 = _run(sub, rcfg, backend, progress, commit, kw, wrap_backend)
-            results.append(res2)
-            sim_steps += int(res2.rollout_steps)
-            t_opt += time.perf_counter() - t0
-            # splice: the first plan up to the segment, the refined one, the first plan after it
-            ctrl2 = np.concatenate([result.ctrl[:a], res2.ctrl, result.ctrl[a + len(res2.ctrl):]])
-            rep2 = replay(problem, ctrl2)
-            m2 = inputs.evaluate(rep2)
-            better = score(m2) < score(metrics)
-            refinement.update(kept=bool(better), before=metrics.to_dict(), after=m2.to_dict(),
-                              wall_s=time.perf_counter() - t0)
-            if better:
-                ctrl, rep, metrics = ctrl2, rep2, m2
-    return PhysicsOutcome(ctrl=ctrl, replay=rep, metrics=metrics, feasibility=feas, refinement=refinement,
-                          sim_steps=sim_steps, optimize_s=t_opt, results=results)
+    return FirstPass(ctrl=result.ctrl, replay=rep, metrics=metrics, feasibility=feas, refinement=refinement)
+
+
+def plan_refinement(problem: RetargetProblem, first: FirstPass, opt_cfg, optimize_s: float, *, refine: bool = True,
+                    refine_guidance: float = 2.0, refine_budget_s: float | None = None,
+                    elapsed_s: float = 0.0) -> RefinementPlan | None:
+    """The refinement of the first divergent stretch of ``first`` (from one tick before it
+    to two ticks after it), or None (``refine`` off, nothing diverges, the stretch is too
+    short, or the run so far ``elapsed_s`` plus its estimated cost exceeds
+    ``refine_budget_s``). Records what it decided in ``first.refinement``."""
+    feas = first.feasibility
+    if not (refine and feas.divergent_segments):
+        return None
+    a_s, b_s = feas.divergent_segments[0]
+    tick_rows = opt_cfg.tick_steps(problem.dt)
+    a = max(0, int(round(a_s / problem.dt)) - tick_rows)
+    e = min(problem.n_rows, int(round(b_s / problem.dt)) + 2 * tick_rows)
+    # the refinement costs about its share of the first optimization
+    estimate = optimize_s * (e - a) / max(problem.n_rows, 1)
+    first.refinement.update(segment_s=[a_s, b_s], rows=[a, e], estimate_s=estimate)
+    budget_ok = refine_budget_s is None or elapsed_s + estimate <= refine_budget_s
+    if not (a < e - 2 and budget_ok):
+        return None
+    first.refinement.update(attempted=True)
+    g = opt_cfg.guidance
+    k = refine_guidance
+    if k > 0:  # guidance on in the refinement, also where the preset leaves it off
+        strong = cfg_replace(g, enabled=True, force_weight_ratio=g.force_weight_ratio * k,
+                             stiffness=g.stiffness * k, max_force=g.max_force * k,
+                             release_fraction=min(1.0, g.release_fraction + 0.25))
+    else:
+        strong = cfg_replace(g, enabled=False)
+    rcfg = cfg_replace(opt_cfg, guidance=strong)
+    sub = sub_problem(problem, a, e, state_at(first.replay, problem, a))
+    return RefinementPlan(problem=sub, config=rcfg, start=a, end=e)
+
+
+def finish_physics(problem: RetargetProblem, inputs: PhysicsInputs, first: FirstPass, plan: RefinementPlan | None,
+                   refined, *, results: list, sim_steps: int, optimize_s: float) -> PhysicsOutcome:
+    """The outcome: the refined splice (the first plan up to the stretch, the refined one,
+    the first plan after it) when ``refined`` (the refinement's optimizer result) makes the
+    whole trajectory evaluate better, else the first pass."""
+    ctrl, rep, metrics, refinement = first.ctrl, first.replay, first.metrics, first.refinement
+    if plan is not None and refined is not None:
+        t0 = time.perf_counter()
+        a = plan.start
+        ctrl2 = np.concatenate([ctrl[:a], refined.ctrl, ctrl[a + len(refined.ctrl):]])
+        rep2 = replay(problem, ctrl2)
+        m2 = inputs.evaluate(rep2)
+        better = score(m2) < score(metrics)
+        refinement.update(kept=bool(better), before=metrics.to_dict(), after=m2.to_dict(),
+                          wall_s=refinement.get("wall_s", 0.0) + time.perf_counter() - t0)
+        if better:
+            ctrl, rep, metrics = ctrl2, rep2, m2
+    return PhysicsOutcome(ctrl=ctrl, replay=rep, metrics=metrics, feasibility=first.feasibility,
+                          refinement=refinement, sim_steps=sim_steps, optimize_s=optimize_s, results=results)

@@ -64,7 +64,13 @@ from retarget.kinematic import (
     human_hand_frames,
     human_palm_length,
 )
-from retarget.physics_stage import PhysicsInputs, ctrl_range, optimize_physics, score
+from retarget.physics_stage import (
+    PhysicsInputs,
+    PhysicsOutcome,
+    ctrl_range,
+    optimize_physics,
+    score,
+)
 from retarget.placement import PlacementConfig, auto_placement, transform_demo
 from retarget.problem import RetargetProblem, SimState
 from spider_deploy import __version__
@@ -458,7 +464,8 @@ def _obj_err_sim_clock(rep: Replay, problem: RetargetProblem) -> np.ndarray:
 
 def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement | str | pathlib.Path | None = None,
              kinref_path: str | pathlib.Path | None = None, progress: ProgressFn | None = None,
-             command: str = "", kinref=None, plan: np.ndarray | None = None) -> RetargetOutput:
+             command: str = "", kinref=None, plan: np.ndarray | None = None, prepared: Prepared | None = None,
+             physics: PhysicsOutcome | None = None) -> RetargetOutput:
     """Retarget ``demo`` (:class:`spider_deploy.formats.demo.Demo`) to the robot; see the
     module docstring for the stages. Deterministic for a given config (seed included).
 
@@ -474,6 +481,9 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
             machine, ``benchmarks/retarget_speed.py``) in place of the optimization: it is
             replayed, checked and exported like an optimized plan (``config.optimize`` is
             then ignored).
+        prepared, physics: what :func:`prepare` and the physics stage already made for this
+            demo and config (:func:`retarget.group.retarget_group`: several demos optimized in
+            one MuJoCo Warp launch); the pipeline then goes on from them (replay, export).
     """
     from spider_deploy.formats.episode import Episode
     from spider_deploy.formats.kinref import save_kinref
@@ -485,7 +495,8 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
         why = kinref_matches(kinref, demo, config)
         if why is not None:
             raise ConfigError(f"the kinematic reference does not fit this run: {why}")
-    prep = prepare(demo, config, placement=placement, progress=progress, kinref=kinref)
+    prep = prepared if prepared is not None else prepare(demo, config, placement=placement, progress=progress,
+                                                          kinref=kinref)
     problem = prep.problem
     timings = dict(prep.timings)
     opt_cfg = config.optimizer_config()
@@ -524,11 +535,10 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
         provenance["plan"] = "given"
     elif config.optimize:
         _stage(progress, "optimize")
-        phys = optimize_physics(problem, inputs, opt_cfg, backend=config.backend,
-                                backend_kwargs=_backend_kwargs(config), feasibility=config.feasibility,
-                                refine=config.refine,
-                                refine_guidance=config.refine_guidance, refine_budget_s=config.refine_budget_s,
-                                started=t_start, progress=progress)
+        phys = physics if physics is not None else optimize_physics(
+            problem, inputs, opt_cfg, backend=config.backend, backend_kwargs=_backend_kwargs(config),
+            feasibility=config.feasibility, refine=config.refine, refine_guidance=config.refine_guidance,
+            refine_budget_s=config.refine_budget_s, started=t_start, progress=progress)
         result, refinement = phys.result, phys.refinement
         final_rep, final_metrics = phys.replay, phys.metrics
         sim_steps, t_opt = phys.sim_steps, phys.optimize_s

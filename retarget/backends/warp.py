@@ -999,6 +999,7 @@ def retarget_batch(
     *,
     progress: Callable[[int, object], None] | None = None,
     tail: str = "residual",
+    commit_filters: Sequence[Callable[[np.ndarray, np.ndarray], np.ndarray] | None] | None = None,
     **batch_kwargs,
 ):
     """Retarget several demos that share one scene structure in ONE MuJoCo Warp batch.
@@ -1012,6 +1013,9 @@ def retarget_batch(
         problems: the demos; cfg: the optimizer config (one for all).
         progress: called with (demo index, :class:`~retarget.optimizer.ProgressEvent`).
         tail: as :func:`~retarget.optimizer.optimize`.
+        commit_filters: one ``commit_filter`` per demo (or None), as
+            :func:`~retarget.optimizer.optimize` takes it (the pipeline's commit filter:
+            :meth:`retarget.physics_stage.PhysicsInputs.commit_filter`).
         batch_kwargs: passed to :class:`WarpBatch` (device, sizes, status, ...).
 
     Returns:
@@ -1023,6 +1027,8 @@ def retarget_batch(
     """
     from retarget.optimizer import optimize
 
+    if commit_filters is not None and len(commit_filters) != len(problems):
+        raise ConfigError(f"retarget_batch: {len(commit_filters)} commit filters for {len(problems)} demos")
     t0 = time.perf_counter()
     batch = WarpBatch(problems, cfg, **batch_kwargs)
     gather = _Gather(batch)
@@ -1034,7 +1040,8 @@ def retarget_batch(
         view._gather = gather
         try:
             cb = (lambda ev: progress(g, ev)) if progress is not None else None
-            results[g] = optimize(problems[g], cfg, backend=view, progress=cb, tail=tail)
+            results[g] = optimize(problems[g], cfg, backend=view, progress=cb, tail=tail,
+                                  commit_filter=None if commit_filters is None else commit_filters[g])
         except BaseException as err:
             errors[g] = err
         finally:
