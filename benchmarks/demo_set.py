@@ -12,7 +12,8 @@ with ``--default``):
 
 1. ``spider-deploy retarget DEMO -o EP --report R --preset P --backend B --seed S --quiet``
    (``--threads T`` when the command offers it, else the optimizer's ``n_threads`` through
-   ``--set``; ``--retarget-args`` are appended);
+   ``--set``; ``--retarget-args`` are appended: give them with ``=``, e.g.
+   ``--retarget-args=--ik-only`` or ``--retarget-args="--set refine=false"``);
 2. ``spider-deploy check EP --json`` (pre-flight: ok and every violation);
 3. ``spider-deploy dry-run EP --log L --report D --no-rrd`` on the nominal twin, with
    ``--perturb K [--perturb-seed S]`` when the command offers it (report keys
@@ -23,7 +24,8 @@ each stage's output — in ``OUT/<demo>/``). A rerun with the same settings (pre
 seed, duration, extra arguments, perturbed twins, and the demo file's sha256) skips the demos
 already answered; a demo whose stage was killed by a signal is not recorded and runs again;
 one whose stage answered with an error or ran past ``--stage-timeout`` is recorded as failed
-and runs again only with ``--retry-failed``. ``--force`` redoes everything.
+and runs again only with ``--retry-failed``. ``--force`` redoes everything; ``--report-only``
+runs nothing and tabulates the results found in ``OUT`` (brought back from another machine).
 
 Output: one table (rich) and one JSON summary (``OUT/summary.json``, or ``--json``) with per
 demo: strict / SPIDER success, object position error mean and final, rotation error mean and
@@ -635,6 +637,9 @@ def _parser() -> argparse.ArgumentParser:
                    "n_threads), also OMP/BLAS threads of every stage; default: the command's own")
     p.add_argument("--stage-timeout", type=float, default=None, metavar="S",
                    help="kill a stage after S seconds (recorded as failed)")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing: the table and summary of the results in OUT, whatever their settings "
+                   "(e.g. results brought back from another machine)")
     p.add_argument("--force", action="store_true", help="redo demos already done")
     p.add_argument("--retry-failed", action="store_true", help="redo demos recorded as failed")
     p.add_argument("--worse-tolerance", type=float, default=0.001, metavar="M",
@@ -674,7 +679,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             env.setdefault(k, str(args.threads))
     cli = shlex.split(args.cli) if args.cli else default_cli()
-    features = detect_features(cli, env)
+    # --report-only never calls the command (whose working tree may differ from the results' code)
+    features = Features(False, False, False) if args.report_only else detect_features(cli, env)
     settings = settings_of(args)
     if not features.perturb:
         settings["perturb"] = 0  # the command has no perturbed twins: the result does not depend on K
@@ -684,7 +690,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     todo: list[DemoJob] = []
     for j in jobs:
         old = None if args.force else load_result(out_dir, j.name)
-        if old is not None and old.get("settings_key") == settings_key(settings, j.sha256) and \
+        if args.report_only:
+            if old is not None:
+                done[j.name] = old
+        elif old is not None and old.get("settings_key") == settings_key(settings, j.sha256) and \
                 (old.get("status") == "done" or not args.retry_failed):
             done[j.name] = old
         else:
@@ -759,8 +768,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     commits = sorted({r.get("commit") for r in results})
     machines = sorted({json.dumps({k: r["machine"].get(k) for k in ("cpu_count", "cpu_model")}) for r in results
                        if r.get("machine")})
+    if args.report_only and len(commits) == 1:
+        args.commit = commits[0]  # the results' code, not this checkout's
     summary = {
         "format": SUMMARY_FORMAT, "date": _now(), "started": started, "commit": args.commit,
+        "report_only": bool(args.report_only),
         "result_commits": commits, "machine": machine_info(), "result_machines": [json.loads(m) for m in machines],
         "command": shlex.join([sys.executable, *sys.argv]) if argv is None else shlex.join(["demo_set.py", *argv]),
         "cli": cli, "features": features.__dict__, "settings": settings, "jobs": args.jobs, "threads": args.threads,

@@ -106,3 +106,9 @@ def test_set_runs_records_a_broken_file_and_resumes(tmp_path, dexmv_path, capsys
     assert (out / "mustard" / "retarget.out.txt").stat().st_mtime_ns == log_mtime
     assert json.loads((out / "default.json").read_text())["status"] == "done"
     assert "mustard" in capsys.readouterr().out  # the table
+
+    # --report-only tabulates what is there, whatever its settings, and runs nothing
+    assert demo_set.main([str(demos), "--default", *common, "--seed", "7", "--report-only"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ran"] == [] and summary["resumed"] == ["broken", "default", "mustard"]
+    assert summary["report_only"] is True and (out / "mustard.json").read_bytes() == before
