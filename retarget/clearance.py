@@ -10,6 +10,13 @@ bounding box for meshes) and lifts any that is below the table top plus the clea
 few Gauss-Newton steps on that finger's own joints (flexing it less). The arm and the
 other fingers are not touched.
 
+Arm sites (``arm_sites``: the flange) keep their own clearance the same way on the arm's
+joints: a site below the table top plus its clearance is lifted straight up, its
+orientation held (damped least squares on the site's 6-D Jacobian over the arm joints),
+before the fingers are checked. The pre-flight refuses a flange below
+:data:`spider_deploy.margins.DEPLOY_MARGINS` ``.flange_clearance_m``; the pipeline passes
+that number here.
+
 Used on every committed optimizer tick (:func:`retarget.optimizer.optimize`'s
 ``commit_filter``) and on the exported controls.
 """
@@ -35,10 +42,12 @@ class TableClearance:
         table_height: table top z [m] (world = robot base frame).
         clearance: lowest allowed height of any finger geom above the table top [m].
         iterations: Gauss-Newton steps per violating row.
+        arm_sites: {site name: lowest allowed height of the site above the table top [m]}
+            for sites the arm's joints (the columns not in ``hand_joints``) lift.
     """
 
     def __init__(self, model: mujoco.MjModel, joint_names, tip_sites, table_height: float, hand_joints, *,
-                 clearance: float = 0.002, iterations: int = 8) -> None:
+                 clearance: float = 0.002, iterations: int = 8, arm_sites: dict[str, float] | None = None) -> None:
         self.m = model
         self.d = mujoco.MjData(model)
         self.table = float(table_height)
@@ -78,6 +87,17 @@ class TableClearance:
             self.fingers.append((geoms, np.array(sorted(cols))))
         self.clearance = float(clearance)
         self._jac = np.zeros((3, model.nv))
+        self._jacr = np.zeros((3, model.nv))
+        arm_cols = np.array([i for i, n in enumerate(names) if n not in hand], dtype=int)
+        self.arm_sites = []  # (site id, clearance)
+        for name, c in (arm_sites or {}).items():
+            sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, name)
+            if sid < 0:
+                raise ConfigError(f"TableClearance: arm site {name!r} is not in the model")
+            if not arm_cols.size:
+                raise ConfigError(f"TableClearance: arm site {name!r} given, but no arm joint moves it")
+            self.arm_sites.append((int(sid), float(c)))
+        self.arm_cols = arm_cols
 
     def _lowest_point(self, g: int) -> tuple[float, np.ndarray]:
         """Height [m] and world position of geom ``g``'s lowest point (current kinematics)."""
@@ -105,6 +125,32 @@ class TableClearance:
         p = c + off
         return float(p[2]), p
 
+    def arm_site_gap(self, q: np.ndarray) -> float:
+        """Smallest (site height − table − its clearance) over the arm sites at targets
+        ``q`` (n,) [m] (inf without arm sites); negative means a site is too low."""
+        if not self.arm_sites:
+            return float("inf")
+        self._set(q)
+        return min(float(self.d.site_xpos[sid][2]) - self.table - c for sid, c in self.arm_sites)
+
+    def _lift_arm(self, q: np.ndarray) -> bool:
+        """Lift every too-low arm site of the current kinematics (``q`` set) by arm joints."""
+        touched = False
+        cols = self.arm_cols
+        for sid, c in self.arm_sites:
+            for _ in range(self.iterations):
+                gap = float(self.d.site_xpos[sid][2]) - self.table - c
+                if gap >= -1e-5:
+                    break
+                mujoco.mj_jacSite(self.m, self.d, self._jac, self._jacr, sid)
+                J = np.concatenate([self._jac[:, self.dadr[cols]], self._jacr[:, self.dadr[cols]]])
+                e = np.array([0.0, 0.0, -gap * 1.05, 0.0, 0.0, 0.0])
+                dq = J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), e)
+                q[cols] = np.clip(q[cols] + dq, self.lo[cols], self.hi[cols])
+                self._set(q)
+                touched = True
+        return touched
+
     def lowest(self, q: np.ndarray) -> float:
         """Smallest (height − table − clearance) over every finger geom at targets ``q``
         (n,) [m]; negative means a geom is too low."""
@@ -117,13 +163,14 @@ class TableClearance:
         mujoco.mj_comPos(self.m, self.d)  # cdof, for the Jacobians
 
     def project(self, ctrl: np.ndarray) -> tuple[np.ndarray, int]:
-        """``ctrl`` (rows, n) with every too-low finger lifted; returns (new ctrl, rows changed)."""
+        """``ctrl`` (rows, n) with every too-low arm site and finger lifted; returns (new
+        ctrl, rows changed)."""
         out = np.array(ctrl, dtype=float, copy=True)
         changed = 0
         for r in range(out.shape[0]):
             q = out[r]
             self._set(q)
-            touched = False
+            touched = self._lift_arm(q) if self.arm_sites else False
             for geoms, cols in self.fingers:
                 for _ in range(self.iterations):
                     worst = None

@@ -64,6 +64,13 @@ class PhysicsInputs:
         demo_times: (T,) [s]; demo_object_pose: (T, 7) object pose of the demo in the robot
             base frame (position, wxyz); object_vertices: (V, 3) object mesh vertices [m] (or
             None): the tracking metrics' reference.
+        flange_site: the arm's flange site ("" without an arm): kept
+            ``DEPLOY_MARGINS.flange_clearance_m`` above the table by the clearance.
+
+    ``control_limits`` ``lower`` / ``upper`` are the spec's position limits less the
+    deployment margins (:func:`retarget.deployable.position_bounds`), within the
+    actuators' ctrlrange: what the optimizer commits and the export writes stays where
+    the pre-flight accepts it.
     """
 
     control_names: tuple[str, ...]
@@ -74,6 +81,7 @@ class PhysicsInputs:
     demo_times: np.ndarray
     demo_object_pose: np.ndarray
     object_vertices: np.ndarray | None = None
+    flange_site: str = ""
 
     def __post_init__(self) -> None:
         nu = len(self.control_names)
@@ -96,19 +104,23 @@ class PhysicsInputs:
     @classmethod
     def from_prepared(cls, prep) -> PhysicsInputs:
         """From the pipeline's :class:`retarget.pipeline.Prepared` (kinematics, demo, scene)."""
+        from retarget.deployable import position_bounds
+
         kin, m = prep.kin, prep.problem.model
         if tuple(kin.names) != tuple(kin.spec.joint_names):
             raise ConfigError(f"control order {kin.names} is not the spec's joint order {kin.spec.joint_names}")
         lim = kin.spec.limits()
         lo, hi = ctrl_range(m, kin.names)
-        limits = {"lower": np.maximum(lim["lower"], lo), "upper": np.minimum(lim["upper"], hi),
+        plo, phi = position_bounds(kin.spec)
+        limits = {"lower": np.maximum(plo, lo), "upper": np.minimum(phi, hi),
                   "vel": lim["vel"], "acc": lim["acc"], "jerk": lim["jerk"]}
         dr = prep.demo_robot
         return cls(control_names=tuple(kin.names), hand_joint_names=tuple(kin.spec.hand.joint_names),
                    control_limits={k: np.asarray(v, dtype=float) for k, v in limits.items()},
                    torque_limits=np.asarray(lim["torque"], dtype=float), table_height=float(dr.table_height),
                    demo_times=np.asarray(dr.times, dtype=float), demo_object_pose=np.asarray(dr.object_pose, dtype=float),
-                   object_vertices=None if dr.object_vertices is None else np.asarray(dr.object_vertices, dtype=float))
+                   object_vertices=None if dr.object_vertices is None else np.asarray(dr.object_vertices, dtype=float),
+                   flange_site=(kin.spec.flange_site or "") if kin.spec.arm is not None else "")
 
     def to_arrays(self, prefix: str = "phys_") -> dict[str, np.ndarray]:
         """Flat arrays for an npz (strings as unicode arrays; no objects)."""
@@ -120,6 +132,8 @@ class PhysicsInputs:
             out[f"{prefix}limit_{k}"] = np.asarray(self.control_limits[k], dtype=float)
         if self.object_vertices is not None:
             out[f"{prefix}object_vertices"] = self.object_vertices
+        if self.flange_site:
+            out[f"{prefix}flange_site"] = np.array(self.flange_site)
         return out
 
     @classmethod
@@ -131,24 +145,31 @@ class PhysicsInputs:
         if missing:
             raise FormatError(f"{where}: missing {missing}")
         vk = f"{prefix}object_vertices"
+        fk = f"{prefix}flange_site"
         return cls(control_names=tuple(str(s) for s in z[f"{prefix}control_names"]),
                    hand_joint_names=tuple(str(s) for s in z[f"{prefix}hand_joint_names"]),
                    control_limits={k: np.asarray(z[f"{prefix}limit_{k}"], dtype=float) for k in _LIMIT_KEYS},
                    torque_limits=np.asarray(z[f"{prefix}torque_limits"], dtype=float),
                    table_height=float(z[f"{prefix}table_height"]), demo_times=np.asarray(z[f"{prefix}demo_times"]),
                    demo_object_pose=np.asarray(z[f"{prefix}demo_object_pose"]),
-                   object_vertices=np.asarray(z[vk]) if vk in z else None)
+                   object_vertices=np.asarray(z[vk]) if vk in z else None,
+                   flange_site=str(z[fk]) if fk in z else "")
 
     def evaluate(self, rep: Replay) -> TrackingMetrics:
         """Tracking metrics of a replay against the demo."""
         return evaluate_tracking(rep.times - rep.times[0], rep.object_pose, self.demo_times - self.demo_times[0],
                                  self.demo_object_pose, vertices=self.object_vertices)
 
-    def clearance(self, model: mujoco.MjModel, tip_sites):
-        """The table-clearance projection of controls (:class:`retarget.clearance.TableClearance`)."""
+    def clearance(self, model: mujoco.MjModel, tip_sites, *, pad: float = 0.0):
+        """The table-clearance projection of controls (:class:`retarget.clearance.TableClearance`):
+        finger geoms 2 mm (at least ``DEPLOY_MARGINS.tip_clearance_m``) above the table, the
+        flange ``DEPLOY_MARGINS.flange_clearance_m`` + ``pad`` [m] above it."""
         from retarget.clearance import TableClearance
+        from spider_deploy.margins import DEPLOY_MARGINS
 
-        return TableClearance(model, self.control_names, tip_sites, self.table_height, self.hand_joint_names)
+        arm = {self.flange_site: DEPLOY_MARGINS.flange_clearance_m + pad} if self.flange_site else None
+        return TableClearance(model, self.control_names, tip_sites, self.table_height, self.hand_joint_names,
+                              clearance=max(0.002, DEPLOY_MARGINS.tip_clearance_m), arm_sites=arm)
 
     def commit_filter(self, problem: RetargetProblem, opt_cfg) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
         """The optimizer's commit filter: clearance, smoothing within the limits continuing

@@ -42,7 +42,8 @@ from retarget.contacts import (
     extract_contacts,
     robot_grasps,
 )
-from retarget.evaluate import TrackingMetrics, evaluate_tracking
+from retarget.deployable import check_deployable
+from retarget.evaluate import TrackingMetrics, check_contacts, evaluate_tracking
 from retarget.feasibility import (
     FeasibilityConfig,
     FeasibilityReport,
@@ -78,6 +79,7 @@ from spider_deploy import geometry as geo
 from spider_deploy.config import replace as cfg_replace
 from spider_deploy.errors import ConfigError, FormatError
 from spider_deploy.formats.placement import Placement, load_placement
+from spider_deploy.margins import DEPLOY_MARGINS
 from spider_deploy.mesh import MeshSDF, convex_decomposition
 from spider_deploy.objects import DEFAULT_CONVEX, OBJECT_DENSITY, OBJECT_FRICTION
 from spider_deploy.robots.spec import get_robot_spec
@@ -90,6 +92,8 @@ __all__ = [
     "report_keys",
     "retarget",
     "kinref_matches",
+    "require_contact",
+    "robot_touches_object",
     "truncate_demo",
 ]
 
@@ -167,7 +171,13 @@ class PipelineConfig:
             it). 0 exports the controls as optimized. The smoothing changes the grasp a
             little; when its re-simulation loses the optimized plan's strict success, the
             cutoff is doubled (at most twice: 2x, 4x) — the least smoothing that keeps the
-            result, still within the limits (the report's ``export.tries``).
+            result, still within the limits (the report's ``export.tries``). At most
+            :data:`spider_deploy.margins.DEPLOY_MARGINS` ``.limit_fraction`` (the pre-flight's).
+            Every candidate is checked with the pre-flight's numbers and the streamer's
+            interpolation (:func:`retarget.deployable.check_deployable`: positions within the
+            margins, rates, table and flange clearance); where it fails, it is smoothed again
+            to 0.85x and 0.7x the fraction; a deployable candidate is always preferred
+            (report ``export.deployable``).
             ``export_rest_s``: the episode starts and ends at rest (its first and last
             samples held that long).
     """
@@ -206,8 +216,9 @@ class PipelineConfig:
             raise ConfigError(f"PipelineConfig.seed {self.seed} must be >= 0")
         if not self.refine_guidance >= 0:
             raise ConfigError(f"PipelineConfig.refine_guidance {self.refine_guidance} must be >= 0")
-        if not 0 <= self.export_limit_fraction <= 1:
-            raise ConfigError(f"PipelineConfig.export_limit_fraction {self.export_limit_fraction} must be in [0, 1]")
+        if not 0 <= self.export_limit_fraction <= DEPLOY_MARGINS.limit_fraction:
+            raise ConfigError(f"PipelineConfig.export_limit_fraction {self.export_limit_fraction} must be in [0, "
+                              f"{DEPLOY_MARGINS.limit_fraction}] (the pre-flight's share of the limits)")
         if not self.export_rest_s >= 0:
             raise ConfigError(f"PipelineConfig.export_rest_s {self.export_rest_s} must be >= 0")
         if not self.export_cutoff_hz > 0:
@@ -342,12 +353,14 @@ def prepare(demo, config: PipelineConfig, *, placement: Placement | str | pathli
     timings = {}
     if not demo.has_mesh:
         raise FormatError("retarget: the demo has no object mesh; the scene needs one")
-    if config.duration is not None:
-        demo = truncate_demo(demo, config.duration)
     t0 = time.perf_counter()
     _stage(progress, "contacts")
     sdf = MeshSDF(demo.object_vertices, demo.object_faces)
     contacts = extract_contacts(demo, sdf, config.contacts)
+    require_contact(demo, contacts)
+    if config.duration is not None:
+        demo = truncate_demo(demo, config.duration)
+        contacts = extract_contacts(demo, sdf, config.contacts)
     timings["contacts_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -413,6 +426,26 @@ def prepare(demo, config: PipelineConfig, *, placement: Placement | str | pathli
                     problem=problem, scene_info=info, timings=timings)
 
 
+def require_contact(demo, contacts: HumanContacts) -> None:
+    """Refuse a demo in which no fingertip ever touches the object (after debouncing):
+    there is nothing to retarget, and a robot that leaves the object alone would track
+    it perfectly.
+
+    Raises:
+        FormatError: naming the closest approach (finger, distance, time) and the
+            contact threshold.
+    """
+    if contacts.flags.any():
+        return
+    dist = contacts.distance
+    k, f = np.unravel_index(int(np.argmin(dist)), dist.shape)
+    cfg = contacts.config
+    raise FormatError(
+        f"demo {demo.object_name!r}: no fingertip touches the object (closest: {contacts.fingers[f]} at "
+        f"{float(dist[k, f]):.4g} m, t={float(contacts.times[k]):.3f} s; contact needs < {cfg.threshold} m for "
+        f">= {cfg.min_on} s): nothing to retarget")
+
+
 def kinref_matches(kinref, demo, config: PipelineConfig) -> str | None:
     """None when the cached kinematic reference fits ``demo`` and ``config`` (same demo
     hash, robot, model and sim clock); otherwise the reason it does not."""
@@ -452,10 +485,22 @@ def _placement_of_kinref(kinref, demo) -> Placement:
                      demo_table_height=float(demo.table_height), source="file")
 
 
+def robot_touches_object(rep: Replay) -> np.ndarray:
+    """(N,) bool: some robot link touches the object at that row of ``rep`` (a fingertip
+    contact, or any link's contact force on the object)."""
+    force = np.abs(rep.contact_wrench[:, :, :3]).max(axis=(1, 2)) if rep.contact_wrench.shape[1] else 0.0
+    return np.asarray(rep.tip_contact, dtype=bool).any(axis=1) | (force > 1e-6)
+
+
 def _evaluate(rep: Replay, prep: Prepared) -> TrackingMetrics:
+    """Tracking of the object against the demo, success gated by the contact check
+    (:func:`retarget.evaluate.check_contacts` of the demo's fingertip flags on the sim
+    clock against the replay's robot-object contacts)."""
     dr = prep.demo_robot
-    return evaluate_tracking(rep.times - rep.times[0], rep.object_pose, dr.times, dr.object_pose,
-                             vertices=dr.object_vertices)
+    m = evaluate_tracking(rep.times - rep.times[0], rep.object_pose, dr.times, dr.object_pose,
+                          vertices=dr.object_vertices)
+    pb = prep.problem
+    return m.with_contacts(check_contacts(pb.contact_flags, robot_touches_object(rep), pb.dt))
 
 
 def _obj_err_sim_clock(rep: Replay, problem: RetargetProblem) -> np.ndarray:
@@ -540,7 +585,7 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
             feasibility=config.feasibility, refine=config.refine, refine_guidance=config.refine_guidance,
             refine_budget_s=config.refine_budget_s, started=t_start, progress=progress)
         result, refinement = phys.result, phys.refinement
-        final_rep, final_metrics = phys.replay, phys.metrics
+        final_rep, final_metrics = phys.replay, _evaluate(phys.replay, prep)
         sim_steps, t_opt = phys.sim_steps, phys.optimize_s
         variations = result.variation_set.to_dict()
         timings["optimize_s"] = t_opt
@@ -551,26 +596,39 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     command = final_rep.ctrl
     if (config.optimize or plan is not None) and config.export_limit_fraction > 0:
         base = _robot_command(final_rep.ctrl, prep)
+        # the flange lifted with 5 mm to spare before the smoothing (which rounds the lift's
+        # corners a little), to its exact clearance after it
         clr = inputs.clearance(problem.model, problem.tip_site_names)
+        clr_pad = inputs.clearance(problem.model, problem.tip_site_names, pad=0.005)
         tries, cands = [], []
         for fc in config.export_cutoff_hz * np.array([1.0, 2.0, 4.0]):
-            cmd, srep, n_clear = _limit_controls(base, problem.dt, inputs, clr, config, float(fc))
+            # the smoothing measures its own spline; the streamer plays the samples through
+            # its smoothing and spline: where those leave the pre-flight's limits, smooth
+            # to a smaller fraction of the limits
+            for k in range(3):
+                frac = config.export_limit_fraction * 0.85 ** k
+                cmd, srep, n_clear = _limit_controls(base, problem.dt, inputs, (clr_pad, clr), config,
+                                                     float(fc), frac)
+                dep = check_deployable(np.concatenate([cmd, cmd[-1:]]), problem.dt, prep.kin.spec,
+                                       model=problem.model, table_height=inputs.table_height)
+                if dep.ok:
+                    break
             rep_s = replay(problem, _sim_controls(cmd, prep))
             m_s = _evaluate(rep_s, prep)
-            tries.append({"cutoff_hz": float(fc), "within_limits": bool(srep.ok), "score": score(m_s),
-                          "success_strict": bool(m_s.success_strict)})
-            cands.append((cmd, srep, n_clear, rep_s, m_s, float(fc)))
+            tries.append({"cutoff_hz": float(fc), "fraction": round(frac, 4), "within_limits": bool(srep.ok),
+                          "deployable": dep.ok, "score": score(m_s), "success_strict": bool(m_s.success_strict)})
+            cands.append((cmd, srep, n_clear, rep_s, m_s, float(fc), dep))
             # the least smoothing that is needed: stop at the first cutoff whose re-simulation
             # keeps the optimized plan's strict success (the first one when there was none)
-            if srep.ok and (m_s.success_strict or not final_metrics.success_strict):
+            if dep.ok and (m_s.success_strict or not final_metrics.success_strict):
                 chosen = cands[-1]
                 break
-        else:  # none kept it: the best within the limits (else the default cutoff's)
-            ok = [c for c in cands if c[1].ok]
+        else:  # none kept it: the best deployable one (else the default cutoff's)
+            ok = [c for c in cands if c[6].ok]
             chosen = min(ok, key=lambda c: score(c[4])) if ok else cands[0]
-        cmd, srep, n_clear, rep_s, m_s, fc = chosen
+        cmd, srep, n_clear, rep_s, m_s, fc, dep = chosen
         export = {"smoothed": True, "before": final_metrics.to_dict(), "after": m_s.to_dict(),
-                  "cutoff_hz": fc, "tries": tries,
+                  "cutoff_hz": fc, "tries": tries, "deployable": dep.to_dict(),
                   "smoothing": srep.to_dict(prep.kin.names), "clearance_rows_lifted": int(n_clear),
                   "arm_lead_s": {n: round(float(t), 4) for n, t in zip(*_arm_lead(prep), strict=True)}}
         final_rep, final_metrics, command = rep_s, m_s, cmd
@@ -687,16 +745,22 @@ def _sim_controls(command: np.ndarray, prep: Prepared) -> np.ndarray:
     return out
 
 
-def _limit_controls(ctrl: np.ndarray, dt: float, inputs: PhysicsInputs, clearance, config: PipelineConfig,
-                    cutoff_hz: float):
-    """The optimized controls (rows, nu) for export: table clearance, smoothing to within
-    the joint limits' fraction (at rest at both ends) with ``cutoff_hz``, clearance again."""
+def _limit_controls(ctrl: np.ndarray, dt: float, inputs: PhysicsInputs, clearances, config: PipelineConfig,
+                    cutoff_hz: float, fraction: float):
+    """The optimized controls (rows, nu) for export: table clearance (``clearances[0]``),
+    smoothing to within ``fraction`` of the joint limits (at rest at both ends) with
+    ``cutoff_hz``, clearance again (``clearances[1]``).
+
+    The smoothing may widen its bridges until they span the whole episode (a wrist turn
+    too fast for the arm is spread over as long as it needs), so that it ends within the
+    limits whenever the positions allow it."""
     from spider_deploy.trajectory import smooth_within_limits
 
-    ctrl, n1 = clearance.project(ctrl)
-    x, rep = smooth_within_limits(ctrl, dt, **inputs.control_limits, fraction=config.export_limit_fraction,
-                                  cutoff_hz=cutoff_hz, rest_s=config.export_rest_s)
-    x, n2 = clearance.project(x)
+    before, after = clearances
+    ctrl, n1 = before.project(ctrl)
+    x, rep = smooth_within_limits(ctrl, dt, **inputs.control_limits, fraction=fraction, cutoff_hz=cutoff_hz,
+                                  rest_s=config.export_rest_s, max_rounds=max(25, ctrl.shape[0] // 3 + 10))
+    x, n2 = after.project(x)
     return x, rep, n1 + n2
 
 

@@ -8,7 +8,7 @@ import pytest
 
 from retarget.clearance import TableClearance
 from spider_deploy.errors import ConfigError
-from spider_deploy.robots.spec import get_robot_spec
+from spider_deploy.robots import get_robot_spec
 from spider_deploy.scene import build_scene
 
 SPEC = get_robot_spec("franka_allegro")
@@ -96,3 +96,31 @@ def test_unknown_names_are_refused(setup):
         TableClearance(model, ("nope",) + NAMES[1:], SPEC.fingertip_sites, 0.0, HAND)
     with pytest.raises(ConfigError, match="site"):
         TableClearance(model, NAMES, ("no_site",), 0.0, HAND)
+
+
+def test_a_low_flange_is_lifted_straight_up_by_the_arm(setup):
+    """An arm site (the flange) below its clearance is lifted by the arm's joints to the
+    clearance, its orientation held; the hand's joints stay (no fingertips watched here)."""
+    model, q, _ = setup
+    d = mujoco.MjData(model)
+    tc0 = TableClearance(model, NAMES, SPEC.fingertip_sites, -10.0, HAND)
+    tc0._set(q)
+    sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "flange")
+    z0, R0 = tc0.d.site_xpos[sid].copy(), tc0.d.site_xmat[sid].reshape(3, 3).copy()
+    table = float(z0[2]) - 0.03  # the flange 3 cm above the table: 2 cm too low for 5 cm
+    tc = TableClearance(model, NAMES, (), table, HAND, arm_sites={"flange": 0.05})
+    assert tc.arm_site_gap(q) == pytest.approx(-0.02, abs=1e-9)
+    out, changed = tc.project(q[None])
+    assert changed == 1 and tc.arm_site_gap(out[0]) > -1e-4
+    arm = [NAMES.index(n) for n in SPEC.arm.joint_names]
+    hand = [NAMES.index(n) for n in HAND]
+    np.testing.assert_array_equal(out[0, hand], q[hand])
+    assert np.abs(out[0, arm] - q[arm]).max() > 1e-3
+    d.qpos[[model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in NAMES]] = out[0]
+    mujoco.mj_kinematics(model, d)
+    z1, R1 = d.site_xpos[sid], d.site_xmat[sid].reshape(3, 3)
+    assert z1[2] - z0[2] == pytest.approx(0.02, abs=1.5e-3)  # straight up
+    assert np.linalg.norm(z1[:2] - z0[:2]) < 2e-3
+    assert np.degrees(np.arccos(np.clip((np.trace(R0.T @ R1) - 1) / 2, -1, 1))) < 1.0
+    with pytest.raises(ConfigError, match="arm site"):
+        TableClearance(model, NAMES, SPEC.fingertip_sites, 0.0, HAND, arm_sites={"nope": 0.05})

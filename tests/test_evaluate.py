@@ -88,3 +88,44 @@ def test_rules_and_bad_inputs():
     assert m.to_dict()["object_pos_err_mean_m"] is None
     with pytest.raises(ConfigError, match="do not match"):
         evaluate_tracking(t[:-1], pose, t, pose)
+
+
+def test_contact_check_requires_demo_contact_and_the_robot_touching():
+    from retarget.evaluate import check_contacts
+
+    N, dt = 200, 0.01
+    flags = np.zeros((N, 4), bool)
+    robot = np.zeros(N, bool)
+    # the demo's hand never touches: nothing is manipulated, whatever the robot does
+    c = check_contacts(flags, robot | True, dt)
+    assert not c.ok and "nothing is manipulated" in c.reason and c.demo_contact_s == 0.0
+    assert not check_contacts(None, robot, dt).ok
+    # 1 s of demo contact; the robot touches during 0.4 s of it, and elsewhere (not counted)
+    flags[50:150, 1] = True
+    robot[50:90] = True
+    robot[160:] = True
+    c = check_contacts(flags, robot, dt)
+    assert not c.ok and c.share == pytest.approx(0.4) and "40%" in c.reason
+    assert c.demo_contact_s == pytest.approx(1.0) and c.robot_contact_s == pytest.approx(0.4)
+    robot[90:110] = True
+    c = check_contacts(flags, robot, dt)
+    assert c.ok and c.reason == "" and c.share == pytest.approx(0.6)
+    assert check_contacts(flags, robot, dt, min_share=0.7).ok is False
+    with pytest.raises(ConfigError, match="same rows"):
+        check_contacts(flags[:-1], robot, dt)
+    with pytest.raises(ConfigError, match="min_share"):
+        check_contacts(flags, robot, dt, min_share=0.0)
+
+
+def test_success_needs_the_contact_check_tracking_alone_is_kept():
+    from retarget.evaluate import check_contacts
+
+    t = np.linspace(0.0, 2.0, 61)
+    pose = np.tile([0.0, 0.0, 0.05, 1.0, 0.0, 0.0, 0.0], (t.size, 1))
+    m = evaluate_tracking(t, pose, t, pose)  # a resting object left alone: perfect tracking
+    assert m.success_spider and m.success_strict and m.tracking_spider and m.contact_check is None
+    g = m.with_contacts(check_contacts(np.zeros((t.size, 4), bool), np.zeros(t.size, bool), 2.0 / 60))
+    assert not g.success_spider and not g.success_strict
+    assert g.tracking_spider and g.tracking_strict
+    d = g.to_dict()
+    assert d["contact_check"]["ok"] is False and d["contact_check"]["share"] is None  # NaN -> None

@@ -64,6 +64,40 @@ def test_short_retarget_writes_a_valid_episode_and_report(short_run, tmp_path):
     assert lim_rep["ok"] and max(lim_rep["acc_peak_of_limit"].values()) <= 0.8 + 1e-6
 
 
+def test_a_stretch_without_contact_is_not_a_success(short_run):
+    """The first second of the default demo (rest, approach) touches nothing: the object
+    rests and is tracked perfectly, but nothing was manipulated, so neither rule holds."""
+    r = short_run.report
+    assert r["tracking_spider"] and r["ik_only"]["tracking_spider"]
+    assert r["success_spider"] is False and r["success_strict"] is False
+    assert r["contact_check"]["demo_contact_s"] == 0.0 and "nothing is manipulated" in r["contact_check"]["reason"]
+    # the export's own check of the pre-flight's margins
+    assert r["export"]["deployable"]["ok"], r["export"]["deployable"]["violations"]
+
+
+def test_a_demo_whose_hand_never_reaches_the_object_is_refused(demo, tmp_path, capsys):
+    """The hand 1 km from the object: no fingertip ever touches it, there is nothing to
+    retarget (exit 2, naming the closest approach), never a success."""
+    import dataclasses
+
+    from spider_deploy.cli import main
+    from spider_deploy.errors import FormatError
+    from spider_deploy.formats.demo import save_hoi_npz
+
+    off = np.array([1000.0, 0.0, 0.0])
+    far = dataclasses.replace(
+        demo, wrist_pose=np.concatenate([demo.wrist_pose[:, :3] + off, demo.wrist_pose[:, 3:]], axis=1),
+        fingertips=demo.fingertips + off,
+        right_keypoints=None if demo.right_keypoints is None else demo.right_keypoints + off)
+    with pytest.raises(FormatError, match="nothing to retarget"):
+        retarget(far, PipelineConfig(preset="ci", duration=1.0))
+    path = save_hoi_npz(far, tmp_path / "far.npz")
+    code = main(["retarget", str(path), "-o", str(tmp_path / "ep.npz"), "--preset", "ci", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "no fingertip touches the object" in err and "999.8 m" in err
+    assert not (tmp_path / "ep.npz").exists()
+
+
 def test_same_seed_same_episode(short_run, demo):
     cfg = PipelineConfig(preset="ci", duration=1.0, seed=3, refine=False)
     again = retarget(demo, cfg, placement=short_run.prepared.placement)

@@ -32,10 +32,14 @@ def test_retarget_cli_with_the_warp_backend_on_the_cpu_device(tmp_path, capsys, 
     assert rep["backend"] == "warp" and rep["preset"] == "ci" and rep["device"] == "cpu"
     assert rep["optimizer"]["config"]["guidance"]["enabled"] is (guidance == "on")
     assert rep["sim_steps"] > 0 and rep["optimizer"]["iterations"] >= 1
-    assert rep["object_pos_err_mean_m"] < 0.01  # 0.5 s of rest: the object stays where it is
-    assert code == (0 if rep["success_spider"] else 1)
+    # 0.5 s of rest: the object stays where it is, but nothing was manipulated, so no success
+    assert rep["object_pos_err_mean_m"] < 0.01
+    assert rep["success_spider"] is False and "nothing is manipulated" in rep["contact_check"]["reason"]
+    assert rep["preflight"]["ok"], rep["preflight"]["violations"]
+    assert code == 1
     e = load_episode(ep)
     assert e.q.shape[1] == 23 and np.all(np.isfinite(e.q))
+    assert "not a success" in capsys.readouterr().out
 
 
 def test_cpu_backend_refuses_a_device(tmp_path, capsys):

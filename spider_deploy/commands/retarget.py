@@ -14,8 +14,19 @@ next to the report, a PNG figure. The placement of the
 demo on the table is searched unless ``--placement FILE`` gives one; the chosen placement is
 written to ``EPISODE.placement.json``.
 
-Exit code: 0 when the retargeted trajectory meets SPIDER's success rule, 1 when it was
-written but does not, 2 when the input was refused (bad file, bad option).
+Success needs more than object tracking: the demo's hand must touch the object, and the
+robot must touch it during the demo's contact phases (``retarget.evaluate.check_contacts``;
+the report's ``contact_check`` entry says why not). A demo in which no fingertip ever touches the
+object is refused (exit 2): there is nothing to retarget. A ``--duration`` stretch without
+contact is retargeted but is not a success.
+
+The written episode goes through the pre-flight of ``spider-deploy check``
+(``hardware.preflight``, default settings); the report's ``preflight`` entry holds its
+result (``ok``, ``violations``), and a failure is printed.
+
+Exit code: 0 when the retargeted trajectory meets SPIDER's success rule (contacts included)
+and the episode passes the pre-flight, 1 when it was written but does not (the output says
+which), 2 when the input was refused (bad file, bad option, a demo without contact).
 """
 
 from __future__ import annotations
@@ -30,7 +41,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from retarget.files import RetargetFiles
 
-__all__ = ["add_retarget_parser", "retarget_demo_to_files", "retarget_main", "write_retarget_recording"]
+__all__ = ["add_retarget_parser", "preflight_of", "retarget_demo_to_files", "retarget_main", "write_retarget_recording"]
 
 
 def add_retarget_parser(subparsers) -> argparse.ArgumentParser:
@@ -158,6 +169,12 @@ def _summary_table(report: dict):
     t.add_row("sim steps / s", fmt(report.get("sim_steps_per_s")), "")
     feas = report.get("feasibility", {})
     t.add_row("feasibility checks", "ok" if feas.get("ok") else "see report", "")
+    con = report.get("contact_check") or {}
+    t.add_row("robot touches the object in the demo's contact phases",
+              "yes" if con.get("ok") else "no", "yes" if (ik.get("contact_check") or {}).get("ok") else "no")
+    pf = report.get("preflight")
+    if pf is not None:
+        t.add_row("pre-flight (spider-deploy check)", "ok" if pf.get("ok") else "FAILED", "")
     return t
 
 
@@ -169,7 +186,11 @@ def retarget_demo_to_files(demo: str | pathlib.Path, episode: str | pathlib.Path
     from retarget import retarget_to_files
 
     files = retarget_to_files(demo, episode, report=report, **kw)
+    files.report["preflight"] = preflight_of(files.output.episode)
     if report is not None:
+        from spider_deploy.files import write_json_atomic
+
+        write_json_atomic(report, files.report, sort_keys=True)  # with the pre-flight's result
         try:
             files.artifacts["report figure"] = _figure(files.output, pathlib.Path(report).with_suffix(".png"))
         except ImportError:  # matplotlib missing: the JSON report is the record
@@ -177,6 +198,16 @@ def retarget_demo_to_files(demo: str | pathlib.Path, episode: str | pathlib.Path
     if recording is not None:
         files.artifacts["recording"] = write_retarget_recording(files.output, pathlib.Path(recording))
     return files
+
+
+def preflight_of(episode) -> dict:
+    """The pre-flight of ``spider-deploy check`` (default settings) on a retargeted
+    episode: its report as a dict (``ok``, ``violations`` with messages, ``checks``,
+    ``summary``)."""
+    from hardware import PreflightConfig, preflight
+    from spider_deploy.robots import get_robot_spec
+
+    return preflight(episode, get_robot_spec(episode.robot_name), config=PreflightConfig()).to_dict()
 
 
 def write_retarget_recording(out, path: pathlib.Path) -> pathlib.Path:
@@ -308,8 +339,23 @@ def retarget_main(args: argparse.Namespace) -> int:
         with _Progress(console) as prog:
             files = retarget_demo_to_files(args.demo, args.output, progress=prog, **kw)
     out = Console()
-    out.print(_summary_table(files.report))
+    rep = files.report
+    out.print(_summary_table(rep))
     for name, path in files.artifacts.items():
         out.print(f"{name}: {path}")
     out.print(f"done in {time.perf_counter() - t0:.1f} s")
-    return 0 if files.report.get("success_spider") else 1
+    code = 0
+    con = rep.get("contact_check") or {}
+    if not rep.get("success_spider"):
+        why = con.get("reason") or "the object does not follow the demo (SPIDER's rule: mean errors < 0.1 m, 0.5 rad)"
+        out.print(f"not a success: {why}", markup=False)
+        code = 1
+    pf = rep.get("preflight") or {}
+    if not pf.get("ok", False):
+        out.print(f"the episode fails the pre-flight (spider-deploy check would refuse it): "
+                  f"{len(pf.get('violations', []))} violation(s)", markup=False)
+        for v in pf.get("violations", []):
+            out.print(f"  - [{v['check']}] {v['message']}", markup=False)
+        code = 1
+    return code
+
