@@ -8,9 +8,15 @@
   ``arm_track_err_max_rad``, ``hand_track_err_max_rad``, ``object_pos_err_final_m``,
   ``limit_violations``, ``faults``, ``ticks``, ``overruns``, ``log_path`` and more.
   Exit 0 when completed, 1 after a controlled stop, 2 when refused.
-* ``play EPISODE --arm franka:HOST --hand can:INTERFACE:CHANNEL [--speed F] [--yes]``:
-  the pre-flight report, then asks to type ``yes`` (or ``--yes``) before anything moves;
-  streams to the real Franka (pylibfranka) and Allegro (CAN).
+* ``play EPISODE --robot NAME --arm franka:HOST --hand can:INTERFACE:CHANNEL [--speed F] [--yes]``:
+  the pre-flight report against the robot NAMED (never the file's own claim), then asks
+  to type ``yes`` at a terminal (piped input never confirms; ``--yes`` skips the question)
+  before anything moves; streams to the real Franka (pylibfranka) and Allegro (CAN).
+
+Before any work every option is checked against its safe range and every path
+(:func:`spider_deploy.files.check_outputs`): an output that exists needs ``--force``, an
+input is never an output, a killed run's ``LOG.parts`` is never deleted and ``play``
+never replaces a log (``docs/reliability.md``).
 
 ``dry-run`` and ``play`` also take a demo (HOI-npz) instead of an episode: it is retargeted
 first (the ``retarget`` command's options), the episode saved beside it
