@@ -27,8 +27,8 @@ from retarget.backends.cpu import CpuBackend
 from retarget.config import preset
 from retarget.problem import RetargetProblem
 from spider_deploy.config import replace
+from spider_deploy.robots import get_robot_spec
 from spider_deploy.robots.models import robot_mjspec
-from spider_deploy.robots.spec import get_robot_spec
 
 
 def scene(robot: str = "franka_allegro", cone: str = "pyramidal", impratio: float = 1.0

@@ -95,8 +95,8 @@ def build_retarget(out: Path) -> Path:
 
 def synthetic_episode():
     from spider_deploy.formats import Episode, ModelIdentity
+    from spider_deploy.robots import get_robot_spec
     from spider_deploy.robots.models import model_identity, robot_mjspec
-    from spider_deploy.robots.spec import get_robot_spec
 
     spec = get_robot_spec("franka_allegro")
     dt, dur = 0.01, 3.0

@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from spider_deploy.clock import WallClock
-from spider_deploy.robots.spec import get_robot_spec
+from spider_deploy.robots import get_robot_spec
 from spider_deploy.viz.exec_log import ExecutionRerunLogger
 
 

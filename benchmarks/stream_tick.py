@@ -46,7 +46,7 @@ from hardware.streamer import Streamer
 from spider_deploy.formats import ModelIdentity
 from spider_deploy.formats.episode import Episode
 from spider_deploy.formats.execlog import ExecLogHeader, ExecLogWriter, load_execlog
-from spider_deploy.robots.spec import get_robot_spec
+from spider_deploy.robots import get_robot_spec
 
 
 def smooth_episode(robot_name: str, seconds: float, dt: float = 0.01) -> Episode:

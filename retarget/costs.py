@@ -35,7 +35,7 @@ import numpy as np
 from retarget.config import CostWeights
 from retarget.problem import TickWindow
 from spider_deploy.geometry import quat_conjugate, quat_log, quat_multiply, quat_rotate
-from spider_deploy.robots.spec import get_robot_spec, robot_names
+from spider_deploy.robots import get_robot_spec, robot_names
 
 __all__ = [
     "StepErrors",

@@ -38,7 +38,8 @@ import pinocchio as pin
 
 from spider_deploy import geometry as geo
 from spider_deploy.errors import ConfigError
-from spider_deploy.robots.spec import RobotSpec, get_robot_spec
+from spider_deploy.robots import get_robot_spec
+from spider_deploy.robots.spec import RobotSpec
 
 __all__ = [
     "HandGeometry",

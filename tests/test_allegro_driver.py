@@ -536,7 +536,7 @@ def test_firmware_as_device_of_the_project_twin():
     models = pytest.importorskip("spider_deploy.robots.models", reason="project model module not present")
     from hardware.twin.allegro_firmware import AllegroFirmware
     from hardware.twin.twin import Twin
-    from spider_deploy.robots.spec import get_robot_spec
+    from spider_deploy.robots import get_robot_spec
 
     rs = get_robot_spec("franka_allegro")
     model = models.load_model("franka_allegro", hand_actuation="torque", arm_actuation="torque", timestep=0.001)

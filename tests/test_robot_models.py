@@ -12,8 +12,9 @@ import pytest
 
 from spider_deploy.errors import ConfigError
 from spider_deploy.robots import fidelity as F
+from spider_deploy.robots import get_robot_spec, robot_names
 from spider_deploy.robots import models as M
-from spider_deploy.robots.spec import MountTransform, get_robot_spec, robot_names
+from spider_deploy.robots.spec import MountTransform
 
 ROBOTS = robot_names()  # every registered robot (spider_deploy.robots.registry)
 ARM_ROBOTS = ("franka_allegro", "fr3_allegro")

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from spider_deploy.errors import ConfigError
-from spider_deploy.robots import registry
+from spider_deploy.robots import get_robot_spec, registry, robot_names
 from spider_deploy.robots.models import load_model, model_identity, robot_mjspec
-from spider_deploy.robots.spec import VIRTUAL_WRIST, RobotSpec, get_robot_spec, robot_names
+from spider_deploy.robots.spec import VIRTUAL_WRIST, RobotSpec
 
 
 @pytest.mark.parametrize("name", robot_names())

@@ -11,8 +11,8 @@ from test_stream_standins import synthetic_episode
 
 from hardware.safety import PreflightConfig, parse_fault_spec, preflight
 from spider_deploy.errors import ConfigError
+from spider_deploy.robots import get_robot_spec
 from spider_deploy.robots.models import load_model
-from spider_deploy.robots.spec import get_robot_spec
 
 ROBOT = get_robot_spec("franka_allegro")
 IDENT = ("standin", "0" * 64)

@@ -44,7 +44,7 @@ def test_scene_has_table_object_and_robot():
     jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, OBJECT_JOINT)
     assert m.jnt_type[jid] == mujoco.mjtJoint.mjJNT_FREE
     # every robot joint and actuator of the spec is there, by name
-    from spider_deploy.robots.spec import get_robot_spec
+    from spider_deploy.robots import get_robot_spec
 
     for n in get_robot_spec("franka_allegro").joint_names:
         assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n) >= 0
@@ -56,7 +56,7 @@ def test_object_rests_on_the_table_and_the_robot_base_does_not_touch_it():
     m = build_scene("franka_allegro", obj).compile()
     d = mujoco.MjData(m)
     d.qpos[m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, OBJECT_JOINT)]:][:7] = obj.pose
-    from spider_deploy.robots.spec import get_robot_spec
+    from spider_deploy.robots import get_robot_spec
 
     spec = get_robot_spec("franka_allegro")
     for i, n in enumerate(spec.joint_names):

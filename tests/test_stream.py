@@ -14,8 +14,8 @@ from hardware.franka.limits import JointMotionChecker
 from hardware.session import dry_run
 from hardware.stream_types import StreamConfig
 from spider_deploy.formats.execlog import load_execlog
+from spider_deploy.robots import get_robot_spec
 from spider_deploy.robots.franka import PANDA
-from spider_deploy.robots.spec import get_robot_spec
 from spider_deploy.trajectory import SplineTrack
 
 ROBOT = get_robot_spec("franka_allegro")

@@ -17,7 +17,7 @@ from spider_deploy.cli import main
 from spider_deploy.errors import ConfigError, SafetyError
 from spider_deploy.formats.episode import save_episode
 from spider_deploy.formats.execlog import load_execlog
-from spider_deploy.robots.spec import get_robot_spec
+from spider_deploy.robots import get_robot_spec
 
 CFG = StreamConfig(install_signal_handlers=False)
 

@@ -16,7 +16,7 @@ import math
 import mujoco
 import numpy as np
 
-from spider_deploy.robots.spec import get_robot_spec
+from spider_deploy.robots import get_robot_spec
 
 # Franka modified-DH offsets (a_{i-1}, d_i, alpha_{i-1}) and link masses [kg].
 _DH = [(0.0, 0.333, 0.0), (0.0, 0.0, -math.pi / 2), (0.0, 0.316, math.pi / 2),

@@ -16,8 +16,8 @@ from hardware.filters import FILTER_ERROR, FILTER_FINISHED, JointFilter
 from hardware.session import dry_run
 from hardware.stream_types import ARM_DT, StreamConfig
 from spider_deploy.formats.execlog import load_execlog
+from spider_deploy.robots import get_robot_spec
 from spider_deploy.robots.franka import PANDA
-from spider_deploy.robots.spec import get_robot_spec
 from spider_deploy.trajectory import SplineTrack
 
 ROBOT = get_robot_spec("franka_allegro")

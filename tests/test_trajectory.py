@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from spider_deploy.errors import ConfigError
-from spider_deploy.robots.spec import get_robot_spec
+from spider_deploy.robots import get_robot_spec
 from spider_deploy.trajectory import (
     _banded_solve,
     _peaks,

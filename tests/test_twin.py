@@ -16,8 +16,8 @@ from hardware.twin.twin import TWIN_DT, Twin, build_twin_model
 from spider_deploy.clock import SimClock, WallClock
 from spider_deploy.errors import ConfigError, FormatError
 from spider_deploy.formats.twin_dynamics import TwinDynamics, load_twin_dynamics
+from spider_deploy.robots import get_robot_spec
 from spider_deploy.robots.franka import FRANKA_DEFAULT_JOINT_STIFFNESS
-from spider_deploy.robots.spec import get_robot_spec
 
 ROBOT = get_robot_spec("franka_allegro")
 

@@ -196,8 +196,8 @@ def test_tee_with_the_real_streamer_on_the_twin(tmp_path, monkeypatch):
     from hardware import dry_run
     from spider_deploy.formats import Episode, load_execlog
     from spider_deploy.formats import execlog as execlog_mod
+    from spider_deploy.robots import get_robot_spec
     from spider_deploy.robots.models import model_identity, robot_mjspec
-    from spider_deploy.robots.spec import get_robot_spec
     from spider_deploy.viz.exec_log import ExecLogTee
 
     spec = get_robot_spec("franka_allegro")

@@ -43,7 +43,7 @@ def test_targets_and_cli_options():
 
 
 def test_joint_groups_follow_the_spec_names():
-    from spider_deploy.robots.spec import get_robot_spec
+    from spider_deploy.robots import get_robot_spec
 
     names = get_robot_spec("franka_allegro").joint_names
     assert joint_groups(names) == ["arm", "index", "middle", "ring", "thumb"]
@@ -53,7 +53,7 @@ def test_joint_groups_follow_the_spec_names():
 
 @pytest.mark.parametrize("stage", ["demo", "retarget", "episode", "execution"])
 def test_blueprint_is_stored_with_3d_joint_plots_and_events(tmp_path, stage):
-    from spider_deploy.robots.spec import get_robot_spec
+    from spider_deploy.robots import get_robot_spec
 
     names = get_robot_spec("franka_allegro").joint_names
     path = tmp_path / f"{stage}.rrd"

@@ -8,5 +8,6 @@ Nothing below imports this package; :mod:`spider_deploy.cli` wires the modules b
 * :mod:`~spider_deploy.commands.retarget` -- ``retarget``;
 * :mod:`~spider_deploy.commands.hw` -- ``check``, ``dry-run``, ``play``;
 * :mod:`~spider_deploy.commands.hand` -- ``hand info``;
-* :mod:`~spider_deploy.commands.view` -- ``view``.
+* :mod:`~spider_deploy.commands.view` -- ``view``;
+* :mod:`~spider_deploy.commands.batch` -- ``batch`` (its library: :mod:`~spider_deploy.commands.batching`).
 """

@@ -95,7 +95,7 @@ def run_demo(out: str | pathlib.Path, *, seed: int = 0, preset: str = "cpu",
     def check_stage() -> str:
         from hardware import preflight
         from spider_deploy.formats import load_episode
-        from spider_deploy.robots.spec import get_robot_spec
+        from spider_deploy.robots import get_robot_spec
 
         ep = load_episode(a["episode"])
         rep = checked["report"] = preflight(ep, get_robot_spec(ep.robot_name))

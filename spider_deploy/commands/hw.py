@@ -128,7 +128,7 @@ def load_episode_or_demo(path: str | pathlib.Path, *, fps: float | None = None) 
 
 def _run_preflight(episode: Any, args: argparse.Namespace) -> Any:
     from hardware import preflight
-    from spider_deploy.robots.spec import get_robot_spec
+    from spider_deploy.robots import get_robot_spec
 
     # the robot named on the command line (play requires it), not the file's own claim: an
     # episode for another robot is refused by the model-identity check

@@ -46,8 +46,9 @@ __all__ = ["add_retarget_parser", "preflight_of", "retarget_demo_to_files", "ret
 
 def add_retarget_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``retarget`` command to ``subparsers`` and return its parser."""
+    from retarget.backends import BACKENDS
     from retarget.config import PRESETS
-    from spider_deploy.robots.spec import robot_names
+    from spider_deploy.robots import robot_names
 
     p = subparsers.add_parser(
         "retarget", help="demo -> physically feasible episode (SPIDER)",
@@ -60,7 +61,7 @@ def add_retarget_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true",
                    help="replace outputs that exist (the episode, its placement, the report; never an input)")
     p.add_argument("--robot", default="franka_allegro", choices=[r for r in robot_names()], help="robot (default %(default)s)")
-    p.add_argument("--backend", default="cpu", choices=["cpu", "warp"], help="rollout backend (default %(default)s)")
+    p.add_argument("--backend", default="cpu", choices=sorted(BACKENDS), help="rollout backend (default %(default)s)")
     p.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="optimizer preset (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="optimizer and variation seed (default %(default)s)")
     p.add_argument("--threads", type=int, metavar="N",
@@ -358,4 +359,3 @@ def retarget_main(args: argparse.Namespace) -> int:
             out.print(f"  - [{v['check']}] {v['message']}", markup=False)
         code = 1
     return code
-

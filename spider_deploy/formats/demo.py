@@ -58,6 +58,7 @@ from spider_deploy.formats._npz import (
     readonly,
     write_npz_atomic,
 )
+from spider_deploy.formats.tags import HOI_FORMAT
 
 __all__ = [
     "FINGERTIP_KEYPOINTS",
@@ -76,7 +77,6 @@ __all__ = [
     "save_hoi_npz",
 ]
 
-HOI_FORMAT = "hoi-npz/1"
 MIN_FPS, MAX_FPS = 1.0, 1000.0  # [Hz]
 MAX_FRAMES = 100_000
 MAX_DURATION_S = 600.0  # [s] T / fps

@@ -89,10 +89,10 @@ from spider_deploy.formats._npz import (
     readonly,
     write_npz_atomic,
 )
+from spider_deploy.formats.tags import EPISODE_FORMAT
 
 __all__ = ["EPISODE_FORMAT", "Episode", "JointTrack", "canonical_json", "load_episode", "save_episode"]
 
-EPISODE_FORMAT = "spider-deploy/episode/1"
 PathLike = str | os.PathLike
 _W = "Episode"
 _DT_RTOL = 1e-6  # allowed deviation of a time step from dt, relative to dt
@@ -332,7 +332,7 @@ class Episode:
 def _check_joint_order(where: str, robot_name: str, names: tuple[str, ...]) -> None:
     """For a robot the project knows, ``names`` must be its spec's joint order exactly."""
     try:
-        from spider_deploy.robots.spec import get_robot_spec, robot_names
+        from spider_deploy.robots import get_robot_spec, robot_names
     except ImportError:  # pragma: no cover - the spec is part of the base
         return
     if robot_name not in robot_names():

@@ -82,6 +82,7 @@ from spider_deploy.formats._npz import (
     write_npz_atomic,
 )
 from spider_deploy.formats.episode import canonical_json
+from spider_deploy.formats.tags import EXECLOG_FORMAT
 
 __all__ = [
     "EVENT_LEVELS",
@@ -100,7 +101,6 @@ __all__ = [
     "run_speed",
 ]
 
-EXECLOG_FORMAT = "spider-deploy/execlog/1"
 _CHUNK_FORMAT = "spider-deploy/execlog-chunk/1"
 _HEADER_FORMAT = "spider-deploy/execlog-header/1"
 EVENT_LEVELS = ("debug", "info", "warning", "error", "fault")

@@ -54,10 +54,10 @@ from spider_deploy.formats._npz import (
     readonly,
     write_npz_atomic,
 )
+from spider_deploy.formats.tags import KINREF_FORMAT
 
 __all__ = ["KINREF_FORMAT", "KinematicReference", "load_kinref", "save_kinref"]
 
-KINREF_FORMAT = "spider-deploy/kinref/1"
 PathLike = str | os.PathLike
 _W = "KinematicReference"
 MAX_FRAMES = 200_000

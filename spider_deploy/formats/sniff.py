@@ -12,6 +12,7 @@ from typing import Literal
 
 from spider_deploy.errors import FormatError
 from spider_deploy.formats._npz import NpzReader, PathLike
+from spider_deploy.formats.tags import EPISODE_FORMAT, EXECLOG_FORMAT, HOI_FORMAT, KINREF_FORMAT
 
 __all__ = ["KINDS", "FileKind", "file_kind", "is_demo"]
 
@@ -31,11 +32,6 @@ KINDS: dict[str, str] = {
 def file_kind(path: PathLike) -> FileKind:
     """The kind of the file (or ``.parts`` folder) at ``path``; :class:`FormatError` when
     it is none of :data:`KINDS`, naming what was found."""
-    from spider_deploy.formats.demo import HOI_FORMAT
-    from spider_deploy.formats.episode import EPISODE_FORMAT
-    from spider_deploy.formats.execlog import EXECLOG_FORMAT
-    from spider_deploy.formats.kinref import KINREF_FORMAT
-
     p = pathlib.Path(path)
     if p.is_dir():
         if p.name.endswith(".parts"):

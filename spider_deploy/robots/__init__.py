@@ -14,6 +14,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
+from spider_deploy.robots.registry import get_robot_spec, robot_names
 from spider_deploy.robots.spec import (
     VIRTUAL_WRIST,
     ArmSpec,
@@ -21,8 +22,6 @@ from spider_deploy.robots.spec import (
     JointSpec,
     MountTransform,
     RobotSpec,
-    get_robot_spec,
-    robot_names,
 )
 
 _LAZY = {

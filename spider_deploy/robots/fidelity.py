@@ -13,6 +13,7 @@ import numpy as np
 
 from spider_deploy import geometry as geo
 from spider_deploy.errors import ConfigError
+from spider_deploy.robots import get_robot_spec
 from spider_deploy.robots.allegro import FINGERS
 from spider_deploy.robots.allegro.model import HAND_BASE_TO_BASE_LINK
 from spider_deploy.robots.allegro.model import MENAGERIE as _MENAGERIE_HAND
@@ -20,7 +21,6 @@ from spider_deploy.robots.allegro.model import MENAGERIE_FINGER as _MENAGERIE_FI
 from spider_deploy.robots.franka.model import MENAGERIE as _MENAGERIE_ARM
 from spider_deploy.robots.franka.model import MENAGERIE_ATTACHMENT as _MENAGERIE_ATTACHMENT
 from spider_deploy.robots.models import load_model, menagerie_spec
-from spider_deploy.robots.spec import get_robot_spec
 
 __all__ = ["kinematic_fidelity"]
 

@@ -103,14 +103,8 @@ import numpy as np
 from spider_deploy import geometry as geo
 from spider_deploy.errors import ConfigError
 from spider_deploy.robots._mjcf import new_spec, read_asset, set_joint_limits, snap
-from spider_deploy.robots.registry import model_module
-from spider_deploy.robots.spec import (
-    ArmSpec,
-    HandSpec,
-    MountTransform,
-    RobotSpec,
-    get_robot_spec,
-)
+from spider_deploy.robots.registry import get_robot_spec, model_module
+from spider_deploy.robots.spec import ArmSpec, HandSpec, MountTransform, RobotSpec
 
 if TYPE_CHECKING:  # pragma: no cover
     import pinocchio

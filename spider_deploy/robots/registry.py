@@ -39,8 +39,8 @@ __all__ = [
     "model_module",
     "register_arm",
     "register_hand",
+    "get_robot_spec",
     "register_robot",
-    "robot",
     "robot_names",
 ]
 
@@ -106,7 +106,7 @@ def _get(table: dict, kind: str, name: str):
         raise ConfigError(f"unknown {kind} {name!r}; valid: {list(table)}") from None
 
 
-def robot(name: str) -> RobotSpec:
+def get_robot_spec(name: str) -> RobotSpec:
     """The registered robot ``name``; unknown names list the valid ones."""
     return _get(_ROBOTS, "robot", name)
 

@@ -26,8 +26,6 @@ __all__ = [
     "JointSpec",
     "MountTransform",
     "RobotSpec",
-    "get_robot_spec",
-    "robot_names",
 ]
 
 
@@ -267,17 +265,3 @@ VIRTUAL_WRIST = (
     JointSpec("wrist_ry", -2 * math.pi, 2 * math.pi, 4.0, 40.0, 4000.0, 20.0),
     JointSpec("wrist_rz", -2 * math.pi, 2 * math.pi, 4.0, 40.0, 4000.0, 20.0),
 )
-
-
-def robot_names() -> tuple[str, ...]:
-    """Names of the registered robots (:mod:`spider_deploy.robots.registry`)."""
-    from spider_deploy.robots import registry
-
-    return registry.robot_names()
-
-
-def get_robot_spec(name: str) -> RobotSpec:
-    """The spec of robot ``name``; unknown names list the valid ones."""
-    from spider_deploy.robots import registry
-
-    return registry.robot(name)
