@@ -1,8 +1,9 @@
 """Dry-run and play: an episode through the streamer, on the MuJoCo twin or the real robot.
 
-:func:`dry_run` builds the twin (the Franka server, the emulated Allegro firmware on a
-virtual CAN bus: :func:`twin_allegro`), :func:`play` connects to the real Franka
-(pylibfranka) and Allegro (CAN); both refuse to move an episode that fails its pre-flight
+:func:`dry_run` builds the twin and serves the robot's arm and hand from it (the twin
+plants of :mod:`hardware.robots`: for the Franka the server with pylibfranka's calls, for
+the Allegro its emulated firmware on a virtual CAN bus), :func:`play` connects to the
+real arm and hand (:mod:`hardware.robots`' drivers: pylibfranka, CAN); both refuse to move an episode that fails its pre-flight
 checks (:func:`preflight_config_for`: the checks that match a stream's settings), open the
 execution log, run the :class:`~hardware.streamer.Streamer` and always close the drivers
 and the log.
@@ -46,7 +47,6 @@ __all__ = [
     "execlog_writer",
     "play",
     "preflight_config_for",
-    "twin_allegro",
 ]
 
 
@@ -87,55 +87,6 @@ def _close_log(log: ExecLogSink | None, exc: BaseException | None) -> dict[str, 
     if st is None:
         return {}
     return dataclasses.asdict(st) if dataclasses.is_dataclass(st) else dict(st)
-
-
-class _FirmwareDevice:
-    """Runs the emulated Allegro firmware inside each twin step (before mj_step)."""
-
-    def __init__(self, firmware: Any) -> None:
-        self.firmware = firmware
-
-    def pre_step(self, twin: Any) -> None:
-        self.firmware.step(twin.dt)
-
-    def post_step(self, twin: Any) -> None:
-        pass
-
-
-_channel_counter = [0]
-
-
-def twin_allegro(twin: Any, *, driver_config: Any = None) -> tuple[Any, Any, Callable[[], None]]:
-    """The emulated Allegro firmware on the twin's hand joints + the real driver on a fresh
-    virtual CAN channel. Returns ``(driver, firmware, close)``; the streamer starts the
-    driver (``begin()``, then spins it while the arm ticks the twin)."""
-    import can
-
-    from hardware.allegro.config import AllegroDriverConfig
-    from hardware.allegro.driver import AllegroDriver
-    from hardware.twin.allegro_firmware import AllegroFirmware
-    from hardware.twin.hand_plant import MujocoHandPlant
-
-    _channel_counter[0] += 1
-    channel = f"spider-twin-{id(twin):x}-{_channel_counter[0]}"
-    fw_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-    plant = MujocoHandPlant(twin.model, twin.data, twin.hand_joint_names)
-    firmware = AllegroFirmware(fw_bus, plant, twin.clock)
-    device = _FirmwareDevice(firmware)
-    twin.add_device(device)
-    cfg = driver_config or AllegroDriverConfig(interface="virtual", channel=channel)
-    if cfg.channel != channel or cfg.interface != "virtual":
-        cfg = dataclasses.replace(cfg, interface="virtual", channel=channel)
-    driver = AllegroDriver(cfg, twin.clock)
-
-    def close() -> None:
-        try:
-            driver.close(raise_fault=False)
-        finally:
-            twin.remove_device(device)
-            fw_bus.shutdown()
-
-    return driver, firmware, close
 
 
 #: the pre-flight settings that a stream's settings fix (:func:`preflight_config_for`)
@@ -274,8 +225,10 @@ def dry_run(
     The twin starts with the arm at ``start_arm_q`` (default the spec's home), the hand
     open and the object at the episode's first pose, and settles ``settle_s``; the
     streamer then homes and plays. ``faults``: :class:`hardware.safety.FaultSpec` list.
-    ``hand_factory(twin) -> (hand_port, firmware_or_None, close)`` replaces the emulated
-    Allegro (tests). ``model``: the scene (default :func:`hardware.twin.twin.build_twin_model`).
+    The arm and hand come from :mod:`hardware.robots` (their twin plants, for the robot's
+    registered arm and hand; ``dynamics`` reaches the hand's plant too).
+    ``hand_factory(twin) -> (hand_port, firmware_or_None, close)`` replaces the hand's
+    (tests, calibration). ``model``: the scene (default :func:`hardware.twin.twin.build_twin_model`).
     ``check``: nothing moves without a passing pre-flight report of this episode for these
     stream settings: ``preflight_report`` (the checks the caller already ran, e.g. to show
     them: they are not run twice), else the checks run first (``preflight_config``, default
@@ -289,13 +242,16 @@ def dry_run(
     goes on, and the recording's counters (``report()["rerun"]``: ticks pushed, logged,
     dropped ...) and path (``report()["recording_path"]``) come back in the result.
     """
-    from hardware.franka.driver import FrankaArm
+    from hardware.robots import arm_hardware, hand_hardware
     from hardware.safety import FaultInjector
-    from hardware.twin.franka_server import TwinFrankaServer
     from hardware.twin.twin import Twin, build_twin_model
-    from spider_deploy.robots.spec import get_robot_spec
+    from spider_deploy.robots import get_robot_spec
 
     robot = get_robot_spec(episode.robot_name)
+    if robot.arm is None:
+        raise ConfigError(f"dry_run: robot {robot.name} has no arm to stream to (a floating hand is a "
+                          "retargeting model only)")
+    arm_hw, hand_hw = arm_hardware(robot.arm.name), hand_hardware(robot.hand.name)
     config = StreamConfig() if config is None else config
     if log_sink is not None and log_path is None:
         raise ConfigError("dry_run: a log sink (log_sink=...) writes the execution log: give log_path")
@@ -313,8 +269,11 @@ def dry_run(
     n_arm = len(robot.arm_joints)
     twin.set_state(arm_q=np.asarray(robot.arm.home if start_arm_q is None else start_arm_q, dtype=float),
                    hand_q=robot.home[n_arm:], object_pose=np.asarray(episode.object_pose[0]))
-    server = TwinFrankaServer(twin, flange_site=robot.flange_site)
-    hand, firmware, close_hand = (hand_factory or twin_allegro)(twin)
+    server = arm_hw.twin(twin, robot)
+    if hand_factory is not None:
+        hand, firmware, close_hand = hand_factory(twin)
+    else:
+        hand, firmware, close_hand = hand_hw.twin(twin, dynamics=dynamics)
     log = None
     exc: BaseException | None = None
     rerun_stats: dict[str, Any] = {}
@@ -327,7 +286,7 @@ def dry_run(
         if log_path is not None:
             log = (log_sink or execlog_writer)(log_path, _log_header(episode, robot, "dry-run", config, True),
                                                overwrite=overwrite_log, episode=episode, model=model)
-        with FrankaArm(server) as arm:
+        with arm_hw.driver(server) as arm:
             streamer = Streamer(robot, arm=arm, hand=hand, config=config, log=log, observer=twin.object_pose,
                                 estop=injector.estop, hooks=[injector] if faults else [],
                                 clock_now=time.perf_counter,
@@ -389,27 +348,26 @@ def play(
     the robot has no twin object); a live recording's counters go to the result's
     ``rerun`` attribute.
     """
-    from hardware.allegro.config import AllegroDriverConfig
-    from hardware.allegro.driver import AllegroDriver
-    from hardware.franka.driver import FrankaArm, FrankaArmConfig
-    from hardware.franka.libfranka_backend import LibfrankaRobot
+    from hardware.robots import arm_hardware, hand_hardware
     from spider_deploy.clock import WallClock
-    from spider_deploy.robots.spec import get_robot_spec
+    from spider_deploy.robots import get_robot_spec
 
     robot = get_robot_spec(episode.robot_name)
+    if robot.arm is None:
+        raise ConfigError(f"play: robot {robot.name} has no arm to stream to")
+    arm_hw, hand_hw = arm_hardware(robot.arm.name), hand_hardware(robot.hand.name)
     config = StreamConfig() if config is None else config
     if log_sink is not None and not log_path:
         raise ConfigError("play: a log sink (log_sink=...) writes the execution log: give log_path")
     _require_preflight(episode, robot, config, preflight_config, preflight_report)
-    hcfg = hand_config or AllegroDriverConfig(interface=can_interface, channel=can_channel)
-    backend = LibfrankaRobot(host, realtime=realtime_config)
+    backend = arm_hw.robot(host, realtime=realtime_config)
     log = (log_sink or execlog_writer)(log_path, _log_header(episode, robot, "play", config, False),
                                        overwrite=False) if log_path else None
     exc: BaseException | None = None
     res: StreamResult | None = None
     try:
-        hand = AllegroDriver(hcfg, WallClock())
-        with FrankaArm(backend, arm_config or FrankaArmConfig()) as arm:
+        hand = hand_hw.driver(can_interface, can_channel, hand_config, WallClock())
+        with arm_hw.driver(backend, arm_config) as arm:
             try:
                 streamer = Streamer(robot, arm=arm, hand=hand, config=config, log=log,
                                     clock_now=time.perf_counter, **episode_streamer_args(episode))

@@ -183,17 +183,18 @@ def test_play_records_live_to_rerun(episode, tmp_path, monkeypatch):
     log and the live recording both hold every tick; the counters come back in the result."""
     from hardware.allegro import driver as allegro_driver
     from hardware.franka import libfranka_backend
-    from hardware.session import play, twin_allegro
+    from hardware.robots import allegro_twin
+    from hardware.session import play
     from hardware.twin.franka_server import TwinFrankaServer
     from hardware.twin.twin import Twin, build_twin_model
-    from spider_deploy.robots.spec import get_robot_spec
+    from spider_deploy.robots import get_robot_spec
 
     robot = get_robot_spec(episode.robot_name)
     twin = Twin(build_twin_model(robot.name, object_pose=np.asarray(episode.object_pose[0])), robot)
     twin.set_state(arm_q=np.asarray(episode.q[0, :7]), hand_q=robot.home[7:],
                    object_pose=np.asarray(episode.object_pose[0]))
     server = TwinFrankaServer(twin, flange_site=robot.flange_site)
-    hand, _fw, close_hand = twin_allegro(twin)
+    hand, _fw, close_hand = allegro_twin(twin)
     monkeypatch.setattr(libfranka_backend, "LibfrankaRobot", lambda host, realtime: server)
     monkeypatch.setattr(allegro_driver, "AllegroDriver", lambda cfg, clock: hand)
     log, rrd = tmp_path / "p.npz", tmp_path / "p.rrd"

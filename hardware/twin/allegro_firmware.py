@@ -55,8 +55,8 @@ from hardware.allegro.config import (
 from hardware.twin.hand_plant import HandPlant, MujocoHandPlant, build_hand_model
 from spider_deploy.clock import Clock, SimClock
 from spider_deploy.errors import ConfigError, DriverError
+from spider_deploy.robots import get_robot_spec
 from spider_deploy.robots.allegro import ALLEGRO_V4_RIGHT
-from spider_deploy.robots.spec import get_robot_spec
 
 __all__ = [
     "AllegroFirmware",
@@ -65,6 +65,7 @@ __all__ = [
     "FirmwareConfig",
     "FirmwareStats",
     "HandTwin",
+    "firmware_for",
     "hand_home",
 ]
 
@@ -607,3 +608,29 @@ class HandTwin:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+
+
+def firmware_for(dynamics: Any, config: FirmwareConfig | None = None,
+                 faults: FaultInjection | None = None) -> tuple[FirmwareConfig, FaultInjection]:
+    """The emulated hand's settings for a twin's dynamics (:class:`~spider_deploy.formats.twin_dynamics.TwinDynamics`):
+    ``hand_torque_scale`` scales the torque at full PWM (the spec's 0.7 N·m), the gear
+    friction replaces the prior, ``hand_latency_s`` delays every frame the hand sends. Fields
+    left None keep ``config``'s / ``faults``' values."""
+    import dataclasses
+
+    cfg = config or FirmwareConfig()
+    flt = faults or FaultInjection()
+    if dynamics is None:
+        return cfg, flt
+    ch: dict[str, float] = {}
+    if getattr(dynamics, "hand_torque_scale", None) is not None:
+        ch["max_torque_nm"] = _SPEC.max_joint_torque * dynamics.hand_torque_scale
+    if getattr(dynamics, "hand_gear_coulomb_nm", None) is not None:
+        ch["coulomb_friction_nm"] = dynamics.hand_gear_coulomb_nm
+    if getattr(dynamics, "hand_gear_viscous_nm_s", None) is not None:
+        ch["viscous_friction_nm_s"] = dynamics.hand_gear_viscous_nm_s
+    if ch:
+        cfg = dataclasses.replace(cfg, **ch)
+    if getattr(dynamics, "hand_latency_s", None):
+        flt = dataclasses.replace(flt, delay_s=float(dynamics.hand_latency_s))
+    return cfg, flt
