@@ -11,14 +11,24 @@ Presets:
 
 * ``paper``: the paper's optimizer (1024 samples, 1.6 s horizon, ≤ 32 iterations per
   0.4 s tick, 4 dynamics variations); meant for the GPU backend.
-* ``cpu``: sized for a 2-core machine (64 samples, ≤ 8 iterations, nominal world only,
-  guidance off): the 4.07 s DexMV demo with franka_allegro took 1023 s on a 2-core
-  machine shared with two other retargeting jobs (5 ms step, refinement included). On that demo
-  (one seed each, the pipeline's reference) both a 2-world variation set and the
-  guidance curriculum made the result worse at this budget, so they are opt-in here
-  (``variations={"n_variations": 2}``, ``guidance={"enabled": True}``).
-* ``ci``: tiny, for tests and smoke runs (16 samples, short horizon, 3 iterations, one
-  thread).
+* ``cpu`` (the default of ``spider-deploy retarget``): domain-randomized, sized for a CPU
+  machine: 32 samples × 4 worlds (the nominal one and 3 Latin-hypercube draws of object
+  mass, friction, servo stiffness, object start offset and control latency), scored by
+  CVaR_0.5 (the mean of each sample's 2 worst worlds), ≤ 8 iterations, guidance off.
+  The budget: 128 rollouts per iteration, twice the 64 of the former nominal-only preset
+  (now ``quick``), so a demo costs at most about twice as long. Why this split: the plan
+  is what the robot executes open loop, so it must hold in worlds it was not made in
+  (the paper scores every sample by its worst variation); three drawn worlds give each
+  parameter one draw in each third of its range, so every sample is scored against a
+  low, a middle and a high value of each; CVaR of the worst half instead of the worst
+  case keeps one unlucky combination (heavy, slippery, soft and late at once) from
+  deciding alone; and 32 samples still leave 4 elites per iteration (top 10 %, rounded
+  up) for the weighted mean.
+* ``quick``: for quick looks, the nominal world only (64 samples, ≤ 8 iterations,
+  guidance off): about half the time of ``cpu``, not robust to the twin's or the robot's
+  differences. (The former ``cpu`` preset; the 4.07 s DexMV demo took 183 s on 2 cores.)
+* ``ci``: tiny, for tests and smoke runs (16 samples, short horizon, 3 iterations, 2
+  worlds, one thread).
 
 Threads: ``n_threads`` None (every preset but ``ci``) runs the CPU backend on every core
 the process may use (:func:`usable_cores`); results do not depend on the count.
@@ -396,6 +406,13 @@ class OptimizerConfig:
 PRESETS: dict[str, OptimizerConfig] = {
     "paper": OptimizerConfig(),
     "cpu": OptimizerConfig(
+        n_samples=32,
+        max_iterations=8,
+        min_iterations=4,
+        guidance=GuidanceConfig(enabled=False),
+        variations=VariationConfig(n_variations=4, score="cvar", cvar_alpha=0.5),
+    ),
+    "quick": OptimizerConfig(
         n_samples=64,
         max_iterations=8,
         min_iterations=4,
@@ -416,7 +433,7 @@ PRESETS: dict[str, OptimizerConfig] = {
 
 
 def preset(name: str, **overrides) -> OptimizerConfig:
-    """The named preset (``paper``, ``cpu``, ``ci``), optionally with top-level overrides
+    """The named preset (``paper``, ``cpu``, ``quick``, ``ci``), optionally with top-level overrides
     (validated like :func:`spider_deploy.config.from_dict`)."""
     try:
         cfg = PRESETS[name]

@@ -82,7 +82,7 @@ from spider_deploy.formats.placement import Placement, load_placement
 from spider_deploy.margins import DEPLOY_MARGINS
 from spider_deploy.mesh import MeshSDF, convex_decomposition
 from spider_deploy.objects import DEFAULT_CONVEX, OBJECT_DENSITY, OBJECT_FRICTION
-from spider_deploy.robots.spec import get_robot_spec
+from spider_deploy.robots import get_robot_spec
 
 __all__ = [
     "ObjectConfig",
@@ -95,6 +95,7 @@ __all__ = [
     "require_contact",
     "robot_touches_object",
     "truncate_demo",
+    "variation_record",
 ]
 
 ProgressFn = Callable[[str, object], None]
@@ -587,7 +588,7 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
         result, refinement = phys.result, phys.refinement
         final_rep, final_metrics = phys.replay, _evaluate(phys.replay, prep)
         sim_steps, t_opt = phys.sim_steps, phys.optimize_s
-        variations = result.variation_set.to_dict()
+        variations = variation_record(result.variation_set, opt_cfg)
         timings["optimize_s"] = t_opt
     plan_out = final_rep.ctrl.copy() if (config.optimize or plan is not None) else None
     t0 = time.perf_counter()
@@ -640,6 +641,7 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
                      t_opt)
     report["export"] = _json_safe(export)
     report["threads"] = _threads_record(config, opt_cfg)
+    report["variations"] = _json_safe(variations)
     if config.backend == "warp":
         report["device"] = config.device
     # the push of the plan's contacts on the robot as its collision reflex sees it (the
@@ -672,6 +674,16 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     return RetargetOutput(episode=episode, report=report, kinref=kinref, prepared=prep, result=result,
                           ik_only=ik_rep, final=final_rep, ik_only_metrics=ik_metrics, metrics=final_metrics,
                           feasibility=feas, plan=plan_out)
+
+
+def variation_record(vset, opt_cfg) -> dict:
+    """The episode's (and report's) record of the dynamics variations the plan was
+    optimized against: per world the drawn values (``names``, ``values``, row 0 the
+    nominal world), the seed they were drawn with, the distribution (ranges) and how a
+    sample's worlds were scored."""
+    vc = opt_cfg.variations
+    return {**vset.to_dict(), "seed": int(vc.seed), "optimizer_seed": int(opt_cfg.seed), "score": vc.score,
+            "cvar_alpha": float(vc.cvar_alpha), "distribution": dataclasses.asdict(vc)}
 
 
 def _backend_kwargs(config: PipelineConfig) -> dict:

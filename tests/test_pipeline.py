@@ -98,6 +98,20 @@ def test_a_demo_whose_hand_never_reaches_the_object_is_refused(demo, tmp_path, c
     assert not (tmp_path / "ep.npz").exists()
 
 
+def test_the_episode_records_the_variations_and_their_seed(short_run):
+    """The ci preset's two worlds: the drawn values, the seed they were drawn with, the
+    distribution and the score, in the episode and the report."""
+    from retarget.robust import VARIATION_FIELDS, VariationSet, sample_variations
+
+    var = short_run.episode.variations_data
+    assert var["seed"] == 3 and var["optimizer_seed"] == 3 and var["names"] == list(VARIATION_FIELDS)
+    assert var["distribution"]["n_variations"] == 2 and var["score"] == "worst"
+    redrawn = sample_variations(PipelineConfig(preset="ci", seed=3).optimizer_config().variations)
+    np.testing.assert_allclose(VariationSet(np.array(var["values"])).values, redrawn.values)
+    assert short_run.report["variations"] == var
+    assert 3 in short_run.episode.seeds.tolist()
+
+
 def test_same_seed_same_episode(short_run, demo):
     cfg = PipelineConfig(preset="ci", duration=1.0, seed=3, refine=False)
     again = retarget(demo, cfg, placement=short_run.prepared.placement)

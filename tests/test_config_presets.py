@@ -1,0 +1,63 @@
+"""The optimizer presets: the default is domain-randomized within its time budget, ``quick``
+is the faster nominal-only look, ``ci`` stays tiny; every preset validates."""
+
+from __future__ import annotations
+
+import pytest
+
+import spider_deploy.config as C
+from retarget.config import PRESETS, OptimizerConfig, preset, usable_cores
+from retarget.pipeline import PipelineConfig
+from retarget.robust import VARIATION_FIELDS, sample_variations
+from spider_deploy.errors import ConfigError
+
+
+def _rollouts(cfg: OptimizerConfig) -> float:
+    """Rollout steps per second of demo at most: samples x worlds x horizon steps x
+    iterations per tick, over the tick's length (5 ms steps)."""
+    dt = 0.005
+    per_tick = cfg.n_samples * cfg.variations.n_variations * cfg.horizon_steps(dt) * cfg.max_iterations
+    return per_tick / cfg.tick
+
+
+def test_the_default_preset_is_domain_randomized():
+    assert PipelineConfig().preset == "cpu"
+    cpu = preset("cpu")
+    v = cpu.variations
+    assert v.n_variations - 1 >= 3  # three drawn worlds besides the nominal one
+    vs = sample_variations(v)
+    # every drawn world differs from the nominal one in mass, friction, servo stiffness and
+    # start offset, and the draws span each range (one per stratum)
+    for name, (lo, hi) in (("mass_scale", v.mass_scale), ("friction_scale", v.friction_scale),
+                           ("kp_scale", v.kp_scale)):
+        col = vs.column(name)[1:]
+        assert len(set(col.round(6))) == v.n_variations - 1 and col.min() >= lo and col.max() <= hi
+        assert col.min() < lo + (hi - lo) / 3 and col.max() > hi - (hi - lo) / 3
+    assert (abs(vs.column("offset_x")[1:]) + abs(vs.column("offset_y")[1:]) > 0).all()
+    assert set(VARIATION_FIELDS) >= {"mass_scale", "friction_scale", "kp_scale", "latency"}
+    assert v.score in ("worst", "cvar")
+
+
+def test_the_default_costs_at_most_twice_the_quick_look():
+    cpu, quick = preset("cpu"), preset("quick")
+    assert quick.variations.n_variations == 1
+    assert _rollouts(cpu) <= 2 * _rollouts(quick)
+    assert (cpu.max_iterations, cpu.horizon) == (quick.max_iterations, quick.horizon)
+
+
+def test_ci_stays_tiny_and_presets_use_every_core():
+    ci = preset("ci")
+    assert _rollouts(ci) <= _rollouts(preset("quick")) / 10 and ci.n_threads == 1
+    for name in ("paper", "cpu", "quick"):
+        assert PRESETS[name].n_threads is None and PRESETS[name].threads == usable_cores()
+    assert PipelineConfig(threads=1).optimizer_config().threads == 1
+    with pytest.raises(ConfigError, match="threads"):
+        PipelineConfig(threads=0)
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_every_preset_round_trips_its_plain_data(name):
+    cfg = preset(name)
+    assert C.from_dict(OptimizerConfig, C.to_dict(cfg)) == cfg
+    with pytest.raises(ConfigError, match="unknown optimizer preset"):
+        preset(name + "_nope")
