@@ -34,7 +34,7 @@ import numpy as np
 from hardware.allegro.config import AllegroDriverConfig
 from hardware.allegro.driver import AllegroDriver
 from hardware.franka.driver import FrankaArm, FrankaArmConfig
-from hardware.twin.allegro_firmware import AllegroFirmware, FirmwareConfig
+from hardware.twin.allegro_firmware import AllegroFirmware, FaultInjection, FirmwareConfig
 from hardware.twin.franka_server import TwinFrankaServer
 from hardware.twin.hand_plant import MujocoHandPlant
 from hardware.twin.twin import Twin, build_twin_model
@@ -42,7 +42,7 @@ from spider_deploy.errors import DeviceTimeout
 from spider_deploy.formats.twin_dynamics import TwinDynamics
 from spider_deploy.robots import get_robot_spec
 
-__all__ = ["POINTING_HAND_Q", "HandFixture", "ScriptedOperator", "TwinRig"]
+__all__ = ["POINTING_HAND_Q", "HandFixture", "ScriptedOperator", "TwinRig", "twin_hand_factory"]
 
 #: Allegro pose [rad] (16,) CAN order for touching marks with the index pad: index nearly
 #: straight, middle and ring curled, thumb folded in (only the index pad reaches the table).
@@ -61,6 +61,7 @@ class TwinRig:
         arm_q: initial arm joints [rad] (7,) (default the spec's home).
         hand_q: hand pose [rad] (16,) the driver holds (default the spec's open hand).
         firmware: the emulated hand (planted offsets, friction, torque scale).
+        faults: what the emulated hand's traffic suffers (a frame delay is a latency).
         driver: the hand driver's settings (joint offsets to apply, gains); its bus is
             replaced by the rig's virtual channel.
         dynamics: twin dynamics parameters.
@@ -71,7 +72,8 @@ class TwinRig:
 
     def __init__(self, robot_name: str = "franka_allegro", *, table_height: float = 0.0,
                  arm_q: np.ndarray | None = None, hand_q: np.ndarray | None = None,
-                 firmware: FirmwareConfig | None = None, driver: AllegroDriverConfig | None = None,
+                 firmware: FirmwareConfig | None = None, faults: FaultInjection | None = None,
+                 driver: AllegroDriverConfig | None = None,
                  dynamics: TwinDynamics | None = None, model: Any = None, mount: Any = None,
                  arm_config: FrankaArmConfig | None = None) -> None:
         self.robot = get_robot_spec(robot_name)
@@ -95,7 +97,8 @@ class TwinRig:
         self.channel = f"spider-calib-{uuid.uuid4().hex[:8]}-{next(_counter)}"
         self._fw_bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
         plant = MujocoHandPlant(self.twin.model, self.twin.data, r.hand.joint_names, accumulate=True)
-        self.firmware = AllegroFirmware(self._fw_bus, plant, self.twin.clock, firmware or FirmwareConfig())
+        self.firmware = AllegroFirmware(self._fw_bus, plant, self.twin.clock, firmware or FirmwareConfig(),
+                                        faults or FaultInjection())
         self.twin.add_device(self.firmware)
         cfg = driver or AllegroDriverConfig()
         from spider_deploy.config import replace
@@ -158,6 +161,36 @@ class TwinRig:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def twin_hand_factory(dynamics: TwinDynamics | None, driver: AllegroDriverConfig | None = None) -> Any:
+    """A ``hand_factory`` for :func:`hardware.dry_run` whose emulated Allegro has the hand servo
+    parameters of ``dynamics`` (torque scale, gear friction, latency:
+    :func:`hardware.twin.allegro_firmware.firmware_for`): a twin with those parameters
+    hidden from whoever reads its logs."""
+    from hardware.twin.allegro_firmware import firmware_for
+
+    def factory(twin: Twin) -> tuple[Any, Any, Any]:
+        fw_cfg, faults = firmware_for(dynamics)
+        channel = f"spider-calib-hand-{uuid.uuid4().hex[:8]}-{next(_counter)}"
+        bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        plant = MujocoHandPlant(twin.model, twin.data, twin.hand_joint_names, accumulate=True)
+        fw = AllegroFirmware(bus, plant, twin.clock, fw_cfg, faults)
+        twin.add_device(fw)
+        from spider_deploy.config import replace
+
+        drv = AllegroDriver(replace(driver or AllegroDriverConfig(), interface="virtual", channel=channel), twin.clock)
+
+        def close() -> None:
+            try:
+                drv.close(raise_fault=False)
+            finally:
+                twin.remove_device(fw)
+                bus.shutdown()
+
+        return drv, fw, close
+
+    return factory
 
 
 class HandFixture:

@@ -11,6 +11,12 @@
 * ``calibrate mount -o calib.json``: the hand mount section — the spec's adapter, or with
   ``--touches TOUCHES.json`` checked against fingertip touches of points (each touch's
   residual; refused beyond ``--max-residual-mm``), and with ``--fit`` fitted to them.
+* ``calibrate excite -o excite.npz``: the excitation episode (safe to play: the pre-flight
+  checks run on it and must pass) whose logs make the twin's parameters identifiable.
+* ``calibrate twin --log LOG... -o twin.json``: fit the twin's dynamics to execution logs
+  (replays through the twin's drivers, ``mujoco.minimize``), write the twin-dynamics file
+  with its record, and print the prediction errors before and after on held-out logs
+  (``--held-out LOG``, else the last of two or more ``--log``).
 * ``calibrate show calib.json``: the file's sections, residuals and ages.
 
 An output that exists and is a calibration of the same robot keeps its other sections
@@ -89,7 +95,35 @@ def add_calibrate_parser(subparsers: Any) -> argparse.ArgumentParser:
     m.add_argument("-o", "--output", required=True, metavar="calib.json", help="calibration file to write")
     m.set_defaults(_calibrate_main=mount_main)
 
-    s = sub.add_parser("show", help="print a calibration file's sections, residuals and ages")
+    e = sub.add_parser("excite", help="write the excitation episode (safe to play; makes the twin identifiable)",
+                       description="An episode of multi-sine joint motion from rest to rest, within a fraction "
+                       "of every limit, checked by the pre-flight checks; play it (dry-run or play) and fit the "
+                       "twin to its log with 'calibrate twin'.")
+    e.add_argument("-o", "--output", required=True, metavar="excite.npz")
+    e.add_argument("--robot", default="franka_allegro")
+    e.add_argument("--duration", type=float, default=5.0, help="seconds (default 5)")
+    e.add_argument("--seed", type=int, default=0, help="phases of the sines (default 0)")
+    e.add_argument("--force", action="store_true", help="replace the output if it exists")
+    e.set_defaults(_calibrate_main=excite_main)
+
+    w = sub.add_parser("twin", help="fit the twin's dynamics to execution logs",
+                       description="Identify the twin's parameters (hand servo response, friction, damping, "
+                       "armature, latency; arm tracking) from execution logs by replaying them through the "
+                       "twin's drivers; writes the twin-dynamics file that dry-run --twin-calibration reads.")
+    w.add_argument("--log", action="append", required=True, metavar="LOG", help="execution log to fit (repeat)")
+    w.add_argument("--held-out", action="append", default=[], metavar="LOG",
+                   help="log to judge the fit on (default: the last --log when there are two or more)")
+    w.add_argument("--params", default=None,
+                   help="comma-separated parameters to fit (default all: "
+                   "hand_torque_scale, hand_damping, hand_armature, hand_gear_coulomb_nm, hand_latency_s, "
+                   "arm_stiffness_scale, arm_damping_scale, arm_frictionloss)")
+    w.add_argument("--max-iter", type=int, default=12)
+    w.add_argument("--workers", type=int, default=0, help="processes for the replays (default one per CPU)")
+    w.add_argument("-o", "--output", required=True, metavar="twin.json")
+    w.add_argument("--force", action="store_true", help="replace the output if it exists")
+    w.set_defaults(_calibrate_main=twin_main)
+
+    s = sub.add_parser("show", help="print a calibration or twin-dynamics file's sections, residuals and ages")
     s.add_argument("file")
     s.set_defaults(_calibrate_main=show_main)
     return p
@@ -323,10 +357,93 @@ def mount_main(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def show_main(args: argparse.Namespace) -> int:
-    from spider_deploy.formats.calibration import describe_calibration, load_calibration
+def _refuse_existing(path: str, force: bool, inputs: tuple = ()) -> None:
+    from spider_deploy.files import check_outputs
 
-    cal = load_calibration(args.file)
-    print("\n".join(describe_calibration(cal)))
+    check_outputs([("-o", path)], inputs=inputs, force=force)
+
+
+def excite_main(args: argparse.Namespace) -> int:
+    from calibration.excite import ExcitationConfig, excitation_episode
+    from hardware import preflight
+    from spider_deploy.errors import SafetyError
+    from spider_deploy.formats.episode import save_episode
+    from spider_deploy.robots import get_robot_spec
+
+    _refuse_existing(args.output, args.force)
+    ep = excitation_episode(args.robot, ExcitationConfig(duration_s=args.duration, seed=args.seed))
+    rep = preflight(ep, get_robot_spec(args.robot))
+    if not rep.ok:
+        raise SafetyError("the excitation episode fails its pre-flight checks; nothing written.\n" + rep.to_text())
+    save_episode(ep, args.output)
+    print(rep.to_text())
+    print(f"wrote {args.output} ({ep.times[-1]:.1f} s); play it (dry-run / play) and fit the twin to its log: "
+          f"spider-deploy calibrate twin --log LOG -o twin.json")
+    return EXIT_OK
+
+
+def twin_main(args: argparse.Namespace) -> int:
+    from calibration.identify import PARAMETERS, IdentifyConfig, identify, prediction_error, replay
+    from spider_deploy.formats.calibration import utc_now
+    from spider_deploy.formats.execlog import load_execlog
+    from spider_deploy.formats.twin_dynamics import save_twin_dynamics
+
+    _refuse_existing(args.output, args.force, tuple(args.log) + tuple(args.held_out))
+    fit_paths = list(args.log)
+    held_paths = list(args.held_out)
+    if not held_paths and len(fit_paths) >= 2:
+        held_paths = [fit_paths.pop()]
+    logs = [load_execlog(p) for p in fit_paths]
+    held = [load_execlog(p) for p in held_paths]
+    robots = sorted({lg.header.robot_name for lg in logs + held})
+    if len(robots) != 1:
+        raise ConfigError(f"the logs are of different robots {robots}: fit one robot at a time")
+    names = tuple(args.params.split(",")) if args.params else tuple(PARAMETERS)
+    cfg = IdentifyConfig(parameters=names, max_iter=args.max_iter, workers=args.workers)
+    res = identify(logs, cfg, progress=lambda text: print("  " + text, flush=True))
+    judged = held or logs
+    rows = []
+    for p, lg in zip(held_paths or fit_paths, judged, strict=True):
+        before = prediction_error(lg, replay(lg, _dyn(res.start)))
+        after = prediction_error(lg, replay(lg, res.dynamics))
+        rows.append({"log": pathlib.Path(p).name, "held_out": bool(held), "before": before, "after": after})
+    print(f"\n{'parameter':<22} {'start':>10} {'fitted':>10} {'95 % interval':<26} identifiable")
+    for k in names:
+        lo, hi = res.ci95[k]
+        print(f"{k:<22} {res.start[k]:>10.5g} {res.values[k]:>10.5g} [{lo:<10.5g}, {hi:<10.5g}]   "
+              + ("yes" if res.identifiable[k] else f"no: {res.why_not[k]}"))
+    print(f"\nprediction error ({'held-out' if held else 'fitted: no held-out log given'}), RMS / max [rad]:")
+    print(f"{'log':<24} {'hand before':>12} {'hand after':>12} {'arm before':>12} {'arm after':>12}")
+    for r in rows:
+        b, a = r["before"], r["after"]
+        print(f"{r['log']:<24} {b['hand_rms_rad']:>12.3e} {a['hand_rms_rad']:>12.3e} {b['arm_rms_rad']:>12.3e} "
+              f"{a['arm_rms_rad']:>12.3e}")
+    record = res.record([pathlib.Path(p).name for p in fit_paths])
+    record["held_out"] = rows
+    save_twin_dynamics(res.dynamics, args.output, robot_name=robots[0], created_utc=utc_now(), fit=record,
+                       comment=f"fitted by spider-deploy calibrate twin to {len(logs)} log(s)")
+    print(f"wrote {args.output}")
+    return EXIT_OK
+
+
+def _dyn(values: dict) -> Any:
+    from calibration.identify import dynamics_for
+
+    return dynamics_for(values)
+
+
+def show_main(args: argparse.Namespace) -> int:
+    from spider_deploy.formats.calibration import (
+        describe_calibration,
+        describe_twin_dynamics,
+        load_calibration,
+    )
+    from spider_deploy.formats.twin_dynamics import TWIN_DYNAMICS_FORMAT, load_twin_dynamics_record
+
+    data = _read_json(args.file, "calibration file")
+    if isinstance(data, dict) and data.get("format") == TWIN_DYNAMICS_FORMAT:
+        print("\n".join(describe_twin_dynamics(load_twin_dynamics_record(args.file))))
+    else:
+        print("\n".join(describe_calibration(load_calibration(args.file))))
     sys.stdout.flush()
     return EXIT_OK

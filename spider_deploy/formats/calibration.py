@@ -53,6 +53,7 @@ __all__ = [
     "TablePoint",
     "calibration_age_s",
     "describe_calibration",
+    "describe_twin_dynamics",
     "load_calibration",
     "save_calibration",
     "utc_now",
@@ -401,7 +402,7 @@ class Calibration:
     joint_offsets: JointOffsetCalibration | None = None
 
     def __post_init__(self) -> None:
-        from spider_deploy.robots.spec import get_robot_spec
+        from spider_deploy.robots import get_robot_spec
 
         try:
             robot = get_robot_spec(self.robot_name)
@@ -518,4 +519,30 @@ def describe_calibration(cal: Calibration, now: _dt.datetime | None = None) -> l
                    f"{j.created_utc} ({_age(j.created_utc, now)})")
     else:
         out.append("  hand joint offsets: none (encoders taken as zeroed)")
+    return out
+
+
+def describe_twin_dynamics(record: Any, now: _dt.datetime | None = None) -> list[str]:
+    """Lines for a twin-dynamics file's record (:class:`~spider_deploy.formats.twin_dynamics.TwinDynamicsRecord`):
+    robot, date and age, and per fitted parameter its value, interval and whether the logs
+    identified it; the prediction errors before / after on held-out logs."""
+    if record.created_utc:
+        when = f"{record.created_utc} ({_age(record.created_utc, now)})"
+    else:
+        when = "undated"
+    out = [f"twin dynamics for {record.robot_name or 'an unnamed robot'}, {when}"]
+    params = record.fit.get("parameters", {}) if isinstance(record.fit, dict) else {}
+    for k, v in params.items():
+        if not isinstance(v, dict):
+            continue
+        ci = v.get("ci95", [float("nan"), float("nan")])
+        mark = "" if v.get("identifiable", True) else "  (not identifiable: " + str(v.get("why_not", "")) + ")"
+        out.append(f"  {k:<22} {v.get('value', float('nan')):.5g}  95 % [{ci[0]:.5g}, {ci[1]:.5g}]{mark}")
+    for h in record.fit.get("held_out", []) if isinstance(record.fit, dict) else []:
+        b, a = h.get("before", {}), h.get("after", {})
+        out.append(f"  held-out {h.get('log', '?')}: hand RMS {b.get('hand_rms_rad', float('nan')):.3e} -> "
+                   f"{a.get('hand_rms_rad', float('nan')):.3e} rad, arm {b.get('arm_rms_rad', float('nan')):.3e} -> "
+                   f"{a.get('arm_rms_rad', float('nan')):.3e} rad")
+    if not params:
+        out.append("  hand-written (no fit record)")
     return out
