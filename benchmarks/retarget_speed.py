@@ -30,7 +30,11 @@ Single-problem rows run the shipped pipeline's physics stage
 replay of the plan on MuJoCo CPU, the feasibility checks, one refinement of the first
 divergent stretch); the metrics are those of the CPU replay (what the twin runs), with the
 GPU nominal world's metrics beside them (``nominal_metrics``). ``--save-dir`` keeps each
-row's plan for the workstation's export step. The batch rows run the optimizer only.
+row's plan for the workstation's export step. The batch rows run the library's batched
+physics stage (:func:`retarget.group.optimize_physics_group`, what ``spider-deploy batch
+--backend warp --demos-per-launch N`` runs: the first passes in one batch, the refinements of
+the divergent demos in a second, each replayed on MuJoCo CPU) when the problem files carry
+the physics inputs, else the optimizer only.
 
 Columns: worlds (nworld), iterations run, s/iteration (mean wall time of one batched
 rollout, host transfer included) and optimizer s/iteration (whole wall time / iterations:
@@ -316,7 +320,24 @@ def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, q
                  "raw_niter_batch_max_mean": raw.niter_batch_max_mean, "dt": probs[0].dt,
                  "horizon_steps": cfg.horizon_steps(probs[0].dt)}
     first_pass_s = float("nan")
-    if batch:
+    if batch and all(m.get("physics_inputs") is not None for m in metas[:len(probs)]):
+        # the library's batched physics stage (what `spider-deploy batch --backend warp` runs):
+        # first passes in one batch, the refinements of the divergent demos in a second
+        from retarget.group import optimize_physics_group
+
+        t0 = time.perf_counter()
+        outs, st = optimize_physics_group(probs, [m["physics_inputs"] for m in metas[:len(probs)]], cfg,
+                                          backend_kwargs=bkw, **_physics_kwargs(metas[0]))
+        wall = time.perf_counter() - t0
+        rollout_s = float("nan")
+        results = [r for o in outs for r in o.results]
+        rec["launches"] = st["launches"]
+        iters_run = st["launches"]
+        steps = sum(o.sim_steps for o in outs)
+        metrics = [o.metrics.to_dict() for o in outs]
+        rec["refined"] = st["refined"]
+        rec["stage"] = "pipeline physics stage, batched (retarget.group.optimize_physics_group)"
+    elif batch:
         t0 = time.perf_counter()
         results, st = retarget_batch(probs, cfg, **bkw)
         wall = time.perf_counter() - t0
@@ -325,7 +346,7 @@ def run_row(name: str, problems, evals, *, device: str | None, raw_steps: int, q
         iters_run = st["launches"]
         steps = sum(r.rollout_steps for r in results)
         metrics = [_metrics(r, p, e) for r, p, e in zip(results, probs, evals, strict=False)]
-        rec["stage"] = "optimizer (batch)"
+        rec["stage"] = "optimizer (batch; problem files without physics inputs)"
     else:
         timers: list[_Timed] = []
         backends: list = []

@@ -18,7 +18,7 @@ import pytest
 from spider_deploy.cli import main
 from spider_deploy.commands.batching.jobs import Job, Settings, config_hash, find_jobs, group_jobs
 from spider_deploy.commands.batching.manifest import Manifest, failed_record, plan_resume
-from spider_deploy.commands.batching.summary import summarize, table_rows
+from spider_deploy.commands.batching.summary import successful, summarize, table_rows
 from spider_deploy.commands.batching.work import publish
 
 # --- jobs and config hashes ---------------------------------------------------------------
@@ -142,6 +142,9 @@ def test_summary_rates_and_frames_per_second():
 
     records = [rec("a", "done", strict=True, gpus=["0"]), rec("b", "done", strict=True, completed=False, gpus=["1"]),
                rec("c", "done", gpus=["0"], host="h2"), rec("d", "failed")]
+    refused = dict(rec("e", "done", strict=True), preflight={"ok": False, "violations": 1},
+                   dry_run={"ran": False, "why": "the pre-flight failed"})
+    assert not successful(refused) and successful(records[0]) and not successful(records[1])
     s = summarize(records, ran=["a", "b", "d"], wall_s=10.0)
     assert (s["jobs"], s["done"], s["failed"], s["strict"]) == (4, 3, 1, 2)
     assert s["dry_run_completion_rate"] == pytest.approx(2 / 3) and s["successful"] == 1
@@ -271,6 +274,7 @@ def test_batch_on_local_ray_killed_resumed_crash_isolated_and_retried(tmp_path):
     assert r.returncode == 1, r.stdout + r.stderr
     last = {q["job"]: q for q in _records(out)}
     assert last[y]["status"] == "done" and last[y]["attempt"] == 2 and (out / y / "episode.npz").is_file()
+    assert last[y]["metrics"]["ik_cached"] is False  # its crashed attempt left no folder to reuse
     assert last["broken-s0"]["status"] == "failed" and last["broken-s0"]["attempt"] == 2
     assert "retry 1 of 1" in r.stderr
 
@@ -281,14 +285,17 @@ def test_batch_on_local_ray_killed_resumed_crash_isolated_and_retried(tmp_path):
     assert "given up after 2 failed attempt(s)" in r.stderr and "starting Ray" not in r.stderr
     assert "jobs 3: done 2" in r.stdout
 
-    # 5. other settings (a longer stretch, no dry-run): the job runs again under its new hash
-    # (in the driver's process: what is tested here is the driver's decision)
-    r = _run(_cli(str(demos), "-o", str(out), "--preset", "ci", "--duration", "0.6", "--no-dry-run", "--only",
+    # 5. other settings (no dry-run): the job runs again under its new hash (in the driver's
+    # process: what is tested here is the driver's decision)
+    r = _run(_cli(str(demos), "-o", str(out), "--preset", "ci", "--duration", "0.5", "--no-dry-run", "--only",
                   x.removesuffix("-s0"), "--no-ray", "--quiet"))
     assert r.returncode == 0, r.stdout + r.stderr
     new = _records(out)[-1]
     assert new["job"] == x and new["config_hash"] != rec["config_hash"] and new["dry_run"]["ran"] is False
     assert "settings changed" in r.stderr
+    # the same stretch of the same demo: the last folder's kinematic reference is reused
+    assert new["metrics"]["ik_cached"] is True
+    assert not (out / x / "dry_run.json").exists()  # the folder is the new run's, whole
     assert (out / x / "episode.npz").stat().st_mtime_ns != ep_mtime
 
 

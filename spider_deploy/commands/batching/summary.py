@@ -5,8 +5,9 @@ done now or in an earlier run, failed, or given up). Throughput is over the jobs
 in THIS run and the run's wall time (start of the cluster to the last record):
 
 * ``frames_per_s``: demo frames retargeted (done jobs) per wall second;
-* ``strict_frames_per_s``: the same for the plans that meet the strict rule and, when the
-  dry-run ran, completed it (the issue's "frames per second of successful plans");
+* ``strict_frames_per_s``: the same for the plans that meet the strict rule, pass the
+  pre-flight and, when the dry-run ran, completed it (the issue's "frames per second of
+  successful plans");
 * ``per_gpu``: these divided by the GPUs the run's tasks were given (distinct host / GPU
   pairs; None without a GPU); ``per_host``: frames, jobs and task seconds per host.
 """
@@ -16,7 +17,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-__all__ = ["SUMMARY_FORMAT", "print_summary", "summarize", "table_rows"]
+__all__ = ["SUMMARY_FORMAT", "print_summary", "successful", "summarize", "table_rows"]
 
 SUMMARY_FORMAT = "spider-deploy/batch-summary/1"
 
@@ -26,8 +27,11 @@ def _rate(num: int, den: int) -> float | None:
 
 
 def successful(r: dict) -> bool:
-    """A done job whose plan meets the strict rule and whose dry-run (when it ran) completed."""
+    """A done job whose plan meets the strict rule, passes the pre-flight and, when the
+    dry-run ran, completed it."""
     if r.get("status") != "done" or not (r.get("metrics") or {}).get("success_strict"):
+        return False
+    if not (r.get("preflight") or {}).get("ok"):
         return False
     dr = r.get("dry_run") or {}
     return bool(dr.get("completed")) if dr.get("ran") else True

@@ -11,6 +11,10 @@
    passed. ``hardware.dry_run`` offers no perturbed twins yet: with ``dry_run_twins`` > 0
    the nominal twin runs alone and the record's ``twins`` entry says so.
 
+A job run again (other settings, a retry) starts from the kinematic reference of its last
+finished folder, which the retargeting reuses when it fits (no IK, no placement search;
+the record's ``metrics.ik_cached``).
+
 Outputs are written into ``OUT_DIR/.<job>.<token>.partial/`` (each file through the
 formats' atomic savers and :func:`spider_deploy.files.write_json_atomic`) and the folder is
 renamed to ``OUT_DIR/<job>/`` once every stage is over (an older folder of the job is moved
@@ -46,6 +50,7 @@ PARTIAL_SUFFIX = ".partial"
 OLD_SUFFIX = ".old"
 FAULT_KINDS = ("raise", "crash")
 TRACEBACK_CHARS = 3000
+KINREF_NAME = "episode.kinref.npz"  # retarget_to_files's default name beside episode.npz
 
 #: retarget-report keys copied into a record's ``metrics``
 METRIC_KEYS = ("success_spider", "success_strict", "object_pos_err_mean_m", "object_pos_err_final_m",
@@ -58,8 +63,14 @@ def _now() -> str:
 
 
 def _partial_dir(out_dir: pathlib.Path, job: Job) -> pathlib.Path:
+    """A new unfinished folder for ``job``, with the kinematic reference of the job's last
+    finished folder (a cache: the retargeting reuses it when it fits the run — same demo,
+    robot and IK settings — and skips the IK and the placement search)."""
     d = out_dir / f".{job.name}.{secrets.token_hex(4)}{PARTIAL_SUFFIX}"
     d.mkdir(parents=True)
+    cached = out_dir / job.name / KINREF_NAME
+    if cached.is_file() and not cached.is_symlink():
+        shutil.copyfile(cached, d / KINREF_NAME)
     return d
 
 
@@ -113,6 +124,7 @@ def _metrics(report: dict) -> dict:
     ik = report.get("ik_only") or {}
     m["ik_only"] = {k: ik.get(k) for k in ("success_strict", "object_pos_err_mean_m", "lift_ratio")}
     m["demo_seconds"] = (report.get("demo") or {}).get("duration_s")
+    m["ik_cached"] = (report.get("ik") or {}).get("cached")
     m["optimizer"] = {k: v for k, v in (report.get("optimizer") or {}).items() if k != "config"}
     return m
 
