@@ -61,6 +61,11 @@ class JointFilter:
     Status codes: :data:`FILTER_WORKING`, :data:`FILTER_FINISHED`, :data:`FILTER_ERROR`
     (ruckig refused the input), :data:`FILTER_LIMIT`.
 
+    Clamps are counted: :attr:`clamp_ticks` (n,) the updates in which joint i's target
+    position lay outside ``[lower + margin, upper - margin]`` and was clamped to it,
+    :attr:`clamp_excess` (n,) [rad] the largest distance such a target lay beyond it,
+    :attr:`clamps` their total (an int the caller can compare cheaply each tick).
+
     Tracking (``set_fraction(..., synchronized=False)``, the playback): every update asks
     ruckig for a profile that reaches the target state (the reference at the time of the
     output) in no less than one period, all joints arriving together
@@ -109,6 +114,9 @@ class JointFilter:
         self._ddq_out = False  # the acceleration is out.new_acceleration (read when asked)
         self._mode = ""
         self.error = ""
+        self.clamp_ticks = [0] * n
+        self.clamp_excess = [0.0] * n
+        self.clamps = 0
         self.set_fraction(1.0, synchronized=False)
 
     def set_fraction(self, fraction: float, synchronized: bool) -> None:
@@ -212,6 +220,8 @@ class JointFilter:
                     direct = False
                 continue
             direct = False
+            if x < l_ or x > h_:  # the target itself is beyond the range: counted
+                self._count_clamp(i, l_ - x if x < l_ else x - h_)
             if x < l_ or stop < l_:
                 tp[i] = l_
             elif x > h_ or stop > h_:
@@ -237,6 +247,13 @@ class JointFilter:
         inp.target_velocity = tv
         inp.target_acceleration = ta
         return self._update()
+
+    def _count_clamp(self, i: int, excess: float) -> None:
+        """Joint ``i``'s target was ``excess`` [rad] beyond the range (the rare path)."""
+        self.clamp_ticks[i] += 1
+        self.clamps += 1
+        if excess > self.clamp_excess[i]:
+            self.clamp_excess[i] = excess
 
     def _reachable(self, tp: list[float], tv: list[float], ta: list[float], vel: list[float]) -> bool:
         """Whether the (in-range, clamped) target state is reached from the filter's state in

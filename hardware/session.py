@@ -43,6 +43,7 @@ __all__ = [
     "DryRunResult",
     "dry_run",
     "episode_object_mass",
+    "episode_twin_model",
     "episode_streamer_args",
     "execlog_writer",
     "play",
@@ -156,9 +157,30 @@ def episode_object_mass(episode: Any) -> float | None:
     return float(m) if isinstance(m, (int, float)) and m > 0 else None
 
 
+def episode_twin_model(episode: Any, *, object_pose: np.ndarray | None = None) -> Any:
+    """The twin's scene of ``episode`` (:func:`hardware.twin.twin.build_twin_model`): its robot,
+    table, object mesh and mass, the object at ``object_pose`` (7,) (default the episode's
+    first pose)."""
+    from hardware.twin.twin import build_twin_model
+
+    pose = np.asarray(episode.object_pose[0] if object_pose is None else object_pose, dtype=float)
+    return build_twin_model(episode.robot_name, table_height=float(episode.table_height), object_pose=pose,
+                            object_vertices=episode.object_mesh_vertices, object_faces=episode.object_mesh_faces,
+                            object_mass=episode_object_mass(episode))
+
+
 @dataclass
 class DryRunResult:
-    """A dry-run: the stream's result plus what the twin did with the object."""
+    """A dry-run: the stream's result plus what the twin did with the object.
+
+    ``object_pos_err_final_m`` [m]: the object where the run ended against the PLAN's
+    object at the same episode time, ``object_err_episode_s`` [s from the episode's start]:
+    the episode's end for a completed run, the stop's time for a stopped one.
+    ``twin_vs_plan`` / ``twin_vs_demo``: :func:`hardware.object_track.compare_object_track`
+    of the twin's object over the played span against the plan's object and against the
+    demo's (None when the run was not given the demo's object trajectory).
+    ``object_track_times`` (M,) [s] / ``object_track_poses`` (M, 7): the twin's object every
+    10 ms of episode time (not in the report)."""
 
     stream: StreamResult
     object_pos_err_final_m: float
@@ -169,6 +191,12 @@ class DryRunResult:
     wall_s: float
     rerun: dict[str, Any] = field(default_factory=dict)  # live recording: counters (pushed, dropped ...)
     recording_path: str | None = None
+    object_err_episode_s: float | None = None
+    twin_vs_plan: dict[str, Any] | None = None
+    twin_vs_demo: dict[str, Any] | None = None
+    object_start_pose: list[float] | None = None
+    object_track_times: np.ndarray | None = None
+    object_track_poses: np.ndarray | None = None
 
     def report(self) -> dict[str, Any]:
         """The dry-run report (JSON-ready)."""
@@ -179,8 +207,14 @@ class DryRunResult:
             "arm_track_err_max_rad": s.arm_track_err_max_rad,
             "hand_track_err_max_rad": s.hand_track_err_max_rad,
             "object_pos_err_final_m": self.object_pos_err_final_m,
+            "object_err_episode_s": self.object_err_episode_s,
             "object_pose_final": self.object_pose_final,
+            "object_start_pose": self.object_start_pose,
+            "twin_vs_plan": self.twin_vs_plan,
+            "twin_vs_demo": self.twin_vs_demo,
             "limit_violations": s.limit_violations,
+            "clamped": s.clamped,
+            "clamped_total": s.clamped_total,
             "faults": s.faults,
             "ticks": s.ticks,
             "overruns": s.overruns,
@@ -219,16 +253,29 @@ def dry_run(
     preflight_config: PreflightConfig | None = None,
     preflight_report: PreflightReport | None = None,
     log_sink: LogSinkFactory | None = None,
+    object_start_pose: np.ndarray | None = None,
+    demo_object: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> DryRunResult:
     """Play ``episode`` on the twin through the real drivers (see the module docstring).
 
     The twin starts with the arm at ``start_arm_q`` (default the spec's home), the hand
-    open and the object at the episode's first pose, and settles ``settle_s``; the
-    streamer then homes and plays. ``faults``: :class:`hardware.safety.FaultSpec` list.
+    open and the object at ``object_start_pose`` (7,) (default the episode's first pose; a
+    perturbed twin, :mod:`hardware.perturb`, offsets it), and settles ``settle_s``; the
+    streamer then homes and plays.
+
+    The object: ``report()["object_pos_err_final_m"]`` is its position where the run ended
+    against the plan's object at the SAME episode time (``object_err_episode_s``: the
+    episode's end, or where a stop froze the playback — a stopped run is not compared with
+    the plan's last pose); ``twin_vs_plan`` compares its track over the played span with the
+    plan's, ``twin_vs_demo`` with ``demo_object`` = (times (T,) [s from the episode's start],
+    poses (T, 7) in the robot base frame), the demo's object
+    (:func:`hardware.object_track.demo_object_track`; None: not compared).
+
+    ``faults``: :class:`hardware.safety.FaultSpec` list.
     The arm and hand come from :mod:`hardware.robots` (their twin plants, for the robot's
     registered arm and hand; ``dynamics`` reaches the hand's plant too).
     ``hand_factory(twin) -> (hand_port, firmware_or_None, close)`` replaces the hand's
-    (tests, calibration). ``model``: the scene (default :func:`hardware.twin.twin.build_twin_model`).
+    (tests, calibration). ``model``: the scene (default :func:`episode_twin_model`).
     ``check``: nothing moves without a passing pre-flight report of this episode for these
     stream settings: ``preflight_report`` (the checks the caller already ran, e.g. to show
     them: they are not run twice), else the checks run first (``preflight_config``, default
@@ -242,12 +289,16 @@ def dry_run(
     goes on, and the recording's counters (``report()["rerun"]``: ticks pushed, logged,
     dropped ...) and path (``report()["recording_path"]``) come back in the result.
     """
+    from hardware.object_track import ObjectTrackRecorder, compare_object_track, reference_pose_at
     from hardware.robots import arm_hardware, hand_hardware
     from hardware.safety import FaultInjector
-    from hardware.twin.twin import Twin, build_twin_model
+    from hardware.twin.twin import Twin
     from spider_deploy.robots import get_robot_spec
 
     robot = get_robot_spec(episode.robot_name)
+    pose0 = np.asarray(episode.object_pose[0] if object_start_pose is None else object_start_pose, dtype=float)
+    if pose0.shape != (7,) or not np.isfinite(pose0).all():
+        raise ConfigError(f"dry_run: object_start_pose must be 7 finite numbers (xyz + wxyz), got shape {pose0.shape}")
     if robot.arm is None:
         raise ConfigError(f"dry_run: robot {robot.name} has no arm to stream to (a floating hand is a "
                           "retargeting model only)")
@@ -261,14 +312,13 @@ def dry_run(
         config = dataclasses.replace(config, compute_budget_s=max(config.compute_budget_s,
                                                                   config.lockstep_compute_budget_s))
     if model is None:
-        model = build_twin_model(
-            robot.name, table_height=float(episode.table_height), object_pose=np.asarray(episode.object_pose[0]),
-            object_vertices=episode.object_mesh_vertices, object_faces=episode.object_mesh_faces,
-            object_mass=episode_object_mass(episode))
+        model = episode_twin_model(episode, object_pose=pose0)
     twin = Twin(model, robot, realtime=realtime, dynamics=dynamics)
     n_arm = len(robot.arm_joints)
     twin.set_state(arm_q=np.asarray(robot.arm.home if start_arm_q is None else start_arm_q, dtype=float),
-                   hand_q=robot.home[n_arm:], object_pose=np.asarray(episode.object_pose[0]))
+                   hand_q=robot.home[n_arm:], object_pose=pose0)
+    ep_times = np.asarray(episode.times, dtype=float) - float(episode.times[0])
+    track = ObjectTrackRecorder(twin.object_pose, float(ep_times[-1]))
     server = arm_hw.twin(twin, robot)
     if hand_factory is not None:
         hand, firmware, close_hand = hand_factory(twin)
@@ -288,13 +338,16 @@ def dry_run(
                                                overwrite=overwrite_log, episode=episode, model=model)
         with arm_hw.driver(server) as arm:
             streamer = Streamer(robot, arm=arm, hand=hand, config=config, log=log, observer=twin.object_pose,
-                                estop=injector.estop, hooks=[injector] if faults else [],
+                                estop=injector.estop, hooks=[injector, track] if faults else [track],
                                 clock_now=time.perf_counter,
                                 **episode_streamer_args(episode))
             res = streamer.run()
         # the object where the playback ended (the hand still holding: after run() nothing
-        # drives the twin's hand any more, and a held object would fall in the settle below)
+        # drives the twin's hand any more, and a held object would fall in the settle below),
+        # at the episode time the playback reached (a stop freezes it)
         obj_end = twin.object_pose().copy()
+        t_end = min(float(streamer.t_ep), float(ep_times[-1]))
+        track.finish(t_end, obj_end)
         # let the arm come to rest holding
         for _ in range(int(round(settle_s / ARM_DT))):
             server.read_once()
@@ -307,7 +360,12 @@ def dry_run(
         finally:
             rerun_stats = _close_log(log, exc)
     obj = obj_end
-    err = float(np.linalg.norm(obj[:3] - np.asarray(episode.object_pose[-1, :3])))
+    plan_poses = np.asarray(episode.object_pose, dtype=float)
+    err = float(np.linalg.norm(obj[:3] - reference_pose_at(ep_times, plan_poses, t_end)[:3]))
+    verts = episode.object_mesh_vertices
+    vs_plan = compare_object_track(track.times, track.poses, ep_times, plan_poses, vertices=verts)
+    vs_demo = None if demo_object is None else compare_object_track(track.times, track.poses, demo_object[0],
+                                                                    demo_object[1], vertices=verts)
     hand_stats: dict[str, Any] = {}
     stats_fn = getattr(hand, "stats", None)
     if stats_fn is not None:
@@ -317,7 +375,10 @@ def dry_run(
     srv = {"cycles": server.cycles, "missed_cycles": server.missed_total, "errors": server.errors.active(),
            "error_detail": getattr(server, "error_detail", ""), "realtime_slip_s": server.realtime_lag_s}
     return DryRunResult(res, err, [float(x) for x in obj], srv, hand_stats, realtime, time.perf_counter() - t_wall,
-                        rerun=rerun_stats, recording_path=getattr(log_sink, "recording_path", None))
+                        rerun=rerun_stats, recording_path=getattr(log_sink, "recording_path", None),
+                        object_err_episode_s=t_end, twin_vs_plan=vs_plan, twin_vs_demo=vs_demo,
+                        object_start_pose=[float(x) for x in pose0], object_track_times=track.times,
+                        object_track_poses=track.poses)
 
 
 def play(

@@ -23,8 +23,8 @@ from spider_deploy.errors import ConfigError
 if TYPE_CHECKING:
     from spider_deploy.formats.execlog import ExecLogHeader
 
-__all__ = ["ARM_DT", "ExecLogSink", "HandPort", "LogSinkFactory", "StreamConfig", "StreamResult", "jitter_us",
-           "stats_us"]
+__all__ = ["ARM_DT", "ExecLogSink", "HandPort", "LogSinkFactory", "StreamConfig", "StreamResult", "clamp_total",
+           "jitter_us", "stats_us"]
 
 ARM_DT = 0.001  # [s] Franka cycle: the streamer's tick
 
@@ -80,6 +80,10 @@ class StreamResult:
     overruns: int = 0
     missed_cycles: int = 0  # robot cycles without our command (extrapolated by the robot)
     limit_violations: int = 0
+    # targets beyond a joint's streamed range (its limits less the margin), clamped by the
+    # filters: {joint: {"ticks", "max_excess_rad"}} and their total (:func:`clamp_total`)
+    clamped: dict[str, dict[str, float]] = field(default_factory=dict)
+    clamped_total: dict[str, float] = field(default_factory=dict)
     arm_track_err_max_rad: float = 0.0
     hand_track_err_max_rad: float = 0.0
     faults: list[dict[str, Any]] = field(default_factory=list)
@@ -151,6 +155,14 @@ class LogSinkFactory(Protocol):
 
     def __call__(self, path: str, header: ExecLogHeader, *, overwrite: bool, episode: Any = None,
                  model: Any = None) -> ExecLogSink: ...
+
+def clamp_total(clamped: dict[str, dict[str, float]]) -> dict[str, float]:
+    """The total of per-joint clamps ``clamped`` ({joint: {"ticks", "max_excess_rad"}}):
+    ``joint_ticks`` (clamped updates summed over the joints), ``joints`` and the largest
+    ``max_excess_rad`` [rad]; zeros for none."""
+    return {"joint_ticks": int(sum(c["ticks"] for c in clamped.values())), "joints": len(clamped),
+            "max_excess_rad": float(max((c["max_excess_rad"] for c in clamped.values()), default=0.0))}
+
 
 def stats_us(xs: list[float]) -> dict[str, float]:
     """p50, p99, max and mean of times ``xs`` [s], in µs ({} for none)."""

@@ -54,7 +54,7 @@ import numpy as np
 from hardware.filters import FILTER_FINISHED, GroupedFilter, JointFilter
 from hardware.franka.driver import ARM_OK, FrankaArm
 from hardware.franka.limits import JointMotionChecker
-from hardware.stream_types import ARM_DT, HandPort, StreamConfig, StreamResult, jitter_us, stats_us
+from hardware.stream_types import ARM_DT, HandPort, StreamConfig, StreamResult, clamp_total, jitter_us, stats_us
 from spider_deploy.errors import ConfigError, DriverError, SafetyError
 from spider_deploy.formats.execlog import PAUSE_EVENT, RESUME_EVENT
 from spider_deploy.robots.spec import RobotSpec
@@ -311,6 +311,9 @@ class Streamer:
         self._was_paused = False
         self._arm_alive = True
         self._log_append = self.log.append if self.log is not None else None
+        self._arm_clamps = 0
+        self._hand_clamps = [0] * len(self.hand_filter.filters)
+        self._clamp_told: set[str] = set()
 
     def _tick(self) -> bool:
         """One robot cycle: wait for it, monitor, filter and send the arm's and the hand's
@@ -400,6 +403,9 @@ class Streamer:
                 r = af.brake()
             if r < 0:  # even the stop failed: hold the last command (robot will judge)
                 af.reset(self.q_cmd, None, None)
+        if af.clamps != self._arm_clamps:  # rare: a target beyond the range was clamped
+            self._arm_clamps = af.clamps
+            self._clamp_events(af, self.robot.arm.joint_names)
         self.q_cmd[:] = af.q_list
         return r
 
@@ -428,6 +434,10 @@ class Streamer:
                 continue
             if hr < 0 and self.phase != _STOP:
                 self._fault("stream", f"hand filter: {hf.error}", "filter_error")
+            gf = hf.filters[k]
+            if gf.clamps != self._hand_clamps[k]:
+                self._hand_clamps[k] = gf.clamps
+                self._clamp_events(gf, [self.robot.hand.joint_names[j] for j in hf.groups[k]])
             self._hand_done = hf.done
         if hm != 0:
             return 0.0
@@ -519,14 +529,41 @@ class Streamer:
             self._log_append(tick * ARM_DT, self.q_cmd, st.q, self.hand_cmd, self.hand_meas, compute_s=c,
                              overrun=over, object_pose_twin=obs() if obs is not None else None)
 
+    def _clamp_events(self, f: JointFilter, names: Sequence[str]) -> None:
+        """An event for each joint of filter ``f`` (columns ``names``) clamped for the first time."""
+        for i, n in enumerate(names):
+            if f.clamp_ticks[i] and n not in self._clamp_told:
+                self._clamp_told.add(n)
+                self.event("warning", "stream", f"target clamped: {n} {f.clamp_excess[i]:.4f} rad beyond "
+                           f"[{f.lo[i]:.4f}, {f.hi[i]:.4f}] rad (its limits less the stream's margin)")
+
+    def clamped(self) -> dict[str, dict[str, float]]:
+        """Joints whose target was clamped: {joint: {"ticks": updates clamped (the arm's 1 ms
+        ticks, the hand's 3 ms updates), "max_excess_rad": the largest excess [rad]}}."""
+        out: dict[str, dict[str, float]] = {}
+        parts = [(self.arm_filter, self.robot.arm.joint_names)]
+        parts += [(f, [self.robot.hand.joint_names[j] for j in g])
+                  for f, g in zip(self.hand_filter.filters, self.hand_filter.groups, strict=True)]
+        for f, names in parts:
+            for i, n in enumerate(names):
+                if f.clamp_ticks[i]:
+                    out[n] = {"ticks": int(f.clamp_ticks[i]), "max_excess_rad": float(f.clamp_excess[i])}
+        return out
+
     def _result(self) -> StreamResult:
         """Wrap-up: the run's result (the stop reason, counters, timing statistics)."""
+        clamped = self.clamped()
+        total = clamp_total(clamped)
+        if clamped:
+            self.event("warning", "stream", f"clamped: {total['joint_ticks']} joint-tick(s) on {total['joints']} "
+                       f"joint(s), at most {total['max_excess_rad']:.4f} rad beyond the range: "
+                       + ", ".join(f"{n} {c['ticks']}x {c['max_excess_rad']:.4f} rad" for n, c in clamped.items()))
         self.event("info", "stream", f"done: {self._stop_reason}")
         compute, hand_io, arm = self.tick_compute_s, self.tick_hand_io_s, self.arm
         return StreamResult(
             completed=self._stop_reason == "completed", stop_reason=self._stop_reason, ticks=self.tick,
             overruns=self._overruns, missed_cycles=self.missed_cycles,
-            limit_violations=self.violations, arm_track_err_max_rad=self._arm_err_max,
+            limit_violations=self.violations, clamped=clamped, clamped_total=total, arm_track_err_max_rad=self._arm_err_max,
             hand_track_err_max_rad=self._hand_err_max, faults=list(self.faults), events=list(self.events),
             compute_us=stats_us(compute), period_jitter_us=jitter_us(self._periods),
             stream_compute_us=stats_us([c - h for c, h in zip(compute, hand_io, strict=True)]),

@@ -301,7 +301,7 @@ def dry_run_main(args: argparse.Namespace) -> int:
     print(report.to_text())
     if not report.ok:
         _write_json(args.report, {"completed": False, "stop_reason": "preflight", "preflight": report.to_dict(),
-                                  "limit_violations": 0, "faults": [], "ticks": 0, "overruns": 0,
+                                  "limit_violations": 0, "clamped": {}, "faults": [], "ticks": 0, "overruns": 0,
                                   "log_path": None, "arm_track_err_max_rad": None,
                                   "hand_track_err_max_rad": None, "object_pos_err_final_m": None})
         return EXIT_REFUSED
@@ -318,9 +318,22 @@ def dry_run_main(args: argparse.Namespace) -> int:
           f"hand {rep['hand_track_err_max_rad']:.3f} rad, final object error {rep['object_pos_err_final_m'] * 1000:.1f} mm; "
           f"log {rep['log_path']}, report {args.report}")
     _print_rerun(rep)
+    _print_clamped(rep)
     for f in rep["faults"]:
         print(f"  fault at t={f['t']:.3f} s [{f['source']}]: {f['text']}")
     return EXIT_OK if rep["completed"] else EXIT_STOPPED
+
+
+def _print_clamped(rep: dict) -> None:
+    """The targets the streamer clamped (beyond a joint's limits less the stream's margin), if any."""
+    clamped = rep.get("clamped") or {}
+    if not clamped:
+        return
+    tot = rep.get("clamped_total") or {}
+    print(f"clamped: {tot.get('joint_ticks', 0)} joint-tick(s) on {len(clamped)} joint(s), at most "
+          f"{tot.get('max_excess_rad', 0.0):.4f} rad beyond the range (the commands stayed within it):")
+    for name, c in clamped.items():
+        print(f"  {name}: {c['ticks']} tick(s), at most {c['max_excess_rad']:.4f} rad")
 
 
 def _print_rerun(rep: dict) -> None:
@@ -415,6 +428,7 @@ def play_main(args: argparse.Namespace, input_fn: Any = None) -> int:
     _write_json(args.report, rep)
     print(f"play: {res.stop_reason}, {res.ticks} ticks, limit violations {res.limit_violations}; log {log_path}")
     _print_rerun(rep)
+    _print_clamped(rep)
     for f in res.faults:
         print(f"  fault at t={f['t']:.3f} s [{f['source']}]: {f['text']}")
     return EXIT_OK if res.completed else EXIT_STOPPED
