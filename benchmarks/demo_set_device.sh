@@ -1,7 +1,7 @@
 #!/bin/bash
 # The development set (benchmarks/demo_set.py) on a bare 16-core machine without a package
 # index (Python 3.12 with numpy, rich and matplotlib; no MuJoCo, Pinocchio, CoACD, ruckig,
-# python-can, rerun-sdk). docs/benchmarks.md ("For the next GPU session") gives the calls.
+# python-can, rerun-sdk). docs/benchmarks.md ("Next runs on the GPU machine") gives the commands.
 #
 #   workstation:  bash benchmarks/demo_set_device.sh pack [DEMO_DIR]   # -> .bench/ (~50 MB)
 #   machine:      JOBS=11 THREADS=2 bash .bench/demo_set_device.sh start

@@ -41,8 +41,8 @@ rollout, host transfer included) and optimizer s/iteration (whole wall time / it
 sampling, weighting, nominal execution included), raw MuJoCo Warp steps/s of the same
 scene at the same nworld (``benchmarks/warp_raw.py``: random position targets on the
 robot actuators, guidance actuators held at 0, same buffers, from the problem's initial
-state; ``--raw-from keyframe`` gives session 1's definition: from the robot's home
-keyframe, every actuator random, guidance included),
+state; ``--raw-from keyframe`` gives the definition of the 2026-12-13 rows at 60917c2:
+from the robot's home keyframe, every actuator random, guidance included),
 optimizer steps/s (physics steps simulated / wall time) and its ratio to the raw rate
 (utilization), output frames per second (frames of the 50 Hz reference processed per
 wall-clock second), real-time factor (demo seconds per wall second), and the tracking
@@ -245,7 +245,7 @@ def _metrics(res, problem, ev) -> dict:
 
 def raw_start(problem, rm, start: str) -> mujoco.MjData | None:
     """Start data of the raw-rate measurement: ``"keyframe"`` (the robot's home keyframe,
-    session 1's rows), ``"start"`` (the problem's initial state) or ``"grasp"`` (2.5 s into
+    the 2026-12-13 rows at 60917c2), ``"start"`` (the problem's initial state) or ``"grasp"`` (2.5 s into
     the reference controls); ctrl = the reference control there."""
     if start == "keyframe":
         return None
@@ -544,7 +544,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     pr.add_argument("--device", default=None)
     pr.add_argument("--raw-steps", type=int, default=320)
     pr.add_argument("--raw-from", choices=("keyframe", "start", "grasp"), default="start",
-                    help="start of the raw-rate measurement (session 1: keyframe)")
+                    help="start of the raw-rate measurement (the 60917c2 rows: keyframe)")
     pr.add_argument("--quick", action="store_true", help="tiny sizes: a smoke run of the code path (CPU)")
     pr.add_argument("--json", default=None, help="append each row's record to this JSON-lines file")
     pr.add_argument("--save-dir", default=None, help="write each single-problem row's plan here (<row>.npz)")
