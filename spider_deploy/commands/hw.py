@@ -7,7 +7,24 @@
   (:func:`hardware.dry_run`); the report JSON holds ``completed``, ``stop_reason``,
   ``arm_track_err_max_rad``, ``hand_track_err_max_rad``, ``object_pos_err_final_m``,
   ``limit_violations``, ``faults``, ``ticks``, ``overruns``, ``log_path`` and more.
-  Exit 0 when completed, 1 after a controlled stop, 2 when refused.
+  ``object_pos_err_final_m`` compares the object where the run ended with the PLAN's object
+  at the same episode time (``object_err_episode_s``: the end, or the stop); ``twin_vs_plan``
+  and ``twin_vs_demo`` (``pos_err_mean_m``, ``pos_err_final_m``, ``rot_err_mean_rad``,
+  ``lift_ratio``) compare the twin's object over the played span with the plan's and with
+  the DEMO's — the demo's object placed in the robot base frame, read from the kinematic
+  reference ``retarget`` wrote beside the episode (``--kinref``, default
+  ``EPISODE.kinref.npz``; ``twin_vs_demo`` is null, with ``twin_vs_demo_why``, without one).
+  ``--perturb K [--perturb-seed S]``: after the nominal run, K more twins with dynamics
+  drawn wider than the optimizer's variations (:mod:`hardware.perturb`: object mass
+  × [0.5, 2] against the optimizer's × [0.7, 1.4], friction × [0.4, 1.5] against
+  × [0.6, 1.2], hand servo gain × [0.6, 1.6] and arm stiffness × [0.6, 1.5] against servo
+  stiffness × [0.8, 1.2], hand gear friction × [0.5, 2] against none, object start offset
+  ≤ 2 cm against ≤ 1 cm, a start turn ± 0.1 rad against none, hand latency 0–20 ms against
+  0–10 ms), each through the same drivers in lockstep, without a log or faults; the
+  report's ``perturbed`` holds ``completion_rate``, ``object_pos_err_final_m`` (one per
+  twin), per twin its seed, draws, completion and stop reason, and both distributions.
+  Exit 0 when the NOMINAL run completed, 1 after its controlled stop, 2 when refused —
+  the perturbed twins never change the exit code (read ``perturbed.completion_rate``).
 * ``play EPISODE --robot NAME --arm franka:HOST --hand can:INTERFACE:CHANNEL [--speed F] [--yes]``:
   the pre-flight report against the robot NAMED (never the file's own claim), then asks
   to type ``yes`` at a terminal (piped input never confirms; ``--yes`` skips the question)
@@ -166,6 +183,8 @@ def _guard_paths(args: argparse.Namespace, outputs: list[tuple[str, Any]] = (), 
     inputs = [check_input_file(args.episode, what="episode")]
     if getattr(args, "twin_calibration", None):
         inputs.append(check_input_file(args.twin_calibration, what="--twin-calibration"))
+    if getattr(args, "kinref", None):
+        inputs.append(check_input_file(args.kinref, what="--kinref"))
     outs = list(outputs)
     keep: dict[str, str] = {}
     if log is not None:
@@ -232,6 +251,16 @@ def add_dry_run_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--twin-calibration", default=None, metavar="FILE",
                    help="twin dynamics parameters (JSON, spider-twin-dynamics/1)")
     p.add_argument("--hand-on-stop", choices=("hold", "release"), default="hold")
+    p.add_argument("--kinref", default=None, metavar="FILE",
+                   help="kinematic reference of the episode's demo, whose object the twin's is compared with "
+                   "(report key twin_vs_demo; default EPISODE.kinref.npz when it exists)")
+    p.add_argument("--perturb", type=int, default=0, metavar="K",
+                   help="after the nominal run, K twins with dynamics drawn wider than the optimizer's variations "
+                   "(object mass x[0.5,2], friction x[0.4,1.5], hand servo x[0.6,1.6], arm stiffness x[0.6,1.5], "
+                   "gear friction x[0.5,2], object offset <=2 cm and turn <=0.1 rad, hand latency 0-20 ms; the "
+                   "optimizer's: x[0.7,1.4], x[0.6,1.2], x[0.8,1.2], none, <=1 cm, none, 0-10 ms); report key "
+                   "'perturbed'; the exit code stays the nominal run's (default 0: none)")
+    p.add_argument("--perturb-seed", type=int, default=0, metavar="S", help="seed of the perturbed twins (default 0)")
     _add_rerun_args(p)
     p.add_argument("--rerun-scene", action="store_true",
                    help="also draw the twin (robot at the measured joints, object) in 3D in the recording")
@@ -288,10 +317,63 @@ def _execution_views(args: argparse.Namespace, episode: Any, rep: dict) -> None:
     rep["figure_path"] = str(png)
 
 
+#: ``--perturb`` at most (each twin is one more dry-run)
+MAX_PERTURB = 100
+
+
+def _episode_path(path: str | pathlib.Path) -> pathlib.Path:
+    """The episode file a dry-run plays: ``path``, or for a demo the episode made from it."""
+    from spider_deploy.formats.sniff import file_kind, is_demo
+
+    p = pathlib.Path(path)
+    return p.with_name(p.stem + ".episode.npz") if is_demo(file_kind(p)) else p
+
+
+def _demo_object(args: argparse.Namespace, episode: Any) -> tuple[Any, str | None]:
+    """The demo's object trajectory for ``twin_vs_demo`` (:func:`hardware.demo_object_track`)
+    from ``--kinref`` or the episode's default kinematic reference, and why not (None, reason)."""
+    from hardware import demo_object_track
+    from spider_deploy.formats.kinref import load_kinref
+
+    if args.kinref:
+        path = pathlib.Path(args.kinref)
+    else:
+        ep = _episode_path(args.episode)
+        path = ep.with_name(ep.stem + ".kinref.npz")
+        if not path.is_file():
+            return None, (f"no kinematic reference {path} (the demo's object trajectory; retarget writes it, "
+                          "--kinref names another)")
+    try:
+        return demo_object_track(episode, load_kinref(path)), None
+    except (ConfigError, FormatError) as err:
+        if args.kinref:
+            raise
+        return None, f"{path}: {err}"
+
+
+def _print_perturbed(pert: dict) -> None:
+    print(f"perturbed twins (seed {pert['seed']}): {pert['completed']} of {pert['k']} completed "
+          f"({pert['completion_rate'] * 100:.0f} %)")
+    print(f"  {'#':>2} {'mass':>5} {'fric':>5} {'hand':>5} {'arm':>5} {'gear':>5} {'off mm':>6} {'yaw':>6} "
+          f"{'lat ms':>6}  {'result':<22} {'obj err mm':>10}")
+    for t in pert["twins"]:
+        off = 1000 * float(np.hypot(*t["object_offset_xy_m"]))
+        err = t["object_pos_err_final_m"]
+        res = "completed" if t["completed"] else "stop: " + t["stop_reason"]
+        print(f"  {t['index']:>2} {t['object_mass_scale']:5.2f} {t['friction_scale']:5.2f} "
+              f"{t['hand_servo_scale']:5.2f} {t['arm_stiffness_scale']:5.2f} {t['hand_gear_friction_scale']:5.2f} "
+              f"{off:6.1f} {t['object_yaw_rad']:6.3f} {t['hand_latency_s'] * 1000:6.1f}  {res:<22} "
+              f"{'-' if err is None else f'{err * 1000:.1f}':>10}")
+
+
 def dry_run_main(args: argparse.Namespace) -> int:
     from hardware import dry_run, parse_fault_spec
     from spider_deploy.formats.twin_dynamics import load_twin_dynamics
 
+    if not 0 <= args.perturb <= MAX_PERTURB:
+        raise ConfigError(f"--perturb {args.perturb}: outside [0, {MAX_PERTURB}] twins")
+    if args.perturb_seed < 0:
+        raise ConfigError(f"--perturb-seed {args.perturb_seed}: must be >= 0")
     _guard_paths(args, [("--report", args.report), ("--report's figure", pathlib.Path(args.report).with_suffix(".png"))],
                  log=args.log)
     faults = parse_fault_spec(args.fault)
@@ -303,14 +385,24 @@ def dry_run_main(args: argparse.Namespace) -> int:
         _write_json(args.report, {"completed": False, "stop_reason": "preflight", "preflight": report.to_dict(),
                                   "limit_violations": 0, "clamped": {}, "faults": [], "ticks": 0, "overruns": 0,
                                   "log_path": None, "arm_track_err_max_rad": None,
-                                  "hand_track_err_max_rad": None, "object_pos_err_final_m": None})
+                                  "hand_track_err_max_rad": None, "object_pos_err_final_m": None,
+                                  "twin_vs_demo": None, "perturbed": None})
         return EXIT_REFUSED
+    demo_obj, no_demo = _demo_object(args, episode)
     res = dry_run(episode, log_path=args.log, realtime=args.realtime, config=_stream_config(args), overwrite_log=args.force,
-                  faults=faults, dynamics=dynamics, preflight_report=report, log_sink=_log_sink(args, args.log))
+                  faults=faults, dynamics=dynamics, preflight_report=report, log_sink=_log_sink(args, args.log),
+                  demo_object=demo_obj)
     rep = res.report()
+    rep["twin_vs_demo_why"] = no_demo
     rep["preflight"] = report.to_dict()
     rep["episode"] = str(args.episode)
     _execution_views(args, episode, rep)
+    if args.perturb:
+        from hardware import run_perturbed
+
+        pert = run_perturbed(episode, args.perturb, seed=args.perturb_seed, dynamics=dynamics,
+                             config=_stream_config(args), preflight_report=report, demo_object=demo_obj)
+        rep["perturbed"] = pert.report()
     _write_json(args.report, rep)
     print(f"dry-run ({'real time' if args.realtime else 'lockstep'}): {rep['stop_reason']}, "
           f"{rep['ticks']} ticks, limit violations {rep['limit_violations']}, "
@@ -321,7 +413,19 @@ def dry_run_main(args: argparse.Namespace) -> int:
     _print_clamped(rep)
     for f in rep["faults"]:
         print(f"  fault at t={f['t']:.3f} s [{f['source']}]: {f['text']}")
-    return EXIT_OK if rep["completed"] else EXIT_STOPPED
+    tvd = rep["twin_vs_demo"]
+    if tvd is not None and tvd["pos_err_mean_m"] is not None:
+        lr = tvd["lift_ratio"]
+        print(f"twin vs demo: object error mean {tvd['pos_err_mean_m'] * 100:.1f} cm, final "
+              f"{tvd['pos_err_final_m'] * 100:.1f} cm, rotation mean {tvd['rot_err_mean_rad']:.2f} rad, lift ratio "
+              f"{'-' if lr is None else f'{lr:.2f}'} (over {tvd['played_s']:.2f} of {tvd['ref_s']:.2f} s)")
+    else:
+        print(f"twin vs demo: not compared ({no_demo or 'nothing was played'})")
+    if "perturbed" in rep:
+        _print_perturbed(rep["perturbed"])
+    if rep.get("log_error"):
+        print(f"log: {rep['log_error']} (what was written is in {args.log}.parts)", file=sys.stderr)
+    return EXIT_OK if rep["completed"] and not rep.get("log_error") else EXIT_STOPPED
 
 
 def _print_clamped(rep: dict) -> None:
@@ -431,4 +535,6 @@ def play_main(args: argparse.Namespace, input_fn: Any = None) -> int:
     _print_clamped(rep)
     for f in res.faults:
         print(f"  fault at t={f['t']:.3f} s [{f['source']}]: {f['text']}")
-    return EXIT_OK if res.completed else EXIT_STOPPED
+    if res.log_error:
+        print(f"log: {res.log_error} (what was written is in {log_path}.parts)", file=sys.stderr)
+    return EXIT_OK if res.completed and not res.log_error else EXIT_STOPPED
