@@ -422,34 +422,71 @@ def _cartesian_checks(episode: Any, robot: RobotSpec, q: np.ndarray, times: np.n
 
 # --- fault injection ----------------------------------------------------------------------
 
-FAULT_KINDS = ("hand", "collision", "comm", "track", "overrun", "sigint", "sigterm", "estop")
+FAULT_KINDS = ("hand", "collision", "comm", "track", "overrun", "sigint", "sigterm", "estop",
+               "network", "stall", "canloss", "candelay", "cancorrupt", "canbus")
+#: the value a kind takes without ``=VALUE``: stall [s] (robot cycles without a command),
+#: canloss / cancorrupt (fraction of the hand's frames), candelay [s]
+FAULT_DEFAULTS = {"stall": 0.05, "canloss": 0.1, "candelay": 0.005, "cancorrupt": 0.05}
+FAULT_PHASES = ("play", "homing")
 
 
 @dataclass(frozen=True)
 class FaultSpec:
-    """Inject fault ``kind`` at playback time ``t`` [s]."""
+    """Inject fault ``kind`` at time ``t`` [s]: playback time (``phase="play"``), or time
+    since the run started (``phase="homing"``: the fault comes while the robot homes).
+    ``value``: the kind's parameter (:data:`FAULT_DEFAULTS`), None for its default."""
 
     kind: str
     t: float
+    value: float | None = None
+    phase: str = "play"
+
+    def __post_init__(self) -> None:
+        if self.kind not in FAULT_KINDS:
+            raise ConfigError(f"FaultSpec.kind {self.kind!r}: expected one of {list(FAULT_KINDS)}")
+        if self.phase not in FAULT_PHASES:
+            raise ConfigError(f"FaultSpec.phase {self.phase!r}: expected one of {list(FAULT_PHASES)}")
+        if not (math.isfinite(self.t) and self.t >= 0):
+            raise ConfigError(f"FaultSpec.t {self.t}: must be >= 0 s")
+        if self.value is not None:
+            hi = 1.0 if self.kind in ("canloss", "cancorrupt") else 10.0
+            if self.kind not in FAULT_DEFAULTS or not (math.isfinite(self.value) and 0 <= self.value <= hi):
+                raise ConfigError(f"FaultSpec {self.kind}={self.value}: a value is taken by "
+                                  f"{sorted(FAULT_DEFAULTS)} only, in [0, {hi}]")
+
+    @property
+    def arg(self) -> float:
+        """The kind's parameter: ``value``, or its default."""
+        return float(FAULT_DEFAULTS.get(self.kind, 0.0) if self.value is None else self.value)
 
 
 def parse_fault_spec(text: str | None) -> list[FaultSpec]:
-    """``"hand@0.5,sigint@1.2"`` → specs. Raises ConfigError naming the bad item."""
+    """``"hand@0.5,sigint@1.2,canloss=0.01@0.2,network@homing+0.3"`` → specs
+    (``KIND[=VALUE]@[homing+]SECONDS``). Raises ConfigError naming the bad item."""
     if not text:
         return []
     out = []
     for item in text.split(","):
         item = item.strip()
-        kind, sep, t = item.partition("@")
+        head, sep, t = item.partition("@")
+        kind, eq, value = head.partition("=")
         if not sep or kind not in FAULT_KINDS:
-            raise ConfigError(f"--fault {item!r}: expected KIND@SECONDS with KIND one of {list(FAULT_KINDS)}")
+            raise ConfigError(f"--fault {item!r}: expected KIND[=VALUE]@[homing+]SECONDS with KIND one of "
+                              f"{list(FAULT_KINDS)}")
+        phase = "play"
+        if t.startswith("homing+"):
+            phase, t = "homing", t[len("homing+"):]
         try:
             tv = float(t)
+            vv = float(value) if eq else None
         except ValueError as err:
-            raise ConfigError(f"--fault {item!r}: {t!r} is not a time in seconds") from err
+            raise ConfigError(f"--fault {item!r}: {t!r} (or {value!r}) is not a number") from err
         if not (math.isfinite(tv) and tv >= 0):
             raise ConfigError(f"--fault {item!r}: time must be >= 0 s")
-        out.append(FaultSpec(kind, tv))
+        try:
+            out.append(FaultSpec(kind, tv, vv, phase))
+        except ConfigError as err:
+            raise ConfigError(f"--fault {item!r}: {err}") from err
     return out
 
 
@@ -465,7 +502,8 @@ class FaultInjector:
 
     def __init__(self, specs: Sequence[FaultSpec], *, twin: Any = None, server: Any = None,
                  firmware: Any = None, push_body: str | None = None) -> None:
-        self.pending = sorted(specs, key=lambda s: s.t)
+        self.pending = sorted((s for s in specs if s.phase == "play"), key=lambda s: s.t)
+        self.homing = sorted((s for s in specs if s.phase == "homing"), key=lambda s: s.t)
         self.fired: list[FaultSpec] = []
         self.twin, self.server, self.firmware = twin, server, firmware
         self.push_body = push_body
@@ -482,6 +520,10 @@ class FaultInjector:
             end = time.perf_counter() + self.overrun_s
             while time.perf_counter() < end:
                 pass
+        while self.homing and streamer.tick * 1e-3 >= self.homing[0].t:  # time since the start [s]
+            spec = self.homing.pop(0)
+            self.fired.append(spec)
+            self._fire(spec, streamer)
         if t_play < self._next or streamer.phase < 4:  # only during playback
             return
         while self.pending and self.pending[0].t <= t_play:
@@ -492,7 +534,9 @@ class FaultInjector:
 
     def _fire(self, spec: FaultSpec, streamer: Any) -> None:
         k = spec.kind
-        streamer.event("warning", "inject", f"injecting fault {k}@{spec.t}")
+        where = "homing+" if spec.phase == "homing" else ""
+        streamer.event("warning", "inject", f"injecting fault {k}{'' if spec.value is None else f'={spec.value}'}"
+                       f"@{where}{spec.t}")
         if k == "hand":
             if self.firmware is None:
                 raise ConfigError("fault 'hand' needs the twin's Allegro firmware")
@@ -524,3 +568,24 @@ class FaultInjector:
             os.kill(os.getpid(), signal.SIGINT if k == "sigint" else signal.SIGTERM)
         elif k == "estop":
             self.estop_on = True
+        elif k in ("network", "stall"):
+            if self.server is None:
+                raise ConfigError(f"fault {k!r} needs the twin's Franka server")
+            if k == "network":
+                self.server.network_lost = True
+            else:
+                self.server.stall_cycles = int(round(spec.arg * 1000))
+        elif k in ("canloss", "candelay", "cancorrupt"):
+            if self.firmware is None:
+                raise ConfigError(f"fault {k!r} needs the twin's Allegro firmware")
+            field = {"canloss": "drop_fraction", "candelay": "delay_s", "cancorrupt": "corrupt_fraction"}[k]
+            self.firmware.faults = dataclasses.replace(self.firmware.faults, start_at=self.firmware.clock.now(),
+                                                       **{field: spec.arg})
+        elif k == "canbus":
+            from hardware.twin.allegro_firmware import FaultyBus
+
+            bus = getattr(streamer.hand, "_bus", None)
+            if bus is None or self.firmware is None:
+                raise ConfigError("fault 'canbus' needs the Allegro driver on the twin's bus")
+            clock = self.firmware.clock
+            streamer.hand._bus = FaultyBus(bus, clock, fail_at=clock.now())

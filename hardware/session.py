@@ -78,16 +78,23 @@ def execlog_writer(path: str, header: Any, *, overwrite: bool, episode: Any = No
     return ExecLogWriter(path, header, overwrite=overwrite)
 
 
-def _close_log(log: ExecLogSink | None, exc: BaseException | None) -> dict[str, Any]:
-    """Close the streamer's log (``exc``: the exception that ended the run); the counters
-    of a sink that recorded the run elsewhere too (its ``rerun_stats``; {} otherwise)."""
+def _close_log(log: ExecLogSink | None, exc: BaseException | None) -> tuple[dict[str, Any], str | None]:
+    """Close the streamer's log (``exc``: the exception that ended the run). Returns the
+    counters of a sink that recorded the run elsewhere too (its ``rerun_stats``; {}
+    otherwise) and why closing failed (None when it did not): a full disk or an unwritable
+    folder must not lose the run's result once the robot has stopped — what the writer had
+    written stays on disk (its parts folder, :func:`~spider_deploy.formats.execlog.load_execlog`)."""
     if log is None:
-        return {}
-    log.close(exc)
+        return {}, None
+    error = None
+    try:
+        log.close(exc)
+    except Exception as err:
+        error = f"the execution log could not be closed: {type(err).__name__}: {err}"
     st = getattr(log, "rerun_stats", None)
     if st is None:
-        return {}
-    return dataclasses.asdict(st) if dataclasses.is_dataclass(st) else dict(st)
+        return {}, error
+    return (dataclasses.asdict(st) if dataclasses.is_dataclass(st) else dict(st)), error
 
 
 #: the pre-flight settings that a stream's settings fix (:func:`preflight_config_for`)
@@ -220,6 +227,8 @@ class DryRunResult:
             "overruns": s.overruns,
             "missed_cycles": s.missed_cycles,
             "log_path": s.log_path,
+            "log_errors": s.log_errors,
+            "log_error": s.log_error,
             "realtime": self.realtime,
             "wall_s": self.wall_s,
             "homing_s": s.homing_s,
@@ -327,6 +336,7 @@ def dry_run(
     log = None
     exc: BaseException | None = None
     rerun_stats: dict[str, Any] = {}
+    log_error: str | None = None
     t_wall = time.perf_counter()
     try:
         for _ in range(int(round(settle_s / ARM_DT))):
@@ -358,7 +368,8 @@ def dry_run(
         try:
             close_hand()
         finally:
-            rerun_stats = _close_log(log, exc)
+            rerun_stats, log_error = _close_log(log, exc)
+    res.log_error = log_error
     obj = obj_end
     plan_poses = np.asarray(episode.object_pose, dtype=float)
     err = float(np.linalg.norm(obj[:3] - reference_pose_at(ep_times, plan_poses, t_end)[:3]))
@@ -439,6 +450,7 @@ def play(
         exc = err
         raise
     finally:
-        stats = _close_log(log, exc)
+        stats, log_error = _close_log(log, exc)
     res.rerun = stats
+    res.log_error = log_error
     return res

@@ -96,6 +96,8 @@ class StreamResult:
     play_s: float = 0.0
     stop_s: float = 0.0
     log_path: str | None = None
+    log_errors: list[str] = field(default_factory=list)  # what the log's sink raised during the run
+    log_error: str | None = None  # closing (consolidating) the log failed: why; what is on disk stays
     arm_q_final: list[float] = field(default_factory=list)
     hand_q_final: list[float] = field(default_factory=list)
     rerun: dict[str, Any] = field(default_factory=dict)  # live Rerun recording's counters (play)

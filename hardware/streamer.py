@@ -31,7 +31,9 @@ After an arm error the robot has already stopped itself; only the hand is handle
 Execution log: every tick goes to the ``log`` (an
 :class:`~hardware.stream_types.ExecLogSink`: commanded / measured arm and hand joints, twin
 object pose when an ``observer`` is given, compute time, overrun); phases, faults and the
-stop reason are events.
+stop reason are events. A sink that raises (a full disk, a folder that became unwritable)
+is a fault like the others (``log_error``): a controlled stop, never an exception out of the
+loop while the arm moves.
 
 The hot loop uses status codes and preallocated arrays; exceptions are caught only at the
 driver boundary. Threading: :meth:`Streamer.run` on one thread (the main thread when
@@ -56,7 +58,7 @@ from hardware.franka.driver import ARM_OK, FrankaArm
 from hardware.franka.limits import JointMotionChecker
 from hardware.stream_types import ARM_DT, HandPort, StreamConfig, StreamResult, clamp_total, jitter_us, stats_us
 from spider_deploy.errors import ConfigError, DriverError, SafetyError
-from spider_deploy.formats.execlog import PAUSE_EVENT, RESUME_EVENT
+from spider_deploy.formats.execlog import PAUSE_EVENT, RESUME_EVENT, ExecLogDiskFull
 from spider_deploy.robots.spec import RobotSpec
 from spider_deploy.trajectory import SplineTrack
 
@@ -181,6 +183,9 @@ class Streamer:
         self.missed_cycles = 0
         self.faults: list[dict[str, Any]] = []
         self.events: list[dict[str, Any]] = []
+        self.log_errors: list[str] = []  # what the log's sink raised (the first one stopped the run)
+        self._log_failing = False
+        self._log_path = str(getattr(log, "path", "")) or None
         # scratch
         self._z7 = [0.0] * 7
         self._z16 = [0.0] * 16
@@ -225,7 +230,27 @@ class Streamer:
         if level == "fault":
             self.faults.append(rec)
         if self.log is not None:
-            self.log.event(t, level, source, text)
+            try:
+                self.log.event(t, level, source, text)
+            except Exception as err:  # the sink's boundary: a failing log stops the motion, never crashes it
+                self._log_failed(err)
+
+    def _log_failed(self, err: Exception) -> None:
+        """The execution log's sink raised ``err``: a controlled stop (``log_error``). A disk
+        that is full while the writer's reserve takes the rest of the run
+        (:class:`~spider_deploy.formats.execlog.ExecLogDiskFull`) keeps the log; any other
+        error detaches it (the result and its events still say everything)."""
+        if self._log_failing:  # the fault's own event failed too
+            return
+        self._log_failing = True
+        try:
+            self.log_errors.append(f"{type(err).__name__}: {err}")
+            if not isinstance(err, ExecLogDiskFull):
+                self.log = None
+                self._log_append = None
+            self._fault("log", f"execution log: {type(err).__name__}: {err}", "log_error")
+        finally:
+            self._log_failing = False
 
     # --- the run --------------------------------------------------------------------------
 
@@ -526,8 +551,11 @@ class Streamer:
         self.tick_hand_io_s.append(t_io)
         if self._log_append is not None:
             obs = self.observer
-            self._log_append(tick * ARM_DT, self.q_cmd, st.q, self.hand_cmd, self.hand_meas, compute_s=c,
-                             overrun=over, object_pose_twin=obs() if obs is not None else None)
+            try:
+                self._log_append(tick * ARM_DT, self.q_cmd, st.q, self.hand_cmd, self.hand_meas, compute_s=c,
+                                 overrun=over, object_pose_twin=obs() if obs is not None else None)
+            except Exception as err:  # the sink's boundary (see _log_failed)
+                self._log_failed(err)
 
     def _clamp_events(self, f: JointFilter, names: Sequence[str]) -> None:
         """An event for each joint of filter ``f`` (columns ``names``) clamped for the first time."""
@@ -570,7 +598,7 @@ class Streamer:
             hand_io_us=stats_us(hand_io),
             homing_s=self._phase_time.get("homing", 0.0), play_s=self.t_play,
             stop_s=self._phase_time.get("stop", 0.0),
-            log_path=str(getattr(self.log, "path", "")) or None,
+            log_path=self._log_path, log_errors=list(self.log_errors),
             arm_q_final=[float(x) for x in (arm.state.q if arm.state is not None else self._nan7)],
             hand_q_final=[float(x) for x in self.hand_meas],
         )

@@ -34,7 +34,10 @@ robot's controller:
   state of a cycle already shows the motion the next command asks for); in this order a
   stream that leaves the limits is refused with the command's flag, as the robot validates
   a command before it executes it.
-* **communication**: a cycle without a new command is missed; the robot extrapolates the
+* **communication**: a cycle without a new command is missed (an injected stall of the
+  host, ``stall_cycles``, is that many missed cycles; a lost network, ``network_lost``, loses
+  every command and a read gives up after :data:`NETWORK_TIMEOUT_CYCLES` with a
+  ``"network"`` error, as libfranka's receive does); the robot extrapolates the
   command at constant acceleration (FCI's model for lost packets) and aborts after 20
   consecutive misses
   (``communication_constraints_violation``).
@@ -70,9 +73,10 @@ from hardware.franka.types import (
 from hardware.twin.twin import Twin
 from spider_deploy.trajectory import WRENCH_ESTIMATE_FILTER_S
 
-__all__ = ["MISSED_CYCLES_LIMIT", "START_POSE_TOLERANCE", "TwinActiveControl", "TwinFrankaServer"]
+__all__ = ["MISSED_CYCLES_LIMIT", "NETWORK_TIMEOUT_CYCLES", "START_POSE_TOLERANCE", "TwinActiveControl", "TwinFrankaServer"]
 
 MISSED_CYCLES_LIMIT = 20  # consecutive missed cycles → communication_constraints_violation
+NETWORK_TIMEOUT_CYCLES = 100  # a read without the robot's state gives up (network error) after this many cycles
 START_POSE_TOLERANCE = 1e-6  # [rad] first command vs. commanded pose q_c
 EXT_TORQUE_FILTER_S = WRENCH_ESTIMATE_FILTER_S  # [s] time constant of the external torque / wrench estimate
 
@@ -133,8 +137,12 @@ class TwinFrankaServer:
         self._t_base: float | None = None  # real-time pacing origin
         self._t_return: float | None = None  # when the last read returned (real time)
         self.realtime_lag_s = 0.0  # total slip of the twin behind the wall clock [s]
-        # Fault injection: the next n commands are lost on the "network".
+        # Fault injection: the next n commands are lost on the "network"; the network lost
+        # for good (no command arrives, no state returns: a read times out after
+        # NETWORK_TIMEOUT_CYCLES); the host stalls for n cycles before its next read.
         self.drop_commands = 0
+        self.network_lost = False
+        self.stall_cycles = 0
         twin.add_device(self)
 
     # --- pylibfranka Robot API ---------------------------------------------------------
@@ -262,6 +270,8 @@ class TwinFrankaServer:
                 late = int((now - self._t_return) / twin.dt)  # host response > 1 period
             if self._t_base is None:
                 self._t_base = now - twin.time
+        late += self.stall_cycles  # an injected stall: the host was that many cycles late
+        self.stall_cycles = 0
         for _ in range(late):
             self._advance(commanded=False)
         self._advance(commanded=commanded)
@@ -426,6 +436,11 @@ class TwinActiveControl:
             # the first read returns the state at start (no cycle elapses)
             self._first_read = False
             return s._state(), Duration(0)
+        if s.network_lost:  # no state arrives: the robot runs on, the host's receive times out
+            for _ in range(NETWORK_TIMEOUT_CYCLES):
+                s._advance(commanded=False)
+            raise FrankaError(f"libfranka: UDP receive: Timeout (no robot state for {NETWORK_TIMEOUT_CYCLES} ms: "
+                              "network lost)", kind="network")
         before = s.cycles
         s._cycle(commanded=self._written)
         self._written = False
@@ -441,6 +456,8 @@ class TwinActiveControl:
         if q.shape != (7,):
             raise FrankaError(f"writeOnce: JointPositions.q must have 7 values, got shape {q.shape}",
                               kind="invalid_operation")
+        if s.network_lost:
+            return
         if s.drop_commands > 0:  # lost on the network (fault injection)
             s.drop_commands -= 1
             return

@@ -9,6 +9,14 @@ the rows of the last ``flush_every_s`` (plus a chunk in flight). :meth:`ExecLogW
 (also run by the context manager on an exception) writes the rest, consolidates the parts
 into the final ``<path>`` (atomically) and removes ``<path>.parts/``.
 
+**A full disk**: the writer holds ``reserve_bytes`` (4 MiB by default, ~9 s of ticks) in
+``<path>.parts/reserve.bin`` from the start. When a chunk cannot be written for lack of
+space (``ENOSPC``, ``EDQUOT``) it frees the reserve, writes the chunk into it and raises
+:class:`ExecLogDiskFull` once, at the next hand-off: the streamer stops the motion in a
+controlled way and its last seconds (the stop, the fault event) go into the space held
+back. The consolidation at ``close`` may then fail for lack of space too: the parts stay,
+complete, for :func:`load_execlog` / :func:`recover_execlog`.
+
 **Threading**: one thread — the control loop — calls ``append``/``event``/``flush``/
 ``close``; the writer is not thread-safe beyond that. It owns one background I/O thread
 (``background=True``), joined by ``close``. A hand-off costs the control thread O(1) (swap
@@ -56,6 +64,7 @@ a parts directory; ``tick_dt`` in [10 µs, 1 s].
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import os
 import pathlib
@@ -92,6 +101,7 @@ __all__ = [
     "RESUME_EVENT",
     "EXEC_MODES",
     "ExecLog",
+    "ExecLogDiskFull",
     "ExecLogHeader",
     "ExecLogWriter",
     "load_execlog",
@@ -467,6 +477,20 @@ class _Block:
         self.overrun: list[bool] = []
 
 
+class ExecLogDiskFull(OSError):
+    """The disk was full while the log was written (``errno`` ENOSPC): the writer goes on
+    in the space it held back (``reserve_bytes``); the run should stop now."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(errno.ENOSPC, message)
+
+    def __str__(self) -> str:
+        return str(self.strerror)
+
+
+_FULL_ERRNOS = (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC))
+
+
 class ExecLogWriter:
     """Incremental, crash-tolerant writer of one execution log (see the module docstring).
 
@@ -490,6 +514,7 @@ class ExecLogWriter:
         fsync: bool = True,
         overwrite: bool = False,
         clock: Callable[[], float] = time.monotonic,
+        reserve_bytes: int = 4 << 20,
     ) -> None:
         if not isinstance(header, ExecLogHeader):
             raise FormatError(f"ExecLogWriter: header must be an ExecLogHeader, got {type(header).__name__}")
@@ -511,10 +536,17 @@ class ExecLogWriter:
             if self.path.is_dir():
                 raise FormatError(f"{self.path}: is a directory, expected an execution log file")
             self.path.unlink()
+        if not (isinstance(reserve_bytes, int) and reserve_bytes >= 0):
+            raise FormatError(f"ExecLogWriter: reserve_bytes {reserve_bytes!r} must be an integer >= 0")
         self.parts.mkdir(parents=True)
         self._fsync = fsync
-        write_npz_atomic(self.parts / "header.npz", {"format": _HEADER_FORMAT, **header._entries()},
-                         compress=False, fsync=fsync)
+        self._store(self.parts / "header.npz", {"format": _HEADER_FORMAT, **header._entries()},
+                    compress=False, fsync=fsync)
+        self._reserve_path: pathlib.Path | None = None
+        self._full: ExecLogDiskFull | None = None
+        if reserve_bytes:
+            self._reserve_path = self.parts / "reserve.bin"
+            self._reserve(self._reserve_path, reserve_bytes)
         self._na = len(header.arm_joint_names)
         self._nh = len(header.hand_joint_names)
         self._has_obj = header.has_object_pose
@@ -636,9 +668,39 @@ class ExecLogWriter:
                 return FormatError(f"{self.path.name}: tick t={t}: field '{n}' has shape {np.shape(v)}, expected {want[n]}")
         return FormatError(f"{self.path.name}: tick t={t}: a value is not a number")
 
+    # --- the file system (the seam a test's simulated disk replaces) ----------------------
+
+    def _store(self, path: pathlib.Path, entries: dict[str, Any], **kw: Any) -> None:
+        """Write one ``.npz`` atomically (:func:`write_npz_atomic`)."""
+        write_npz_atomic(path, entries, **kw)
+
+    def _reserve(self, path: pathlib.Path, nbytes: int) -> None:
+        """Hold ``nbytes`` of disk space in ``path`` (written and synced, not sparse)."""
+        with open(path, "xb") as f:
+            f.write(b"\0" * nbytes)
+            f.flush()
+            if self._fsync:
+                os.fsync(f.fileno())
+
+    def _unlink(self, path: pathlib.Path) -> None:
+        path.unlink()
+
+    def _free_reserve(self) -> bool:
+        """Give the reserve's space back; False when there is none (left)."""
+        if self._reserve_path is None:
+            return False
+        path, self._reserve_path = self._reserve_path, None
+        self._unlink(path)
+        return True
+
     def _raise_io_error(self) -> None:
         if self._error is not None:
             err, self._error = self._error, None
+            raise err
+
+    def _raise_full(self) -> None:
+        if self._full is not None:
+            err, self._full = self._full, None
             raise err
 
     def _handoff(self) -> None:
@@ -669,6 +731,7 @@ class ExecLogWriter:
         else:
             self._blk = _Block(self._rows, self._na, self._nh, self._has_obj)
             self._write_item(item)
+        self._raise_full()  # after the hand-off: the writer goes on
 
     def _write_item(self, item: tuple[int, int, _Block, list[tuple[float, str, str, str]]]) -> None:
         first_row, n, b, events = item
@@ -696,8 +759,17 @@ class ExecLogWriter:
         if b.obj is not None:
             chunk["object_pose_twin"] = b.obj[:n]
         self._check_chunk(chunk, first_row, n)
-        write_npz_atomic(self.parts / f"chunk_{index:06d}.npz", chunk, compress=False, fsync=self._fsync,
-                         cooperative=self._queue is not None)
+        path = self.parts / f"chunk_{index:06d}.npz"
+        kw = dict(compress=False, fsync=self._fsync, cooperative=self._queue is not None)
+        try:
+            self._store(path, chunk, **kw)
+        except OSError as err:
+            if err.errno not in _FULL_ERRNOS or not self._free_reserve():
+                raise
+            self._store(path, chunk, **kw)  # into the space held back
+            self._full = ExecLogDiskFull(
+                f"{self.path.name}: the disk is full ({os.strerror(err.errno)}) at tick {first_row}: the log "
+                "goes on in the space reserved for the end of the run")
         self._written += 1
 
     def _check_chunk(self, chunk: dict[str, Any], first_row: int, n: int) -> None:
@@ -755,6 +827,8 @@ class ExecLogWriter:
                 t_last = self._blk.t[-1] if self._n else self._t_handed
                 self._events.append((float(t_last), "error", "execlog", f"closed by exception: {type(exc).__name__}: {exc}"))
             self._handoff()
+        except ExecLogDiskFull:
+            pass  # the last chunk went into the reserve
         except BaseException as err:  # still stop the thread and keep what is on disk
             handoff_error = err
         finally:
@@ -763,10 +837,12 @@ class ExecLogWriter:
                 self._queue.put(None)
                 self._thread.join()
                 self._thread = None
+        self._full = None
         if handoff_error is not None:
             raise handoff_error
         self._raise_io_error()
+        self._free_reserve()  # its space for the consolidated file
         log = _load_parts(self.parts, complete=True)
-        write_npz_atomic(self.path, log._entries(), fsync=self._fsync)
+        self._store(self.path, log._entries(), fsync=self._fsync)
         shutil.rmtree(self.parts)
 
