@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import pathlib
 
 import numpy as np
 import pytest
@@ -188,6 +189,16 @@ def test_cli_perturb_report_keys_and_twin_vs_demo(tmp_path, capsys):
     assert 0.025 <= tvd["pos_err_mean_m"] <= 0.032 and tvd["played_s"] == pytest.approx(0.8)
     out = capsys.readouterr().out
     assert "perturbed twins (seed 5):" in out and "twin vs demo:" in out
+    # the set benchmark reads the same keys
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+    import demo_set
+
+    summ = demo_set.dry_run_summary(rep)
+    assert summ["perturbed"]["completion_rate"] == pert["completion_rate"]
+    assert summ["perturbed"]["object_pos_err_final_m"] == pert["object_pos_err_final_m"]
+    assert summ["twin_vs_demo"] == {k: tvd[k] for k in demo_set.TWIN_VS_DEMO_KEYS}
 
 
 def test_cli_without_kinref_says_why_and_refuses_bad_counts(tmp_path):
@@ -203,3 +214,27 @@ def test_cli_without_kinref_says_why_and_refuses_bad_counts(tmp_path):
     rep = json.loads((tmp_path / "r.json").read_text())
     assert rep["twin_vs_demo"] is None and "kinematic reference" in rep["twin_vs_demo_why"]
     assert "perturbed" not in rep
+
+
+def test_batch_dry_run_runs_the_perturbed_twins(tmp_path):
+    """``batch --dry-run-twins K``: the job's dry-run runs K perturbed twins and compares with
+    the demo's object from the job's kinematic reference; the summary's mean completion."""
+    from spider_deploy.commands.batching.jobs import Settings
+    from spider_deploy.commands.batching.summary import summarize
+    from spider_deploy.commands.batching.work import KINREF_NAME, PERTURB_SEED, _check_and_dry_run
+    from spider_deploy.formats.kinref import save_kinref
+
+    ep = synthetic_episode(duration=0.8, model_identity="project")
+    save_kinref(_kinref_for(ep), tmp_path / KINREF_NAME)
+    seconds: dict = {}
+    out = _check_and_dry_run(ep, tmp_path, Settings(dry_run_twins=2), seconds)
+    tw = out["twins"]
+    assert tw["requested"] == tw["run"] == 2 and tw["seed"] == PERTURB_SEED and tw["note"] is None
+    assert len(tw["object_pos_err_final_m"]) == 2 and 0.0 <= tw["completion_rate"] <= 1.0
+    rep = json.loads((tmp_path / "dry_run.json").read_text())
+    assert rep["perturbed"]["completion_rate"] == tw["completion_rate"]
+    assert out["dry_run"]["twin_vs_demo"]["pos_err_final_m"] == pytest.approx(0.055, abs=3e-3)
+    rec = {"job": "a", "status": "done", "frames": 10, "metrics": {}, "preflight": out["preflight"],
+           "dry_run": out["dry_run"], "twins": tw}
+    s = summarize([rec], ran=["a"], wall_s=1.0)
+    assert s["perturbed_completion_rate"] == tw["completion_rate"] and s["perturbed_jobs"] == 1

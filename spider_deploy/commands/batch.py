@@ -96,8 +96,8 @@ def add_batch_parser(subparsers) -> argparse.ArgumentParser:
     d = p.add_argument_group("check and dry-run")
     d.add_argument("--no-dry-run", action="store_true", help="pre-flight only, no dry-run on the twin")
     d.add_argument("--dry-run-twins", type=int, default=0, metavar="K",
-                   help="perturbed twins per dry-run (the twin offers none yet: the nominal twin runs and the "
-                   "manifest says so)")
+                   help="after each nominal dry-run, K twins with dynamics drawn wider than the optimizer's "
+                   "variations (as dry-run --perturb K, seed 0; default 0: none)")
     m = p.add_argument_group("resuming")
     m.add_argument("--max-retries", type=int, default=1, metavar="R",
                    help="a failed job runs again on a rerun while it failed at most R times (default %(default)s)")
@@ -170,6 +170,8 @@ def _check_args(args: argparse.Namespace) -> None:
             raise ConfigError(f"{opt} {v}: must be >= {lo}")
     if args.jobs is not None and args.jobs < 1:
         raise ConfigError(f"--jobs {args.jobs}: must be >= 1")
+    if args.dry_run_twins > 100:
+        raise ConfigError(f"--dry-run-twins {args.dry_run_twins}: at most 100 perturbed twins per dry-run")
     if args.gpus_per_task is not None and args.gpus_per_task < 0:
         raise ConfigError(f"--gpus-per-task {args.gpus_per_task}: must be >= 0")
     if args.backend == "cpu":

@@ -47,6 +47,9 @@ def summarize(records: Sequence[dict], *, ran: Sequence[str], wall_s: float, giv
     pre_ok = sum(1 for r in done if (r.get("preflight") or {}).get("ok"))
     dry = [r for r in done if (r.get("dry_run") or {}).get("ran")]
     dry_ok = sum(1 for r in dry if r["dry_run"].get("completed"))
+    # perturbed twins (``--dry-run-twins``): the mean of the jobs' completion rates
+    pert = [float(r["twins"]["completion_rate"]) for r in done
+            if isinstance((r.get("twins") or {}).get("completion_rate"), (int, float))]
     errors: dict[str, int] = {}
     for r in records:
         if r.get("status") == "failed":
@@ -73,7 +76,9 @@ def summarize(records: Sequence[dict], *, ran: Sequence[str], wall_s: float, giv
         "done_rate": _rate(len(done), n), "strict": strict, "strict_rate": _rate(strict, n),
         "spider": spider, "spider_rate": _rate(spider, n), "preflight_ok": pre_ok,
         "preflight_ok_rate": _rate(pre_ok, n), "dry_runs": len(dry), "dry_run_completed": dry_ok,
-        "dry_run_completion_rate": _rate(dry_ok, len(dry)), "successful": sum(1 for r in records if successful(r)),
+        "dry_run_completion_rate": _rate(dry_ok, len(dry)),
+        "perturbed_completion_rate": sum(pert) / len(pert) if pert else None, "perturbed_jobs": len(pert),
+        "successful": sum(1 for r in records if successful(r)),
         "errors": errors, "ran": len(this), "wall_s": round(wall_s, 3), "frames": frames,
         "frames_per_s": fps, "strict_frames": good, "strict_frames_per_s": gfps, "gpus": gpus,
         "per_gpu": None if not gpus else {"frames_per_s": fps / len(gpus) if fps is not None else None,
@@ -128,7 +133,9 @@ def summary_lines(s: dict) -> list[str]:
         + (f" (given up: {', '.join(s['given_up'])})" if s["given_up"] else ""),
         f"strict {s['strict']} ({pct(s['strict_rate'])}), SPIDER rule {s['spider']} ({pct(s['spider_rate'])}), "
         f"pre-flight ok {s['preflight_ok']} ({pct(s['preflight_ok_rate'])}), dry-run completed "
-        f"{s['dry_run_completed']} of {s['dry_runs']} ({pct(s['dry_run_completion_rate'])})",
+        f"{s['dry_run_completed']} of {s['dry_runs']} ({pct(s['dry_run_completion_rate'])})"
+        + (f", perturbed twins completed {pct(s['perturbed_completion_rate'])} (mean of {s['perturbed_jobs']} "
+           "job(s))" if s.get("perturbed_jobs") else ""),
         f"this run: {s['ran']} job(s) in {s['wall_s']:.1f} s: {s['frames']} frames, "
         f"{_f(s['frames_per_s'], '.2f')} frames/s overall, {_f(s['strict_frames_per_s'], '.2f')} frames/s of "
         f"successful plans" + ("" if not s["per_gpu"] else

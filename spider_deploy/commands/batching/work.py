@@ -8,8 +8,11 @@
 2. **pre-flight** (:func:`hardware.preflight`, the settings a default stream needs:
    :func:`hardware.preflight_config_for`);
 3. **dry-run** on the MuJoCo twin (:func:`hardware.dry_run`) when asked and the pre-flight
-   passed. ``hardware.dry_run`` offers no perturbed twins yet: with ``dry_run_twins`` > 0
-   the nominal twin runs alone and the record's ``twins`` entry says so.
+   passed, its object compared with the demo's (``twin_vs_demo``, from the job's kinematic
+   reference); with ``dry_run_twins`` = K > 0 then K perturbed twins
+   (:func:`hardware.run_perturbed`, seed :data:`PERTURB_SEED`: dynamics drawn wider than the
+   optimizer's variations), in ``dry_run.json``'s ``perturbed`` and the record's ``twins``
+   (``completion_rate``, ``object_pos_err_final_m`` one per twin).
 
 A job run again (other settings, a retry) starts from the kinematic reference of its last
 finished folder, which the retargeting reuses when it fits (no IK, no placement search;
@@ -129,9 +132,28 @@ def _metrics(report: dict) -> dict:
     return m
 
 
+#: the perturbed twins' seed in a batch: the same draws for every job, so that jobs compare
+PERTURB_SEED = 0
+
+
+def _demo_object(episode, partial: pathlib.Path):
+    """The demo's object trajectory from the job's kinematic reference (None when it cannot be read)."""
+    from hardware import demo_object_track
+    from spider_deploy.errors import SpiderDeployError
+    from spider_deploy.formats.kinref import load_kinref
+
+    path = partial / KINREF_NAME
+    if not path.is_file():
+        return None
+    try:
+        return demo_object_track(episode, load_kinref(path))
+    except SpiderDeployError:
+        return None
+
+
 def _check_and_dry_run(episode, partial: pathlib.Path, settings: Settings, seconds: dict) -> dict:
-    """The pre-flight and (when asked and it passes) the dry-run; their summaries."""
-    from hardware import StreamConfig, dry_run, preflight, preflight_config_for
+    """The pre-flight and (when asked and it passes) the dry-run and its perturbed twins; their summaries."""
+    from hardware import StreamConfig, dry_run, preflight, preflight_config_for, run_perturbed
     from spider_deploy.files import write_json_atomic
     from spider_deploy.robots import get_robot_spec
 
@@ -145,8 +167,7 @@ def _check_and_dry_run(episode, partial: pathlib.Path, settings: Settings, secon
     out["preflight"] = {"ok": bool(pf.ok), "violations": len(pfd["violations"]),
                         "messages": [v["message"] for v in pfd["violations"][:5]]}
     twins = settings.dry_run_twins
-    out["twins"] = {"requested": twins, "run": 0,
-                    "note": "hardware.dry_run offers no perturbed twins: the nominal twin only" if twins else None}
+    out["twins"] = {"requested": twins, "run": 0, "note": None}
     if not settings.dry_run:
         out["dry_run"] = {"ran": False, "why": "not asked (--no-dry-run)"}
         return out
@@ -155,15 +176,25 @@ def _check_and_dry_run(episode, partial: pathlib.Path, settings: Settings, secon
                           "stop_reason": "preflight"}
         return out
     t0 = time.perf_counter()
-    res = dry_run(episode, log_path=str(partial / "dry_run_log.npz"), config=stream, preflight_report=pf)
+    demo_obj = _demo_object(episode, partial)
+    res = dry_run(episode, log_path=str(partial / "dry_run_log.npz"), config=stream, preflight_report=pf,
+                  demo_object=demo_obj)
     rep = res.report()
     rep["log_path"] = "dry_run_log.npz"  # relative: the folder is renamed
+    if twins:
+        pert = run_perturbed(episode, twins, seed=PERTURB_SEED, config=stream, preflight_report=pf,
+                             demo_object=demo_obj).report()
+        rep["perturbed"] = pert
+        out["twins"] = {"requested": twins, "run": pert["k"], "note": None, "seed": PERTURB_SEED,
+                        "completion_rate": pert["completion_rate"],
+                        "object_pos_err_final_m": pert["object_pos_err_final_m"],
+                        "stop_reasons": [t["stop_reason"] for t in pert["twins"]]}
     write_json_atomic(partial / "dry_run.json", sanitize(rep), default=str)
     seconds["dry_run"] = round(time.perf_counter() - t0, 3)
     out["dry_run"] = {"ran": True, "completed": bool(rep["completed"]), "stop_reason": rep["stop_reason"],
                       "object_pos_err_final_m": rep["object_pos_err_final_m"],
                       "limit_violations": rep["limit_violations"], "faults": len(rep.get("faults") or []),
-                      "wall_s": rep.get("wall_s")}
+                      "wall_s": rep.get("wall_s"), "twin_vs_demo": rep.get("twin_vs_demo")}
     return out
 
 
