@@ -83,6 +83,7 @@ from spider_deploy.margins import DEPLOY_MARGINS
 from spider_deploy.mesh import MeshSDF, convex_decomposition
 from spider_deploy.objects import DEFAULT_CONVEX, OBJECT_DENSITY, OBJECT_FRICTION
 from spider_deploy.robots import get_robot_spec
+from spider_deploy.table_frame import CalibrationRef
 
 __all__ = [
     "ObjectConfig",
@@ -181,6 +182,12 @@ class PipelineConfig:
             (report ``export.deployable``).
             ``export_rest_s``: the episode starts and ends at rest (its first and last
             samples held that long).
+        calibration: the robot set-up's calibration (:func:`spider_deploy.table_frame.calibration_ref`):
+            its hand mount goes into every model build (scene, kinematics, the recorded
+            model identity), its table frame decides the table height — the searched
+            placement's, under the object's start; a given placement must agree with it
+            within 5 mm — and the report (``calibration``, ``placement_table``: the
+            object's start in table coordinates) records the file's hash and dates.
     """
 
     robot: str = "franka_allegro"
@@ -206,9 +213,16 @@ class PipelineConfig:
     export_limit_fraction: float = 0.8
     export_cutoff_hz: float = 8.0
     export_rest_s: float = 0.1
+    calibration: CalibrationRef | None = None
 
     def __post_init__(self) -> None:
-        get_robot_spec(self.robot)
+        spec = get_robot_spec(self.robot)
+        if self.calibration is not None and self.calibration.robot_name != self.robot:
+            raise ConfigError(f"PipelineConfig.calibration is for robot {self.calibration.robot_name!r}, "
+                              f"not {self.robot!r}")
+        if self.mount is not None and spec.arm is None:
+            raise ConfigError(f"PipelineConfig.calibration: robot {self.robot} has no arm; a hand mount "
+                              "applies to arm robots only")
         if not self.dt > 0:
             raise ConfigError(f"PipelineConfig.dt {self.dt} s must be > 0")
         if self.duration is not None and not self.duration > 0:
@@ -229,6 +243,11 @@ class PipelineConfig:
         if self.backend == "cpu" and self.device not in (None, "cpu"):
             raise ConfigError(f"PipelineConfig.device {self.device!r}: the cpu backend runs on the host only "
                               f"(a device is for the warp backend)")
+
+    @property
+    def mount(self):
+        """The hand mount every model build takes (None: the spec's default)."""
+        return None if self.calibration is None else self.calibration.mount
 
     def optimizer_config(self):
         """The optimizer config: the preset with the seed and overrides applied."""
@@ -327,12 +346,13 @@ def build_problem(scene_model: mujoco.MjModel, spec: mujoco.MjSpec, ref: IKRefer
     )
 
 
-def _kinref_record(ref: IKReference, robot: str, placement: Placement, demo_hash: str, provenance: dict):
+def _kinref_record(ref: IKReference, robot: str, placement: Placement, demo_hash: str, provenance: dict,
+                   mount=None):
     from spider_deploy.formats import ModelIdentity
     from spider_deploy.formats.kinref import KinematicReference
-    from spider_deploy.robots.models import model_identity, robot_mjspec
+    from spider_deploy.robots.models import robot_identity
 
-    ident = model_identity(robot_mjspec(robot))
+    ident = robot_identity(robot, mount=mount)
     res_names = ("palm_pos", "palm_rot") + tuple(f"{t}_pos" for t in ref.tip_names)
     res = np.concatenate([ref.ik.palm_pos_err[:, None], ref.ik.palm_rot_err[:, None], ref.ik.tip_err], axis=1)
     return KinematicReference(robot_name=robot, model=ModelIdentity(ident["name"], ident["sha256"]),
@@ -366,18 +386,33 @@ def prepare(demo, config: PipelineConfig, *, placement: Placement | str | pathli
 
     t0 = time.perf_counter()
     _stage(progress, "placement")
-    kin = RobotKinematics.for_robot(config.robot)
+    kin = RobotKinematics.for_robot(config.robot, **_model_kw(config))
     if isinstance(placement, (str, pathlib.Path)):
         placement = load_placement(placement)
     if kinref is not None:
         placement = _placement_of_kinref(kinref, demo)
+    table = config.calibration.table if config.calibration is not None else None
     if placement is None:
         geom = HandGeometry.from_kinematics(kin)
         hf = human_hand_frames(demo.wrist_pose, human_palm_length(demo))
         knuck = None if demo.right_keypoints is None else demo.right_keypoints[:, [1, 5, 9, 13, 17]]
         palm_demo, _ = hand_targets(hf, demo.fingertips, geom, knuckles_h=knuck,
                                     finger_length_h=human_finger_lengths(demo))
-        placement = auto_placement(demo, kin, palm_demo, config.placement)
+        pcfg = config.placement
+        if table is not None:  # the calibrated table's height where the search centres the object
+            pcfg = dataclasses.replace(pcfg, table_height=table.height_at((pcfg.nominal_distance, 0.0)))
+        placement = auto_placement(demo, kin, palm_demo, pcfg)
+        if table is not None:  # ... and under the object's start where the search put it
+            start = placement.apply_points(demo.object_pose[0, :3])
+            placement = dataclasses.replace(placement, table_height=table.height_at(start[:2]),
+                                            score=dict(placement.score, table="calibration"))
+    elif table is not None:
+        start = placement.apply_points(demo.object_pose[0, :3])
+        dz = placement.table_height - table.height_at(start[:2])
+        if abs(dz) > 0.005:
+            raise ConfigError(f"the placement puts the table top at z {placement.table_height:.4f} m; the calibrated "
+                              f"table is at {table.height_at(start[:2]):.4f} m under the object's start "
+                              f"({dz * 1e3:+.1f} mm, limit 5 mm): drop --placement or make it on this table")
     dr = transform_demo(demo, placement)
     timings["placement_s"] = time.perf_counter() - t0
 
@@ -394,7 +429,8 @@ def prepare(demo, config: PipelineConfig, *, placement: Placement | str | pathli
     obj = ObjectSpec.from_mesh(demo.object_name, demo.object_vertices, demo.object_faces, pose0,
                                density=None if oc.mass is not None else oc.density, mass=oc.mass, pieces=pieces,
                                friction=tuple(oc.friction))
-    scene = build_scene(config.robot, obj, table=TableSpec(height=float(dr.table_height)), timestep=config.dt)
+    scene = build_scene(config.robot, obj, table=TableSpec(height=float(dr.table_height)), timestep=config.dt,
+                        **_model_kw(config))
     model = scene.compile()
     timings["scene_s"] = time.perf_counter() - t0
 
@@ -450,14 +486,14 @@ def require_contact(demo, contacts: HumanContacts) -> None:
 def kinref_matches(kinref, demo, config: PipelineConfig) -> str | None:
     """None when the cached kinematic reference fits ``demo`` and ``config`` (same demo
     hash, robot, model and sim clock); otherwise the reason it does not."""
-    from spider_deploy.robots.models import model_identity, robot_mjspec
+    from spider_deploy.robots.models import robot_identity
 
     d = truncate_demo(demo, config.duration) if config.duration is not None else demo
     if kinref.demo_hash != demo.content_hash:
         return f"demo hash {kinref.demo_hash[:12]} is not this demo's ({demo.content_hash[:12]})"
     if kinref.robot_name != config.robot:
         return f"robot {kinref.robot_name!r} is not {config.robot!r}"
-    ident = model_identity(robot_mjspec(config.robot))
+    ident = robot_identity(config.robot, mount=config.mount)
     if kinref.model.sha256 != ident["sha256"]:
         return f"robot model sha256 {kinref.model.sha256[:12]} is not the current model's ({ident['sha256'][:12]})"
     times = geo.resample_times(0.0, float(d.times[-1]), config.dt)
@@ -533,7 +569,7 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     """
     from spider_deploy.formats.episode import Episode
     from spider_deploy.formats.kinref import save_kinref
-    from spider_deploy.robots.models import model_identity, robot_mjspec
+    from spider_deploy.robots.models import robot_identity
 
     config = PipelineConfig() if config is None else config
     t_start = time.perf_counter()
@@ -552,7 +588,8 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     cached = kinref is not None
     kinref = _kinref_record(prep.reference, config.robot, prep.placement, demo.content_hash,
                             dict(provenance, stage="ik", ik=dataclasses.asdict(config.ik),
-                                 targets=dataclasses.asdict(config.targets), placement=prep.placement.to_dict()))
+                                 targets=dataclasses.asdict(config.targets), placement=prep.placement.to_dict()),
+                            mount=config.mount)
     timings["ik_cached"] = cached
     if kinref_path is not None:
         save_kinref(kinref, kinref_path)
@@ -653,7 +690,7 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     report["contact_load"] = {"peak_n": [round(float(f[k[i], i]), 3) for i in range(3)],
                               "t_s": [round(float(final_rep.times[k[i]] - final_rep.times[0]), 3) for i in range(3)],
                               "filter_s": WRENCH_ESTIMATE_FILTER_S, "axes": ["x", "y", "z"]}
-    ident = model_identity(robot_mjspec(config.robot))
+    ident = robot_identity(config.robot, mount=config.mount)
     from spider_deploy.formats import ModelIdentity
 
     q_t = np.concatenate([command, command[-1:]])
@@ -684,6 +721,11 @@ def variation_record(vset, opt_cfg) -> dict:
     vc = opt_cfg.variations
     return {**vset.to_dict(), "seed": int(vc.seed), "optimizer_seed": int(opt_cfg.seed), "score": vc.score,
             "cvar_alpha": float(vc.cvar_alpha), "distribution": dataclasses.asdict(vc)}
+
+
+def _model_kw(config: PipelineConfig) -> dict:
+    """The robot model options of every model build of this run (the calibrated mount)."""
+    return {} if config.mount is None else {"mount": config.mount}
 
 
 def _backend_kwargs(config: PipelineConfig) -> dict:
@@ -805,6 +847,19 @@ def _json_safe(obj):
     return obj
 
 
+def _calibration_report(prep: Prepared, config: PipelineConfig) -> dict:
+    """The report's ``calibration`` (the file's hash, dates, table frame, mount) and
+    ``placement_table`` (the object's start in table coordinates: x, y, z [m], yaw [rad]),
+    when the run has a calibration."""
+    cal = config.calibration
+    if cal is None:
+        return {}
+    out: dict = {"calibration": cal.record()}
+    if cal.table is not None:
+        out["placement_table"] = cal.table.object_in_table(prep.demo_robot.object_pose[0])
+    return out
+
+
 def _report(prep: Prepared, config: PipelineConfig, metrics: TrackingMetrics, ik: TrackingMetrics,
             feas: FeasibilityReport, result, refinement: dict, timings: dict, wall: float, sim_steps: int,
             t_opt: float) -> dict:
@@ -826,6 +881,7 @@ def _report(prep: Prepared, config: PipelineConfig, metrics: TrackingMetrics, ik
         "demo": {"object": prep.demo.object_name, "fps": prep.demo.fps, "duration_s": prep.demo.n_frames / prep.demo.fps,
                  "hash": prep.demo.content_hash},
         "placement": prep.placement.to_dict(),
+        **_calibration_report(prep, config),
         "scene": prep.scene_info,
         "contacts": prep.contacts.summary(),
         "grasps": list(prep.robot_contacts.grasps),

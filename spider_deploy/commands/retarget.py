@@ -14,6 +14,15 @@ next to the report, a PNG figure. The placement of the
 demo on the table is searched unless ``--placement FILE`` gives one; the chosen placement is
 written to ``EPISODE.placement.json``.
 
+``--calibration calib.json`` (a calibration file of the robot, ``spider-deploy calibrate``):
+its hand mount goes into every model build (the episode records the mounted model's
+identity, which ``check`` / ``dry-run`` / ``play`` then need the same file for), and its table
+frame decides the table height (the searched placement's, under the object's start; a
+``--placement`` must agree within 5 mm). ``--object-at X,Y,YAW`` (mm, mm, degrees, table
+frame) puts the demo's object start there instead of searching. The report's
+``calibration`` records the file's hash and dates, ``placement_table`` the object's start in
+table coordinates (what ``play`` tells the operator).
+
 Success needs more than object tracking: the demo's hand must touch the object, and the
 robot must touch it during the demo's contact phases (``retarget.evaluate.check_contacts``;
 the report's ``contact_check`` entry says why not). A demo in which no fingertip ever touches the
@@ -69,6 +78,12 @@ def add_retarget_parser(subparsers) -> argparse.ArgumentParser:
                    "the result does not depend on it)")
     p.add_argument("--device", help="Warp device of the warp backend, e.g. cpu or cuda:0 (default: Warp's default)")
     p.add_argument("--placement", type=pathlib.Path, help="placement file (JSON) instead of the automatic search")
+    p.add_argument("--calibration", type=pathlib.Path, metavar="calib.json",
+                   help="calibration file of the robot: its hand mount in every model, its table frame for the "
+                   "placement (table height; the object's start recorded in table coordinates)")
+    p.add_argument("--object-at", metavar="X,Y,YAW",
+                   help="with --calibration: the object's start at table x, y [mm] and yaw [deg] instead of the "
+                   "placement search")
     p.add_argument("--kinref", type=pathlib.Path,
                    help="kinematic-reference file: reused when it exists and fits, else written (default EPISODE.kinref.npz)")
     p.add_argument("--object-density", type=float, help="object density [kg/m^3] (default 500)")
@@ -187,7 +202,8 @@ def retarget_demo_to_files(demo: str | pathlib.Path, episode: str | pathlib.Path
     from retarget import retarget_to_files
 
     files = retarget_to_files(demo, episode, report=report, **kw)
-    files.report["preflight"] = preflight_of(files.output.episode)
+    cal = (kw.get("overrides") or {}).get("calibration")
+    files.report["preflight"] = preflight_of(files.output.episode, mount=None if cal is None else cal.mount)
     if report is not None:
         from spider_deploy.files import write_json_atomic
 
@@ -201,14 +217,22 @@ def retarget_demo_to_files(demo: str | pathlib.Path, episode: str | pathlib.Path
     return files
 
 
-def preflight_of(episode) -> dict:
+def preflight_of(episode, mount=None) -> dict:
     """The pre-flight of ``spider-deploy check`` (default settings) on a retargeted
     episode: its report as a dict (``ok``, ``violations`` with messages, ``checks``,
-    ``summary``)."""
+    ``summary``). ``mount``: the calibrated hand mount it was made with (the model it is
+    checked against and whose kinematics the clearance checks use)."""
     from hardware import PreflightConfig, preflight
     from spider_deploy.robots import get_robot_spec
 
-    return preflight(episode, get_robot_spec(episode.robot_name), config=PreflightConfig()).to_dict()
+    robot = get_robot_spec(episode.robot_name)
+    kw = {}
+    if mount is not None:
+        from spider_deploy.robots.models import load_model, robot_identity
+
+        ident = robot_identity(robot.name, mount=mount)
+        kw = {"expected_identity": (ident["name"], ident["sha256"]), "fk_model": load_model(robot.name, mount=mount)}
+    return preflight(episode, robot, config=PreflightConfig(), **kw).to_dict()
 
 
 def write_retarget_recording(out, path: pathlib.Path) -> pathlib.Path:
@@ -270,6 +294,8 @@ def _guard_paths(args: argparse.Namespace) -> None:
 
         inputs.append(check_input_file(args.placement, what="--placement"))
         load_placement(args.placement)  # a bad placement is refused now, not inside the pipeline
+    if getattr(args, "calibration", None) is not None:
+        inputs.append(check_input_file(args.calibration, what="--calibration"))
     ep = args.output
     kinref = args.kinref or ep.with_name(ep.stem + ".kinref.npz")
     check_outputs([("-o/--output", ep), ("the placement file", ep.with_name(ep.stem + ".placement.json")),
@@ -304,12 +330,51 @@ def _check_duration(args: argparse.Namespace) -> None:
                               f"retargeting needs at least {MIN_RETARGET_S:g} s")
 
 
+def _calibration(args: argparse.Namespace):
+    """The run's :class:`~spider_deploy.table_frame.CalibrationRef` (None without
+    ``--calibration``) and the placement ``--object-at`` asks for (None: searched or the
+    ``--placement`` file)."""
+    from spider_deploy.errors import ConfigError
+
+    if args.calibration is None:
+        if args.object_at is not None:
+            raise ConfigError("--object-at is in table coordinates: it needs --calibration")
+        return None, None
+    from spider_deploy.formats.calibration import load_calibration
+    from spider_deploy.table_frame import calibration_ref
+
+    cal = load_calibration(args.calibration)
+    if cal.robot_name != args.robot:
+        raise ConfigError(f"--calibration {args.calibration} is for robot {cal.robot_name!r}, not --robot {args.robot}")
+    ref = calibration_ref(cal, args.calibration)
+    if args.object_at is None:
+        return ref, None
+    if args.placement is not None:
+        raise ConfigError("--object-at and --placement both place the demo: give one")
+    if ref.table is None:
+        raise ConfigError(f"--object-at: {args.calibration} has no table frame (spider-deploy calibrate table)")
+    parts = args.object_at.split(",")
+    try:
+        x, y, yaw = (float(v) for v in parts)
+    except ValueError:
+        raise ConfigError(f"--object-at {args.object_at!r}: expected X,Y,YAW (mm, mm, degrees)") from None
+    import math
+
+    if not all(math.isfinite(v) for v in (x, y, yaw)) or max(abs(x), abs(y)) > 2000.0:
+        raise ConfigError(f"--object-at {args.object_at!r}: x and y must be finite, within ±2000 mm")
+    from retarget.files import load_demo_arg
+
+    d = load_demo_arg(str(args.demo), args.seed, fps=getattr(args, "fps", None))
+    return ref, ref.table.placement_for(d.object_pose[0], d.table_height, x * 1e-3, y * 1e-3, math.radians(yaw))
+
+
 def retarget_main(args: argparse.Namespace) -> int:
     """Run the ``retarget`` command; returns the exit code (see the module docstring)."""
     from rich.console import Console
 
     _guard_paths(args)
     _check_duration(args)
+    calibration, placement_at = _calibration(args)
 
     overrides = _overrides(args.set)
     if args.object_density is not None:
@@ -328,11 +393,13 @@ def retarget_main(args: argparse.Namespace) -> int:
         overrides["threads"] = args.threads
     if args.device is not None:
         overrides["device"] = args.device
+    if calibration is not None:
+        overrides["calibration"] = calibration
     console = Console(stderr=True)
     command = "spider-deploy retarget " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "spider-deploy retarget"
     t0 = time.perf_counter()
     kw = dict(report=args.report, robot=args.robot, backend=args.backend, preset=args.preset, seed=args.seed,
-              placement=args.placement, kinref=args.kinref, overrides=overrides, recording=args.recording,
+              placement=placement_at if placement_at is not None else args.placement, kinref=args.kinref, overrides=overrides, recording=args.recording,
               command=command, fps=args.fps)
     if args.quiet:
         files = retarget_demo_to_files(args.demo, args.output, **kw)

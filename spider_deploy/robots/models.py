@@ -117,6 +117,7 @@ __all__ = [
     "load_model",
     "menagerie_spec",
     "model_identity",
+    "robot_identity",
     "palm_pose_to_wrist_qpos",
     "pinocchio_model",
     "pinocchio_q_indices",
@@ -450,6 +451,13 @@ def model_identity(model: mujoco.MjSpec | str | os.PathLike[str]) -> dict[str, s
     h.update(np.ascontiguousarray(compiled.mesh_vert, dtype="<f4").tobytes())
     h.update(np.ascontiguousarray(compiled.mesh_face, dtype="<i4").tobytes())
     return {"name": spec.modelname, "sha256": h.hexdigest()}
+
+
+def robot_identity(robot: str, *, mount: MountTransform | None = None) -> dict[str, str]:
+    """:func:`model_identity` of the project's model of ``robot`` with the hand ``mount``
+    (None: the spec's default): what an episode made with that mount records, and what the
+    pre-flight compares it with on a robot calibrated so. Arm robots only take a mount."""
+    return model_identity(robot_mjspec(robot, mount=mount))
 
 
 def pinocchio_model(robot: str, **kw: Any) -> pinocchio.Model:
