@@ -164,16 +164,17 @@ def episode_object_mass(episode: Any) -> float | None:
     return float(m) if isinstance(m, (int, float)) and m > 0 else None
 
 
-def episode_twin_model(episode: Any, *, object_pose: np.ndarray | None = None) -> Any:
+def episode_twin_model(episode: Any, *, object_pose: np.ndarray | None = None, mount: Any = None) -> Any:
     """The twin's scene of ``episode`` (:func:`hardware.twin.twin.build_twin_model`): its robot,
     table, object mesh and mass, the object at ``object_pose`` (7,) (default the episode's
-    first pose)."""
+    first pose), the hand on ``mount`` (a calibration's
+    :class:`~spider_deploy.robots.spec.MountTransform`; None: the spec's)."""
     from hardware.twin.twin import build_twin_model
 
     pose = np.asarray(episode.object_pose[0] if object_pose is None else object_pose, dtype=float)
     return build_twin_model(episode.robot_name, table_height=float(episode.table_height), object_pose=pose,
                             object_vertices=episode.object_mesh_vertices, object_faces=episode.object_mesh_faces,
-                            object_mass=episode_object_mass(episode))
+                            object_mass=episode_object_mass(episode), mount=mount)
 
 
 @dataclass

@@ -55,6 +55,7 @@ def build_twin_model(
     object_mass: float | None = None,
     object_density: float = OBJECT_DENSITY,
     convex: ConvexSettings | None = None,
+    mount: Any = None,
 ) -> mujoco.MjModel:
     """Robot + table + object at 1 kHz, arm and hand torque-driven, for the twin.
 
@@ -65,7 +66,8 @@ def build_twin_model(
     = robot base frame), mass ``object_mass`` [kg] or uniform ``object_density`` [kg/m³].
     The defaults (density, friction, ``convex``: the convex decomposition's settings) are
     :mod:`spider_deploy.objects`, those retargeting uses, so that both simulate the same
-    object. Without a mesh the object is a 5 cm box.
+    object. Without a mesh the object is a 5 cm box. ``mount``: the hand's mount on the flange
+    (a :class:`~spider_deploy.robots.spec.MountTransform`, a calibration's; None: the spec's).
     """
     pose = np.array([0.5, 0.0, table_height + 0.025, 1.0, 0.0, 0.0, 0.0]) if object_pose is None \
         else np.asarray(object_pose, dtype=float)
@@ -75,7 +77,7 @@ def build_twin_model(
         obj = ObjectSpec.from_mesh("object", np.asarray(object_vertices), np.asarray(object_faces), pose,
                                    convex=(DEFAULT_CONVEX if convex is None else convex).as_kwargs(), **kw)
     scene = build_scene(robot_name, obj, table=TableSpec(height=table_height), arm_actuation="torque",
-                        hand_actuation="torque", timestep=TWIN_DT)
+                        hand_actuation="torque", timestep=TWIN_DT, **({} if mount is None else {"mount": mount}))
     spec = scene.spec
     if obj is None:
         _add_box_object(spec, pose, object_mass, object_density)

@@ -57,6 +57,7 @@ from typing import Any
 
 import numpy as np
 
+from spider_deploy.commands import hw_calibration as hwc
 from spider_deploy.errors import ConfigError, FormatError
 
 __all__ = [
@@ -150,7 +151,7 @@ def _run_preflight(episode: Any, args: argparse.Namespace) -> Any:
     # the robot named on the command line (play requires it), not the file's own claim: an
     # episode for another robot is refused by the model-identity check
     robot = get_robot_spec(getattr(args, "robot", None) or episode.robot_name)
-    return preflight(episode, robot, config=_preflight_config(args))
+    return preflight(episode, robot, config=_preflight_config(args), **hwc.preflight_kw(args, robot.name))
 
 
 def _write_json(path: str | None, data: dict) -> None:
@@ -183,6 +184,8 @@ def _guard_paths(args: argparse.Namespace, outputs: list[tuple[str, Any]] = (), 
     inputs = [check_input_file(args.episode, what="episode")]
     if getattr(args, "twin_calibration", None):
         inputs.append(check_input_file(args.twin_calibration, what="--twin-calibration"))
+    if getattr(args, "calibration", None):
+        inputs.append(check_input_file(args.calibration, what="--calibration"))
     if getattr(args, "kinref", None):
         inputs.append(check_input_file(args.kinref, what="--kinref"))
     outs = list(outputs)
@@ -215,6 +218,7 @@ def add_check_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("episode", help="episode .npz")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--robot", default=None, help="the robot to check against (default: the one the episode names)")
+    hwc.add_calibration_args(p, placement=False)
     _add_preflight_args(p)
     return p
 
@@ -226,6 +230,8 @@ def check_main(args: argparse.Namespace) -> int:
     episode = load_episode(args.episode)
     report = _run_preflight(episode, args)
     print(json.dumps(report.to_dict(), indent=2, default=_json_default) if args.json else report.to_text())
+    if not args.json:
+        hwc.print_calibration(args, episode.robot_name)
     return EXIT_OK if report.ok else EXIT_REFUSED
 
 
@@ -264,6 +270,7 @@ def add_dry_run_parser(subparsers: Any) -> argparse.ArgumentParser:
     _add_rerun_args(p)
     p.add_argument("--rerun-scene", action="store_true",
                    help="also draw the twin (robot at the measured joints, object) in 3D in the recording")
+    hwc.add_calibration_args(p, twin=True)
     _add_preflight_args(p)
     return p
 
@@ -381,6 +388,7 @@ def dry_run_main(args: argparse.Namespace) -> int:
     episode = load_episode_or_demo(args.episode, fps=args.fps)
     report = _run_preflight(episode, args)
     print(report.to_text())
+    hwc.print_calibration(args, episode.robot_name)
     if not report.ok:
         _write_json(args.report, {"completed": False, "stop_reason": "preflight", "preflight": report.to_dict(),
                                   "limit_violations": 0, "clamped": {}, "faults": [], "ticks": 0, "overruns": 0,
@@ -388,11 +396,13 @@ def dry_run_main(args: argparse.Namespace) -> int:
                                   "hand_track_err_max_rad": None, "object_pos_err_final_m": None,
                                   "twin_vs_demo": None, "perturbed": None})
         return EXIT_REFUSED
+    calib = {"table": hwc.check_table(args, episode), "touch": hwc.touch_check_twin_of(args, episode)}
     demo_obj, no_demo = _demo_object(args, episode)
     res = dry_run(episode, log_path=args.log, realtime=args.realtime, config=_stream_config(args), overwrite_log=args.force,
                   faults=faults, dynamics=dynamics, preflight_report=report, log_sink=_log_sink(args, args.log),
-                  demo_object=demo_obj)
+                  demo_object=demo_obj, **hwc.dry_run_kw(args, episode))
     rep = res.report()
+    rep["calibration"] = calib
     rep["twin_vs_demo_why"] = no_demo
     rep["preflight"] = report.to_dict()
     rep["episode"] = str(args.episode)
@@ -489,6 +499,7 @@ def add_play_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="libfranka real-time check (default enforce: needs a PREEMPT_RT kernel)")
     p.add_argument("--hand-on-stop", choices=("hold", "release"), default="hold")
     _add_rerun_args(p)
+    hwc.add_calibration_args(p)
     _add_preflight_args(p)
     return p
 
@@ -503,10 +514,13 @@ def play_main(args: argparse.Namespace, input_fn: Any = None) -> int:
     episode = load_episode_or_demo(args.episode, fps=args.fps)
     report = _run_preflight(episode, args)
     print(report.to_text())
+    hwc.print_calibration(args, episode.robot_name)
     if not report.ok:
         return EXIT_REFUSED
-    print(f"About to move the {args.robot} Franka at {host} and the Allegro on {iface}:{channel}: homing from the "
-          f"measured pose to the episode's start, then {episode.duration / args.speed:.1f} s of playback.")
+    calib = {"table": hwc.check_table(args, episode)}
+    touch = " a touch check of the placed object, then" if args.touch_check else ""
+    print(f"About to move the {args.robot} Franka at {host} and the Allegro on {iface}:{channel}:{touch} homing from "
+          f"the measured pose to the episode's start, then {episode.duration / args.speed:.1f} s of playback.")
     if not args.yes:
         if input_fn is None and not sys.stdin.isatty():  # `echo yes | play` never confirms
             print("not confirmed: nothing moved (the confirmation needs a terminal, and stdin is not one; "
@@ -520,6 +534,7 @@ def play_main(args: argparse.Namespace, input_fn: Any = None) -> int:
         if answer.strip() != "yes":
             print("not confirmed: nothing moved", file=sys.stderr)
             return EXIT_REFUSED
+    calib["touch"] = hwc.touch_check_robot(args, episode, host, iface, channel)
     sink = _log_sink(args, log_path)
     t0 = time.time()
     res = play(episode, host=host, can_interface=iface, can_channel=channel, log_path=log_path,
@@ -527,6 +542,7 @@ def play_main(args: argparse.Namespace, input_fn: Any = None) -> int:
                preflight_report=report, log_sink=sink)
     rep = res.to_dict()
     rep["preflight"] = report.to_dict()
+    rep["calibration"] = calib
     rep["wall_start"] = t0
     rep["recording_path"] = None if sink is None else sink.recording_path
     _write_json(args.report, rep)
