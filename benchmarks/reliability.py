@@ -13,8 +13,12 @@ through the real command line in this process, and prints one row per input grou
 * the peak memory printed is the process's ``ru_maxrss`` after the last case (a
   high-water mark: no case went above it).
 
-Faults injected on the twin, the soak and the log completeness are the fault suite's
-rows (``issue 15`` items 3-4); this script prints them as not measured until it exists.
+Then the faults: every case of ``tests/test_fault_suite.py`` (lockstep, seeded) injected
+on the twin through the real drivers, one row per family — injected, ended as it must (a
+controlled stop naming the fault, or the episode completed with a fault the drivers ride
+out), limit violations (the streamer's count plus the robot's own checks over the logged
+commands), drivers shut down, log complete (every tick, the fault in it). And the soak
+(``benchmarks/soak.py``): 15 s of motion by default, ``--soak-minutes 10`` for the full one.
 """
 
 from __future__ import annotations
@@ -34,6 +38,9 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests" / "robustness"))
 
 import robust_cases as rc  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 GROUPS = ("demo", "spider", "kinref", "episode", "execlog", "parts", "placement", "twin", "options", "outputs")
 LABELS = {"demo": "demo (HOI-npz)", "spider": "demo (SPIDER keypoints)", "kinref": "kinematic reference",
@@ -83,16 +90,113 @@ def _commit() -> str:
         return "unknown"
 
 
+def fault_cases() -> list[tuple[str, str, list, str]]:
+    """(family, case, faults, expected stop reason or "completed") of the fault suite."""
+    import test_fault_suite as fs
+    from hardware.safety import FaultSpec
+
+    import test_stream_faults as sf
+
+    out = [("play", k, [FaultSpec(k, 0.3)], r) for k, (r, _fl) in sf.EXPECTED.items()]
+    out += [("stop", n, f, r) for n, (f, r, _t, _fl) in fs.STOPS.items()]
+    out.append(("stall", "short_stall", [FaultSpec("stall", 0.3, 0.008)], "completed"))
+    out += [("can", n, [spec], want) for n, (spec, want, _c) in fs.CAN.items()]
+    out += [("signal", f"{k}@{ph}+{t}", [FaultSpec(k, t, phase=ph)], f"signal:{k.upper()}") for k, ph, t in fs.SIGNALS]
+    return out
+
+
+def run_faults(tmp: pathlib.Path) -> list[dict]:
+    """Every fault case run once; per case its criteria (see the module docstring)."""
+    import errno
+
+    import numpy as np
+    import test_fault_suite as fs
+    from test_stream_standins import synthetic_episode
+
+    from spider_deploy.formats.execlog import load_execlog
+
+    episode = synthetic_episode(duration=1.0, model_identity="project")
+    cases = [(fam, n, f, want, None) for fam, n, f, want in fault_cases()]
+    cases += [("log", "disk_full", [], "log_error", fs._QuotaDisk(quota=(4 << 20) + 300_000)),
+              ("log", "folder_unwritable", [], "log_error", fs._QuotaDisk(quota=(4 << 20) + 300_000, err=errno.EACCES))]
+    out = []
+    for k, (fam, name, faults, want, disk) in enumerate(cases):
+        d = tmp / f"fault{k}"
+        d.mkdir()
+        r = {"family": fam, "case": name, "as_expected": False, "violations": None, "shut_down": False,
+             "log_complete": False}
+        try:
+            rep, log_path, _ = fs._run(episode, d, faults, log_sink=None if disk is None else disk.writer)
+            r["shut_down"] = True
+        except AssertionError:  # a thread left or the bus open
+            out.append(r)
+            continue
+        r["as_expected"] = rep["completed"] if want == "completed" else rep["stop_reason"] == want
+        log = load_execlog(log_path)
+        if name == "folder_unwritable":  # nothing can be written there: every tick up to the last chunk
+            r["log_complete"] = bool(np.allclose(log.t, 1e-3 * np.arange(1, log.n_ticks + 1)) and log.n_ticks > 0)
+        else:
+            marked = want == "completed" or any(f[3] == rep["faults"][0]["text"] for f in log.faults)
+            r["log_complete"] = bool(log.n_ticks == rep["ticks"] and marked)
+        try:
+            if name != "short_stall":  # the robot extrapolated cycles the log does not hold
+                fs._commands_pass_the_robots_checks(log.arm_q_cmd)
+            robot = 0
+        except AssertionError:
+            robot = 1
+        r["violations"] = rep["limit_violations"] + robot + len(rep["server"]["errors"]) * (want != "arm_error")
+        out.append(r)
+    return out
+
+
+FAULT_LABELS = {"play": "hand silent, collision, comm. violation, tracking, overrun, signals, e-stop at 0.3 s",
+                "stop": "homing / network / stall / CAN bus error / e-stop", "stall": "a short stall (ridden out)",
+                "can": "CAN loss 1 % / 10 %, 5 ms delay, corruption (ridden out)",
+                "signal": "Ctrl-C / SIGTERM at seeded random points", "log": "disk full / log folder unwritable"}
+
+
+def fault_table(results: list[dict]) -> list[list[str]]:
+    rows = [["faults", "injected", "ended as they must", "limit violations", "drivers shut down", "log complete"]]
+    for fam in ("play", "stop", "stall", "can", "signal", "log", "total"):
+        rs = results if fam == "total" else [r for r in results if r["family"] == fam]
+        if not rs:
+            continue
+        rows.append([FAULT_LABELS.get(fam, fam), str(len(rs)), str(sum(r["as_expected"] for r in rs)),
+                     str(sum(r["violations"] or 0 for r in rs)), str(sum(r["shut_down"] for r in rs)),
+                     str(sum(r["log_complete"] for r in rs))])
+    return rows
+
+
+def soak_table(r: dict) -> list[list[str]]:
+    t = r["tick_us"]
+    return [["soak (lockstep)", "runs completed", "limit violations", "logs complete", "RSS growth",
+             "tick p50 / p99 / max", "ticks over 5 ms"],
+            [f"{r['motion_s'] / 60:.1f} min of motion", f"{r['completed']} of {r['runs']}", str(r["limit_violations"]),
+             f"{r['logs_complete']} of {r['runs']}", f"{r['rss_growth_mib']:+.1f} MiB",
+             f"{t['p50']:.0f} / {t['p99']:.0f} / {t['max']:.0f} us", f"{r['ticks_over_deadline']} of {r['ticks']}"]]
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description="the bad-input reliability table")
     p.add_argument("--json", type=pathlib.Path, help="every case's result, one JSON line each")
     p.add_argument("--markdown", type=pathlib.Path, help="write the table (markdown) here too")
     p.add_argument("--only", help="only the cases whose id holds this text")
+    p.add_argument("--soak-minutes", type=float, default=0.25,
+                   help="minutes of motion of the soak (default 0.25; 10 for the full one; 0: none)")
+    p.add_argument("--no-faults", action="store_true", help="skip the fault suite's rows")
     a = p.parse_args()
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="spider-reliability-") as tmp:
         results = rc.run_cases(pathlib.Path(tmp), only=a.only)
-    wall = time.perf_counter() - t0
+        wall = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        faults = [] if a.no_faults else run_faults(pathlib.Path(tmp))
+        wall_faults = time.perf_counter() - t1
+    soak_r = None
+    if a.soak_minutes > 0:
+        import soak
+
+        soak_r = soak.soak(a.soak_minutes * 60.0, unit_s=20.0 if a.soak_minutes >= 1 else 5.0)
     rows = table(results)
     md = markdown(rows)
     peak = max((r["maxrss"] for r in results), default=0) / 2**20
@@ -100,19 +204,30 @@ def main() -> int:
             f"{wall:.1f} s, peak memory of the process {peak:.0f} MiB (`python benchmarks/reliability.py`)")
     print(md)
     print()
-    print("| faults injected / stopped cleanly | limit violations in the stop | log complete | soak |")
-    print("|---|---|---|---|")
-    print("| not measured here (the fault suite and the soak, issue 15 items 3-4) | | | |")
-    print()
+    extra = ""
+    if faults:
+        fmd = markdown(fault_table(faults))
+        print(fmd)
+        print()
+        extra += "\n\n" + fmd + f"\n\n{len(faults)} fault cases in {wall_faults:.1f} s"
+    if soak_r is not None:
+        smd = markdown(soak_table(soak_r))
+        print(smd)
+        print()
+        extra += "\n\n" + smd + f"\n\nsoak: {soak_r['runs']} runs in {soak_r['wall_s']:.0f} s of wall time"
     print(info)
     bad = [r for r in results if r["verdict"]]
+    bad_faults = [f for f in faults if not (f["as_expected"] and f["shut_down"] and f["log_complete"]
+                                            and f["violations"] == 0)]
+    for f in bad_faults:
+        print(f"FAULT NOT HANDLED {f['family']}/{f['case']}: {f}")
     for r in bad:
         print(f"NOT CLEAN {r['id']}: {r['verdict']}")
     if a.json:
         a.json.write_text("".join(json.dumps(r) + "\n" for r in results))
     if a.markdown:
-        a.markdown.write_text(md + "\n\n" + info + "\n")
-    return 0 if not bad else 1
+        a.markdown.write_text(md + extra + "\n\n" + info + "\n")
+    return 0 if not bad and not bad_faults else 1
 
 
 if __name__ == "__main__":
