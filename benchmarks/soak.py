@@ -106,6 +106,8 @@ def soak(motion_s: float, *, unit_s: float = 20.0, log_dir: str | pathlib.Path |
             if progress:
                 print(f"  run {runs}: {s.stop_reason}, {play_s:7.1f} s of motion, RSS {rss_last:.1f} MiB",
                       file=sys.stderr, flush=True)
+            if not s.completed:  # a stop (a fault, Ctrl-C): the soak ends with it
+                break
     finally:
         if tmp is not None:
             tmp.cleanup()
