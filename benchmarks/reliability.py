@@ -93,9 +93,9 @@ def _commit() -> str:
 def fault_cases() -> list[tuple[str, str, list, str]]:
     """(family, case, faults, expected stop reason or "completed") of the fault suite."""
     import test_fault_suite as fs
-    from hardware.safety import FaultSpec
-
     import test_stream_faults as sf
+
+    from hardware.safety import FaultSpec
 
     out = [("play", k, [FaultSpec(k, 0.3)], r) for k, (r, _fl) in sf.EXPECTED.items()]
     out += [("stop", n, f, r) for n, (f, r, _t, _fl) in fs.STOPS.items()]

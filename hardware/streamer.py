@@ -56,7 +56,15 @@ import numpy as np
 from hardware.filters import FILTER_FINISHED, GroupedFilter, JointFilter
 from hardware.franka.driver import ARM_OK, FrankaArm
 from hardware.franka.limits import JointMotionChecker
-from hardware.stream_types import ARM_DT, HandPort, StreamConfig, StreamResult, clamp_total, jitter_us, stats_us
+from hardware.stream_types import (
+    ARM_DT,
+    HandPort,
+    StreamConfig,
+    StreamResult,
+    clamp_total,
+    jitter_us,
+    stats_us,
+)
 from spider_deploy.errors import ConfigError, DriverError, SafetyError
 from spider_deploy.formats.execlog import PAUSE_EVENT, RESUME_EVENT, ExecLogDiskFull
 from spider_deploy.robots.spec import RobotSpec

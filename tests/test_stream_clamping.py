@@ -46,7 +46,7 @@ def test_clamped_targets_are_counted_reported_and_logged(episode, tmp_path):
     # the smoothed spline differs a little from the samples: the excess is close to the planted one
     assert excess - 0.005 < c["max_excess_rad"] < excess + 0.005
     # every other arm joint stays within the range by more than the planted excess
-    for n, cc in rep["clamped"].items():
+    for n in rep["clamped"]:
         assert n == name or n in ROBOT.hand.joint_names, rep["clamped"]
     tot = rep["clamped_total"]
     assert tot == clamp_total(rep["clamped"]) and tot["joints"] == len(rep["clamped"])
