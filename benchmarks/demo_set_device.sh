@@ -90,7 +90,12 @@ start)
   if ! python3 -c "import rich, matplotlib" 2>/dev/null; then
     tar xJf $B/sitex.tar.xz -C /tmp && PP=$PP:/tmp/sitex && echo "rich/matplotlib: carried"
   fi
-  if ! python3 -c "import rerun" 2>/dev/null; then PP=$PP:$B/shim && echo "rerun: import-only placeholder"; fi
+  # the placeholder is copied out of the carried folder: a later call without carry removes that
+  # folder while the set still runs (on 2026-12-24 the dry-runs that started during the second
+  # call failed on "No module named 'rerun'")
+  if ! python3 -c "import rerun" 2>/dev/null; then
+    rm -rf $W/shim && cp -r $B/shim $W/shim && PP=$PP:$W/shim && echo "rerun: import-only placeholder"
+  fi
   echo "export PYTHONPATH=$PP MPLBACKEND=Agg SPIDER_DEPLOY_CACHE=$W/cache PYTHONUNBUFFERED=1" > $W/env.sh
   . $W/env.sh
   echo "cores $(nproc); $(grep -m1 'model name' /proc/cpuinfo); $(python3 --version)"
