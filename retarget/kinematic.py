@@ -350,6 +350,13 @@ class IKConfig:
             this cutoff [Hz], starting and ending at rest for ``limit_rest_s`` [s]), is the
             reference; 0 keeps the per-frame solution as solved (human motion and mocap
             jitter then ask the robot for several times its limits).
+        velocity_fraction: each frame's solution moves every joint at most this fraction
+            of its velocity limit times the frame period from the previous frame's (the
+            solver's box constraint; 0: unbounded). Where the human hand moves faster than
+            the arm can follow, the reference lags it by what the limits allow and
+            catches up, instead of asking for a jump that the limit smoothing then cuts
+            through (on manipnet_teapot2_a the arm joints asked for up to 10 rad/s, and
+            smoothing that reference put the fingertips 10 cm under the table).
     """
 
     palm_pos_weight: float = 1.0
@@ -379,13 +386,15 @@ class IKConfig:
     limit_fraction: float = 0.8
     limit_cutoff_hz: float = 5.0
     limit_rest_s: float = 0.1
+    velocity_fraction: float = 0.0
 
     def __post_init__(self) -> None:
         for k, v in self.__dict__.items():
             if isinstance(v, float) and not v >= 0:
                 raise ConfigError(f"IKConfig.{k} must be >= 0, got {v}")
-        if self.limit_fraction > 1:
-            raise ConfigError(f"IKConfig.limit_fraction must be <= 1, got {self.limit_fraction}")
+        for k in ("limit_fraction", "velocity_fraction"):
+            if getattr(self, k) > 1:
+                raise ConfigError(f"IKConfig.{k} must be <= 1, got {getattr(self, k)}")
         if self.limit_fraction > 0 and not self.limit_cutoff_hz > 0:
             raise ConfigError(f"IKConfig.limit_cutoff_hz must be > 0, got {self.limit_cutoff_hz}")
         if self.iterations < 1 or self.first_iterations < 1:
@@ -515,8 +524,12 @@ class IKSolver:
 
     def solve_frame(self, q0: np.ndarray, palm: np.ndarray, tips: np.ndarray, w_palm_pos: float,
                     w_palm_rot: float, w_tips: np.ndarray, table: float, q_prev: np.ndarray | None,
-                    obj_pose: np.ndarray | None, iterations: int) -> tuple[np.ndarray, int]:
+                    obj_pose: np.ndarray | None, iterations: int,
+                    step_bound: np.ndarray | None = None) -> tuple[np.ndarray, int]:
         """Solve one frame from ``q0``; returns (q, iterations used).
+
+        ``step_bound`` (n,) [rad]: with ``q_prev``, the solution stays within
+        ``q_prev ± step_bound`` (a box constraint, projected at every iteration).
 
         Point Jacobians come from Pinocchio's world Jacobian ``data.J`` (one call per
         iteration) masked by each point's supporting joints. Joint-origin positions (table
@@ -527,7 +540,12 @@ class IKSolver:
         model, data = kin.model, kin.data
         cols = self._vcols
         n = kin.n
-        q = q0.copy()
+        lo_box, hi_box = self.lo_hard, self.hi_hard
+        if step_bound is not None and q_prev is not None:
+            lo_box = np.maximum(lo_box, q_prev - step_bound)
+            hi_box = np.minimum(hi_box, q_prev + step_bound)
+            hi_box = np.maximum(hi_box, lo_box)
+        q = np.clip(q0, lo_box, hi_box)
         R_t = geo.quat_to_matrix(palm[3:])
         p_t = palm[:3]
         smooth = cfg.smooth_weight ** 2 if q_prev is not None else 0.0
@@ -629,7 +647,7 @@ class IKSolver:
             smax_ = float(np.abs(dq).max())
             if smax_ > self.max_step:  # trust region
                 dq *= self.max_step / smax_
-            q_new = np.clip(q + dq, self.lo_hard, self.hi_hard)
+            q_new = np.clip(q + dq, lo_box, hi_box)
             step = q_new - q
             q = q_new
             smax = float(np.abs(step).max())
@@ -698,11 +716,14 @@ class IKSolver:
         wt = (1 - contact) * c.tip_weight + contact * c.tip_weight_contact
         return wpp, wpr, wt
 
-    def solve(self, targets: IKTargets, q_init: np.ndarray | None = None) -> IKResult:
+    def solve(self, targets: IKTargets, q_init: np.ndarray | None = None,
+              step_bound: np.ndarray | None = None) -> IKResult:
         """Solve every frame in order, each warm-started from the previous solution.
 
         ``q_init`` (n,) starts frame 0 (default: the nominal posture); frame 0 gets
-        ``first_iterations`` iterations without the smoothness term.
+        ``first_iterations`` iterations without the smoothness term. ``step_bound`` (n,)
+        [rad]: how far each joint may move from one frame to the next (velocity limit x
+        frame period; None: unbounded).
         """
         kin, cfg = self.kin, self.cfg
         N = targets.n_frames
@@ -721,7 +742,8 @@ class IKSolver:
                                                targets.table_height, obj)
             else:
                 q, iters[t] = self.solve_frame(q, targets.palm[t], targets.tips[t], wpp, wpr, wt,
-                                               targets.table_height, q_prev, obj, cfg.iterations)
+                                               targets.table_height, q_prev, obj, cfg.iterations,
+                                               step_bound)
             out[t] = q
             q_prev = q
         wall = time.perf_counter() - t0
@@ -1144,7 +1166,10 @@ def build_reference(demo, kin: RobotKinematics, *, dt: float, contacts=None, sdf
             raise ConfigError(f"build_reference: q_override has shape {q_override.shape}, expected ({N}, {kin.n})")
         res = solver.evaluate(q_override, targets)
     else:
-        res = solver.solve(targets, q_init=q_init)
+        bound = None
+        if ik_config.velocity_fraction > 0:
+            bound = np.asarray(kin.spec.limits()["vel"], float) * ik_config.velocity_fraction * float(dt)
+        res = solver.solve(targets, q_init=q_init, step_bound=bound)
         if ik_config.limit_fraction > 0:
             # what the robot can follow: human motion (and mocap jitter) asks joints for
             # several times their velocity / acceleration limits; smooth within the limits

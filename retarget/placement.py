@@ -11,8 +11,11 @@ It comes from a placement file (JSON, :func:`load_placement`) or from
 :func:`auto_placement`, a deterministic search over the object's start position on the
 table in front of the robot (distance and bearing from the base) and the demo's yaw. Each
 candidate is scored by solving the arm IK along the palm path (subsampled): the worst
-palm residual, the smallest joint-limit margin, and the smallest manipulability. The best
-grid point is refined by a local search.
+palm residual, the smallest joint-limit margin, the smallest manipulability and the
+fastest joint motion the path asks for (the arm IK warm-started along the path at
+``velocity_fps``; a placement whose path passes near a singularity or flips an IK branch
+asks a joint for several times its velocity limit, which the reference can then only
+follow by leaving the hand). The best grid point is refined by a local search.
 """
 
 from __future__ import annotations
@@ -60,6 +63,10 @@ class PlacementConfig:
         w_center: tie-breaker toward the object straight in front of the robot at
             ``nominal_distance`` [m] (many placements are equally reachable).
         refine_steps: rounds of local refinement (each halves the steps).
+        velocity_fps: rate [frames/s] of the path on which the joint speeds are scored (the
+            IK warm-started frame to frame; 0: not scored); ``velocity_target``: the share
+            of the velocity limits above which a candidate is penalised, by ``w_vel`` per
+            unit of the peak ratio over it.
     """
 
     table_height: float = 0.0
@@ -78,6 +85,9 @@ class PlacementConfig:
     w_center: float = 0.05
     nominal_distance: float = 0.55
     refine_steps: int = 2
+    velocity_fps: float = 0.0
+    velocity_target: float = 0.8
+    w_vel: float = 2.0
 
 
 def _candidate_placement(demo, r: float, phi: float, yaw: float, cfg: PlacementConfig) -> Placement:
@@ -117,12 +127,20 @@ def auto_placement(demo, kin, palm_targets_demo: np.ndarray, config: PlacementCo
         return full[np.unique(np.linspace(0, T - 1, min(n, T)).round().astype(int))]
 
     coarse_path, fine_path = frames(config.n_frames_coarse), frames(config.n_frames)
+    vel_path, vel_dt = None, None
+    if config.velocity_fps > 0 and T > 2:
+        t_demo = np.asarray(demo.times, float)
+        if t_demo.shape == (T,):
+            n_v = max(3, int(round((t_demo[-1] - t_demo[0]) * config.velocity_fps)) + 1)
+            iv = np.unique(np.linspace(0, T - 1, min(n_v, T)).round().astype(int))
+            vel_path, vel_dt = full[iv], np.diff(t_demo[iv])
     icfg = ik_config or IKConfig(tip_weight=0.0, tip_weight_contact=0.0, smooth_weight=0.0,
                                  iterations=12, first_iterations=40, first_starts=2, object_weight=0.0,
                                  tolerance=1e-4, body_points="arm")
     solver = IKSolver(kin, icfg)
     arm = kin.arm_mask
     lo, hi = kin.lower[arm], kin.upper[arm]
+    vlim = np.asarray(kin.spec.limits()["vel"], float)[arm]
     pfid = kin.palm_fid
     import pinocchio as pin
 
@@ -141,11 +159,20 @@ def auto_placement(demo, kin, palm_targets_demo: np.ndarray, config: PlacementCo
             manip = min(manip, float(np.sqrt(max(np.linalg.det(J @ J.T), 0.0))))
         pe, re = float(res.palm_pos_err.max()), float(res.palm_rot_err.max())
         c = config
+        vel_ratio = 0.0
+        if vel_path is not None:
+            # the whole path at velocity_fps, warm-started frame to frame: the joint speeds it asks
+            vpalm = pl.apply_poses(vel_path)
+            vt = IKTargets(palm=vpalm, tips=np.repeat(vpalm[:, None, :3], len(kin.tip_fids), axis=1),
+                           contact=np.zeros((len(vel_path), len(kin.tip_fids))), table_height=pl.table_height)
+            vq = solver.solve(vt).q[:, arm]
+            vel_ratio = float(np.max(np.abs(np.diff(vq, axis=0)) / (vel_dt[:, None] * vlim)))
         s = (c.w_pos * pe + c.w_rot * re + c.w_margin * max(0.0, c.margin_target - margin)
+             + c.w_vel * max(0.0, vel_ratio - c.velocity_target)
              - c.w_manip * min(manip, 0.1)
              + c.w_center * (((r - c.nominal_distance) / 0.1) ** 2 + (phi / max(abs(c.bearing[0]), abs(c.bearing[1]), 1e-3)) ** 2))
         return s, {"palm_pos_err_max_m": pe, "palm_rot_err_max_rad": re, "min_limit_margin_rad": margin,
-                   "min_manipulability": manip, "score": s}
+                   "min_manipulability": manip, "peak_velocity_of_limit": vel_ratio, "score": s}
 
     c = config
     rs = np.linspace(*c.distance, c.n_distance)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import mujoco
@@ -111,6 +112,47 @@ def test_ik_tracks_a_smooth_path_with_limits_and_table(kin):
     assert (res.tips[..., 2] - table).min() > kin.tip_radius.max() + 0.005
     # smooth arm: no jumps between consecutive frames (fingers may curl fast to clear the table)
     assert np.abs(np.diff(res.q[:, kin.arm_mask], axis=0)).max() < 0.1
+
+
+def test_ik_step_bound_keeps_every_joint_within_its_speed(kin):
+    """A palm target that jumps 15 cm: unbounded, the arm jumps with it in one frame; with a
+    step bound every joint moves at most its bound per frame and catches up over frames."""
+    q0 = kin.clip(np.array(kin.spec.home, float), 0.2)
+    palm0 = kin.palm_pose(q0)
+    tips0 = kin.tip_positions(q0)
+    T = 40
+    palm = np.repeat(palm0[None], T, axis=0)
+    palm[10:, 1] += 0.15
+    tips = tips0[None] + (palm[:, None, :3] - palm0[None, None, :3])
+    tg = IKTargets(palm=palm, tips=tips, contact=np.zeros((T, 4)), table_height=-1.0)
+    free = IKSolver(kin).solve(tg, q_init=q0)
+    bound = np.full(kin.n, 0.02)
+    lim = IKSolver(kin).solve(tg, q_init=q0, step_bound=bound)
+    assert np.abs(np.diff(free.q, axis=0)).max() > 0.05  # the unbounded solution jumps
+    assert np.abs(np.diff(lim.q, axis=0)).max() <= 0.02 + 1e-12
+    assert lim.palm_pos_err[11] > 0.03 > free.palm_pos_err[11]  # it lags the jump ...
+    assert lim.palm_pos_err[-1] < 5e-3  # ... and catches up
+    with pytest.raises(Exception, match="velocity_fraction"):
+        IKConfig(velocity_fraction=1.5)
+
+
+def test_placement_scores_the_joint_speeds_along_the_path(kin, demo):
+    geom = HandGeometry.from_kinematics(kin)
+    hf = human_hand_frames(demo.wrist_pose, human_palm_length(demo))
+    palm, _ = hand_targets(hf, demo.fingertips, geom, knuckles_h=demo.right_keypoints[:, [1, 5, 9, 13, 17]],
+                           finger_length_h=human_finger_lengths(demo))
+    base = PlacementConfig(n_distance=2, n_bearing=2, n_yaw=4, refine_steps=1)
+    off = auto_placement(demo, kin, palm, base)
+    on = auto_placement(demo, kin, palm, dataclasses.replace(base, velocity_fps=10.0))
+    assert off.score["peak_velocity_of_limit"] == 0.0  # not scored
+    v = on.score["peak_velocity_of_limit"]
+    assert 0.0 < v < 5.0
+    # weighted heavily, the term picks a placement asking for slower joints than the one chosen
+    # without it (both measured at the same rate)
+    blind = auto_placement(demo, kin, palm, dataclasses.replace(base, velocity_fps=10.0, w_vel=0.0))
+    heavy = auto_placement(demo, kin, palm, dataclasses.replace(base, velocity_fps=10.0, w_vel=1000.0,
+                                                                velocity_target=0.0))
+    assert heavy.score["peak_velocity_of_limit"] <= blind.score["peak_velocity_of_limit"] + 1e-9
 
 
 def test_hand_mapping_and_reference(kin, demo):
