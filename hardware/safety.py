@@ -18,7 +18,10 @@ violation (it does not stop at the first):
   differences, within ``limit_fraction`` of the spec's limits (FR3: position-dependent
   velocity limit);
 * ``table_clearance``: fingertip sites and the flange above the table plane (with the
-  clearances), by forward kinematics of the robot model at every sample;
+  clearances), and the lowest point of every arm link's collision geometry at least
+  ``arm_link_clearance_m`` above it, by forward kinematics of the robot model at every
+  sample (plans whose wrist housing, ``panda_link6``, sat 2.4–4.2 cm inside the table
+  passed the site checks and stopped on the twin's joint reflex while homing);
 * ``workspace``: those sites inside the workspace box (robot base frame);
 * ``contact_load``: the force the plan's contacts put on the robot (the episode's
   ``contact_wrench``, summed over links), low-pass filtered like the robot's external-wrench
@@ -90,6 +93,7 @@ class PreflightConfig:
     limit_fraction: float = 0.9  # of velocity / acceleration / jerk (the streamer's filter limits)
     tip_clearance_m: float = 0.0  # fingertip sites above the table plane by at least this
     flange_clearance_m: float = 0.05
+    arm_link_clearance_m: float = 0.005  # lowest point of every arm link's collision geoms [m]
     workspace_min: tuple[float, float, float] = (-0.3, -0.85, -0.05)  # [m], robot base frame
     workspace_max: tuple[float, float, float] = (1.0, 0.85, 1.3)
     hand_period_s: float = 0.003
@@ -105,7 +109,8 @@ class PreflightConfig:
     RANGES = (("position_margin_rad", 0.0, 0.5, True), ("hand_position_margin_rad", 0.0, 0.5, True),
               ("smoothing_s", 0.0, 0.5, True), ("smoothing_tolerance_arm_rad", 0.0, 0.5, False),
               ("smoothing_tolerance_hand_rad", 0.0, 0.5, False), ("tip_clearance_m", 0.0, 0.5, True),
-              ("flange_clearance_m", 0.0, 0.5, True), ("hand_period_s", 0.0, 0.1, False))
+              ("flange_clearance_m", 0.0, 0.5, True), ("arm_link_clearance_m", 0.0, 0.5, True),
+              ("hand_period_s", 0.0, 0.1, False))
 
     def __post_init__(self) -> None:
         for name, lo, hi, closed in self.RANGES:
@@ -397,11 +402,15 @@ def _cartesian_checks(episode: Any, robot: RobotSpec, q: np.ndarray, times: np.n
             raise ConfigError(f"clearance checks: model has no site {n!r}")
         sids.append(sid)
     qadr_a = np.array(qadr)
+    geoms, links = _arm_link_geoms(m, robot)
     pos = np.zeros((q.shape[0], len(sites), 3))
+    low = np.zeros((q.shape[0], len(links)))
     for k in range(q.shape[0]):
         d.qpos[qadr_a] = q[k]
         mujoco.mj_kinematics(m, d)
         pos[k] = d.site_xpos[sids]
+        if geoms:
+            low[k] = _lowest_points(m, d, geoms, len(links))
     out: list[Violation] = []
     table = float(episode.table_height)
     clear = np.array([cfg.tip_clearance_m] * len(robot.fingertip_sites)
@@ -409,6 +418,11 @@ def _cartesian_checks(episode: Any, robot: RobotSpec, q: np.ndarray, times: np.n
     z = pos[:, :, 2] - table
     zlim = np.broadcast_to(clear, z.shape)
     out += _grouped("table_clearance", [f"site {s}" for s in sites], z, zlim, z < zlim, times, "m", lower_is_bad=True)
+    if links:
+        zl = low - table
+        zllim = np.broadcast_to(cfg.arm_link_clearance_m, zl.shape)
+        out += _grouped("table_clearance", [f"link {b}" for b in links], zl, zllim, zl < zllim, times, "m",
+                        lower_is_bad=True)
     wmin, wmax = np.array(cfg.workspace_min), np.array(cfg.workspace_max)
     for ax, axn in enumerate("xyz"):
         v = pos[:, :, ax]
@@ -589,3 +603,58 @@ class FaultInjector:
                 raise ConfigError("fault 'canbus' needs the Allegro driver on the twin's bus")
             clock = self.firmware.clock
             streamer.hand._bus = FaultyBus(bus, clock, fail_at=clock.now())
+
+
+def _arm_link_geoms(m: Any, robot: RobotSpec) -> tuple[list[tuple[int, int]], list[str]]:
+    """The collision geoms of the arm's links: ([(geom id, link index)], link names). The first
+    link is left out: it turns about the base's vertical axis and stands where the robot is
+    mounted (on the table plane), whatever the joints do."""
+    import mujoco
+
+    if robot.arm is None:
+        return [], []
+    geoms: list[tuple[int, int]] = []
+    links: list[str] = []
+    for jn in [j.name for j in robot.arm.joints][1:]:
+        j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, jn)
+        if j < 0:
+            continue
+        b = int(m.jnt_bodyid[j])
+        gs = [g for g in range(m.ngeom) if int(m.geom_bodyid[g]) == b
+              and (m.geom_contype[g] or m.geom_conaffinity[g])]
+        if gs:
+            geoms += [(g, len(links)) for g in gs]
+            links.append(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or f"body{b}")
+    return geoms, links
+
+
+def _lowest_points(m: Any, d: Any, geoms: list[tuple[int, int]], n_links: int) -> np.ndarray:
+    """World z [m] (n_links,) of the lowest point of each link's collision geoms at ``d``'s
+    kinematics: exact for spheres, capsules, cylinders and boxes, mesh vertices for meshes,
+    the bounding box otherwise."""
+    import mujoco
+
+    out = np.full(n_links, np.inf)
+    GT = mujoco.mjtGeom
+    for g, li in geoms:
+        c = d.geom_xpos[g]
+        r = d.geom_xmat[g].reshape(3, 3)[2]  # world z of each local axis
+        sz = m.geom_size[g]
+        t = int(m.geom_type[g])
+        if t == GT.mjGEOM_SPHERE:
+            z = c[2] - sz[0]
+        elif t == GT.mjGEOM_CAPSULE:
+            z = c[2] - sz[1] * abs(r[2]) - sz[0]
+        elif t == GT.mjGEOM_CYLINDER:
+            z = c[2] - sz[1] * abs(r[2]) - sz[0] * math.sqrt(max(0.0, 1.0 - r[2] ** 2))
+        elif t == GT.mjGEOM_BOX:
+            z = c[2] - float(np.abs(r) @ sz[:3])
+        elif t == GT.mjGEOM_MESH and m.geom_dataid[g] >= 0:
+            mid = int(m.geom_dataid[g])
+            a, n = int(m.mesh_vertadr[mid]), int(m.mesh_vertnum[mid])
+            z = c[2] + float((m.mesh_vert[a:a + n] @ r).min())
+        else:
+            aabb = m.geom_aabb[g]  # (center, half sizes) in the geom frame
+            z = c[2] + float(aabb[:3] @ r) - float(np.abs(r) @ aabb[3:])
+        out[li] = min(out[li], z)
+    return out

@@ -32,6 +32,8 @@ class DeployMargins:
         tip_clearance_m: fingertip sites above the table top by at least this [m].
         flange_clearance_m: the arm's flange site above the table top by at least this [m]
             (the hand mount and cabling hang below the flange frame).
+        arm_link_clearance_m: the lowest point of every arm link's collision geometry
+            (the first link, on the mount, excepted) above the table top by at least this [m].
         smoothing_s, arm_period_s, hand_period_s: how the streamer plays an episode, on
             which the rate limits are checked: its Gaussian smoothing of the samples (σ [s])
             and its command periods [s] (Franka 1 kHz, Allegro host loop 333 Hz).
@@ -42,6 +44,7 @@ class DeployMargins:
     hand_position_margin_rad: float = 0.0
     tip_clearance_m: float = 0.0
     flange_clearance_m: float = 0.05
+    arm_link_clearance_m: float = 0.005
     smoothing_s: float = 0.01
     arm_period_s: float = 0.001
     hand_period_s: float = 0.003
@@ -53,7 +56,7 @@ class DeployMargins:
             if not getattr(self, k) > 0:
                 raise ConfigError(f"DeployMargins.{k} {getattr(self, k)} must be > 0")
         for k in ("position_margin_rad", "hand_position_margin_rad", "tip_clearance_m", "flange_clearance_m",
-                  "smoothing_s"):
+                  "arm_link_clearance_m", "smoothing_s"):
             if not getattr(self, k) >= 0:
                 raise ConfigError(f"DeployMargins.{k} {getattr(self, k)} must be >= 0")
 

@@ -27,9 +27,9 @@ def test_the_preflight_defaults_are_the_deployment_margins():
     pf = PreflightConfig()
     m = DEPLOY_MARGINS
     assert (pf.limit_fraction, pf.position_margin_rad, pf.hand_position_margin_rad, pf.tip_clearance_m,
-            pf.flange_clearance_m, pf.smoothing_s, pf.hand_period_s) == (
+            pf.flange_clearance_m, pf.arm_link_clearance_m, pf.smoothing_s, pf.hand_period_s) == (
         m.limit_fraction, m.position_margin_rad, m.hand_position_margin_rad, m.tip_clearance_m,
-        m.flange_clearance_m, m.smoothing_s, m.hand_period_s)
+        m.flange_clearance_m, m.arm_link_clearance_m, m.smoothing_s, m.hand_period_s)
     from hardware.safety import ARM_TICK
 
     assert ARM_TICK == m.arm_period_s

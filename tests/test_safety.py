@@ -197,3 +197,39 @@ def test_planned_contact_load_above_the_reflex_threshold_is_refused(fk_model):
     assert rep.ok
     with pytest.raises(ConfigError, match="contact_force_fraction"):
         PreflightConfig(contact_force_fraction=1.5)
+
+
+def test_an_arm_link_under_the_table_is_refused(fk_model):
+    """The lowest point of each arm link's collision geometry is checked, not only the sites:
+    a table raised to just under the wrist housing's lowest point passes the site checks
+    (tips and flange are higher) and is refused by the link check."""
+    import mujoco
+
+    from hardware.safety import _arm_link_geoms, _lowest_points
+
+    ep = synthetic_episode(duration=1.0, arm_amp=(0,) * 7, hand_amp=0.0)
+    d = mujoco.MjData(fk_model)
+    for i, n in enumerate(ROBOT.joint_names):
+        j = mujoco.mj_name2id(fk_model, mujoco.mjtObj.mjOBJ_JOINT, n)
+        d.qpos[fk_model.jnt_qposadr[j]] = ep.q[0, i]
+    mujoco.mj_kinematics(fk_model, d)
+    geoms, links = _arm_link_geoms(fk_model, ROBOT)
+    assert len(links) == 6 and geoms and "panda_link1" not in links
+    low = _lowest_points(fk_model, d, geoms, len(links))
+    assert np.all(np.isfinite(low))
+    # the lowest point lies under every geom centre of its link
+    for g, li in geoms:
+        assert low[li] <= d.geom_xpos[g][2] + 1e-12
+    lowest = int(np.argmin(low))
+    table = float(low[lowest]) + 0.002  # 2 mm into the table
+    hit = dataclasses.replace(ep, table_height=table)
+    rep = _check(hit, fk_model, tip_clearance_m=0.0, flange_clearance_m=0.0)
+    bad = [v for v in rep.violations if v.subject.startswith("link ")]
+    assert bad and bad[0].check == "table_clearance" and links[lowest] in {v.subject[5:] for v in bad}, rep.to_text()
+    assert min(v.value for v in bad) == pytest.approx(-0.002, abs=1e-6)  # the lowest link, 2 mm in
+    # 2 cm lower the links clear it
+    ok = _check(dataclasses.replace(ep, table_height=table - 0.02 - 0.005), fk_model, tip_clearance_m=0.0,
+                flange_clearance_m=0.0)
+    assert not [v for v in ok.violations if v.subject.startswith("link ")], ok.to_text()
+    with pytest.raises(ConfigError, match="arm_link_clearance_m"):
+        PreflightConfig(arm_link_clearance_m=-0.01)
