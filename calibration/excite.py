@@ -77,7 +77,7 @@ def _window(t: np.ndarray, T: float, ramp: float, hold: float) -> np.ndarray:
 
 def _multisine(t: np.ndarray, freqs: tuple[float, ...], phases: np.ndarray) -> np.ndarray:
     """(N,) sum of sines, each of amplitude 1/len(freqs)."""
-    return sum(np.sin(2 * np.pi * f * t + p) for f, p in zip(freqs, phases, strict=True)) / len(freqs)
+    return np.sum([np.sin(2 * np.pi * f * t + p) for f, p in zip(freqs, phases, strict=True)], axis=0) / len(freqs)
 
 
 def excitation_episode(robot_name: str = "franka_allegro", config: ExcitationConfig | None = None) -> Episode:
@@ -141,6 +141,6 @@ def excitation_episode(robot_name: str = "franka_allegro", config: ExcitationCon
         contact_links=(), contact_wrench=np.zeros((N, 0, 6)), robot_name=robot_name,
         model=ModelIdentity(ident["name"], ident["sha256"]), placement=np.array([0, 0, 0, 1.0, 0, 0, 0]),
         table_height=0.0,
-        provenance={"demo_hash": hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest(),
-                    "tool_version": __version__, "source": "calibration excitation", "config": cfg},
+        provenance=json.dumps({"demo_hash": hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest(),
+                               "tool_version": __version__, "source": "calibration excitation", "config": cfg}),
     )

@@ -185,6 +185,8 @@ def replay(log: ExecLog, dynamics: TwinDynamics | None = None, *, settle_s: floa
                 raise ConfigError(f"replay: the twin's arm stopped at log tick {k} ({arm.fault}); these "
                                   "parameters make the twin unable to follow the log")
             rig.spin()
+            if arm.state is None:  # read() returned ARM_OK: a state was read
+                raise ConfigError(f"replay: the twin's arm gave no state at log tick {k}")
             arm_out[i] = arm.state.q
             hand_out[i] = hand.state().q if sample[k] or i == 0 else hand_out[i - 1]
             if not np.array_equal(hand_cmd[k], last):

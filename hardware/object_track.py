@@ -17,12 +17,18 @@ the stop against the reference at the same time, never against the reference's l
 from __future__ import annotations
 
 import math
-from typing import Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from spider_deploy import geometry as geo
 from spider_deploy.errors import ConfigError
+
+if TYPE_CHECKING:
+    from hardware.streamer import Streamer
+    from spider_deploy.formats.episode import Episode
+    from spider_deploy.formats.kinref import KinematicReference
 
 __all__ = ["ObjectTrackRecorder", "compare_object_track", "demo_object_track", "reference_pose_at"]
 
@@ -44,7 +50,7 @@ class ObjectTrackRecorder:
     :attr:`poses` (M, 7) are then the track. Threading: called on the control thread only.
     """
 
-    def __init__(self, observe: Any, duration_s: float, every_s: float = 0.01) -> None:
+    def __init__(self, observe: Callable[[], np.ndarray], duration_s: float, every_s: float = 0.01) -> None:
         if not every_s > 0:
             raise ConfigError(f"ObjectTrackRecorder.every_s {every_s} must be > 0 s")
         self._observe, self._dur, self._every = observe, float(duration_s), float(every_s)
@@ -52,7 +58,7 @@ class ObjectTrackRecorder:
         self._p: list[np.ndarray] = []
         self._next = 0.0
 
-    def __call__(self, streamer: Any, t_play: float) -> None:
+    def __call__(self, streamer: Streamer, t_play: float) -> None:
         t = streamer.t_ep
         if t >= self._next and t <= self._dur and t_play > 0.0:
             self._t.append(float(t))
@@ -130,7 +136,7 @@ def compare_object_track(times: np.ndarray, poses: np.ndarray, ref_times: np.nda
     return out
 
 
-def demo_object_track(episode: Any, kinref: Any) -> tuple[np.ndarray, np.ndarray]:
+def demo_object_track(episode: Episode, kinref: KinematicReference) -> tuple[np.ndarray, np.ndarray]:
     """The demo's object trajectory on the episode's clock, from the kinematic reference
     the episode was retargeted from: (times (T,) [s from the start], poses (T, 7) in the
     robot base frame). The episode itself holds only the PLAN's object (``object_pose``).

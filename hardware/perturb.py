@@ -50,12 +50,20 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from spider_deploy import geometry as geo
 from spider_deploy.errors import ConfigError
+
+if TYPE_CHECKING:
+    import mujoco
+
+    from hardware.safety import PreflightReport
+    from hardware.stream_types import StreamConfig
+    from spider_deploy.formats.episode import Episode
+    from spider_deploy.formats.twin_dynamics import TwinDynamics
 
 __all__ = [
     "OPTIMIZER_DEFAULT_RANGES",
@@ -180,7 +188,7 @@ def sample_perturbations(dist: PerturbationDistribution, k: int, seed: int = 0) 
     return [draw_perturbation(dist, int(c.generate_state(1)[0]), i) for i, c in enumerate(children)]
 
 
-def optimizer_ranges(episode: Any) -> tuple[dict[str, tuple[float, float]], str]:
+def optimizer_ranges(episode: Episode) -> tuple[dict[str, tuple[float, float]], str]:
     """The ranges the episode's plan was optimized against, in this module's fields, and
     where they come from: the episode's ``variations.distribution`` (retargeting's record;
     latency steps × the episode's step), else :data:`OPTIMIZER_DEFAULT_RANGES`."""
@@ -195,9 +203,14 @@ def optimizer_ranges(episode: Any) -> tuple[dict[str, tuple[float, float]], str]
         return {k: ((1.0, 1.0) if k in _SCALES else (0.0, 0.0)) for k in OPTIMIZER_DEFAULT_RANGES}, \
             "the episode (nominal world only)"
     dt = float(episode.dt)
-    kp = tuple(float(x) for x in d["kp_scale"])
-    return {"object_mass_scale": tuple(float(x) for x in d["mass_scale"]),
-            "friction_scale": tuple(float(x) for x in d["friction_scale"]), "hand_servo_scale": kp,
+
+    def pair(key: str) -> tuple[float, float]:
+        lo, hi = d[key]  # (low, high) of the recorded distribution
+        return float(lo), float(hi)
+
+    kp = pair("kp_scale")
+    return {"object_mass_scale": pair("mass_scale"),
+            "friction_scale": pair("friction_scale"), "hand_servo_scale": kp,
             "arm_stiffness_scale": kp, "hand_gear_friction_scale": (1.0, 1.0),
             "object_offset_m": (0.0, float(d["object_offset"])), "object_yaw_rad": (0.0, 0.0),
             "hand_latency_s": (float(d["latency_steps"][0]) * dt, float(d["latency_steps"][1]) * dt)}, "the episode"
@@ -213,7 +226,8 @@ def wider_than(dist: PerturbationDistribution, ranges: dict[str, tuple[float, fl
     return out
 
 
-def perturbed_twin(episode: Any, p: Perturbation, dynamics: Any = None) -> tuple[Any, Any, np.ndarray]:
+def perturbed_twin(episode: Episode, p: Perturbation,
+                   dynamics: TwinDynamics | None = None) -> tuple[mujoco.MjModel, TwinDynamics, np.ndarray]:
     """The twin of ``episode`` under draw ``p``: (model, dynamics, object start pose (7,)).
 
     ``dynamics``: the nominal twin's :class:`~spider_deploy.formats.twin_dynamics.TwinDynamics`
@@ -290,8 +304,9 @@ class PerturbedRuns:
         }
 
 
-def run_perturbed(episode: Any, k: int, *, seed: int = 0, distribution: PerturbationDistribution | None = None,
-                  dynamics: Any = None, config: Any = None, preflight_report: Any = None,
+def run_perturbed(episode: Episode, k: int, *, seed: int = 0, distribution: PerturbationDistribution | None = None,
+                  dynamics: TwinDynamics | None = None, config: StreamConfig | None = None,
+                  preflight_report: PreflightReport | None = None,
                   demo_object: tuple[np.ndarray, np.ndarray] | None = None,
                   progress: Callable[[Perturbation, dict[str, Any]], None] | None = None) -> PerturbedRuns:
     """Dry-run ``episode`` on ``k`` perturbed twins (:func:`sample_perturbations` with

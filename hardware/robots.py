@@ -72,7 +72,12 @@ class Arm(Protocol):
     """An arm driver: connect (``open``), read (``read_idle`` before motion, ``read`` in the
     1 kHz loop), command (``start`` the joint-position motion from the measured state,
     ``write`` a target [rad]; ``finished=True`` ends the motion), stop (``close``: the
-    motion ends and the robot holds), ``active`` while a motion runs."""
+    motion ends and the robot holds), ``active`` while a motion runs. A context manager:
+    leaving the ``with`` block closes it."""
+
+    def __enter__(self) -> Arm: ...
+
+    def __exit__(self, *exc: object) -> None: ...
 
     def open(self) -> Any: ...
 

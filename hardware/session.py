@@ -26,7 +26,7 @@ import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -36,7 +36,16 @@ from spider_deploy.errors import ConfigError, SafetyError
 from spider_deploy.robots.spec import RobotSpec
 
 if TYPE_CHECKING:
+    import mujoco
+
+    from hardware.franka.driver import (
+        FrankaArm,  # the streamer is Franka-shaped (docs/howto/add-an-arm.md)
+    )
     from hardware.safety import PreflightConfig, PreflightReport
+    from spider_deploy.formats.episode import Episode
+    from spider_deploy.formats.execlog import ExecLogHeader, ExecLogWriter
+    from spider_deploy.formats.twin_dynamics import TwinDynamics
+    from spider_deploy.robots.spec import MountTransform
 
 __all__ = [
     "STREAM_PREFLIGHT_FIELDS",
@@ -51,7 +60,7 @@ __all__ = [
 ]
 
 
-def episode_streamer_args(episode: Any) -> dict[str, Any]:
+def episode_streamer_args(episode: Episode) -> dict[str, Any]:
     """The :class:`Streamer` arguments taken from an Episode (targets, names, timing)."""
     q_exp = getattr(episode, "q_expected", None)
     return dict(q_ref=np.asarray(episode.q), joint_names=tuple(episode.joint_names), dt=float(episode.dt),
@@ -59,7 +68,8 @@ def episode_streamer_args(episode: Any) -> dict[str, Any]:
                 q_expected=None if q_exp is None else np.asarray(q_exp))
 
 
-def _log_header(episode: Any, robot: RobotSpec, mode: str, config: StreamConfig, has_object: bool) -> Any:
+def _log_header(episode: Episode, robot: RobotSpec, mode: str, config: StreamConfig,
+                has_object: bool) -> ExecLogHeader:
     from spider_deploy.formats.execlog import ExecLogHeader
 
     return ExecLogHeader(
@@ -70,7 +80,8 @@ def _log_header(episode: Any, robot: RobotSpec, mode: str, config: StreamConfig,
     )
 
 
-def execlog_writer(path: str, header: Any, *, overwrite: bool, episode: Any = None, model: Any = None) -> Any:
+def execlog_writer(path: str, header: ExecLogHeader, *, overwrite: bool, episode: Episode | None = None,
+                   model: mujoco.MjModel | None = None) -> ExecLogWriter:
     """The default :class:`~hardware.stream_types.LogSinkFactory`: the execution log alone
     (an :class:`~spider_deploy.formats.execlog.ExecLogWriter`)."""
     from spider_deploy.formats.execlog import ExecLogWriter
@@ -94,7 +105,7 @@ def _close_log(log: ExecLogSink | None, exc: BaseException | None) -> tuple[dict
     st = getattr(log, "rerun_stats", None)
     if st is None:
         return {}, error
-    return (dataclasses.asdict(st) if dataclasses.is_dataclass(st) else dict(st)), error
+    return (dataclasses.asdict(st) if dataclasses.is_dataclass(st) and not isinstance(st, type) else dict(st)), error
 
 
 #: the pre-flight settings that a stream's settings fix (:func:`preflight_config_for`)
@@ -116,8 +127,8 @@ def preflight_config_for(config: StreamConfig, **overrides: Any) -> PreflightCon
                            hand_period_s=ARM_DT * config.hand_period_ticks, **overrides)
 
 
-def _require_preflight(episode: Any, robot: RobotSpec, config: StreamConfig, preflight_config: Any,
-                       report: PreflightReport | None) -> PreflightReport:
+def _require_preflight(episode: Episode, robot: RobotSpec, config: StreamConfig,
+                       preflight_config: PreflightConfig | None, report: PreflightReport | None) -> PreflightReport:
     """The passing pre-flight report that lets ``episode`` move on ``robot`` with the stream
     settings ``config``: ``report`` when given (the checks the caller ran and showed), else
     the checks run now with ``preflight_config`` (default :func:`preflight_config_for`).
@@ -141,7 +152,7 @@ def _require_preflight(episode: Any, robot: RobotSpec, config: StreamConfig, pre
             why.append("its settings are not preflight_config")
         if why:
             raise SafetyError("the pre-flight report given is not this run's: " + "; ".join(why) + "; nothing moved")
-    cfg = report.config if report is not None else (preflight_config or want)
+    cfg = report.config if report is not None and report.config is not None else (preflight_config or want)
     other = [f"{f} {getattr(cfg, f)} (the stream's: {getattr(want, f)})" for f in STREAM_PREFLIGHT_FIELDS
              if getattr(cfg, f) != getattr(want, f)]
     if other:
@@ -154,7 +165,7 @@ def _require_preflight(episode: Any, robot: RobotSpec, config: StreamConfig, pre
     return report
 
 
-def episode_object_mass(episode: Any) -> float | None:
+def episode_object_mass(episode: Episode) -> float | None:
     """The object mass [kg] the episode was retargeted with (``metrics.scene.object_mass_kg``),
     or None when the episode does not record it."""
     try:
@@ -164,7 +175,8 @@ def episode_object_mass(episode: Any) -> float | None:
     return float(m) if isinstance(m, (int, float)) and m > 0 else None
 
 
-def episode_twin_model(episode: Any, *, object_pose: np.ndarray | None = None, mount: Any = None) -> Any:
+def episode_twin_model(episode: Episode, *, object_pose: np.ndarray | None = None,
+                       mount: MountTransform | None = None) -> mujoco.MjModel:
     """The twin's scene of ``episode`` (:func:`hardware.twin.twin.build_twin_model`): its robot,
     table, object mesh and mass, the object at ``object_pose`` (7,) (default the episode's
     first pose), the hand on ``mount`` (a calibration's
@@ -247,14 +259,14 @@ class DryRunResult:
 
 
 def dry_run(
-    episode: Any,
+    episode: Episode,
     *,
     log_path: str | None,
     realtime: bool = False,
     config: StreamConfig | None = None,
     faults: Sequence[Any] = (),
-    dynamics: Any = None,
-    model: Any = None,
+    dynamics: TwinDynamics | None = None,
+    model: mujoco.MjModel | None = None,
     start_arm_q: np.ndarray | None = None,
     hand_factory: Callable[[Any], tuple[Any, Any, Callable[[], None]]] | None = None,
     settle_s: float = 0.3,
@@ -348,7 +360,7 @@ def dry_run(
             log = (log_sink or execlog_writer)(log_path, _log_header(episode, robot, "dry-run", config, True),
                                                overwrite=overwrite_log, episode=episode, model=model)
         with arm_hw.driver(server) as arm:
-            streamer = Streamer(robot, arm=arm, hand=hand, config=config, log=log, observer=twin.object_pose,
+            streamer = Streamer(robot, arm=cast("FrankaArm", arm), hand=hand, config=config, log=log, observer=twin.object_pose,
                                 estop=injector.estop, hooks=[injector, track] if faults else [track],
                                 clock_now=time.perf_counter,
                                 **episode_streamer_args(episode))
@@ -373,7 +385,7 @@ def dry_run(
     res.log_error = log_error
     obj = obj_end
     plan_poses = np.asarray(episode.object_pose, dtype=float)
-    err = float(np.linalg.norm(obj[:3] - reference_pose_at(ep_times, plan_poses, t_end)[:3]))
+    obj_err = float(np.linalg.norm(obj[:3] - reference_pose_at(ep_times, plan_poses, t_end)[:3]))
     verts = episode.object_mesh_vertices
     vs_plan = compare_object_track(track.times, track.poses, ep_times, plan_poses, vertices=verts)
     vs_demo = None if demo_object is None else compare_object_track(track.times, track.poses, demo_object[0],
@@ -382,11 +394,11 @@ def dry_run(
     stats_fn = getattr(hand, "stats", None)
     if stats_fn is not None:
         st = stats_fn()
-        hand_stats = dataclasses.asdict(st) if dataclasses.is_dataclass(st) else dict(st)
+        hand_stats = dataclasses.asdict(st) if dataclasses.is_dataclass(st) and not isinstance(st, type) else dict(st)
         hand_stats = {k: v for k, v in hand_stats.items() if isinstance(v, (int, float, str, bool))}
     srv = {"cycles": server.cycles, "missed_cycles": server.missed_total, "errors": server.errors.active(),
            "error_detail": getattr(server, "error_detail", ""), "realtime_slip_s": server.realtime_lag_s}
-    return DryRunResult(res, err, [float(x) for x in obj], srv, hand_stats, realtime, time.perf_counter() - t_wall,
+    return DryRunResult(res, obj_err, [float(x) for x in obj], srv, hand_stats, realtime, time.perf_counter() - t_wall,
                         rerun=rerun_stats, recording_path=getattr(log_sink, "recording_path", None),
                         object_err_episode_s=t_end, twin_vs_plan=vs_plan, twin_vs_demo=vs_demo,
                         object_start_pose=[float(x) for x in pose0], object_track_times=track.times,
@@ -394,7 +406,7 @@ def dry_run(
 
 
 def play(
-    episode: Any,
+    episode: Episode,
     *,
     host: str,
     can_interface: str,
@@ -442,7 +454,7 @@ def play(
         hand = hand_hw.driver(can_interface, can_channel, hand_config, WallClock())
         with arm_hw.driver(backend, arm_config) as arm:
             try:
-                streamer = Streamer(robot, arm=arm, hand=hand, config=config, log=log,
+                streamer = Streamer(robot, arm=cast("FrankaArm", arm), hand=hand, config=config, log=log,
                                     clock_now=time.perf_counter, **episode_streamer_args(episode))
                 res = streamer.run()
             finally:

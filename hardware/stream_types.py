@@ -21,6 +21,9 @@ import numpy as np
 from spider_deploy.errors import ConfigError
 
 if TYPE_CHECKING:
+    import mujoco
+
+    from spider_deploy.formats.episode import Episode
     from spider_deploy.formats.execlog import ExecLogHeader
 
 __all__ = ["ARM_DT", "ExecLogSink", "HandPort", "LogSinkFactory", "StreamConfig", "StreamResult", "clamp_total",
@@ -155,8 +158,8 @@ class LogSinkFactory(Protocol):
     ``recording_path`` (str or None), reported as the run's ``recording_path``.
     """
 
-    def __call__(self, path: str, header: ExecLogHeader, *, overwrite: bool, episode: Any = None,
-                 model: Any = None) -> ExecLogSink: ...
+    def __call__(self, path: str, header: ExecLogHeader, *, overwrite: bool, episode: Episode | None = None,
+                 model: mujoco.MjModel | None = None) -> ExecLogSink: ...
 
 def clamp_total(clamped: dict[str, dict[str, float]]) -> dict[str, float]:
     """The total of per-joint clamps ``clamped`` ({joint: {"ticks", "max_excess_rad"}}):

@@ -58,6 +58,7 @@ from hardware.franka.driver import ARM_OK, FrankaArm
 from hardware.franka.limits import JointMotionChecker
 from hardware.stream_types import (
     ARM_DT,
+    ExecLogSink,
     HandPort,
     StreamConfig,
     StreamResult,
@@ -106,6 +107,8 @@ class Streamer:
             (q − q_expected)|, instead of |target − measured|.
     """
 
+    _log_append: Callable[..., None] | None  # the log's append while it takes ticks, else None
+
     def __init__(
         self,
         robot: RobotSpec,
@@ -119,7 +122,7 @@ class Streamer:
         qd0: np.ndarray | None = None,
         qd1: np.ndarray | None = None,
         config: StreamConfig | None = None,
-        log: Any = None,
+        log: ExecLogSink | None = None,
         observer: Callable[[], np.ndarray] | None = None,
         estop: Callable[[], bool] | None = None,
         hooks: Sequence[Callable[[Streamer, float], None]] = (),
@@ -137,6 +140,7 @@ class Streamer:
         names = list(joint_names)
         lut = {n: i for i, n in enumerate(names)}
         arm_names, hand_names = robot.arm.joint_names, robot.hand.joint_names
+        self._arm_names: tuple[str, ...] = arm_names
         missing = [n for n in arm_names + hand_names if n not in lut]
         if missing:
             raise ConfigError(f"Streamer: episode lacks joint(s) {missing}; it has {names}")
@@ -298,8 +302,9 @@ class Streamer:
         """Bring the hand driver to running, ticking the arm (holding) meanwhile."""
         hand = self.hand
         phase = getattr(hand, "phase", None)
-        if phase is not None and getattr(phase, "value", None) == "new":
-            hand.begin()
+        begin = getattr(hand, "begin", None)  # a driver with a start phase (the Allegro's)
+        if begin is not None and phase is not None and getattr(phase, "value", None) == "new":
+            begin()
         if getattr(hand, "running", True):
             return
         deadline = self.config.hand_start_timeout_s
@@ -438,7 +443,7 @@ class Streamer:
                 af.reset(self.q_cmd, None, None)
         if af.clamps != self._arm_clamps:  # rare: a target beyond the range was clamped
             self._arm_clamps = af.clamps
-            self._clamp_events(af, self.robot.arm.joint_names)
+            self._clamp_events(af, self._arm_names)
         self.q_cmd[:] = af.q_list
         return r
 
@@ -577,7 +582,7 @@ class Streamer:
         """Joints whose target was clamped: {joint: {"ticks": updates clamped (the arm's 1 ms
         ticks, the hand's 3 ms updates), "max_excess_rad": the largest excess [rad]}}."""
         out: dict[str, dict[str, float]] = {}
-        parts = [(self.arm_filter, self.robot.arm.joint_names)]
+        parts = [(self.arm_filter, list(self._arm_names))]
         parts += [(f, [self.robot.hand.joint_names[j] for j in g])
                   for f, g in zip(self.hand_filter.filters, self.hand_filter.groups, strict=True)]
         for f, names in parts:

@@ -58,7 +58,9 @@ def joint_groups(joint_names: tuple[str, ...]) -> tuple[str, ...]:
     Names are looked up in every robot spec of :mod:`spider_deploy.robots.spec`; a name
     no spec knows is a finger joint (the hand's joints are the bulk).
     """
-    arm, wpos, wrot = set(), set(), set()
+    arm: set[str] = set()
+    wpos: set[str] = set()
+    wrot: set[str] = set()
     for r in robot_names():
         spec = get_robot_spec(r)
         arm.update(j.name for j in spec.arm_joints)
@@ -156,7 +158,8 @@ def step_costs(
         + np.sum((joint_w * dj) ** 2, axis=-1)
     )
     tip = None
-    if tip_pos is not None and weights.contact_tip > 0 and tip_pos.shape[-2] > 0:
+    if (tip_pos is not None and window.tip_gate is not None and window.tip_pos_obj is not None
+            and weights.contact_tip > 0 and tip_pos.shape[-2] > 0):  # the window fills both
         gate = window.tip_gate[rows]  # (H, n_tips)
         local = quat_rotate(quat_conjugate(obj_quat)[..., None, :], tip_pos - obj_pos[..., None, :])
         dt_ = local - window.tip_pos_obj[rows]

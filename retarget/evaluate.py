@@ -114,7 +114,7 @@ def check_contacts(demo_flags: np.ndarray | None, robot_contact: np.ndarray, dt:
         f = np.asarray(demo_flags, dtype=bool)
         if f.ndim != 2 or f.shape[0] != rc.size:
             raise ConfigError(f"check_contacts: demo_flags {f.shape} and robot_contact {rc.shape} need the same rows")
-        demo_any = f.any(axis=1)
+        demo_any = np.asarray(f.any(axis=1), dtype=bool)
     demo_s = float(demo_any.sum() * dt)
     robot_s = float((demo_any & rc).sum() * dt)
     share = robot_s / demo_s if demo_s > 0 else float("nan")
@@ -213,10 +213,10 @@ def evaluate_tracking(sim_times: np.ndarray, sim_pose: np.ndarray, demo_times: n
     lift = float(max(z_sim.max() - z_sim[0], 0.0))
     ratio = lift / demo_lift if demo_lift >= min_demo_lift else float("nan")
     pm, rm, pf = float(pe.mean()), float(re.mean()), float(pe[-1])
-    sp, st_ = SPIDER_RULE.passes(pm, rm, pf), STRICT_RULE.passes(pm, rm, pf)
+    ok_spider, ok_strict = SPIDER_RULE.passes(pm, rm, pf), STRICT_RULE.passes(pm, rm, pf)
     return TrackingMetrics(
         object_pos_err_mean_m=pm, object_pos_err_final_m=pf, object_pos_err_max_m=float(pe.max()),
         object_rot_err_mean_rad=rm, object_rot_err_final_rad=float(re[-1]), object_rot_err_max_rad=float(re.max()),
         lift_m=lift, demo_lift_m=demo_lift, lift_ratio=float(ratio),
-        success_spider=sp, success_strict=st_, tracking_spider=sp, tracking_strict=st_,
+        success_spider=ok_spider, success_strict=ok_strict, tracking_spider=ok_spider, tracking_strict=ok_strict,
     )

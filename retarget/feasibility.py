@@ -121,7 +121,7 @@ def replay(problem: RetargetProblem, ctrl: np.ndarray, *, initial_state: SimStat
     if ctrl.ndim != 2 or ctrl.shape[1] != problem.nu:
         raise ConfigError(f"replay: ctrl must be (steps, {problem.nu}), got {ctrl.shape}")
     d = mujoco.MjData(m)
-    st = initial_state or problem.initial_state
+    st = initial_state or problem.start_state
     st.apply(m, d)
     d.ctrl[:] = 0.0
     d.ctrl[problem.actuator_ids] = st.ctrl_history[-1]

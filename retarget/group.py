@@ -32,6 +32,7 @@ import hashlib
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
@@ -46,6 +47,10 @@ from retarget.physics_stage import (
 )
 from retarget.problem import RetargetProblem
 from spider_deploy.errors import ConfigError
+
+if TYPE_CHECKING:
+    from retarget.config import OptimizerConfig
+    from retarget.pipeline import Prepared
 
 __all__ = ["GroupMember", "optimize_physics_group", "retarget_group", "scene_layout_key"]
 
@@ -130,8 +135,9 @@ def optimize_physics_group(problems: Sequence[RetargetProblem], inputs: Sequence
         for g in todo:
             if progress is not None:
                 progress(g, "stage", ("refine", tuple(firsts[g].refinement["segment_s"])))
-        rcfg = plans[todo[0]].config  # the same for every demo: opt_cfg with the refinement's guidance
-        res2, st2 = retarget_batch([plans[g].problem for g in todo], rcfg, commit_filters=[commits[g] for g in todo],
+        todo_plans = [pl for pl in plans if pl is not None]
+        rcfg = cast("OptimizerConfig", todo_plans[0].config)  # the same for every demo: opt_cfg with the refinement's guidance
+        res2, st2 = retarget_batch([pl.problem for pl in todo_plans], rcfg, commit_filters=[commits[g] for g in todo],
                                    progress=lambda i, ev: opt_progress(todo[i], ev), **kw)
         launches += int(st2["launches"])
         t_refine = time.perf_counter() - t0
@@ -185,7 +191,7 @@ def retarget_group(demos: Sequence, config, *, kinrefs: Sequence | None = None, 
     if len(kinrefs) != G or len(placements) != G:
         raise ConfigError(f"retarget_group: {G} demos, {len(kinrefs)} kinrefs, {len(placements)} placements")
     members = [GroupMember() for _ in range(G)]
-    preps: dict[int, object] = {}
+    preps: dict[int, Prepared] = {}
     t_start = time.perf_counter()
     for g, d in enumerate(demos):
         try:
@@ -234,11 +240,11 @@ def retarget_group(demos: Sequence, config, *, kinrefs: Sequence | None = None, 
                 members[g].error = err
     for g, phys in sorted(physics.items()):
         try:
-            out = retarget(demos[g], config, kinref=kinrefs[g], progress=_event(progress, g), command=command,
-                           prepared=preps[g], physics=phys)
+            result = retarget(demos[g], config, kinref=kinrefs[g], progress=_event(progress, g), command=command,
+                              prepared=preps[g], physics=phys)
         except Exception as err:  # noqa: BLE001 - isolated
             members[g].error = err
             continue
-        out.report["group"] = dict(members[g].launch, wall_s=round(time.perf_counter() - t_start, 3))
-        members[g].output = out
+        result.report["group"] = dict(members[g].launch, wall_s=round(time.perf_counter() - t_start, 3))
+        members[g].output = result
     return members

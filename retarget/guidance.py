@@ -59,7 +59,7 @@ def add_guidance(
     *,
     tip_site_names: tuple[str, ...],
     object_body_name: str,
-    contact_points_obj: np.ndarray,
+    contact_points_obj: np.ndarray | None,
     cfg: GuidanceConfig,
     object_mass: float,
     gravity: float = 9.81,
@@ -71,13 +71,16 @@ def add_guidance(
         tip_site_names: fingertip sites (existing in ``spec``).
         object_body_name: the object's body.
         contact_points_obj: (n_tips, 3) contact point of each fingertip in the object
-            body frame [m].
+            body frame [m]; None is refused (guidance needs them).
         cfg: the guidance config; its gains scale with ``object_mass`` [kg] and
             ``gravity`` [m/s²] (:meth:`GuidanceConfig.gains`).
 
     Raises:
         ConfigError: unknown site/body names or a bad contact-point array.
     """
+    if contact_points_obj is None:
+        raise ConfigError(f"contact_points_obj: guidance needs one point per fingertip "
+                          f"({len(tip_site_names)}, 3), got None")
     pts = np.asarray(contact_points_obj, dtype=float)
     if pts.shape != (len(tip_site_names), 3) or not np.all(np.isfinite(pts)):
         raise ConfigError(

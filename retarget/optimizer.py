@@ -214,7 +214,7 @@ def feedforward_controls(problem: RetargetProblem, cfg: FeedforwardConfig) -> np
     m = problem.model.__copy__()
     m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
     d = mujoco.MjData(m)
-    problem.initial_state.apply(m, d)
+    problem.start_state.apply(m, d)
     ids = problem.actuator_ids
     # actuator i drives robot joint i (RetargetProblem's convention) - check it's a servo on it
     trn = m.actuator_trnid[ids, 0]
@@ -248,7 +248,7 @@ def feedforward_controls(problem: RetargetProblem, cfg: FeedforwardConfig) -> np
         mujoco.mj_inverse(m, d)
         tau[t] = d.qfrc_inverse[dof] - np.where(actgc, d.qfrc_gravcomp[dof], 0.0)
     off = (tau + kv * qd) / np.where(servo, kp, 1.0)
-    groups = np.array(joint_groups(problem.actuator_names))
+    groups = np.array(joint_groups(problem.actuator_names or ()))
     lim = np.where(groups == "finger", cfg.max_offset_hand, cfg.max_offset_arm)
     off = np.clip(off, -lim, lim)
     u = np.where(servo, q + off, ctrl)
@@ -338,7 +338,7 @@ class RetargetResult:
 def _initial_site_poses(problem: RetargetProblem) -> tuple[np.ndarray, np.ndarray]:
     m = problem.model
     d = mujoco.MjData(m)
-    problem.initial_state.apply(m, d)
+    problem.start_state.apply(m, d)
     mujoco.mj_forward(m, d)
     sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, problem.palm_site_name)
     q = np.empty(4)

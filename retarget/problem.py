@@ -201,7 +201,7 @@ class TickWindow:
         if self.tip_pos_obj is None:
             object.__setattr__(self, "tip_pos_obj", np.zeros((H, nt, 3)))
         if self.tip_gate is None:
-            object.__setattr__(self, "tip_gate", np.zeros((H, self.tip_pos_obj.shape[1])))
+            object.__setattr__(self, "tip_gate", np.zeros((H, nt)))
 
     @property
     def horizon(self) -> int:
@@ -404,8 +404,15 @@ class RetargetProblem:
         return self.n_steps * self.dt
 
     @property
+    def start_state(self) -> SimState:
+        """:attr:`initial_state` as resolved by ``__post_init__`` (never None)."""
+        if self.initial_state is None:  # only before __post_init__ ran
+            raise ConfigError("RetargetProblem.initial_state: not resolved")
+        return self.initial_state
+
+    @property
     def nu(self) -> int:
-        return len(self.actuator_names)
+        return len(self.actuator_names or ())  # resolved to a tuple by __post_init__
 
     @property
     def n_tips(self) -> int:

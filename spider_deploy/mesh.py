@@ -21,6 +21,7 @@ import hashlib
 import os
 import pathlib
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -166,8 +167,8 @@ class MeshSDF:
         uniq, inv = np.unique(key, axis=0, return_inverse=True)
         en = np.zeros((uniq.shape[0], 3))
         np.add.at(en, inv.ravel(), np.repeat(self._fn, 3, axis=0))
-        en = en[inv.ravel()].reshape(-1, 3, 3)
-        self._en = en / np.maximum(np.linalg.norm(en, axis=2, keepdims=True), 1e-300)
+        en_face = en[inv.ravel()].reshape(-1, 3, 3)  # (F, 3 edges, 3)
+        self._en = en_face / np.maximum(np.linalg.norm(en_face, axis=2, keepdims=True), 1e-300)
         counts = np.bincount(inv.ravel(), minlength=uniq.shape[0])
         self.closed = bool(np.all(counts == 2))
         self._k = int(min(candidates, f.shape[0]))
@@ -176,7 +177,7 @@ class MeshSDF:
     def n_faces(self) -> int:
         return int(self.faces.shape[0])
 
-    def _exact(self, p: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _exact(self, p: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Best of triangles ``idx`` (N, K) for points p (N, 3): distance, closest, face, code."""
         pt, code = _closest_on_triangles(p[:, None, :], self._a[idx], self._b[idx], self._c[idx])
         d2 = ((pt - p[:, None, :]) ** 2).sum(-1)
@@ -350,9 +351,9 @@ def convex_decomposition(vertices: np.ndarray, faces: np.ndarray, *, threshold: 
     if path is not None:
         from spider_deploy.files import atomic_write
 
-        arrays = {"n": np.array(len(pieces))}
+        arrays: dict[str, Any] = {"n": np.array(len(pieces))}  # Any: numpy types **kwds as allow_pickle too
         for i, pc in enumerate(pieces):
             arrays[f"v{i}"], arrays[f"f{i}"] = pc.vertices, pc.faces
-        with atomic_write(path) as f:  # a new temporary file (never a planted link), then a rename
-            np.savez(f, **arrays)
+        with atomic_write(path) as fh:  # a new temporary file (never a planted link), then a rename
+            np.savez(fh, **arrays)
     return pieces

@@ -13,7 +13,7 @@ from typing import Literal
 import numpy as np
 
 from spider_deploy.errors import ConfigError
-from spider_deploy.robots.allegro import ALLEGRO_V4_RIGHT
+from spider_deploy.robots.allegro import ALLEGRO_V4_RIGHT, as_allegro
 from spider_deploy.robots.spec import HandSpec
 
 __all__ = [
@@ -197,4 +197,5 @@ class AllegroDriverConfig:
                 return np.full(n, v[0])
             return np.asarray(v, dtype=float)
 
-        return arr(self.kp, spec.kp_pwm_per_rad), arr(self.kd, spec.kd_pwm_s_per_rad)
+        hand = as_allegro(spec, "AllegroConfig.gains")
+        return arr(self.kp, hand.kp_pwm_per_rad), arr(self.kd, hand.kd_pwm_s_per_rad)

@@ -94,7 +94,7 @@ from hardware.allegro.config import AllegroDriverConfig
 from hardware.allegro.gravity import GravityModel
 from spider_deploy.clock import Clock
 from spider_deploy.errors import ConfigError, DeviceTimeout, DriverError, SafetyError
-from spider_deploy.robots.allegro import ALLEGRO_V4_RIGHT, FINGERS
+from spider_deploy.robots.allegro import ALLEGRO_V4_RIGHT, FINGERS, as_allegro
 from spider_deploy.robots.spec import HandSpec
 
 __all__ = [
@@ -329,7 +329,8 @@ class AllegroDriver:
                  spec: HandSpec = ALLEGRO_V4_RIGHT) -> None:
         if config.gravity_compensation and gravity is None:
             raise ConfigError("AllegroDriverConfig.gravity_compensation is on but no gravity model was given")
-        self.config, self.clock, self.spec = config, clock, spec
+        self.config, self.clock = config, clock
+        self.spec = as_allegro(spec, "AllegroDriver.spec")
         self._bus: can.BusABC | None = bus
         self._advance = advance
         self._gravity = gravity if config.gravity_compensation else None
@@ -344,11 +345,11 @@ class AllegroDriver:
         self._hi_f = [hi_m[4 * f: 4 * f + 4].tolist() for f in range(4)]
         jv = self._vmax * config.jump_velocity_factor
         self._jump_v = [jv[4 * f: 4 * f + 4].tolist() for f in range(4)]
-        self._c2r = spec.counts_to_rad
+        self._c2r = self.spec.counts_to_rad
         off = np.asarray(config.joint_offset_rad, dtype=float) if config.joint_offset_rad else np.zeros(16)
         self._off_f = [off[4 * f: 4 * f + 4].tolist() for f in range(4)]  # encoder zero offsets [rad]
         self._period = config.period_s
-        self._tau_max = spec.max_joint_torque
+        self._tau_max = self.spec.max_joint_torque
         self._fric_c = config.friction_coulomb_nm / self._tau_max  # normalized torque
         self._fric_b = config.friction_viscous_nm_s / self._tau_max
         self._fric_vs = config.friction_smoothing_rad_s

@@ -30,12 +30,12 @@ class GravityModel:
     def torques(self, q: np.ndarray) -> np.ndarray:  # pragma: no cover - interface
         raise NotImplementedError
 
-    def set_orientation(self, quat_world_hand: Sequence[float] | None) -> None:  # pragma: no cover
+    def set_orientation(self, quat_world_hand: Sequence[float] | np.ndarray | None) -> None:  # pragma: no cover
         raise NotImplementedError
 
 
-def _quat_to_mat(q: Sequence[float]) -> np.ndarray:
-    q = np.asarray(q, dtype=float)
+def _quat_to_mat(quat: Sequence[float] | np.ndarray) -> np.ndarray:
+    q = np.asarray(quat, dtype=float)
     n = np.linalg.norm(q)
     if not np.isfinite(n) or abs(n - 1.0) > 1e-3:
         raise ConfigError(f"orientation quaternion {q.tolist()} must be a unit quaternion (w, x, y, z); norm {n:.6f}")
@@ -88,7 +88,7 @@ class MujocoGravityModel(GravityModel):
         """Gravity in the model's world frame currently used [m/s²], (3,)."""
         return self._g_model.copy()
 
-    def set_orientation(self, quat_world_hand: Sequence[float] | None) -> None:
+    def set_orientation(self, quat_world_hand: Sequence[float] | np.ndarray | None) -> None:
         if quat_world_hand is None:
             self._g_model = np.array(self.model.opt.gravity, dtype=float)
             return

@@ -173,12 +173,12 @@ class JointMotionChecker:
         out: list[dict] = []
         q = self.last_q
         if flags & CHECK_NONFINITE:
-            for i in np.nonzero(~np.isfinite(q))[0]:
+            for i in np.nonzero(~np.isfinite(q))[0].tolist():
                 out.append(dict(joint=self.names[i], quantity="position (non-finite)",
                                 value=float(q[i]), limit=None, unit="rad",
                                 flag=CHECK_FLAGS[CHECK_NONFINITE][0]))
             return out
-        rows = (
+        rows: tuple[tuple[int, np.ndarray | None, np.ndarray | None], ...] = (
             (CHECK_POS, None, None),
             (CHECK_VEL, self.dq, self.velocity_limit(q) / self.tol),
             (CHECK_ACC, self.ddq, self.acc / self.tol),
@@ -197,7 +197,8 @@ class JointMotionChecker:
                         out.append(dict(joint=self.names[i], quantity=quantity, value=float(q[i]),
                                         limit=float(self.upper[i] - 1e-12), unit=unit, flag=flag))
                 continue
-            for i in np.nonzero(np.abs(val) > lim * self.tol)[0]:
+            assert val is not None and lim is not None  # every row but the position one has both
+            for i in np.nonzero(np.abs(val) > lim * self.tol)[0].tolist():
                 out.append(dict(joint=self.names[i], quantity=quantity, value=float(val[i]),
                                 limit=float(lim[i]), unit=unit, flag=flag))
         return out

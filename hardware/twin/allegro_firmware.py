@@ -406,11 +406,11 @@ class AllegroFirmware:
             if kind == "position":
                 self.stats.position_broadcasts += 1
                 counts = self._counts()
-                for f in range(4):
-                    self._send(self._position(f, counts), now, "position")
+                for finger in range(4):
+                    self._send(self._position(finger, counts), now, "position")
             elif kind == "temperature":
-                for f in range(4):
-                    self._send(self._temperature(f), now, "temperature")
+                for finger in range(4):
+                    self._send(self._temperature(finger), now, "temperature")
             elif kind == "imu":
                 self._send(self._imu(), now, "imu")
             else:
@@ -622,7 +622,7 @@ def firmware_for(dynamics: Any, config: FirmwareConfig | None = None,
     flt = faults or FaultInjection()
     if dynamics is None:
         return cfg, flt
-    ch: dict[str, float] = {}
+    ch: dict[str, Any] = {}  # FirmwareConfig fields (floats here)
     if getattr(dynamics, "hand_torque_scale", None) is not None:
         ch["max_torque_nm"] = _SPEC.max_joint_torque * dynamics.hand_torque_scale
     if getattr(dynamics, "hand_gear_coulomb_nm", None) is not None:

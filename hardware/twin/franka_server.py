@@ -264,12 +264,14 @@ class TwinFrankaServer:
         twin = self.twin
         wall = twin.wall
         late = 0
+        t_base = 0.0
         if wall is not None:
             now = wall.now()
             if self._t_return is not None:
                 late = int((now - self._t_return) / twin.dt)  # host response > 1 period
             if self._t_base is None:
                 self._t_base = now - twin.time
+            t_base = self._t_base
         late += self.stall_cycles  # an injected stall: the host was that many cycles late
         self.stall_cycles = 0
         for _ in range(late):
@@ -278,13 +280,13 @@ class TwinFrankaServer:
         if wall is not None:
             # the robot computes during the cycle and sends the state at its boundary:
             # physics first, then wait for the boundary (a steady period for the host)
-            target = self._t_base + twin.time
+            target = t_base + twin.time
             now = wall.now()
             if now < target:
                 wall.sleep_until(target)
             else:  # the twin itself is behind: the schedule slips (no burst of fast cycles)
                 self.realtime_lag_s += now - target
-                self._t_base += now - target
+                self._t_base = t_base + (now - target)
             self._t_return = wall.now()
 
     def _advance(self, commanded: bool) -> None:

@@ -26,7 +26,7 @@ import mujoco
 import numpy as np
 
 from spider_deploy.errors import ConfigError
-from spider_deploy.robots.allegro import ALLEGRO_V4_RIGHT, FINGERS, FINGERTIP_SITES
+from spider_deploy.robots.allegro import ALLEGRO_V4_RIGHT, FINGERS, FINGERTIP_SITES, as_allegro
 from spider_deploy.robots.spec import HandSpec
 
 __all__ = ["HandPlant", "MujocoHandPlant", "build_hand_model", "default_hand_model", "hand_spec"]
@@ -209,7 +209,7 @@ def hand_spec(spec: HandSpec = ALLEGRO_V4_RIGHT, *, timestep: float = 0.001,
             lengths = _LINKS
         body = parent
         for j in range(4):
-            jspec = spec.joints[spec.can_index(fi, j)]
+            jspec = spec.joints[as_allegro(spec, "hand plant").can_index(fi, j)]
             name = next(names)
             if name != jspec.name:  # pragma: no cover - spec order is CAN order
                 raise ConfigError(f"joint order mismatch: {name} vs {jspec.name}")
@@ -224,10 +224,11 @@ def hand_spec(spec: HandSpec = ALLEGRO_V4_RIGHT, *, timestep: float = 0.001,
             body.ipos = [0.0, 0.0, 0.5 * length]
             i_perp = mass * (length**2 / 12.0 + 0.009**2 / 4.0)
             body.inertia = [i_perp, i_perp, 0.5 * mass * 0.009**2]
-            if offsets[j] is None:
+            offset = offsets[j]
+            if offset is None:
                 body.add_site(name=FINGERTIP_SITES[fi], pos=[0, 0, length])
             else:
-                body = body.add_body(name=f"{finger}_link{j + 1}", pos=list(offsets[j]))
+                body = body.add_body(name=f"{finger}_link{j + 1}", pos=list(offset))
     return s
 
 
@@ -238,7 +239,7 @@ def default_hand_model(timestep: float = 0.001) -> tuple[mujoco.MjModel, str]:
     available, else :func:`build_hand_model`.
     """
     try:
-        from spider_deploy.robots import models  # type: ignore[attr-defined]
+        from spider_deploy.robots import models
     except ImportError:
         return build_hand_model(timestep=timestep), "hand_only (hardware.twin.hand_plant.build_hand_model)"
     model = models.load_model("allegro_floating", hand_actuation="torque", timestep=timestep)

@@ -313,7 +313,7 @@ def build_rollout_model(problem: RetargetProblem, cost: CostWeights, guidance: G
     gbody = m.geom_bodyid
     robot_geoms = np.flatnonzero(np.isin(gbody, sorted(robot_bodies)))
     obj_geoms = np.flatnonzero(gbody == ob)
-    tip_sites = resolve_names(m, mujoco.mjtObj.mjOBJ_SITE, problem.tip_site_names, "fingertip site(s)") if problem.tip_site_names else []
+    tip_sites = resolve_names(m, mujoco.mjtObj.mjOBJ_SITE, problem.tip_site_names, "fingertip site(s)") if problem.tip_site_names else np.zeros(0, dtype=int)
     tip_geoms = tuple(np.flatnonzero(gbody == m.site_bodyid[s]) for s in tip_sites)
     nq = m.nq
     qadr, dadr = int(m.jnt_qposadr[oj]), int(m.jnt_dofadr[oj])

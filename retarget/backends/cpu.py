@@ -102,9 +102,9 @@ class CpuBackend:
         self._nominal = mujoco.MjData(m)  # nominal world (variation 0 is the base model)
         self._window: TickWindow | None = None
         self._gate = np.zeros((H, self.rm.n_guides))
-        self._state0: SimState | None = None
+        self._state0: SimState  # set by reset()
         self._object_free = True
-        self.reset(problem.initial_state)
+        self.reset(problem.start_state)
 
     # --- context manager / lifecycle ----------------------------------------------------
 
@@ -187,6 +187,12 @@ class CpuBackend:
             self._ctrl[:, :H, gi] = g[None]
             self._ctrl[:, H, gi] = g[-1]
 
+    def _tick(self) -> TickWindow:
+        """The window of :meth:`set_tick` (rollout and step_nominal check it is set first)."""
+        if self._window is None:
+            raise ConfigError("CpuBackend: set_tick() first")
+        return self._window
+
     def _step_errors(self, st: np.ndarray, se: np.ndarray, rows: slice = slice(None)):
         """Per-step errors of states ``st`` (..., h, ns) with post-step sensors ``se``."""
         rm = self.rm
@@ -194,7 +200,7 @@ class CpuBackend:
         ov = st[..., rm.obj_qvel_index]
         pa, qa = rm.palm_pos_adr, rm.palm_quat_adr
         return step_costs(
-            self._window,
+            self._tick(),
             self.cfg.cost,
             rm.joint_weights,
             obj_pos=oq[..., :3],
@@ -213,7 +219,7 @@ class CpuBackend:
 
     def _costs(self, state: np.ndarray, sens: np.ndarray, t0: float, terms: bool):
         """(B, ...) costs from recorded states (B, H+1, ns) and sensors (B, H+1, nsens)."""
-        w, H = self._window, self.horizon
+        w, H = self._tick(), self.horizon
         err = self._step_errors(state[:, :H], sens[:, 1 : H + 1])
         cost = window_cost(err.cost, w.valid)
         # MuJoCo resets a diverged world (time restarts): flag those rows

@@ -269,6 +269,7 @@ def _execute(args, groups, hashes, attempts, settings, options, out_dir, manifes
 
     env = {k: str(args.threads) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
     env["MPLBACKEND"] = "Agg"
+    ex: LocalExecutor | RayExecutor
     if args.no_ray:
         ex = LocalExecutor()
     else:

@@ -172,7 +172,7 @@ def table_main(args: argparse.Namespace) -> int:
             from spider_deploy.files import write_json_atomic
 
             write_json_atomic(args.save_points, {"points": [
-                {"name": m.name, "table_xyz": list(m.table_xyz), "base_xyz": list(m.base_xyz)} for m in marks]})
+                {"name": m.name, "table_xyz": list(m.table_xyz), "base_xyz": list(m.base_xyz or ())} for m in marks]})
     fit, section = register_table(marks, tool=args.tool, config=cfg)
     cal = cal.with_section(table=section)
     save_calibration(cal, args.output)
@@ -194,7 +194,7 @@ def _interactive_marks(args: argparse.Namespace, todo: list, cfg: Any, mount: An
     if args.arm == "twin":
         from calibration.rig import POINTING_HAND_Q, TwinRig
 
-        with TwinRig(robot.name, hand_q=None if args.tool == "flange" else POINTING_HAND_Q) as rig:
+        with TwinRig(robot.name, hand_q=None if args.tool == "flange" else np.asarray(POINTING_HAND_Q)) as rig:
             rig.hold(0.2)
             kin = ToolKinematics(robot, tool, hand_q=rig.hand_q, mount=mount)
             probe = ArmProbe(rig.arm, kin, on_cycle=rig.spin)
@@ -274,11 +274,16 @@ def offsets_main(args: argparse.Namespace) -> int:
         with AllegroDriver(AllegroDriverConfig(interface=iface, channel=channel), WallClock()) as hand:
             hand.start_thread()
             hand.hold()
-            section = measure_offsets(
-                hand, ref, config=cfg, reference_name=ref_name, advance=time.sleep,
-                place=lambda k: read_line(f"trial {k + 1}/{cfg.n_trials}: the servos will be released; press the "
-                                          f"hand into the '{ref_name}' pose and hold it, then press Enter "),
-                remove=lambda k: read_line("lift the hand out of the pose, press Enter "))
+
+            def place(k: int) -> None:
+                read_line(f"trial {k + 1}/{cfg.n_trials}: the servos will be released; press the "
+                          f"hand into the '{ref_name}' pose and hold it, then press Enter ")
+
+            def remove(k: int) -> None:
+                read_line("lift the hand out of the pose, press Enter ")
+
+            section = measure_offsets(hand, ref, config=cfg, reference_name=ref_name, advance=time.sleep,
+                                      place=place, remove=remove)
     cal = cal.with_section(joint_offsets=section)
     save_calibration(cal, args.output)
     for n, o, r in zip(section.joint_names, section.offsets_rad, section.repeatability_rad, strict=True):
@@ -312,7 +317,7 @@ def _touches(path: str) -> list:
             base = None if t.get("base_xyz") is None else tuple(float(x) for x in t["base_xyz"])
             if len(arm) != 7 or len(hand) != 16 or (base is not None and len(base) != 3):
                 raise ValueError("arm_q needs 7 values, hand_q 16, base_xyz 3")
-            out.append(MountTouch(str(t["site"]), tuple(arm), tuple(hand), str(t["point"]), base))  # type: ignore[arg-type]
+            out.append(MountTouch(str(t["site"]), tuple(arm), tuple(hand), str(t["point"]), base))
         except (KeyError, TypeError, ValueError) as err:
             raise FormatError(f"{w}: {err}") from err
     return out
@@ -402,7 +407,7 @@ def twin_main(args: argparse.Namespace) -> int:
     cfg = IdentifyConfig(parameters=names, max_iter=args.max_iter, workers=args.workers)
     res = identify(logs, cfg, progress=lambda text: print("  " + text, flush=True))
     judged = held or logs
-    rows = []
+    rows: list[dict[str, Any]] = []
     for p, lg in zip(held_paths or fit_paths, judged, strict=True):
         before = prediction_error(lg, replay(lg, _dyn(res.start)))
         after = prediction_error(lg, replay(lg, res.dynamics))

@@ -78,13 +78,13 @@ def hand_info_main(args: argparse.Namespace) -> int:
 
         model, source = default_hand_model()
         channel = f"spider-hand-twin-{uuid.uuid4().hex[:8]}"
-        config = AllegroDriverConfig(interface="virtual", channel=channel, **kw)  # type: ignore[arg-type]
+        config = AllegroDriverConfig(interface="virtual", channel=channel, **kw)
         with HandTwin(channel, clock=clock, model=model, firmware=FirmwareConfig(device_id=args.device_id)) as twin:
             twin.start_thread()
             info = dataclasses.replace(read_hand_info(config, clock),
                                        can=f"twin (emulated, virtual:{channel}, model {source.split()[0]})")
     else:
-        config = AllegroDriverConfig(interface=iface, channel=channel, **kw)  # type: ignore[arg-type]
+        config = AllegroDriverConfig(interface=iface, channel=channel, **kw)
         info = read_hand_info(config, clock)
     if args.json:
         print(json.dumps(info_to_dict(info), indent=2))

@@ -53,6 +53,7 @@ import json
 import pathlib
 import sys
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -169,7 +170,7 @@ def _json_default(o: Any) -> Any:
     return str(o)
 
 
-def _guard_paths(args: argparse.Namespace, outputs: list[tuple[str, Any]] = (), *, log: str | None = None,
+def _guard_paths(args: argparse.Namespace, outputs: Sequence[tuple[str, Any]] = (), *, log: str | None = None,
                  keep_log: bool = False) -> None:
     """Every input and output path checked before any work (:func:`spider_deploy.files.check_outputs`):
     an output that exists needs ``--force`` and is never an input; the log's ``.parts``

@@ -251,7 +251,7 @@ def write_retarget_recording(out, path: pathlib.Path) -> pathlib.Path:
         if out.result is not None:
             rec.log_result(out.result, target_pose=np.asarray(prob.object_ref))
             vs = getattr(out.result, "variation_set", None)
-            if vs is not None and getattr(vs, "n", 0):
+            if vs is not None and vs.n:
                 rec.log_variations([{"variation": i, **{k: float(vs.column(k)[i]) for k in vs.names}}
                                     for i in range(vs.n)])
         else:

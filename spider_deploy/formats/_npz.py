@@ -565,7 +565,7 @@ def write_npz_atomic(path: PathLike, entries: Mapping[str, Any], *, compress: bo
     from spider_deploy.files import atomic_write
 
     path = pathlib.Path(path)
-    arrays = {k: _to_entry(k, v) for k, v in entries.items()}
+    arrays: dict[str, Any] = {k: _to_entry(k, v) for k, v in entries.items()}  # Any: see np.savez's **kwds
     with atomic_write(path, fsync=fsync) as f:
         if cooperative and not compress:
             _savez_yielding(f, arrays)

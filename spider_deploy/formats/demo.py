@@ -222,10 +222,10 @@ class Demo:
 
     def __post_init__(self) -> None:
         w = _WHERE
-        fps = check_array(w, "fps", self.fps, ())
-        if not fps > 0:
-            raise FormatError(f"{w}: field 'fps' is {float(fps):g}, expected a value > 0")
-        fps = _check_fps(w, "fps", float(fps))
+        fps_arr = check_array(w, "fps", self.fps, ())
+        if not fps_arr > 0:
+            raise FormatError(f"{w}: field 'fps' is {float(fps_arr):g}, expected a value > 0")
+        fps = _check_fps(w, "fps", float(fps_arr))
         dims = Dims()
         wrist = check_array(w, "wrist_pose", self.wrist_pose, ("T", 7), dims, min_len={"T": 2}, max_len=LIMITS)
         if wrist.shape[0] / fps > MAX_DURATION_S:
@@ -380,11 +380,11 @@ class Demo:
         if self.right_keypoints is not None and self.wrist_frame == "palm":
             kp = geo.interpolate_linear(t, self.right_keypoints, tn)
             return Demo.from_keypoints(kp, **common)  # type: ignore[arg-type]
-        kp = None if self.right_keypoints is None else geo.interpolate_linear(t, self.right_keypoints, tn)
-        tips = (kp[:, FINGERTIP_KEYPOINTS] if kp is not None
+        kp_or_none = None if self.right_keypoints is None else geo.interpolate_linear(t, self.right_keypoints, tn)
+        tips = (kp_or_none[:, FINGERTIP_KEYPOINTS] if kp_or_none is not None
                 else geo.interpolate_linear(t, self.fingertips, tn))
         return Demo(wrist_pose=geo.interpolate_poses(t, self.wrist_pose, tn), fingertips=tips,
-                    right_keypoints=kp, wrist_frame=self.wrist_frame, **common)  # type: ignore[arg-type]
+                    right_keypoints=kp_or_none, wrist_frame=self.wrist_frame, **common)  # type: ignore[arg-type]
 
 
 # --- HOI-npz v1 -----------------------------------------------------------------------

@@ -324,7 +324,7 @@ class Episode:
         return dataclasses.replace(
             self, times=times, q=self.q[a:b], qd=self.qd[a:b], tau_ff=self.tau_ff[a:b],
             object_pose=self.object_pose[a:b], tip_contact=self.tip_contact[a:b],
-            contact_wrench=self.contact_wrench[a:b], provenance=prov,
+            contact_wrench=self.contact_wrench[a:b], provenance=json.dumps(prov),
             q_expected=None if self.q_expected is None else self.q_expected[a:b],
         )
 

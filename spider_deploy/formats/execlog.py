@@ -291,10 +291,10 @@ class ExecLog:
             raise FormatError(f"{w}: field 'object_pose_twin' given but the header says has_object_pose=False")
         arrays["event_t"] = check_array(w, "event_t", self.event_t, ("E",), dims, max_len=LIMITS)
         for k in ("event_level", "event_source", "event_text"):
-            v = tuple(getattr(self, k))
-            if len(v) != dims.get("E") or not all(isinstance(s, str) for s in v):
+            names = tuple(getattr(self, k))
+            if len(names) != dims.get("E") or not all(isinstance(s, str) for s in names):
                 raise FormatError(f"{w}: field '{k}' must hold {dims.get('E')} strings (one per event)")
-            object.__setattr__(self, k, v)
+            object.__setattr__(self, k, names)
         bad_lv = [lv for lv in self.event_level if lv not in EVENT_LEVELS]
         if bad_lv:
             raise FormatError(f"{w}: field 'event_level' has {bad_lv[0]!r}, expected one of {list(EVENT_LEVELS)}")
@@ -768,7 +768,7 @@ class ExecLogWriter:
                 raise
             self._store(path, chunk, **kw)  # into the space held back
             self._full = ExecLogDiskFull(
-                f"{self.path.name}: the disk is full ({os.strerror(err.errno)}) at tick {first_row}: the log "
+                f"{self.path.name}: the disk is full ({os.strerror(err.errno or 0)}) at tick {first_row}: the log "
                 "goes on in the space reserved for the end of the run")
         self._written += 1
 

@@ -14,7 +14,7 @@ import numpy as np
 from spider_deploy import geometry as geo
 from spider_deploy.errors import ConfigError
 from spider_deploy.robots import get_robot_spec
-from spider_deploy.robots.allegro import FINGERS
+from spider_deploy.robots.allegro import FINGERS, as_allegro
 from spider_deploy.robots.allegro.model import HAND_BASE_TO_BASE_LINK
 from spider_deploy.robots.allegro.model import MENAGERIE as _MENAGERIE_HAND
 from spider_deploy.robots.allegro.model import MENAGERIE_FINGER as _MENAGERIE_FINGER
@@ -99,7 +99,7 @@ def kinematic_fidelity(robot: str = "franka_allegro", *, n_configs: int = 1000, 
         short = [k for k, v in _MENAGERIE_FINGER.items() if v == finger][0]
         for j in range(4):
             ref_adr.append(ref.jnt_qposadr[ref.joint(f"{short}j{j}").id])
-            own_adr.append(own.jnt_qposadr[own.joint(rs.hand.joints[rs.hand.can_index(f, j)].name).id])
+            own_adr.append(own.jnt_qposadr[own.joint(as_allegro(rs.hand).joints[as_allegro(rs.hand).can_index(f, j)].name).id])
     palm_own = own.site(rs.palm_site).id
     offset = np.asarray(HAND_BASE_TO_BASE_LINK)
     worst = dict.fromkeys(rs.fingertip_sites, 0.0)

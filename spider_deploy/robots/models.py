@@ -524,7 +524,7 @@ def _flatten_frames(xml: str) -> str:
                     child.set("pos", " ".join(repr(float(x)) for x in fpos + R @ floats(child, "pos", [0, 0, 0])))
                     child.set("quat", " ".join(repr(float(x)) for x in geo.quat_multiply(fquat, floats(child, "quat", [1, 0, 0, 0]))))
                 if "childclass" in el.attrib and "class" not in child.attrib and "childclass" not in child.attrib:
-                    child.set("childclass", el.get("childclass"))
+                    child.set("childclass", el.attrib["childclass"])
                 parent.insert(i + k, child)
             parent.remove(el)
 

@@ -81,7 +81,7 @@ class ProgressTask:
 
     def advance(self, n: float = 1.0) -> None:
         self.completed += n
-        if self._bar is not None:
+        if self._bar is not None and self._task is not None:
             self._bar.advance(self._task, n)
 
     def update(self, *, completed: float | None = None, total: float | None = None,
@@ -92,7 +92,7 @@ class ProgressTask:
             self.total = total
         if description is not None:
             self.description = description
-        if self._bar is not None:
+        if self._bar is not None and self._task is not None:
             self._bar.update(self._task, completed=completed, total=total, description=description)
 
     @property

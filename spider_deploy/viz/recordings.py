@@ -105,9 +105,9 @@ def build_recording(path: Path, out: Path, *, kind: str | None = None, episode_p
         from spider_deploy.viz.rr_util import make_blueprint
 
         log = load_execlog(path)
-        ep = load_episode(episode_path) if episode_path is not None else None
-        if ep is not None and ep.content_hash != log.header.episode_hash:
-            raise FormatError(f"{episode_path}: episode hash {ep.content_hash[:12]} is not the one this log "
+        ep_or_none = load_episode(episode_path) if episode_path is not None else None
+        if ep_or_none is not None and ep_or_none.content_hash != log.header.episode_hash:
+            raise FormatError(f"{episode_path}: episode hash {ep_or_none.content_hash[:12]} is not the one this log "
                               f"executed ({log.header.episode_hash[:12]})")
         model = None
         if robot_model:
@@ -120,7 +120,7 @@ def build_recording(path: Path, out: Path, *, kind: str | None = None, episode_p
         rec = open_recording("execution", tgt, blueprint=make_blueprint(
             "execution", joint_names=names, focus=model_focus(model) if model is not None else None))
         try:
-            log_execlog(rec, log, model=model, episode=ep)
+            log_execlog(rec, log, model=model, episode=ep_or_none)
         finally:
             close_recording(rec)
         if not log.complete:

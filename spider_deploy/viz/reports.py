@@ -130,7 +130,7 @@ def tracking_table(stats: Sequence[JointTracking], *, title: str = "joint tracki
     tab = Table(title=title, title_justify="left")
     for c, j in (("joint", "left"), ("group", "left"), ("rms [mrad]", "right"),
                  ("max [mrad]", "right"), ("at t [s]", "right")):
-        tab.add_column(c, justify=j)
+        tab.add_column(c, justify="left" if j == "left" else "right")
     for s in stats:
         style = "red" if (warn_rad is not None and s.max > warn_rad) else None
         tab.add_row(s.name, joint_group(s.name), f"{s.rms * 1e3:.2f}", f"{s.max * 1e3:.2f}", f"{s.t_max:.3f}",
@@ -319,15 +319,15 @@ def execution_figure(
         ax.set_axis_off()
     ax = fig.add_subplot(bottom[0, 1])
     if compute_s is not None:
-        c = np.asarray(compute_s, dtype=np.float64) * 1e3
-        ax.plot(t, c, lw=0.6, color="tab:green", label="compute")
+        c_ms = np.asarray(compute_s, dtype=np.float64) * 1e3
+        ax.plot(t, c_ms, lw=0.6, color="tab:green", label="compute")
         if tick_dt:
             ax.axhline(tick_dt * 1e3, color="k", ls="--", lw=0.8, label=f"period {tick_dt * 1e3:g} ms")
         if overrun is not None and np.any(overrun):
             o = np.asarray(overrun, dtype=bool)
-            ax.plot(t[o], c[o], "rx", ms=4, label=f"overruns ({int(o.sum())})")
-        ax.set_title(f"tick compute: p50 {np.percentile(c, 50):.3f} ms, p99 {np.percentile(c, 99):.3f} ms, "
-                     f"max {c.max():.3f} ms", fontsize=9)
+            ax.plot(t[o], c_ms[o], "rx", ms=4, label=f"overruns ({int(o.sum())})")
+        ax.set_title(f"tick compute: p50 {np.percentile(c_ms, 50):.3f} ms, p99 {np.percentile(c_ms, 99):.3f} ms, "
+                     f"max {c_ms.max():.3f} ms", fontsize=9)
         ax.set_xlabel("time [s]")
         ax.set_ylabel("[ms]")
         ax.legend(fontsize=7)

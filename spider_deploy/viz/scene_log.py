@@ -222,12 +222,12 @@ class SceneLogger:
                     continue
                 stats.geoms["mesh"] += 1
                 rec.log(f"{body}/{entity_name(_name(m, mujoco.mjtObj.mjOBJ_GEOM, g, 'geom'))}",
-                        rr.Transform3D(translation=m.geom_pos[g], quaternion=wxyz_to_xyzw(m.geom_quat[g])),
+                        rr.Transform3D(translation=m.geom_pos[g], quaternion=rr.Quaternion(xyzw=wxyz_to_xyzw(m.geom_quat[g]))),
                         arch, static=True)
         for b in range(m.nbody):
             if not self.dynamic[b] and b in self._selected:
                 rec.log(self.body_paths[b], rr.Transform3D(translation=d.xpos[b],
-                                                            quaternion=wxyz_to_xyzw(d.xquat[b])), static=True)
+                                                            quaternion=rr.Quaternion(xyzw=wxyz_to_xyzw(d.xquat[b]))), static=True)
         return stats
 
     # --- trajectories ----------------------------------------------------------------
@@ -330,4 +330,4 @@ class SceneLogger:
         for b in np.flatnonzero(self.dynamic):
             if b in self._selected:
                 rec.log(self.body_paths[b], rr.Transform3D(translation=data.xpos[b],
-                                                            quaternion=wxyz_to_xyzw(data.xquat[b])))
+                                                            quaternion=rr.Quaternion(xyzw=wxyz_to_xyzw(data.xquat[b]))))

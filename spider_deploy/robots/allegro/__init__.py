@@ -17,7 +17,7 @@ import numpy as np
 from spider_deploy.errors import ConfigError
 from spider_deploy.robots.spec import HandSpec, JointSpec, _arrays
 
-__all__ = ["ALLEGRO_V4_RIGHT", "FINGERS", "FINGERTIP_SITES", "AllegroHandSpec"]
+__all__ = ["ALLEGRO_V4_RIGHT", "FINGERS", "FINGERTIP_SITES", "AllegroHandSpec", "as_allegro"]
 
 FINGERS: tuple[str, ...] = ("index", "middle", "ring", "thumb")  # CAN finger order 0..3
 FINGERTIP_SITES: tuple[str, ...] = tuple(f"{f}_tip" for f in FINGERS)
@@ -80,6 +80,17 @@ class AllegroHandSpec(HandSpec):
         a = _arrays(self.joints)
         a["pwm_caps"] = np.array(self.pwm_caps, dtype=float)
         return a
+
+
+def as_allegro(hand: HandSpec, where: str = "hand") -> AllegroHandSpec:
+    """``hand`` as an :class:`AllegroHandSpec`, for code that needs its CAN and servo facts.
+
+    Raises :class:`ConfigError` naming ``where`` and the hand when it is another kind.
+    """
+    if not isinstance(hand, AllegroHandSpec):
+        raise ConfigError(f"{where}: {hand.name!r} is a {type(hand).__name__}, not an Allegro hand "
+                          "(this code needs its CAN order and PWM facts)")
+    return hand
 
 
 _ALLEGRO_Q = {

@@ -19,7 +19,7 @@ import numpy as np
 
 from spider_deploy.errors import ConfigError
 from spider_deploy.robots._mjcf import add_geom_box, read_asset, set_joint_limits, snap
-from spider_deploy.robots.allegro import FINGERS
+from spider_deploy.robots.allegro import FINGERS, as_allegro
 from spider_deploy.robots.spec import RobotSpec
 
 __all__ = ["ASSET", "HAND_BASE_TO_BASE_LINK", "MENAGERIE", "MENAGERIE_FINGER", "MENAGERIE_PREFIX",
@@ -48,20 +48,20 @@ def _combine(parts: list[tuple[float, np.ndarray, np.ndarray]]) -> tuple[float, 
 
     Each part: (mass, COM (3,), principal moments (3,) about its COM, axes = body axes).
     """
-    mass = sum(p[0] for p in parts)
-    com = sum(p[0] * np.asarray(p[1], float) for p in parts) / mass
+    mass = float(sum(p[0] for p in parts))
+    com = np.sum([p[0] * np.asarray(p[1], float) for p in parts], axis=0) / mass
     inertia = np.zeros((3, 3))
     for m, c, diag in parts:
         d = np.asarray(c, float) - com
         inertia += np.diag(diag) + m * (d @ d * np.eye(3) - np.outer(d, d))
-    return mass, com, [inertia[0, 0], inertia[1, 1], inertia[2, 2], inertia[0, 1], inertia[0, 2], inertia[1, 2]]
+    return mass, com, [float(inertia[i, j]) for i, j in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))]
 
 
 def build_own(spec: mujoco.MjSpec, rs: RobotSpec, parent: mujoco.MjsBody, pos: list[float],
               quat: list[float]) -> mujoco.MjsBody:
     """The own Allegro model under ``parent``; body ``palm`` = hand base frame at pos/quat."""
     data = read_asset(ASSET)
-    hand = rs.hand
+    hand = as_allegro(rs.hand, f"robot {rs.name}: hand")
     dyn = data["joint"]
     black, white = [0.2, 0.2, 0.2, 1.0], [0.9, 0.9, 0.9, 1.0]
     c_link, c_tip = data["contact"]["link"], data["contact"]["tip"]
@@ -124,7 +124,8 @@ def build_menagerie(rs: RobotSpec) -> tuple[mujoco.MjSpec, str]:
         if not m:
             raise ConfigError(f"Menagerie {MENAGERIE}: unexpected joint {joint.name!r}")
         f = FINGERS.index(MENAGERIE_FINGER[m.group(1)])
-        set_joint_limits(joint, rs.hand.joints[rs.hand.can_index(f, int(m.group(2)))], data["joint"], gravcomp=False)
+        own = as_allegro(rs.hand, f"robot {rs.name}: hand")
+        set_joint_limits(joint, own.joints[own.can_index(f, int(m.group(2)))], data["joint"], gravcomp=False)
     # Re-frame the palm body onto the hand base frame: move its contents by HAND_BASE_TO_BASE_LINK.
     palm = hand.body("palm")
     off = np.asarray(HAND_BASE_TO_BASE_LINK)

@@ -52,7 +52,7 @@ def build_own(spec: mujoco.MjSpec, arm_spec: ArmSpec) -> mujoco.MjsBody:
     white, grey = [0.95, 0.95, 0.95, 1.0], [0.35, 0.35, 0.37, 1.0]
     contact = {"condim": 3, "friction": col["friction"]}
     parent = spec.worldbody
-    body = None
+    body = parent  # then each link in turn: the last is the flange's
     for i in range(8):
         if i == 0:
             pos, quat = [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]
