@@ -17,6 +17,13 @@ before the fingers are checked. The pre-flight refuses a flange below
 :data:`spider_deploy.margins.DEPLOY_MARGINS` ``.flange_clearance_m``; the pipeline passes
 that number here.
 
+Arm links (``arm_link_clearance``): the lowest point of every arm link's collision geom
+(the first link, on the mount, excepted) is lifted to the table top plus that clearance by
+the arm's joints, the flange's pose held softly (damped least squares on the point's height
+traded against the flange's 6-D motion, weighted ``LINK_HOLD_WEIGHT``): the wrist housing
+comes up, the hand moves little. Episodes whose ``panda_link6``
+sat 1–6 cm inside the table passed the site checks and stopped on the twin's joint reflex.
+
 Used on every committed optimizer tick (:func:`retarget.optimizer.optimize`'s
 ``commit_filter``) and on the exported controls.
 """
@@ -44,10 +51,14 @@ class TableClearance:
         iterations: Gauss-Newton steps per violating row.
         arm_sites: {site name: lowest allowed height of the site above the table top [m]}
             for sites the arm's joints (the columns not in ``hand_joints``) lift.
+        arm_link_clearance: lowest allowed height [m] of the arm links' collision geoms
+            above the table top (None: links not checked); the first arm site (the flange)
+            is held while they are lifted.
     """
 
     def __init__(self, model: mujoco.MjModel, joint_names, tip_sites, table_height: float, hand_joints, *,
-                 clearance: float = 0.002, iterations: int = 8, arm_sites: dict[str, float] | None = None) -> None:
+                 clearance: float = 0.002, iterations: int = 8, arm_sites: dict[str, float] | None = None,
+                 arm_link_clearance: float | None = None) -> None:
         self.m = model
         self.d = mujoco.MjData(model)
         self.table = float(table_height)
@@ -98,6 +109,12 @@ class TableClearance:
                 raise ConfigError(f"TableClearance: arm site {name!r} given, but no arm joint moves it")
             self.arm_sites.append((int(sid), float(c)))
         self.arm_cols = arm_cols
+        self.link_geoms: list[int] = []
+        self.link_clearance = None if arm_link_clearance is None else float(arm_link_clearance)
+        if self.link_clearance is not None and arm_cols.size:
+            arm_bodies = {int(model.jnt_bodyid[jids[c]]) for c in arm_cols[1:]}  # the first link stays
+            self.link_geoms = [g for g in range(model.ngeom) if int(model.geom_bodyid[g]) in arm_bodies
+                               and (model.geom_contype[g] or model.geom_conaffinity[g])]
 
     def _lowest_point(self, g: int) -> tuple[float, np.ndarray]:
         """Height [m] and world position of geom ``g``'s lowest point (current kinematics)."""
@@ -151,6 +168,54 @@ class TableClearance:
                 touched = True
         return touched
 
+    #: weight of the flange's pose [1/m, 1/rad] against the link point's height [1/m] while
+    #: a link is lifted (large: the arm's self-motion alone, which asks for large joint
+    #: motions per centimetre and made the exported episodes jump).
+    LINK_HOLD_WEIGHT = 0.2
+
+    def link_gap(self, q: np.ndarray) -> float:
+        """Smallest (height − table − link clearance) over the arm links' geoms at targets
+        ``q`` (n,) [m] (inf when links are not checked)."""
+        if not self.link_geoms:
+            return float("inf")
+        self._set(q)
+        return min(self._lowest_point(g)[0] for g in self.link_geoms) - self.table - self.link_clearance
+
+    def _lift_links(self, q: np.ndarray) -> bool:
+        """Lift the lowest too-low arm link point by the arm's joints, the flange held
+        (current kinematics, ``q`` set)."""
+        touched = False
+        cols = self.dadr[self.arm_cols]
+        hold = self.arm_sites[0][0] if self.arm_sites else None
+        jp = np.zeros((3, self.m.nv))
+        for _ in range(2 * self.iterations):
+            worst = None
+            for g in self.link_geoms:
+                z, p = self._lowest_point(g)
+                gap = z - self.table - self.link_clearance
+                if gap < -1e-5 and (worst is None or gap < worst[0]):
+                    worst = (gap, g, p)
+            if worst is None:
+                break
+            gap, g, p = worst
+            mujoco.mj_jac(self.m, self.d, jp, None, p, int(self.m.geom_bodyid[g]))
+            jz = jp[2, cols]
+            # argmin |jz dq + gap·1.05|² + w² |J_flange dq|² + λ |dq|²: the lift traded against
+            # moving the flange (a 7-joint arm has one self-motion, too weak alone)
+            H = np.outer(jz, jz) + 1e-3 * np.eye(cols.size)
+            if hold is not None:
+                mujoco.mj_jacSite(self.m, self.d, self._jac, self._jacr, hold)
+                Jf = np.concatenate([self._jac[:, cols], self._jacr[:, cols]])
+                H += self.LINK_HOLD_WEIGHT ** 2 * (Jf.T @ Jf)
+            dq = np.linalg.solve(H, jz * (-gap * 1.05))
+            if float(np.abs(dq).max()) < 1e-7:
+                break
+            ac = self.arm_cols
+            q[ac] = np.clip(q[ac] + dq, self.lo[ac], self.hi[ac])
+            self._set(q)
+            touched = True
+        return touched
+
     def lowest(self, q: np.ndarray) -> float:
         """Smallest (height − table − clearance) over every finger geom at targets ``q``
         (n,) [m]; negative means a geom is too low."""
@@ -171,6 +236,8 @@ class TableClearance:
             q = out[r]
             self._set(q)
             touched = self._lift_arm(q) if self.arm_sites else False
+            if self.link_geoms:
+                touched = self._lift_links(q) or touched
             for geoms, cols in self.fingers:
                 for _ in range(self.iterations):
                     worst = None

@@ -79,6 +79,10 @@ class RobotKinematics:
             surface (the collision radius around the site).
         palm_face: (point (3,), outward normal (3,)) of the palm's front face (the side the
             fingers flex to) in the palm frame, or None.
+        link_points: ((spec joint name, point (3,) in that joint's frame, radius [m]), ...):
+            the ends of the arm links' collision capsules (and the corners' centre of boxes
+            and spheres' centres), kept above the table by the IK with their radius added to
+            the clearance (the link's surface, not only its joint origin).
 
     The configuration vector used everywhere here is in **spec joint order**; the class
     scatters it into Pinocchio's q. Not thread-safe (one ``pinocchio.Data``).
@@ -86,7 +90,8 @@ class RobotKinematics:
 
     def __init__(self, spec: RobotSpec, model: pin.Model, q_index: np.ndarray,
                  tip_radius: np.ndarray | float = 0.012,
-                 palm_face: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                 palm_face: tuple[np.ndarray, np.ndarray] | None = None,
+                 link_points: tuple = ()) -> None:
         self.spec = spec
         self.model = model
         self.data = model.createData()
@@ -121,6 +126,11 @@ class RobotKinematics:
         if missing:
             raise ConfigError(f"RobotKinematics: no Pinocchio joint at the q index of {missing}")
         self.joint_ids = [jid_of_q[int(qi)] for qi in q_index]
+        self.link_points = []
+        for jn, off, rad in link_points:
+            if jn not in self.names:
+                raise ConfigError(f"RobotKinematics: link point on unknown joint {jn!r}")
+            self.link_points.append((self.joint_ids[self.names.index(jn)], np.asarray(off, float), float(rad)))
         self._q = pin.neutral(model)
         # Joints of the model that are not robot joints stay at neutral.
 
@@ -159,7 +169,7 @@ class RobotKinematics:
             mujoco.mju_quat2Mat(Rs, mj.site_quat[sid])
             Rs = Rs.reshape(3, 3)
             face = (Rs.T @ (p_body - mj.site_pos[sid]), Rs.T @ R[:, 0])
-        return cls(spec, pm, qi, np.array(radius), palm_face=face)
+        return cls(spec, pm, qi, np.array(radius), palm_face=face, link_points=_arm_link_points(mj, pm, spec))
 
     def _frame(self, name: str) -> int:
         ops = [i for i, f in enumerate(self.model.frames) if f.name == name and f.type == pin.FrameType.OP_FRAME]
@@ -226,6 +236,48 @@ class RobotKinematics:
     def clip(self, q: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """``q`` clipped to the spec limits shrunk by ``margin`` [rad or m]."""
         return np.clip(q, self.lower + margin, self.upper - margin)
+
+
+def _arm_link_points(mj, pm: pin.Model, spec: RobotSpec) -> tuple:
+    """The arm links' collision geometry as points + radii in their joint's frame (see
+    :class:`RobotKinematics`): capsule ends (radius), sphere centres (radius), box centres
+    (radius: the half diagonal of the box, conservative). The first arm link (on the mount)
+    is left out. Points are in the MuJoCo body frame, mapped into the Pinocchio joint frame
+    through the body frame of the same name."""
+    import mujoco
+
+    if spec.arm is None:
+        return ()
+    out = []
+    GT = mujoco.mjtGeom
+    for jn in [j.name for j in spec.arm.joints][1:]:
+        j = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_JOINT, jn)
+        if j < 0:
+            continue
+        b = int(mj.jnt_bodyid[j])
+        bname = mujoco.mj_id2name(mj, mujoco.mjtObj.mjOBJ_BODY, b)
+        fids = [i for i, f in enumerate(pm.frames) if f.name == bname and f.type == pin.FrameType.BODY]
+        if not fids:
+            continue
+        M = pm.frames[fids[0]].placement  # body frame in its parent joint's frame
+        for g in range(mj.ngeom):
+            if int(mj.geom_bodyid[g]) != b or not (mj.geom_contype[g] or mj.geom_conaffinity[g]):
+                continue
+            R = np.empty(9)
+            mujoco.mju_quat2Mat(R, mj.geom_quat[g])
+            R = R.reshape(3, 3)
+            c, sz, t = np.array(mj.geom_pos[g]), mj.geom_size[g], int(mj.geom_type[g])
+            if t == GT.mjGEOM_CAPSULE:
+                pts, rad = [c + R[:, 2] * sz[1], c - R[:, 2] * sz[1]], float(sz[0])
+            elif t == GT.mjGEOM_SPHERE:
+                pts, rad = [c], float(sz[0])
+            elif t == GT.mjGEOM_BOX:
+                pts, rad = [c], float(np.linalg.norm(sz[:3]))
+            else:
+                continue
+            for p_ in pts:
+                out.append((jn, M.rotation @ p_ + M.translation, rad))
+    return tuple(out)
 
 
 def _skew(p: np.ndarray) -> np.ndarray:
@@ -350,6 +402,10 @@ class IKConfig:
             this cutoff [Hz], starting and ending at rest for ``limit_rest_s`` [s]), is the
             reference; 0 keeps the per-frame solution as solved (human motion and mocap
             jitter then ask the robot for several times its limits).
+        link_table_clearance: keep the arm links' collision capsules (their ends plus radius,
+            :attr:`RobotKinematics.link_points`) ``table_margin`` above the table, besides
+            the joint origins (episodes whose wrist housing, panda_link6, sat 1–6 cm inside
+            the table passed the joint-origin term).
         velocity_fraction: each frame's solution moves every joint at most this fraction
             of its velocity limit times the frame period from the previous frame's (the
             solver's box constraint; 0: unbounded). Where the human hand moves faster than
@@ -387,6 +443,7 @@ class IKConfig:
     limit_cutoff_hz: float = 5.0
     limit_rest_s: float = 0.1
     velocity_fraction: float = 0.0
+    link_table_clearance: bool = True
 
     def __post_init__(self) -> None:
         for k, v in self.__dict__.items():
@@ -508,12 +565,22 @@ class IKSolver:
             fr_ = model.frames[f]
             if fr_.parentJoint in hand_jids:
                 pts.append((int(fr_.parentJoint), 0.5 * np.array(fr_.placement.translation), True))
+        # the arm links' surface: their collision capsules' ends, the radius on top of the margin
+        extra = np.zeros(len(pts))
+        if config.link_table_clearance:
+            for jid, off, rad in kin.link_points:
+                pts.append((jid, off, False))
+            extra = np.concatenate([extra, [rad for _j, _o, rad in kin.link_points]])
         self._bp_joint = [p_[0] for p_ in pts]
         self._bp_offset = np.array([p_[1] for p_ in pts])
         self._bp_hand = np.array([p_[2] for p_ in pts])
         self._jo_mask = np.stack([support(j) for j in self._bp_joint])
         self.max_step = 0.3  # [rad] trust region of one iteration
         self.jo_table_margin = np.where(self._bp_hand, config.table_margin, 3.0 * config.table_margin)
+        if config.link_table_clearance and kin.link_points:
+            # link surface points: radius + table_margin (joint origins keep their 3 x margin)
+            k0 = len(pts) - len(kin.link_points)
+            self.jo_table_margin[k0:] = extra[k0:] + config.table_margin
         self.obj_joint_idx = np.nonzero(self._bp_hand)[0]
         max_rows = 6 + 4 * len(kin.tip_fids) + 1 + len(self._bp_joint) + len(self.obj_joint_idx)
         self._Jbuf = np.zeros((max_rows, n))

@@ -124,3 +124,37 @@ def test_a_low_flange_is_lifted_straight_up_by_the_arm(setup):
     assert np.degrees(np.arccos(np.clip((np.trace(R0.T @ R1) - 1) / 2, -1, 1))) < 1.0
     with pytest.raises(ConfigError, match="arm site"):
         TableClearance(model, NAMES, SPEC.fingertip_sites, 0.0, HAND, arm_sites={"nope": 0.05})
+
+
+def test_a_low_arm_link_is_lifted_and_the_hand_moves_little(setup):
+    """The arm links' lowest point (the first link excepted) is lifted to its clearance by
+    the arm's joints, the flange held softly: in a low reach (the start of a retargeted
+    mug lift, whose wrist housing sat 7.7 cm inside the table) every link ends above the
+    table, the flange moves about as much as the lift needs, the fingers stay."""
+    model, q, _ = setup
+    q = q.copy()
+    arm = [NAMES.index(n) for n in SPEC.arm.joint_names]
+    q[arm] = [-0.939, 1.128, 0.086, -1.468, 1.168, 1.205, 1.685]
+    probe = TableClearance(model, NAMES, (), 0.0, HAND, arm_sites={"flange": -1.0}, arm_link_clearance=0.0)
+    bodies = {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, int(model.geom_bodyid[g])) for g in probe.link_geoms}
+    assert "panda_link1" not in bodies and {"panda_link2", "panda_link6", "panda_link7"} <= bodies
+    probe._set(q)
+    lows = {g: probe._lowest_point(g)[0] for g in probe.link_geoms}
+    worst = min(lows, key=lows.get)
+    assert mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, int(model.geom_bodyid[worst])) == "panda_link6"
+    assert probe.link_gap(q) == pytest.approx(lows[worst], abs=1e-12) and lows[worst] < -0.05
+    tc = TableClearance(model, NAMES, (), 0.0, HAND, arm_sites={"flange": -1.0}, arm_link_clearance=0.005)
+    out, changed = tc.project(q[None])
+    assert changed == 1 and tc.link_gap(out[0]) > -1e-3
+    hand = [NAMES.index(n) for n in HAND]
+    np.testing.assert_array_equal(out[0, hand], q[hand])
+    assert np.abs(out[0, arm] - q[arm]).max() < 0.3  # no reconfiguration
+    sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "flange")
+    tc._set(q)
+    f0 = tc.d.site_xpos[sid].copy()
+    tc._set(out[0])
+    assert np.linalg.norm(tc.d.site_xpos[sid] - f0) < 1.5 * (0.005 - lows[worst])  # ~ the lift, not more
+    # without the option the links are not watched; a clear pose is left alone
+    assert TableClearance(model, NAMES, (), 0.0, HAND).link_gap(q) == float("inf")
+    again, n = tc.project(out)
+    assert n == 0 and np.array_equal(again, out)

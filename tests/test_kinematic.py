@@ -112,6 +112,17 @@ def test_ik_tracks_a_smooth_path_with_limits_and_table(kin):
     assert (res.tips[..., 2] - table).min() > kin.tip_radius.max() + 0.005
     # smooth arm: no jumps between consecutive frames (fingers may curl fast to clear the table)
     assert np.abs(np.diff(res.q[:, kin.arm_mask], axis=0)).max() < 0.1
+    # the arm links' surface points (capsule ends + radius) stay above the table too
+    import pinocchio as pin
+
+    assert kin.link_points and all(j != kin.joint_ids[0] for j, _o, _r in kin.link_points)
+    low = np.inf
+    for q in res.q:
+        pin.forwardKinematics(kin.model, kin.data, kin.pin_q(q))
+        for j, off, rad in kin.link_points:
+            M = kin.data.oMi[j]
+            low = min(low, float((M.rotation @ off + M.translation)[2]) - rad)
+    assert low > table - 2e-3, low - table
 
 
 def test_ik_step_bound_keeps_every_joint_within_its_speed(kin):
