@@ -3,7 +3,9 @@
 * :mod:`hardware.allegro.protocol`: encode/decode every v4 message.
 * :mod:`hardware.allegro.config`: :class:`AllegroDriverConfig`.
 * :mod:`hardware.allegro.driver`: :class:`AllegroDriver` (start-up, 333 Hz host loop,
-  monitoring, watchdog, shutdown, CAN log) and :func:`read_hand_info`.
+  monitoring, watchdog, shutdown, CAN log); it re-exports the two below.
+* :mod:`hardware.allegro.records`: its status codes, faults and records (:class:`HandState` ...).
+* :mod:`hardware.allegro.bus`: :func:`open_bus`, the CAN log's channel, :func:`read_hand_info`.
 * :mod:`hardware.allegro.gravity`: gravity compensation torques for a hand orientation.
 """
 

@@ -76,24 +76,35 @@ torque, report period 0, servo off, then the log and the bus are closed.
 
 from __future__ import annotations
 
-import enum
 import logging
 import math
 import struct
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import can
 import numpy as np
 
 from hardware.allegro import protocol as P
+from hardware.allegro.bus import COMMANDS, log_channel, open_bus, read_hand_info
 from hardware.allegro.config import AllegroDriverConfig
 from hardware.allegro.gravity import GravityModel
+from hardware.allegro.records import (
+    AllegroBusError,
+    AllegroFault,
+    AllegroTimeout,
+    BusOccupiedError,
+    DriverPhase,
+    DriverStats,
+    FaultReason,
+    HandInfo,
+    HandState,
+    SpinStatus,
+)
 from spider_deploy.clock import Clock
-from spider_deploy.errors import ConfigError, DeviceTimeout, DriverError, SafetyError
+from spider_deploy.errors import ConfigError, DriverError, SafetyError
 from spider_deploy.robots.allegro import ALLEGRO_V4_RIGHT, FINGERS, as_allegro
 from spider_deploy.robots.spec import HandSpec
 
@@ -109,6 +120,7 @@ __all__ = [
     "HandInfo",
     "HandState",
     "SpinStatus",
+    "log_channel",
     "open_bus",
     "read_hand_info",
 ]
@@ -120,190 +132,8 @@ _PACK_4H = struct.Struct("<4h").pack_into
 _EPS = 1e-9
 
 
-class SpinStatus(enum.IntEnum):
-    """What one :meth:`AllegroDriver.spin_once` did."""
-
-    IDLE = 0  # frames (if any) processed, no control cycle completed
-    CYCLE = 1  # at least one control cycle ran and its torque frames were sent
-    STARTING = 2  # start-up in progress
-    FAULT = 3  # the driver is in the fault state (see AllegroDriver.fault)
-    CLOSED = 4
-
-
-class DriverPhase(enum.Enum):
-    NEW = "new"
-    LISTENING = "listening"
-    IDENTIFYING = "identifying"
-    WAIT_POSITIONS = "wait_positions"
-    RUNNING = "running"
-    FAULT = "fault"
-    CLOSED = "closed"
-
-
-class FaultReason(enum.StrEnum):
-    POSITION_TIMEOUT = "position_timeout"
-    STARTUP_TIMEOUT = "startup_timeout"
-    ANOTHER_DRIVER = "another_driver"
-    BUS_ERROR = "bus_error"
-    JOINT_OVER_TEMPERATURE = "joint_over_temperature"
-    PALM_OVER_TEMPERATURE = "palm_over_temperature"
-    TEMPERATURE_LIMIT = "temperature_limit"
-    COMM_TIMEOUT = "comm_timeout"
-    INTERNAL_COMM_FAULT = "internal_comm_fault"
-    SERVO_OFF = "servo_off"
-    INCOMPATIBLE_HAND = "incompatible_hand"
-    THREAD_ERROR = "thread_error"
-
-
-class AllegroFault(DriverError):
-    """The driver faulted (or refused to start). ``reason``, ``t`` [s, driver clock]."""
-
-    def __init__(self, reason: FaultReason, message: str, t: float | None = None) -> None:
-        super().__init__(message)
-        self.reason = reason
-        self.t = t
-
-
-class AllegroTimeout(AllegroFault, DeviceTimeout):
-    """Position frames stopped, or a start-up reply did not come."""
-
-
-class BusOccupiedError(AllegroFault):
-    """Another host sends commands to this hand."""
-
-
-class AllegroBusError(AllegroFault):
-    """The CAN interface failed (python-can raised)."""
-
-
-@dataclass(frozen=True)
-class HandInfo:
-    """What the hand says about itself."""
-
-    can: str
-    device_id: int
-    hw_version: int
-    fw_version: int
-    generation: int
-    pwm_full_scale: int
-    side: str
-    serial: str
-    palm_temperature_c: int
-    status: P.Status
-    temperatures_c: tuple[int, ...] | None = None  # (16,) CAN order, when read
-    other_host: tuple[str, ...] = ()  # command frames from another host seen while listening
-
-    def lines(self, joint_names: tuple[str, ...] = ALLEGRO_V4_RIGHT.joint_names) -> list[str]:
-        """Human-readable summary."""
-        out = [
-            f"hand        Allegro v{self.generation} ({self.side}), device id {self.device_id} on {self.can}",
-            f"serial      {self.serial}",
-            f"hardware    0x{self.hw_version:04X}   firmware 0x{self.fw_version:04X}   "
-            f"PWM full scale {self.pwm_full_scale}",
-            f"palm        {self.palm_temperature_c} °C",
-            f"status      0x{self.status.raw:02X} [{', '.join(self.status.names()) or 'no bits set'}]"
-            f" (bit 2 read as {self.status.bit2})",
-        ]
-        if self.temperatures_c is not None:
-            for f, finger in enumerate(FINGERS):
-                temps = self.temperatures_c[4 * f: 4 * f + 4]
-                names = joint_names[4 * f: 4 * f + 4]
-                out.append(f"temp {finger:<6} " + "  ".join(f"{n} {t:3d} °C" for n, t in zip(names, temps, strict=True)))
-        if self.other_host:
-            out.append(f"WARNING     another host is commanding this hand: {', '.join(self.other_host)}")
-        return out
-
-
-@dataclass(frozen=True)
-class HandState:
-    """Snapshot of the driver's view of the hand. Arrays (16,) in CAN order."""
-
-    t: float  # driver clock time of the last complete position cycle [s] (nan before)
-    cycle: int
-    q: np.ndarray  # filtered positions [rad]
-    q_raw: np.ndarray  # last accepted positions [rad]
-    qd: np.ndarray  # filtered velocities [rad/s]
-    target: np.ndarray  # position targets after clamping [rad]
-    qd_target: np.ndarray  # velocity feed-forward [rad/s]
-    pwm: np.ndarray  # last PWM sent [counts]
-    tau_gravity: np.ndarray  # gravity feed-forward in the last cycle [N·m]
-    mode: str  # "control" or "release"
-    status: P.Status | None  # last status report
-    status_t: float  # when it arrived [s] (nan before)
-    temperatures_c: np.ndarray  # [°C] (nan until reported)
-    throttling: bool
-    phase: DriverPhase
-    fault: DriverError | None
-    joint_names: tuple[str, ...]
-
-
-@dataclass(frozen=True)
-class DriverStats:
-    """Counters and timing. Intervals and jitter [s]; bus load as a fraction of the bitrate."""
-
-    frames_rx: int
-    frames_tx: int
-    cycles: int
-    incomplete_cycles: int  # cycles closed without all 4 finger frames
-    dropped_frames: int  # position frames missing (gaps in a finger's sequence)
-    corrupt: int  # malformed + implausible
-    malformed: int
-    implausible: int
-    unknown_frames: int
-    unknown_ids: tuple[int, ...]
-    foreign_device_frames: int  # frames of other device ids (another hand on the bus)
-    error_frames: int
-    targets_clamped: int  # joint targets clamped to limits, summed over calls
-    throttle_events: int  # onsets of the throttling status bit
-    status_rx: int
-    temperature_rx: int
-    interval_p50: float  # cycle interval percentiles over the last jitter_window cycles
-    interval_p99: float
-    jitter_p50: float  # |interval - period|
-    jitter_p99: float
-    jitter_max: float
-    rate_hz: float  # cycles per second of the driver clock since running
-    bits: int  # bits on the wire seen by the driver (rx + tx), no stuffing
-    bus_load: float  # since running: nominal (no stuff bits)
-    bus_load_worst: float  # with worst-case stuffing
-    bits_per_period: float  # nominal bits per position period since running
-
-
-def log_channel(channel: Any) -> Any:
-    """The channel to write into a CAN log for frames of ``channel``.
-
-    BLF stores the channel as a 16-bit number taken from the name's trailing digits; a name
-    whose digits do not fit (a generated virtual-bus name such as ``t-15a83355``) would make
-    the writer raise mid-run, so such frames are logged without a channel instead.
-    """
-    if isinstance(channel, int):
-        return channel if 0 <= channel < 0xFFFF else None
-    n = can.util.channel2int(channel) if channel is not None else None
-    return channel if n is None or 0 <= n < 0xFFFF else None
-
-
-def open_bus(config: AllegroDriverConfig) -> can.BusABC:
-    """Open the python-can bus named by ``config`` (``bitrate`` for every interface but virtual).
-
-    Raises:
-        AllegroBusError: the interface could not be opened (names the interface and channel).
-    """
-    kwargs: dict[str, Any] = {"interface": config.interface, "channel": config.channel,
-                              "receive_own_messages": False}
-    if config.interface != "virtual":
-        kwargs["bitrate"] = config.bitrate
-    try:
-        return can.Bus(**kwargs)
-    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as err:
-        raise AllegroBusError(FaultReason.BUS_ERROR,
-                              f"cannot open CAN bus {config.can_arg}: {err}") from err
-
-
 def _alpha(cutoff_hz: float, dt: float) -> float:
     return 1.0 if cutoff_hz <= 0 else 1.0 - math.exp(-2.0 * math.pi * cutoff_hz * dt)
-
-
-_COMMANDS = (P.SetTorque, P.ServoOn, P.ServoOff, P.SetPeriod, P.Config)
 
 
 class AllegroDriver:
@@ -580,7 +410,7 @@ class AllegroDriver:
             self._info_msg = m  # type: ignore[assignment]
         elif cls is P.Serial:
             self._serial_msg = m  # type: ignore[assignment]
-        elif cls in _COMMANDS:
+        elif cls in COMMANDS:
             self._on_foreign_command(m, msg, now)
         return False
 
@@ -1066,93 +896,3 @@ class AllegroDriver:
                 status_rx=self._status_rx, temperature_rx=self._temp_rx, interval_p50=p50, interval_p99=p99,
                 jitter_p50=j50, jitter_p99=j99, jitter_max=jmax, rate_hz=rate, bits=self._bits, bus_load=load,
                 bus_load_worst=worst, bits_per_period=per_period)
-
-
-# --- read-only query ---------------------------------------------------------------------------
-
-def read_hand_info(config: AllegroDriverConfig, clock: Clock, *, bus: can.BusABC | None = None,
-                   advance: Callable[[], Any] | None = None) -> HandInfo:
-    """Ask the hand for info, serial, temperatures and status; change nothing (no servo, no periods).
-
-    Listens ``config.listen_s`` first; command frames from another host are reported in
-    :attr:`HandInfo.other_host` (the query itself only sends RTR requests).
-
-    Raises:
-        AllegroTimeout: a reply did not come after ``request_retries`` tries (names which).
-        AllegroBusError: the bus could not be opened or failed.
-        ConfigError: lockstep clock without ``advance``.
-    """
-    if not clock.realtime and advance is None:
-        raise ConfigError("read_hand_info in lockstep needs advance= (a callable stepping the twin)")
-    c = config
-    bus = open_bus(c) if bus is None else bus
-    logger = can.Logger(c.log_path) if c.log_path else None
-    chan = log_channel(c.channel)
-    epoch = time.time() - clock.now()
-    dev = c.device_id
-    wanted = [P.MsgId.INFO, P.MsgId.SERIAL, P.MsgId.STATUS] + [P.MsgId.TEMPERATURE_0 + f for f in range(4)]
-    got: dict[int, P.Message] = {}
-    other: list[str] = []
-
-    def pump(until: float) -> None:
-        while True:
-            msg = bus.recv(0.001 if clock.realtime else 0.0)
-            now = clock.now()
-            if msg is not None:
-                if logger is not None:
-                    msg.timestamp = epoch + now
-                    msg.channel = chan
-                    logger.on_message_received(msg)
-                m = P.decode(msg, c.status_bit2)
-                if getattr(m, "device_id", None) == dev:
-                    if isinstance(m, _COMMANDS):
-                        other.append(f"{type(m).__name__} (CAN id 0x{msg.arbitration_id:03X})")
-                    elif isinstance(m, P.Temperature):
-                        got[P.MsgId.TEMPERATURE_0 + m.finger] = m
-                    elif isinstance(m, (P.Info, P.Serial, P.Status)):
-                        got[{P.Info: P.MsgId.INFO, P.Serial: P.MsgId.SERIAL, P.Status: P.MsgId.STATUS}[type(m)]] = m
-                continue
-            if now >= until or all(w in got for w in wanted):
-                return
-            if not clock.realtime:
-                advance()  # type: ignore[misc]
-
-    try:
-        pump(clock.now() + c.listen_s)
-        got.clear()
-        for _ in range(c.request_retries):
-            for w in wanted:
-                if w not in got:
-                    out = P.encode(P.Request(w, dev))
-                    bus.send(out)
-                    if logger is not None:
-                        out.timestamp = epoch + clock.now()
-                        out.is_rx = False
-                        out.channel = chan
-                        logger.on_message_received(out)
-            pump(clock.now() + c.reply_timeout_s)
-            if all(w in got for w in wanted):
-                break
-        missing = [P.MsgId(w).name.lower() for w in wanted if w not in got]
-        if missing:
-            raise AllegroTimeout(FaultReason.STARTUP_TIMEOUT,
-                                 f"no {', '.join(missing)} reply from Allegro device {dev} on {c.can_arg} after "
-                                 f"{c.request_retries} request(s) of {c.reply_timeout_s * 1e3:.0f} ms each", clock.now())
-        info: P.Info = got[P.MsgId.INFO]  # type: ignore[assignment]
-        serial: P.Serial = got[P.MsgId.SERIAL]  # type: ignore[assignment]
-        status: P.Status = got[P.MsgId.STATUS]  # type: ignore[assignment]
-        temps: list[int] = []
-        for f in range(4):
-            temps.extend(got[P.MsgId.TEMPERATURE_0 + f].celsius)  # type: ignore[union-attr]
-        try:
-            scale = P.pwm_full_scale(info.hw_version)
-        except Exception:
-            scale = 0
-        return HandInfo(c.can_arg, dev, info.hw_version, info.fw_version, P.hw_major(info.hw_version), scale,
-                        info.side_name, serial.text, info.palm_temperature_c, status, tuple(temps), tuple(other))
-    except can.CanError as err:
-        raise AllegroBusError(FaultReason.BUS_ERROR, f"CAN bus {c.can_arg} failed: {err}") from err
-    finally:
-        if logger is not None:
-            logger.stop()
-        bus.shutdown()  # a bus passed in is owned too
