@@ -179,7 +179,8 @@ class TableClearance:
         if not self.link_geoms:
             return float("inf")
         self._set(q)
-        return min(self._lowest_point(g)[0] for g in self.link_geoms) - self.table - self.link_clearance
+        clear = self.link_clearance or 0.0  # link_geoms is non-empty only when it is set
+        return min(self._lowest_point(g)[0] for g in self.link_geoms) - self.table - clear
 
     def _lift_links(self, q: np.ndarray) -> bool:
         """Lift the lowest too-low arm link point by the arm's joints, the flange held
@@ -192,7 +193,7 @@ class TableClearance:
             worst = None
             for g in self.link_geoms:
                 z, p = self._lowest_point(g)
-                gap = z - self.table - self.link_clearance
+                gap = z - self.table - (self.link_clearance or 0.0)  # set whenever link_geoms is
                 if gap < -1e-5 and (worst is None or gap < worst[0]):
                     worst = (gap, g, p)
             if worst is None:
