@@ -198,7 +198,7 @@ def _grouped(check: str, names: Sequence[str], values: np.ndarray, limits: np.nd
             k = rows[int(np.argmin(values[rows, j]))]
         else:
             k = rows[int(np.argmax(np.abs(values[rows, j]) - np.abs(limits[rows, j])))]
-        out.append(Violation(check, names[j], float(values[k, j]), float(limits[k, j]), unit, float(times[k]),
+        out.append(Violation(check, names[int(j)], float(values[k, j]), float(limits[k, j]), unit, float(times[k]),
                              int(rows.size), float(times[rows[0]])))
     return out
 
@@ -245,7 +245,7 @@ def preflight(
     """
     cfg = config
     # what the report is of (an episode without a hash lets nothing move: it matches none)
-    of = {"episode_hash": getattr(episode, "content_hash", ""), "config": cfg}
+    of: dict[str, Any] = {"episode_hash": getattr(episode, "content_hash", ""), "config": cfg}
     V: list[Violation] = []
     checks: list[str] = []
     names = list(episode.joint_names)
@@ -316,8 +316,8 @@ def preflight(
         track = SplineTrack(float(times[0]), float(episode.dt), q[:, sl], qd[0, sl], qd[-1, sl],
                             smoothing_s=cfg.smoothing_s)
         tol = cfg.smoothing_tolerance_arm_rad if part == "arm" else cfg.smoothing_tolerance_hand_rad
-        for j in np.nonzero(track.deviation > tol)[0]:
-            V.append(Violation("smoothing", f"joint {jn[sl][j]}", float(track.deviation[j]), tol, "rad", None,
+        for jd in np.nonzero(track.deviation > tol)[0]:
+            V.append(Violation("smoothing", f"joint {jn[sl][jd]}", float(track.deviation[jd]), tol, "rad", None,
                                detail=f"the {cfg.smoothing_s * 1000:.0f} ms smoothing moves the target this much; "
                                "lower --smoothing or fix the episode"))
         k = int(math.floor(track.duration / (s * dt_tick))) + 1

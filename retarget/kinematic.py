@@ -161,13 +161,13 @@ class RobotKinematics:
         sid = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SITE, spec.palm_site)
         if gid >= 0 and mj.geom_type[gid] == mujoco.mjtGeom.mjGEOM_BOX and sid >= 0 and \
                 mj.geom_bodyid[gid] == mj.site_bodyid[sid]:
-            R = np.empty(9)
-            mujoco.mju_quat2Mat(R, mj.geom_quat[gid])
-            R = R.reshape(3, 3)
+            R9 = np.empty(9)
+            mujoco.mju_quat2Mat(R9, mj.geom_quat[gid])
+            R = R9.reshape(3, 3)
             p_body = mj.geom_pos[gid] + R[:, 0] * mj.geom_size[gid, 0]
-            Rs = np.empty(9)
-            mujoco.mju_quat2Mat(Rs, mj.site_quat[sid])
-            Rs = Rs.reshape(3, 3)
+            Rs9 = np.empty(9)
+            mujoco.mju_quat2Mat(Rs9, mj.site_quat[sid])
+            Rs = Rs9.reshape(3, 3)
             face = (Rs.T @ (p_body - mj.site_pos[sid]), Rs.T @ R[:, 0])
         return cls(spec, pm, qi, np.array(radius), palm_face=face, link_points=_arm_link_points(mj, pm, spec))
 
@@ -263,9 +263,9 @@ def _arm_link_points(mj, pm: pin.Model, spec: RobotSpec) -> tuple:
         for g in range(mj.ngeom):
             if int(mj.geom_bodyid[g]) != b or not (mj.geom_contype[g] or mj.geom_conaffinity[g]):
                 continue
-            R = np.empty(9)
-            mujoco.mju_quat2Mat(R, mj.geom_quat[g])
-            R = R.reshape(3, 3)
+            R9 = np.empty(9)
+            mujoco.mju_quat2Mat(R9, mj.geom_quat[g])
+            R = R9.reshape(3, 3)
             c, sz, t = np.array(mj.geom_pos[g]), mj.geom_size[g], int(mj.geom_type[g])
             if t == GT.mjGEOM_CAPSULE:
                 pts, rad = [c + R[:, 2] * sz[1], c - R[:, 2] * sz[1]], float(sz[0])
@@ -568,7 +568,7 @@ class IKSolver:
         # the arm links' surface: their collision capsules' ends, the radius on top of the margin
         extra = np.zeros(len(pts))
         if config.link_table_clearance:
-            for jid, off, rad in kin.link_points:
+            for jid, off, _rad in kin.link_points:
                 pts.append((jid, off, False))
             extra = np.concatenate([extra, [rad for _j, _o, rad in kin.link_points]])
         self._bp_joint = [p_[0] for p_ in pts]
@@ -617,8 +617,10 @@ class IKSolver:
         p_t = palm[:3]
         smooth = cfg.smooth_weight ** 2 if q_prev is not None else 0.0
         qp = q_prev if q_prev is not None else q0
-        use_obj = obj_pose is not None and self.object_proxy is not None and cfg.object_weight > 0
+        proxy = self.object_proxy
+        use_obj = obj_pose is not None and proxy is not None and cfg.object_weight > 0
         if use_obj:
+            assert obj_pose is not None and proxy is not None
             R_o = geo.quat_to_matrix(obj_pose[3:])
             p_o = obj_pose[:3]
         tip_fids = kin.tip_fids
@@ -656,9 +658,9 @@ class IKSolver:
             Jbuf[3:6] = w_palm_rot * (Jang * self._pt_mask[0])
             rbuf[3:6] = w_palm_rot * pin.log3(oM.rotation @ R_t.T)
             m = 6
-            for k in active_tips:
-                Jbuf[m:m + 3] = w_tips[k] * JP[1 + k]
-                rbuf[m:m + 3] = w_tips[k] * (P[1 + k] - tips[k])
+            for kt in active_tips:
+                Jbuf[m:m + 3] = w_tips[kt] * JP[1 + kt]
+                rbuf[m:m + 3] = w_tips[kt] * (P[1 + kt] - tips[kt])
                 m += 3
             # joint origins and link points: exact once per frame, then linear prediction
             if jo is None:
@@ -669,17 +671,17 @@ class IKSolver:
                 if use_obj:
                     ji = self.obj_joint_idx
                     jo0 = jo[ji].copy()
-                    d0, nrm = self.object_proxy.distance((jo0 - p_o) @ R_o)
+                    d0, nrm = proxy.distance((jo0 - p_o) @ R_o)  # type: ignore[union-attr]
                     nw = nrm @ R_o.T  # world-frame normals
             if use_obj:
                 d = d0 + np.einsum("ij,ij->i", nw, jo[ji] - jo0)  # linearised half-space distance
                 act = np.nonzero(d < cfg.object_margin)[0]
                 if act.size:
-                    i = ji[act]
+                    ia = ji[act]
                     nv_ = nw[act]
                     k_ = act.size
                     # nᵀ (Jlin − [p]× Jang) = nᵀ Jlin − (n × p)ᵀ Jang
-                    Jbuf[m:m + k_] = cfg.object_weight * (nv_ @ Jlin - _cross(nv_, jo[i]) @ Jang) * self._jo_mask[i]
+                    Jbuf[m:m + k_] = cfg.object_weight * (nv_ @ Jlin - _cross(nv_, jo[ia]) @ Jang) * self._jo_mask[ia]
                     rbuf[m:m + k_] = cfg.object_weight * (d[act] - cfg.object_margin)
                     m += k_
             J = Jbuf[:m]
@@ -747,7 +749,7 @@ class IKSolver:
                 qs = q0.copy()
                 qs[base] = az + d
                 starts.append(self.kin.clip(qs, cfg.hard_margin))
-        best = None
+        best: tuple[float, np.ndarray] | None = None
         total = 0
         for qs in starts:
             q1, i1 = self.solve_frame(qs, palm, tips, w_palm_pos, w_palm_rot, w_tips, -np.inf, None, None,
@@ -758,6 +760,7 @@ class IKSolver:
             cost = self.frame_cost(q2, palm, tips, w_palm_pos, w_palm_rot, w_tips)
             if best is None or cost < best[0] - 1e-12:
                 best = (cost, q2)
+        assert best is not None
         return best[1], total
 
     def frame_cost(self, q: np.ndarray, palm: np.ndarray, tips: np.ndarray, w_palm_pos: float,
@@ -1172,7 +1175,7 @@ def build_reference(demo, kin: RobotKinematics, *, dt: float, contacts=None, sdf
     tips_h = geo.interpolate_linear(t_demo, demo.fingertips, times)
     obj = geo.interpolate_poses(t_demo, demo.object_pose, times)
     L = human_palm_length(demo)
-    L = geo.interpolate_linear(t_demo, L, times) if np.ndim(L) else L
+    L = geo.interpolate_linear(t_demo, np.asarray(L), times) if np.ndim(L) else L
     hf = human_hand_frames(wrist, L)
     knuck = None
     if demo.right_keypoints is not None:

@@ -30,6 +30,7 @@ import pathlib
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -78,6 +79,7 @@ from spider_deploy import __version__
 from spider_deploy import geometry as geo
 from spider_deploy.config import replace as cfg_replace
 from spider_deploy.errors import ConfigError, FormatError
+from spider_deploy.formats.demo import Demo
 from spider_deploy.formats.placement import Placement, load_placement
 from spider_deploy.margins import DEPLOY_MARGINS
 from spider_deploy.mesh import MeshSDF, convex_decomposition
@@ -267,8 +269,8 @@ class PipelineConfig:
 class Prepared:
     """Everything before the physics optimization (also the IK-only baseline)."""
 
-    demo: object  # Demo in the demo frame (possibly truncated)
-    demo_robot: object  # the same demo in the robot base frame
+    demo: Demo  # in the demo frame (possibly truncated)
+    demo_robot: Demo  # the same demo in the robot base frame
     placement: Placement
     contacts: HumanContacts
     robot_contacts: RobotContacts
@@ -526,7 +528,7 @@ def robot_touches_object(rep: Replay) -> np.ndarray:
     """(N,) bool: some robot link touches the object at that row of ``rep`` (a fingertip
     contact, or any link's contact force on the object)."""
     force = np.abs(rep.contact_wrench[:, :, :3]).max(axis=(1, 2)) if rep.contact_wrench.shape[1] else 0.0
-    return np.asarray(rep.tip_contact, dtype=bool).any(axis=1) | (force > 1e-6)
+    return np.asarray(np.asarray(rep.tip_contact, dtype=bool).any(axis=1) | (force > 1e-6))
 
 
 def _evaluate(rep: Replay, prep: Prepared) -> TrackingMetrics:
@@ -606,10 +608,10 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     t_opt = 0.0
     refinement = {"attempted": False}
     final_rep, final_metrics = ik_rep, ik_metrics
-    variations = {"names": [], "values": []}
+    variations: dict[str, Any] = {"names": [], "values": []}
     if plan is not None:
         plan = np.asarray(plan, dtype=float)
-        want = (problem.n_rows - 1, len(problem.actuator_names))
+        want = (problem.n_rows - 1, len(problem.actuator_names or ()))
         if plan.shape != want or not np.all(np.isfinite(plan)):
             raise ConfigError(f"retarget: plan must be finite {want} (rows - 1, actuators), got {plan.shape}")
         _stage(progress, "feasibility")
@@ -630,8 +632,8 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     plan_out = final_rep.ctrl.copy() if (config.optimize or plan is not None) else None
     t0 = time.perf_counter()
     _stage(progress, "export")
-    export = {"smoothed": False}
-    command = final_rep.ctrl
+    export: dict[str, Any] = {"smoothed": False}
+    cmd_q = final_rep.ctrl  # what the robot is sent (the ``command`` argument is the command line)
     if (config.optimize or plan is not None) and config.export_limit_fraction > 0:
         base = _robot_command(final_rep.ctrl, prep)
         # the flange lifted with 5 mm to spare before the smoothing (which rounds the lift's
@@ -669,7 +671,7 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
                   "cutoff_hz": fc, "tries": tries, "deployable": dep.to_dict(),
                   "smoothing": srep.to_dict(prep.kin.names), "clearance_rows_lifted": int(n_clear),
                   "arm_lead_s": {n: round(float(t), 4) for n, t in zip(*_arm_lead(prep), strict=True)}}
-        final_rep, final_metrics, command = rep_s, m_s, cmd
+        final_rep, final_metrics, cmd_q = rep_s, m_s, cmd
     tau = inverse_dynamics(prep.kin, *_smooth_derivatives(final_rep.q, problem.dt), final_rep.link_forces)
     feas = check_feasibility(final_rep, problem, inputs.torque_limits, _obj_err_sim_clock(final_rep, problem),
                              config.feasibility, tau_rnea=tau)
@@ -693,7 +695,7 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     ident = robot_identity(config.robot, mount=config.mount)
     from spider_deploy.formats import ModelIdentity
 
-    q_t = np.concatenate([command, command[-1:]])
+    q_t = np.concatenate([cmd_q, cmd_q[-1:]])
     qd_t = np.gradient(q_t, problem.dt, axis=0) if len(q_t) > 1 else np.zeros_like(q_t)
     dr = prep.demo_robot
     episode = Episode(
@@ -702,7 +704,8 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
         tip_contact=final_rep.tip_contact, contact_links=final_rep.contact_links,
         contact_wrench=final_rep.contact_wrench, robot_name=config.robot,
         model=ModelIdentity(ident["name"], ident["sha256"]), placement=prep.placement.pose,
-        table_height=float(dr.table_height), provenance=provenance, variations=variations,
+        # mappings: Episode stores them as canonical JSON text (its docstring)
+        table_height=float(dr.table_height), provenance=provenance, variations=variations,  # type: ignore[arg-type]
         seeds=np.array(sorted({opt_cfg.seed, opt_cfg.variations.seed}), dtype=np.int64),
         metrics=_json_safe(report), object_mesh_vertices=dr.object_vertices, object_mesh_faces=dr.object_faces,
         q_expected=final_rep.q,
@@ -812,7 +815,9 @@ def _limit_controls(ctrl: np.ndarray, dt: float, inputs: PhysicsInputs, clearanc
 
     before, after = clearances
     ctrl, n1 = before.project(ctrl)
-    x, rep = smooth_within_limits(ctrl, dt, **inputs.control_limits, fraction=fraction, cutoff_hz=cutoff_hz,
+    lim = inputs.control_limits
+    x, rep = smooth_within_limits(ctrl, dt, lower=lim["lower"], upper=lim["upper"], vel=lim["vel"], acc=lim["acc"],
+                                  jerk=lim["jerk"], fraction=fraction, cutoff_hz=cutoff_hz,
                                   rest_s=config.export_rest_s, max_rounds=max(25, ctrl.shape[0] // 3 + 10))
     x, n2 = after.project(x)
     return x, rep, n1 + n2

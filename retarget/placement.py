@@ -166,6 +166,7 @@ def auto_placement(demo, kin, palm_targets_demo: np.ndarray, config: PlacementCo
             vt = IKTargets(palm=vpalm, tips=np.repeat(vpalm[:, None, :3], len(kin.tip_fids), axis=1),
                            contact=np.zeros((len(vel_path), len(kin.tip_fids))), table_height=pl.table_height)
             vq = solver.solve(vt).q[:, arm]
+            assert vel_dt is not None
             vel_ratio = float(np.max(np.abs(np.diff(vq, axis=0)) / (vel_dt[:, None] * vlim)))
         s = (c.w_pos * pe + c.w_rot * re + c.w_margin * max(0.0, c.margin_target - margin)
              + c.w_vel * max(0.0, vel_ratio - c.velocity_target)
@@ -178,7 +179,7 @@ def auto_placement(demo, kin, palm_targets_demo: np.ndarray, config: PlacementCo
     rs = np.linspace(*c.distance, c.n_distance)
     ps = np.linspace(*c.bearing, c.n_bearing)
     ys = np.arange(c.n_yaw) * (2 * math.pi / c.n_yaw)
-    best = None
+    best: tuple[float, tuple[float, float, float], dict] | None = None
     evaluated = 0
     for r in rs:
         for p in ps:
@@ -189,7 +190,9 @@ def auto_placement(demo, kin, palm_targets_demo: np.ndarray, config: PlacementCo
                 if best is None or s < best[0] - 1e-12:
                     best = (s, (float(r), float(p), float(y)), info)
     # the grid winner, rescored on the finer path, starts the local refinement
-    s, info = score(_candidate_placement(demo, *best[1], c), None, best[1][0], best[1][1])
+    assert best is not None
+    r0, p0, y0 = best[1]
+    s, info = score(_candidate_placement(demo, r0, p0, y0, c), None, r0, p0)
     best = (s, best[1], info)
     steps = np.array([
         (rs[1] - rs[0]) / 2 if len(rs) > 1 else 0.05,
@@ -207,11 +210,11 @@ def auto_placement(demo, kin, palm_targets_demo: np.ndarray, config: PlacementCo
                     cand[d] += sgn * steps[d]
                     cand[0] = float(np.clip(cand[0], *c.distance))
                     cand[1] = float(np.clip(cand[1], *c.bearing))
-                    pl = _candidate_placement(demo, *map(float, cand), c)
+                    pl = _candidate_placement(demo, float(cand[0]), float(cand[1]), float(cand[2]), c)
                     s, info = score(pl, None, float(cand[0]), float(cand[1]))
                     evaluated += 1
                     if s < best[0] - 1e-9:
-                        best = (s, tuple(map(float, cand)), info)
+                        best = (s, (float(cand[0]), float(cand[1]), float(cand[2])), info)
                         improved = True
         steps = steps / 2
     s, (r, p, y), info = best
