@@ -52,7 +52,7 @@ import concurrent.futures as cf
 import math
 import multiprocessing
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -62,8 +62,8 @@ from spider_deploy.errors import ConfigError, FormatError
 from spider_deploy.formats.execlog import PLAY_EVENT, ExecLog
 from spider_deploy.formats.twin_dynamics import TwinDynamics
 
-__all__ = ["PARAMETERS", "IdentifyConfig", "Identification", "Parameter", "Prediction", "dynamics_for",
-           "identify", "prediction_error", "replay"]
+__all__ = ["LATENCY_GRID_S", "PARAMETERS", "IdentifyConfig", "Identification", "Parameter", "Prediction",
+           "conditioning", "dynamics_for", "identify", "latency_search", "prediction_error", "replay"]
 
 
 @dataclass(frozen=True)
@@ -224,9 +224,11 @@ class IdentifyConfig:
     hand_weight_rad: float = 0.01
     arm_weight_rad: float = 1e-4
     stride: int = 3
-    max_iter: int = 12
+    max_iter: int = 12  # Levenberg–Marquardt iterations of the final fit
     workers: int = 0  # processes for the Jacobian's replays (0: one per CPU)
     identifiable_rel: float = 0.1  # a 95 % interval wider than this fraction of the value: not identifiable
+    fd_step: float = 0.05  # finite-difference step of each parameter, as a fraction of its scale
+    profile_iter: int = 4  # iterations of the fit at each latency the latency search visits
 
     def __post_init__(self) -> None:
         bad = sorted(set(self.parameters) - set(PARAMETERS)) + sorted(set(self.start) - set(PARAMETERS))
@@ -234,12 +236,14 @@ class IdentifyConfig:
             raise ConfigError(f"IdentifyConfig: unknown parameter(s) {bad}; valid: {sorted(PARAMETERS)}")
         if not self.parameters:
             raise ConfigError("IdentifyConfig.parameters: choose at least one")
-        for k in ("hand_weight_rad", "arm_weight_rad", "identifiable_rel"):
+        for k in ("hand_weight_rad", "arm_weight_rad", "identifiable_rel", "fd_step"):
             v = getattr(self, k)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"IdentifyConfig.{k} {v} must be finite and > 0")
-        if self.stride < 1 or self.max_iter < 1 or self.workers < 0:
-            raise ConfigError("IdentifyConfig: stride and max_iter must be >= 1, workers >= 0")
+        if self.stride < 1 or self.max_iter < 1 or self.profile_iter < 1 or self.workers < 0:
+            raise ConfigError("IdentifyConfig: stride, max_iter and profile_iter must be >= 1, workers >= 0")
+        if not self.fd_step <= 0.5:
+            raise ConfigError(f"IdentifyConfig.fd_step {self.fd_step} must be <= 0.5 (a fraction of the scale)")
 
 
 @dataclass(frozen=True)
@@ -259,6 +263,8 @@ class Identification:
     error_after: list[dict[str, float]]
     iterations: int
     replays: int
+    latency_profile: dict[float, float] = field(default_factory=dict)  # latency [s] -> hand objective
+    conditioning: dict[str, dict[str, Any]] = field(default_factory=dict)  # per subsystem, see identify()
 
     def record(self, log_names: Sequence[str]) -> dict[str, Any]:
         """The twin-dynamics file's ``fit`` record."""
@@ -271,6 +277,9 @@ class Identification:
                            for k in self.values},
             "prediction_error_before": self.error_before, "prediction_error_after": self.error_after,
             "iterations": self.iterations, "replays": self.replays,
+            **({"latency_profile": [[k, v] for k, v in sorted(self.latency_profile.items())]}
+               if self.latency_profile else {}),
+            **({"conditioning": self.conditioning} if self.conditioning else {}),
         }
 
 
@@ -290,9 +299,78 @@ def _one(args: tuple[list[ExecLog], dict[str, float], TwinDynamics | None, Ident
         return np.array([])  # the twin could not follow: a huge residual (below)
 
 
-#: Latencies the fit tries [s]: the twin delivers frames at its 1 ms steps, so a latency is a
-#: whole number of steps and is searched on this grid (the other parameters by least squares).
+#: The fit stops when a step is shorter than this [parameter scales] (far inside any 95 % interval).
+#: Its regularizer (on the Jacobian's unit-scaled columns) grows ×√10 per rejected step from 1e-3
+#: up to 1e2, where the step is 1 % of Gauss–Newton's: near the minimum the encoder counts' rounding
+#: makes the objective flat in steps, and every rejection costs a replay (MuJoCo's default, ×1.26
+#: from 1e-6 to 1e8, spends up to 140).
+XTOL = 1e-4
+
+#: Latencies the fit considers [s]: the twin delivers frames at its 1 ms steps, so a latency is
+#: a whole number of steps; the residual is a step function of it (no derivative to follow).
 LATENCY_GRID_S = tuple(round(0.001 * i, 6) for i in range(11))
+
+
+def latency_search(profile_at: Callable[[int, int | None], float], coarse: Sequence[float],
+                   grid: Sequence[float] = LATENCY_GRID_S,
+                   bound: Callable[[float], float] | None = None) -> tuple[int, dict[int, float]]:
+    """Minimize a profile over the indices of ``grid`` by descent from the best of ``coarse``.
+
+    ``coarse``: one cheap objective per grid point (the residual at fixed continuous values;
+    it picks the starting index). ``profile_at(i, j)`` is the profile's value at index ``i``
+    (the objective minimized over the continuous parameters), ``j`` the visited index to warm
+    start from (None the first time). The search visits the neighbours of the best visited
+    index until both of its neighbours are visited and worse, then, when ``bound(value)`` is
+    given (the largest objective still inside the confidence bound of the best value), goes on outwards while a
+    visited index inside the bound has an unvisited neighbour, so that the interval's edges
+    are measured. Returns the best index and the visited profile ``{index: value}``. A profile
+    with several local minima may end in one that is not the lowest; the coarse start makes
+    that less likely."""
+    if len(coarse) != len(grid) or not grid:
+        raise ConfigError(f"latency_search: {len(coarse)} coarse values for {len(grid)} grid points")
+    prof: dict[int, float] = {}
+    i0 = int(np.argmin(np.asarray(coarse, dtype=float)))
+    prof[i0] = float(profile_at(i0, None))
+    while True:
+        best = min(prof, key=prof.__getitem__)
+        todo = [j for j in (best - 1, best + 1) if 0 <= j < len(grid) and j not in prof]
+        if not todo and bound is not None:
+            lim = float(bound(prof[best]))
+            todo = sorted({j for i, v in prof.items() if v <= lim for j in (i - 1, i + 1)
+                           if 0 <= j < len(grid) and j not in prof}, key=lambda j: abs(j - best))[:1]
+        if not todo:
+            return best, prof
+        j = todo[0]
+        near = min((i for i in prof), key=lambda i: (abs(i - j), prof[i]))
+        prof[j] = float(profile_at(j, near))
+
+
+def conditioning(J: np.ndarray, names: Sequence[str], groups: Mapping[str, Sequence[int]]) -> dict[str, dict[str, Any]]:
+    """How well each subsystem's columns of ``J`` (residual rows × ``names``) are separated.
+
+    Per group (column indices): the columns normalized to unit length, their singular values,
+    the condition number (largest / smallest) and the weakest direction (the right singular
+    vector of the smallest singular value: a unit vector over the group's parameters, in
+    units of each parameter's scale; the combination of parameter changes the residual
+    hardly sees). A condition number near 1 means independent effects; above ~100 the weakest
+    combination is poorly fixed by the data (its entries name the parameters that trade)."""
+    out: dict[str, dict[str, Any]] = {}
+    for g, idx in groups.items():
+        idx = list(idx)
+        if not idx:
+            continue
+        A = J[:, idx]
+        norms = np.linalg.norm(A, axis=0)
+        if np.any(norms <= 0):
+            dead = [names[idx[k]] for k in np.flatnonzero(norms <= 0)]
+            out[g] = {"condition": math.inf, "singular_values": [], "weakest": {n: 1.0 for n in dead},
+                      "unexcited": dead}
+            continue
+        _, sv, vt = np.linalg.svd(A / norms, full_matrices=False)
+        v = vt[-1] * np.sign(vt[-1][np.argmax(np.abs(vt[-1]))])
+        out[g] = {"condition": float(sv[0] / max(sv[-1], 1e-300)), "singular_values": [float(x) for x in sv],
+                  "weakest": {names[i]: float(c) for i, c in zip(idx, v, strict=True)}}
+    return out
 
 
 def identify(logs: Sequence[ExecLog], config: IdentifyConfig | None = None, *,
@@ -300,14 +378,28 @@ def identify(logs: Sequence[ExecLog], config: IdentifyConfig | None = None, *,
     """Fit the parameters to ``logs`` (see the module docstring). ``progress(text)`` gets a
     line per iteration.
 
-    Continuous parameters: Levenberg–Marquardt (:func:`mujoco.minimize.least_squares`) with a
-    finite-difference Jacobian and one shortcut: the hand's parameters act on the hand's
-    measurements and the arm's on the arm's (their cross blocks are taken as zero), so one
-    replay perturbs a hand and an arm parameter at once and gives both columns.
-    ``hand_latency_s`` is a whole number of twin steps: it is chosen on
-    :data:`LATENCY_GRID_S` (one replay per candidate at the current continuous values) before
-    the continuous fit and after it, the continuous fit repeated when it changes; its interval is where the objective stays
-    within the 95 % profile-likelihood bound (χ²₁ = 3.84 σ²) of the best, ± half a step.
+    Continuous parameters: Levenberg–Marquardt (:func:`mujoco.minimize.least_squares`) in
+    units of each parameter's scale (its nominal value, or a tenth of its upper bound where the
+    nominal is 0), with a forward-difference Jacobian of step ``fd_step`` scales. The step is
+    large on purpose: the hand reports its positions in encoder counts (8.9e-5 rad), and a
+    0.1 % change of a hand parameter moves most samples by less than a count, so a small step
+    measures the rounding rather than the slope. One shortcut: the hand's parameters act on
+    the hand's measurements and the arm's on the arm's (their cross blocks are taken as
+    zero), so one replay perturbs a hand and an arm parameter at once and gives both columns.
+
+    ``hand_latency_s`` is a whole number of twin steps and makes the residual a step
+    function: it is found by a profile search (:func:`latency_search` on
+    :data:`LATENCY_GRID_S`): a coarse pass at the start values (one replay per latency) picks
+    where to begin, then every latency visited gets its own fit of the continuous parameters
+    (``profile_iter`` iterations, warm-started from the nearest visited latency), and the
+    search walks to the neighbour whose profile is lower until both neighbours are worse.
+    The final fit (``max_iter`` iterations) runs at that latency. Its interval is where the
+    profile (the hand's part of the objective) stays within the 95 % profile-likelihood bound
+    (χ²₁ = 3.84 σ²) of the best, ± half a step.
+
+    At the solution the Jacobian's conditioning per subsystem (:func:`conditioning`) says
+    which combinations of parameters the logs cannot tell apart; it is in the result and in
+    the reasons of parameters found not identifiable.
     """
     from mujoco import minimize
 
@@ -317,7 +409,8 @@ def identify(logs: Sequence[ExecLog], config: IdentifyConfig | None = None, *,
     names = list(cfg.parameters)
     start = {k: float(cfg.start.get(k, PARAMETERS[k].nominal)) for k in names}
     cont = [k for k in names if k != "hand_latency_s"]
-    latency = start.get("hand_latency_s")
+    fit_latency = "hand_latency_s" in start
+    lat_now = [start.get("hand_latency_s")]
     lo = np.array([PARAMETERS[k].lower for k in cont])
     hi = np.array([PARAMETERS[k].upper for k in cont])
     scale = np.array([max(abs(PARAMETERS[k].nominal), 0.1 * PARAMETERS[k].upper) for k in cont])
@@ -335,27 +428,33 @@ def identify(logs: Sequence[ExecLog], config: IdentifyConfig | None = None, *,
         m = len(range(int(np.searchsorted(lg.t[k0:], lg.t[k0] + WARMUP_S - 1e-9)), lg.n_ticks - k0, cfg.stride))
         rows += [True] * (m * len(lg.header.hand_joint_names)) + [False] * (m * len(lg.header.arm_joint_names))
     hand_rows = np.array(rows)
+    cache: dict[tuple[bytes, float | None], np.ndarray] = {}
 
     def values_of(xs: np.ndarray, lat: float | None) -> dict[str, float]:
-        v = dict(zip(cont, xs * scale, strict=True))
+        v = dict(zip(cont, np.ravel(xs) * scale, strict=True))
         if lat is not None:
             v["hand_latency_s"] = lat
         return {k: float(val) for k, val in v.items()}
 
-    def run(value_sets: list[dict[str, float]]) -> np.ndarray:
-        jobs = [(list(logs), v, base, cfg) for v in value_sets]
+    def run(points: list[tuple[np.ndarray, float | None]]) -> np.ndarray:
+        """Residual columns (rows, len(points)) at (scaled x, latency) points; replays cached."""
+        keys = [(np.ascontiguousarray(np.ravel(xs), dtype=float).tobytes(), lat) for xs, lat in points]
+        new = list(dict.fromkeys(k for k in keys if k not in cache))
+        jobs = [(list(logs), values_of(np.frombuffer(k[0]), k[1]), base, cfg) for k in new]
         outs = list(pool.map(_one, jobs)) if pool is not None and len(jobs) > 1 else [_one(a) for a in jobs]
         count[0] += len(jobs)
         n = hand_rows.size
-        return np.stack([o if o.size == n else np.full(n, 1e3) for o in outs], axis=1)
+        for k, o in zip(new, outs, strict=True):
+            cache[k] = o if o.size == n else np.full(n, 1e3)
+        return np.stack([cache[k] for k in keys], axis=1)
 
     def evaluate(X: np.ndarray) -> np.ndarray:
         X = X.reshape(len(cont), -1)
-        return run([values_of(X[:, j], latency) for j in range(X.shape[1])])
+        return run([(X[:, j], lat_now[0]) for j in range(X.shape[1])])
 
     def jacobian(xv: np.ndarray, r: np.ndarray) -> np.ndarray:
         xv, r = xv.reshape(-1), r.reshape(-1)
-        step = 1e-3 * np.maximum(1.0, np.abs(xv))
+        step = np.full(len(cont), cfg.fd_step)
         step = np.where(xv + step > hi_s, -step, step)
         pairs = [(hand_i[k] if k < len(hand_i) else None, arm_i[k] if k < len(arm_i) else None)
                  for k in range(max(len(hand_i), len(arm_i)))]
@@ -376,51 +475,66 @@ def identify(logs: Sequence[ExecLog], config: IdentifyConfig | None = None, *,
     iterations = [0]
 
     def log_iter(trace: list) -> None:
-        iterations[0] += 1
-        if progress is not None:
+        if progress is not None and (len(trace) > 1 or iterations[0] == 0):  # a fit starts where the last ended
             it = trace[-1]
-            v = values_of(np.ravel(it.candidate), latency)
-            progress(f"iteration {iterations[0]}: objective {float(np.ravel(it.objective)[0]):.6g}, "
+            v = values_of(np.ravel(it.candidate), lat_now[0])
+            progress(f"iteration {iterations[0] + len(trace) - 1}: objective {float(np.ravel(it.objective)[0]):.6g}, "
                      + ", ".join(f"{k} {val:.5g}" for k, val in v.items()))
 
-    def fit_continuous(x_start: np.ndarray) -> np.ndarray:
+    def fit_continuous(x_start: np.ndarray, max_iter: int) -> np.ndarray:
         if not cont:
             return x_start
-        xs, _ = minimize.least_squares(x_start, evaluate, bounds=[lo_s, hi_s], jacobian=jacobian, verbose=0,
-                                       max_iter=cfg.max_iter, iter_callback=log_iter, x_scale="jac")
-        return xs
+        xs, trace = minimize.least_squares(x_start, evaluate, bounds=[lo_s, hi_s], jacobian=jacobian, verbose=0,
+                                           max_iter=max_iter, iter_callback=log_iter, x_scale="jac", xtol=XTOL,
+                                           mu_min=1e-3, mu_max=1e2, mu_factor=10.0 ** 0.5)
+        iterations[0] += len(trace) - 1  # the trace ends with a log of the end point
+        return np.ravel(xs)
 
+    def hand_objective(xs: np.ndarray, lat: float | None) -> float:
+        rr = run([(xs, lat)])[:, 0]
+        return float(np.sum(rr[hand_rows] ** 2))
+
+    def s2_hand(obj: float) -> float:
+        return obj / max(1, int(hand_rows.sum()) - len(hand_i) - 1)
+
+    grid = LATENCY_GRID_S
     profile: dict[float, float] = {}
-
-    def grid(xs: np.ndarray) -> float:
-        nonlocal profile
-        R = run([values_of(xs, L) for L in LATENCY_GRID_S])
-        profile = {L: float(np.sum(R[hand_rows, j] ** 2)) for j, L in enumerate(LATENCY_GRID_S)}  # the hand's part
-        if progress is not None:
-            progress("latency profile: " + ", ".join(f"{L * 1e3:.0f} ms {o:.4g}" for L, o in profile.items()))
-        return min(profile, key=profile.__getitem__)
-
     try:
         before = [prediction_error(lg, replay(lg, dynamics_for(start, base))) for lg in logs]
-        if latency is not None:
-            latency = grid(x)  # the latency first: it shifts the whole hand response
-        x = fit_continuous(x)
-        for _ in range(2 if latency is not None else 0):
-            best = grid(x)
-            if best == latency:
-                break
-            latency = best
-            x = fit_continuous(x)
-        r = evaluate(x[:, None]).reshape(-1) if cont else run([values_of(x, latency)]).reshape(-1)
+        if fit_latency:
+            R = run([(x, L) for L in grid])  # coarse: the start values at every latency
+            coarse = [float(np.sum(R[hand_rows, j] ** 2)) for j in range(len(grid))]
+            if progress is not None:
+                progress("latency at the start values: " + ", ".join(f"{L * 1e3:.0f} ms {o:.4g}"
+                                                                     for L, o in zip(grid, coarse, strict=True)))
+            fitted: dict[int, np.ndarray] = {}
+
+            def profile_at(i: int, near: int | None) -> float:
+                lat_now[0] = grid[i]
+                xs = fit_continuous(x if near is None else fitted[near], cfg.profile_iter)
+                fitted[i] = xs
+                obj = hand_objective(xs, grid[i])
+                if progress is not None:
+                    progress(f"latency {grid[i] * 1e3:.0f} ms: hand objective {obj:.6g} after the fit")
+                return obj
+
+            best, prof_i = latency_search(profile_at, coarse, grid, bound=lambda o: o + 3.84 * s2_hand(o))
+            prof_obj = prof_i[best]
+            profile = {grid[i]: v for i, v in sorted(prof_i.items())}
+            lat_now[0] = grid[best]
+            x = fitted[best]
+        x = fit_continuous(x, cfg.max_iter)
+        r = run([(x, lat_now[0])])[:, 0]
         J = jacobian(x, r) if cont else np.zeros((r.size, 0))
     finally:
         if pool is not None:
             pool.shutdown()
+    latency = lat_now[0]
     values = values_of(x, latency)
-    n_free = len(cont) + (1 if latency is not None else 0)
+    n_free = len(cont) + (1 if fit_latency else 0)
     sigma2 = float(np.sum(r ** 2)) / max(1, r.size - n_free)
-    JtJ = J.T @ J
-    cov = np.linalg.pinv(JtJ) * sigma2 if cont else np.zeros((0, 0))
+    cond = conditioning(J, cont, {"hand": hand_i, "arm": arm_i}) if cont else {}
+    cov = np.linalg.pinv(J.T @ J) * sigma2 if cont else np.zeros((0, 0))
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0)) * scale if cont else np.zeros(0)
     dd = np.sqrt(np.maximum(np.diag(cov), 1e-300))
     corr = cov / np.outer(dd, dd) if cont else cov
@@ -436,14 +550,15 @@ def identify(logs: Sequence[ExecLog], config: IdentifyConfig | None = None, *,
         ident[k] = half <= cfg.identifiable_rel * ref
         if not ident[k]:
             partners = [cont[j] for j in range(len(cont)) if j != i and abs(corr[i, j]) > 0.9]
+            c = cond.get("hand" if k.startswith("hand_") else "arm", {})
+            weak = ", ".join(f"{n} {w:+.2f}" for n, w in c.get("weakest", {}).items() if abs(w) > 0.3)
             why[k] = (f"95 % interval ±{half:.3g} {PARAMETERS[k].unit} is wider than {cfg.identifiable_rel:.0%} of "
                       f"{ref:.4g}" + (f"; correlated with {', '.join(partners)} (|r| > 0.9)" if partners
-                                      else "; the logs barely excite it"))
-    if latency is not None:
-        best_obj = profile.get(latency, float(np.sum(r[hand_rows] ** 2)))
-        s2h = float(np.sum(r[hand_rows] ** 2)) / max(1, int(hand_rows.sum()) - len(hand_i) - 1)
-        inside = [L for L, o in profile.items() if o - best_obj <= 3.84 * s2h] or [latency]
-        step = LATENCY_GRID_S[1] - LATENCY_GRID_S[0]
+                                      else "; the logs barely excite it")
+                      + (f"; condition number {c['condition']:.3g}, weakest combination {weak}" if weak else ""))
+    if fit_latency:
+        inside = [L for L, o in profile.items() if o - prof_obj <= 3.84 * s2_hand(prof_obj)] or [float(latency or 0.0)]
+        step = grid[1] - grid[0]
         lo_l, hi_l = max(0.0, min(inside) - step / 2), max(inside) + step / 2
         std["hand_latency_s"] = (hi_l - lo_l) / (2 * 1.96)
         ci["hand_latency_s"] = (lo_l, hi_l)
@@ -455,4 +570,4 @@ def identify(logs: Sequence[ExecLog], config: IdentifyConfig | None = None, *,
     after = [prediction_error(lg, replay(lg, dyn)) for lg in logs]
     return Identification(values, start, {k: std[k] for k in names}, {k: ci[k] for k in names},
                           {k: bool(ident[k]) for k in names}, why, dyn, before, after, iterations[0],
-                          count[0] + 2 * len(logs))
+                          count[0] + 2 * len(logs), profile, cond)

@@ -12,10 +12,13 @@ import pytest
 import hardware
 from calibration.excite import ExcitationConfig, excitation_episode
 from calibration.identify import (
+    LATENCY_GRID_S,
     PARAMETERS,
     IdentifyConfig,
+    conditioning,
     dynamics_for,
     identify,
+    latency_search,
     play_index,
     prediction_error,
     replay,
@@ -76,6 +79,40 @@ def test_parameters_map_onto_the_twin_and_its_firmware():
         IdentifyConfig(parameters=("x",))
 
 
+def test_the_latency_search_walks_the_profile_from_a_biased_start():
+    """The coarse pass (at wrong continuous values) points at 5 ms; the profile (each latency's
+    own fit) is lowest at 3 ms. The descent reaches it, measures both neighbours, and goes on
+    only as far as the confidence bound reaches."""
+    truth = np.array([9.0, 5.0, 2.0, 0.3, 1.5, 4.0, 8.0, 12.0, 17.0, 23.0, 30.0])
+    coarse = [20.0, 19.0, 18.0, 17.5, 17.2, 17.0, 17.3, 18.0, 19.0, 20.0, 21.0]
+    calls = []
+
+    def profile_at(i, near):
+        calls.append((i, near))
+        return float(truth[i])
+
+    best, prof = latency_search(profile_at, coarse, LATENCY_GRID_S)
+    assert best == 3 and set(prof) == {2, 3, 4, 5} and calls[0] == (5, None)
+    assert all(near is not None and abs(near - i) == 1 for i, near in calls[1:])  # warm starts from a neighbour
+    # a bound wide enough to hold 2 ms and 4 ms: their outer neighbours get measured too
+    best, prof = latency_search(lambda i, near: float(truth[i]), coarse, LATENCY_GRID_S, bound=lambda o: o + 1.8)
+    assert best == 3 and set(prof) == {1, 2, 3, 4, 5}
+    with pytest.raises(ConfigError, match="3 coarse values for 11 grid points"):
+        latency_search(profile_at, [1.0, 2.0, 3.0])
+
+
+def test_conditioning_names_the_combination_the_data_cannot_separate():
+    rng = np.random.default_rng(0)
+    a, b, c = rng.normal(size=(3, 500))
+    J = np.stack([a, 2.0 * a + 1e-3 * b, c, 5 * b], axis=1)  # columns 0 and 1 act (almost) alike
+    out = conditioning(J, ["p", "q", "r", "s"], {"hand": [0, 1], "arm": [2, 3]})
+    assert out["hand"]["condition"] > 1e3 and out["arm"]["condition"] < 2.0
+    w = out["hand"]["weakest"]
+    assert abs(abs(w["p"]) - abs(w["q"])) < 1e-3 and w["p"] * w["q"] < 0  # p up, q down: the residual keeps
+    dead = conditioning(np.zeros((10, 1)), ["p"], {"hand": [0]})
+    assert dead["hand"]["unexcited"] == ["p"] and dead["hand"]["condition"] == np.inf
+
+
 @pytest.fixture(scope="module")
 def hidden_logs(tmp_path_factory):
     """Two short excitation logs (seeds 0 and 1) of a twin with hidden hand parameters."""
@@ -119,8 +156,11 @@ def test_hidden_parameters_are_fitted_back(hidden_logs):
     before = prediction_error(held, replay(held, dynamics_for({k: PARAMETERS[k].nominal for k in hidden})))
     after = prediction_error(held, replay(held, res.dynamics))
     assert before["hand_rms_rad"] > 5 * after["hand_rms_rad"], (before, after)
+    assert min(res.latency_profile, key=res.latency_profile.__getitem__) == pytest.approx(hidden["hand_latency_s"])
+    assert res.conditioning["hand"]["condition"] < 100, res.conditioning
     rec = res.record(["excite0.npz"])
     assert set(rec["parameters"]) == set(hidden) and rec["logs"] == ["excite0.npz"]
+    assert rec["conditioning"]["hand"]["condition"] == res.conditioning["hand"]["condition"]
 
 
 def test_twin_dynamics_record_round_trip_and_validation(tmp_path):
