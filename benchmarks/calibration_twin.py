@@ -1,6 +1,7 @@
 """Twin identification: a twin with hidden, perturbed parameters, fitted back from its logs.
 
     python benchmarks/calibration_twin.py [--seed 0] [--workers 2] [--json out.json] [--params a,b,...]
+        [--max-iter 12] [--profile-iter 4]
 
 1. Hidden parameters: every parameter of :data:`calibration.identify.PARAMETERS` moved
    ±30 % from its nominal value (sign drawn with ``--seed``); the ones whose nominal is 0
@@ -9,7 +10,9 @@
    1: different phases) dry-run on the twin with the hidden parameters
    (:func:`hardware.dry_run`, the emulated Allegro built by
    :func:`calibration.rig.twin_hand_factory`): seed 0 is fitted, seed 1 held out.
-3. Fit (:func:`calibration.identify.identify`), from the nominal values.
+3. Fit (:func:`calibration.identify.identify`), from the nominal values: the hand latency by
+   its profile search, the other parameters by Levenberg–Marquardt (``--max-iter`` the final
+   fit's iterations, ``--profile-iter`` those at each latency the search visits).
 4. Report: per parameter the hidden, start and fitted values, the error in % of the hidden
    value, the 95 % interval and whether it is identifiable; the prediction errors (RMS and
    max, arm and hand) on the held-out log with the nominal and the fitted twin.
@@ -65,6 +68,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=5.0)
     ap.add_argument("--params", default=",".join(PARAMETERS))
     ap.add_argument("--max-iter", type=int, default=12)
+    ap.add_argument("--profile-iter", type=int, default=4)
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     names = tuple(a.params.split(","))
@@ -77,7 +81,8 @@ def main() -> None:
         fit_log, held_log = load_execlog(fit_p), load_execlog(held_p)
     t_logs = time.perf_counter() - t0
     print(f"logs: 2 x {fit_log.n_ticks} ticks in {t_logs:.0f} s")
-    res = identify([fit_log], IdentifyConfig(parameters=names, workers=a.workers, max_iter=a.max_iter),
+    res = identify([fit_log], IdentifyConfig(parameters=names, workers=a.workers, max_iter=a.max_iter,
+                                                  profile_iter=a.profile_iter),
                    progress=lambda s: print("  " + s, flush=True))
     t_fit = time.perf_counter() - t0 - t_logs
     nominal = {k: PARAMETERS[k].nominal for k in names}
@@ -99,12 +104,19 @@ def main() -> None:
               f"arm {e['arm_rms_rad']:.3e} / {e['arm_max_rad']:.3e}")
     ratio = {k: held_before[k] / max(held_after[k], 1e-300) for k in ("hand_rms_rad", "arm_rms_rad")}
     print(f"  drop: hand {ratio['hand_rms_rad']:.1f}x, arm {ratio['arm_rms_rad']:.1f}x")
+    if res.latency_profile:
+        print("latency profile (hand objective after each latency's fit): "
+              + ", ".join(f"{L * 1e3:.0f} ms {o:.4g}" for L, o in sorted(res.latency_profile.items())))
+    for g, c in res.conditioning.items():
+        print(f"conditioning, {g}: condition number {c['condition']:.3g}, weakest combination "
+              + ", ".join(f"{n} {w:+.2f}" for n, w in c["weakest"].items()))
     print(f"fit: {res.iterations} iterations, {res.replays} replays, {t_fit:.0f} s")
     if a.json:
         pathlib.Path(a.json).write_text(json.dumps({
             "seed": a.seed, "rows": rows, "held_out_before": held_before, "held_out_after": held_after,
             "drop": ratio, "fit_before": res.error_before, "fit_after": res.error_after,
-            "iterations": res.iterations, "replays": res.replays, "fit_s": t_fit, "logs_s": t_logs}, indent=2))
+            "iterations": res.iterations, "replays": res.replays, "fit_s": t_fit, "logs_s": t_logs,
+            "latency_profile": sorted(res.latency_profile.items()), "conditioning": res.conditioning}, indent=2))
 
 
 if __name__ == "__main__":
