@@ -7,7 +7,9 @@ The face the commands call (names load lazily, so ``import retarget`` stays chea
   several demos whose physics stages share MuJoCo Warp launches (:mod:`retarget.group`);
 * :func:`retarget` -- a loaded demo → :class:`RetargetOutput` in memory
   (:mod:`retarget.pipeline`), configured by :class:`PipelineConfig`;
-* :data:`PRESETS` -- the optimizer presets by name (:mod:`retarget.config`).
+* :data:`PRESETS` -- the optimizer presets by name (:mod:`retarget.config`);
+* :func:`load_twin_centre` -- a twin-dynamics file as the centre of the run's world
+  (:class:`TwinCentre`, ``PipelineConfig.twin_dynamics``; :mod:`retarget.twin_centre`).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ if TYPE_CHECKING:
         retarget_to_files,
     )
     from retarget.pipeline import PipelineConfig, RetargetOutput, retarget
+    from retarget.twin_centre import TwinCentre, load_twin_centre
 
 _FACE = {
     "RetargetFiles": "retarget.files",
@@ -34,6 +37,8 @@ _FACE = {
     "RetargetOutput": "retarget.pipeline",
     "retarget": "retarget.pipeline",
     "PRESETS": "retarget.config",
+    "TwinCentre": "retarget.twin_centre",
+    "load_twin_centre": "retarget.twin_centre",
 }
 
 __all__ = [
@@ -41,7 +46,9 @@ __all__ = [
     "PipelineConfig",
     "RetargetFiles",
     "RetargetOutput",
+    "TwinCentre",
     "load_demo_arg",
+    "load_twin_centre",
     "retarget",
     "retarget_group_to_files",
     "retarget_to_files",

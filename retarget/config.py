@@ -264,7 +264,11 @@ class VariationConfig:
         kp_scale: factor on every robot position servo's stiffness.
         object_offset: radius [m] of the object's start position offset in the table
             plane (applied only while the object touches no robot geom).
-        latency_steps: inclusive range of control latency [sim steps].
+        latency_steps: inclusive range of control latency [sim steps] of the drawn worlds.
+        nominal_latency_steps: the nominal world's (row 0's) control latency [sim steps];
+            0 unless a fitted twin centres the variations
+            (:func:`retarget.twin_centre.centre_latency`: its hand latency in steps, the
+            range shifted around it).
         score: how a sample's V costs become one score: worst case, CVaR_α (mean of the
             worst ceil(α V)), or the mean.
     """
@@ -275,6 +279,7 @@ class VariationConfig:
     kp_scale: tuple[float, float] = (0.8, 1.2)
     object_offset: float = 0.01
     latency_steps: tuple[int, int] = (0, 2)
+    nominal_latency_steps: int = 0
     score: Literal["worst", "cvar", "mean"] = "worst"
     cvar_alpha: float = 0.5
     seed: int = 0
@@ -286,7 +291,7 @@ class VariationConfig:
         _range(self, "friction_scale", 0.0)
         _range(self, "kp_scale", 1e-3)
         _range(self, "latency_steps", 0)
-        _nonneg(self, "object_offset")
+        _nonneg(self, "object_offset", "nominal_latency_steps")
         if not 0 < self.cvar_alpha <= 1:
             raise ConfigError(f"VariationConfig.cvar_alpha must be in (0, 1], got {self.cvar_alpha}")
 

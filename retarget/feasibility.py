@@ -37,6 +37,7 @@ __all__ = [
     "divergent_segments",
     "inverse_dynamics",
     "replay",
+    "smoothed_motion",
 ]
 
 
@@ -361,3 +362,15 @@ def check_feasibility(rep: Replay, problem: RetargetProblem, torque_limits: np.n
                              torque_ratio_rnea_max=trr_d, torque_ok=ok_t, friction_ratio_max=fmax, friction_ok=fr_ok,
                              tip_agreement=agree, divergent_segments=segs_s,
                              ok=bool(pen_ok and ok_t and fr_ok and not segs))
+
+
+def smoothed_motion(q: np.ndarray, dt: float, sigma: float = 2.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gaussian-smoothed (``sigma`` steps) joint trajectory and its central-difference
+    velocity and acceleration: the feed-forward is computed on the motion, not on the
+    contact impulses in the simulated accelerations."""
+    from spider_deploy.trajectory import gaussian_smooth
+
+    qs = gaussian_smooth(q, sigma)
+    qd = np.gradient(qs, dt, axis=0)
+    qdd = np.gradient(qd, dt, axis=0)
+    return qs, qd, qdd

@@ -52,6 +52,7 @@ from retarget.feasibility import (
     check_feasibility,
     inverse_dynamics,
     replay,
+    smoothed_motion,
 )
 from retarget.kinematic import (
     HandGeometry,
@@ -75,6 +76,7 @@ from retarget.physics_stage import (
 )
 from retarget.placement import PlacementConfig, auto_placement, transform_demo
 from retarget.problem import RetargetProblem, SimState
+from retarget.twin_centre import TwinCentre, apply_twin_dynamics, centred_variations
 from spider_deploy import __version__
 from spider_deploy import geometry as geo
 from spider_deploy.config import replace as cfg_replace
@@ -190,6 +192,8 @@ class PipelineConfig:
             placement's, under the object's start; a given placement must agree with it
             within 5 mm — and the report (``calibration``, ``placement_table``: the
             object's start in table coordinates) records the file's hash and dates.
+        twin_dynamics: a fitted twin of this robot as the world's centre (:mod:`retarget.twin_centre`);
+            ``twin_dynamics`` in the report's scene and variations (and the episode's) records it.
     """
 
     robot: str = "franka_allegro"
@@ -216,9 +220,12 @@ class PipelineConfig:
     export_cutoff_hz: float = 8.0
     export_rest_s: float = 0.1
     calibration: CalibrationRef | None = None
+    twin_dynamics: TwinCentre | None = None
 
     def __post_init__(self) -> None:
         spec = get_robot_spec(self.robot)
+        if self.twin_dynamics is not None:
+            self.twin_dynamics.check_robot(self.robot)
         if self.calibration is not None and self.calibration.robot_name != self.robot:
             raise ConfigError(f"PipelineConfig.calibration is for robot {self.calibration.robot_name!r}, "
                               f"not {self.robot!r}")
@@ -261,7 +268,7 @@ class PipelineConfig:
         if self.threads is not None:
             changes["n_threads"] = self.threads
         cfg = cfg_replace(cfg, **changes)
-        var = cfg_replace(cfg.variations, seed=self.seed)
+        var = centred_variations(cfg_replace(cfg.variations, seed=self.seed), self.twin_dynamics, self.dt)
         return cfg_replace(cfg, variations=var)
 
 
@@ -433,6 +440,8 @@ def prepare(demo, config: PipelineConfig, *, placement: Placement | str | pathli
                                friction=tuple(oc.friction))
     scene = build_scene(config.robot, obj, table=TableSpec(height=float(dr.table_height)), timestep=config.dt,
                         **_model_kw(config))
+    twin = {} if config.twin_dynamics is None else {"twin_dynamics": apply_twin_dynamics(
+        scene.spec, config.twin_dynamics, kin.spec, latency_dt=config.dt if config.optimize else None)}
     model = scene.compile()
     timings["scene_s"] = time.perf_counter() - t0
 
@@ -459,7 +468,7 @@ def prepare(demo, config: PipelineConfig, *, placement: Placement | str | pathli
     problem = build_problem(model, scene.spec, ref, kin, object_body=OBJECT_BODY, object_joint=OBJECT_JOINT,
                             contact_points_obj=pts_site, contact_flags=ref.contact_flags, name=demo.object_name,
                             initial_state=st0)
-    info = dict(scene.info, n_pieces=len(pieces), start_lift_m=max(0.0, dr.table_height - low))
+    info = dict(scene.info, **twin, n_pieces=len(pieces), start_lift_m=max(0.0, dr.table_height - low))
     return Prepared(demo=demo, demo_robot=dr, placement=placement, contacts=contacts, robot_contacts=rc, kin=kin,
                     reference=ref,
                     problem=problem, scene_info=info, timings=timings)
@@ -629,6 +638,8 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
         sim_steps, t_opt = phys.sim_steps, phys.optimize_s
         variations = variation_record(result.variation_set, opt_cfg)
         timings["optimize_s"] = t_opt
+    if "twin_dynamics" in prep.scene_info:  # the world the variations were drawn around
+        variations["twin_dynamics"] = prep.scene_info["twin_dynamics"]
     plan_out = final_rep.ctrl.copy() if (config.optimize or plan is not None) else None
     t0 = time.perf_counter()
     _stage(progress, "export")
@@ -672,7 +683,7 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
                   "smoothing": srep.to_dict(prep.kin.names), "clearance_rows_lifted": int(n_clear),
                   "arm_lead_s": {n: round(float(t), 4) for n, t in zip(*_arm_lead(prep), strict=True)}}
         final_rep, final_metrics, cmd_q = rep_s, m_s, cmd
-    tau = inverse_dynamics(prep.kin, *_smooth_derivatives(final_rep.q, problem.dt), final_rep.link_forces)
+    tau = inverse_dynamics(prep.kin, *smoothed_motion(final_rep.q, problem.dt), final_rep.link_forces)
     feas = check_feasibility(final_rep, problem, inputs.torque_limits, _obj_err_sim_clock(final_rep, problem),
                              config.feasibility, tau_rnea=tau)
     wall = time.perf_counter() - t_start
@@ -821,18 +832,6 @@ def _limit_controls(ctrl: np.ndarray, dt: float, inputs: PhysicsInputs, clearanc
                                   rest_s=config.export_rest_s, max_rounds=max(25, ctrl.shape[0] // 3 + 10))
     x, n2 = after.project(x)
     return x, rep, n1 + n2
-
-
-def _smooth_derivatives(q: np.ndarray, dt: float, sigma: float = 2.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Gaussian-smoothed (``sigma`` steps) joint trajectory and its central-difference
-    velocity and acceleration: the feed-forward is computed on the motion, not on the
-    contact impulses in the simulated accelerations."""
-    from spider_deploy.trajectory import gaussian_smooth
-
-    qs = gaussian_smooth(q, sigma)
-    qd = np.gradient(qs, dt, axis=0)
-    qdd = np.gradient(qd, dt, axis=0)
-    return qs, qd, qdd
 
 
 def _json_safe(obj):

@@ -1,7 +1,8 @@
 """Dynamics variations: score every sample across a crossed set of perturbed worlds.
 
 A :class:`VariationSet` has V rows; row 0 is always the nominal world (all factors 1,
-no offset, no latency). The other rows are drawn deterministically from
+no offset; its latency is ``VariationConfig.nominal_latency_steps``, 0 unless a fitted twin
+centres the variations, :mod:`retarget.twin_centre`). The other rows are drawn deterministically from
 ``VariationConfig.seed`` by Latin-hypercube sampling of the configured ranges (each
 parameter's range is cut into V − 1 strata, one draw per stratum, strata shuffled per
 parameter), so even a handful of rows spans every range.
@@ -14,7 +15,9 @@ Per row:
 * ``offset_x``, ``offset_y`` [m]: object start position offset in the table plane,
   applied to the rollout's initial state only while the object touches no robot geom;
 * ``latency`` [steps]: the row's controls are delayed by d steps; during the first d
-  steps the world still applies the last executed controls (the state's history).
+  steps the world still applies the last executed controls (the state's history). A
+  latency is a world's delay in scoring only: the committed (nominal) execution, the
+  replays and the export apply the controls on time (the episode is the command).
 
 The backend evaluates all S × V worlds in one batch and :func:`aggregate` turns the
 (S, V) costs into one score per sample (worst case, CVaR_α or mean).
@@ -48,7 +51,8 @@ _NOMINAL = np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
 class VariationSet:
     """V dynamics variations: ``values[v, i]`` is field ``names[i]`` of row v.
 
-    Row 0 is the nominal world.
+    Row 0 is the nominal world: factors 1 and no offset; its latency may be any whole
+    number of steps (a fitted twin's, :func:`retarget.twin_centre.centre_latency`).
     """
 
     values: np.ndarray
@@ -60,8 +64,9 @@ class VariationSet:
             raise ConfigError(f"VariationSet.values: expected shape (V >= 1, {len(self.names)}), got {v.shape}")
         if tuple(self.names) != VARIATION_FIELDS:
             raise ConfigError(f"VariationSet.names must be {VARIATION_FIELDS}, got {self.names}")
-        if not np.allclose(v[0], _NOMINAL):
-            raise ConfigError(f"VariationSet row 0 must be the nominal world {_NOMINAL.tolist()}, got {v[0].tolist()}")
+        if not np.allclose(v[0, :5], _NOMINAL[:5]):
+            raise ConfigError(f"VariationSet row 0 must be the nominal world {_NOMINAL[:5].tolist()} "
+                              f"(+ a latency), got {v[0].tolist()}")
         if np.any(v[:, 0] <= 0) or np.any(v[:, 2] <= 0) or np.any(v[:, 1] < 0):
             raise ConfigError("VariationSet: mass/kp scales must be > 0 and friction scale >= 0")
         lat = v[:, 5]
@@ -94,8 +99,11 @@ class VariationSet:
         return {"names": list(self.names), "values": self.values.tolist()}
 
     @staticmethod
-    def nominal() -> VariationSet:
-        return VariationSet(_NOMINAL[None, :].copy())
+    def nominal(latency: int = 0) -> VariationSet:
+        """The nominal world alone, with ``latency`` [steps]."""
+        row = _NOMINAL.copy()
+        row[5] = latency
+        return VariationSet(row[None, :])
 
 
 def _lhs(rng: np.random.Generator, n: int, lo: float, hi: float) -> np.ndarray:
@@ -104,9 +112,10 @@ def _lhs(rng: np.random.Generator, n: int, lo: float, hi: float) -> np.ndarray:
 
 
 def sample_variations(cfg: VariationConfig) -> VariationSet:
-    """The variation set of ``cfg`` (row 0 nominal), deterministic in ``cfg.seed``."""
+    """The variation set of ``cfg`` (row 0 nominal, with ``cfg.nominal_latency_steps``),
+    deterministic in ``cfg.seed``."""
     n = cfg.n_variations - 1
-    rows = [_NOMINAL]
+    rows = [VariationSet.nominal(cfg.nominal_latency_steps).values[0]]
     if n > 0:
         rng = np.random.default_rng(cfg.seed)
         mass = _lhs(rng, n, *cfg.mass_scale)

@@ -23,6 +23,15 @@ frame) puts the demo's object start there instead of searching. The report's
 ``calibration`` records the file's hash and dates, ``placement_table`` the object's start in
 table coordinates (what ``play`` tells the operator).
 
+``--twin-dynamics twin.json`` (a twin-dynamics file of the robot, ``spider-deploy calibrate
+twin``): the retargeting scene's nominal world takes the fitted values (hand joint damping,
+friction, armature and servo strength, arm friction, armature and impedance, object mass
+and friction) and the dynamics variations are drawn around them, their latency centred on
+the fitted hand latency (:mod:`retarget.twin_centre`). The gear friction the plan's hand
+feels is the fitted one less the driver's default friction compensation. A file of another
+robot is refused. The report's ``scene.twin_dynamics`` and ``variations.twin_dynamics``
+(also in the episode) record the file's hash, robot, date and the fields applied.
+
 Success needs more than object tracking: the demo's hand must touch the object, and the
 robot must touch it during the demo's contact phases (``retarget.evaluate.check_contacts``;
 the report's ``contact_check`` entry says why not). A demo in which no fingertip ever touches the
@@ -81,6 +90,9 @@ def add_retarget_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--calibration", type=pathlib.Path, metavar="calib.json",
                    help="calibration file of the robot: its hand mount in every model, its table frame for the "
                    "placement (table height; the object's start recorded in table coordinates)")
+    p.add_argument("--twin-dynamics", type=pathlib.Path, metavar="twin.json",
+                   help="twin-dynamics file of the robot (spider-deploy calibrate twin): the scene's nominal world "
+                   "takes its values and the dynamics variations are drawn around them")
     p.add_argument("--object-at", metavar="X,Y,YAW",
                    help="with --calibration: the object's start at table x, y [mm] and yaw [deg] instead of the "
                    "placement search")
@@ -296,6 +308,8 @@ def _guard_paths(args: argparse.Namespace) -> None:
         load_placement(args.placement)  # a bad placement is refused now, not inside the pipeline
     if getattr(args, "calibration", None) is not None:
         inputs.append(check_input_file(args.calibration, what="--calibration"))
+    if getattr(args, "twin_dynamics", None) is not None:
+        inputs.append(check_input_file(args.twin_dynamics, what="--twin-dynamics"))
     ep = args.output
     kinref = args.kinref or ep.with_name(ep.stem + ".kinref.npz")
     check_outputs([("-o/--output", ep), ("the placement file", ep.with_name(ep.stem + ".placement.json")),
@@ -368,6 +382,20 @@ def _calibration(args: argparse.Namespace):
     return ref, ref.table.placement_for(d.object_pose[0], d.table_height, x * 1e-3, y * 1e-3, math.radians(yaw))
 
 
+def _twin_dynamics(args: argparse.Namespace):
+    """The run's :class:`retarget.TwinCentre` (None without ``--twin-dynamics``): the file
+    read and checked against ``--robot``, with the Allegro driver's default friction
+    compensation (what the robot's driver takes off the gear friction)."""
+    if getattr(args, "twin_dynamics", None) is None:
+        return None
+    from hardware.allegro.config import AllegroDriverConfig
+    from retarget import load_twin_centre
+
+    drv = AllegroDriverConfig()
+    return load_twin_centre(args.twin_dynamics, robot=args.robot,
+                       gear_compensation=(drv.friction_coulomb_nm, drv.friction_viscous_nm_s))
+
+
 def retarget_main(args: argparse.Namespace) -> int:
     """Run the ``retarget`` command; returns the exit code (see the module docstring)."""
     from rich.console import Console
@@ -375,6 +403,7 @@ def retarget_main(args: argparse.Namespace) -> int:
     _guard_paths(args)
     _check_duration(args)
     calibration, placement_at = _calibration(args)
+    twin = _twin_dynamics(args)
 
     overrides = _overrides(args.set)
     if args.object_density is not None:
@@ -395,6 +424,8 @@ def retarget_main(args: argparse.Namespace) -> int:
         overrides["device"] = args.device
     if calibration is not None:
         overrides["calibration"] = calibration
+    if twin is not None:
+        overrides["twin_dynamics"] = twin
     console = Console(stderr=True)
     command = "spider-deploy retarget " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "spider-deploy retarget"
     t0 = time.perf_counter()
@@ -411,6 +442,10 @@ def retarget_main(args: argparse.Namespace) -> int:
     out.print(_summary_table(rep))
     for name, path in files.artifacts.items():
         out.print(f"{name}: {path}")
+    if "twin_dynamics" in rep.get("scene", {}):
+        from retarget.twin_centre import describe
+
+        out.print(describe(rep["scene"]["twin_dynamics"]), markup=False)
     out.print(f"done in {time.perf_counter() - t0:.1f} s")
     code = 0
     con = rep.get("contact_check") or {}

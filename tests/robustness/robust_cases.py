@@ -312,6 +312,15 @@ def _relabelled(robot: str) -> Maker:
     return make
 
 
+def _twin_of(robot: str) -> Maker:
+    """A valid twin-dynamics file that names ``robot``."""
+    def make(base: pathlib.Path, bad: pathlib.Path) -> None:
+        from spider_deploy.formats.twin_dynamics import TwinDynamics, save_twin_dynamics
+
+        save_twin_dynamics(TwinDynamics(object_mass=0.3), bad, robot_name=robot)
+    return make
+
+
 def _foreign_model(base: pathlib.Path, bad: pathlib.Path) -> None:
     from spider_deploy.formats import ModelIdentity
     from spider_deploy.formats.episode import load_episode, save_episode
@@ -393,7 +402,8 @@ def _commands(fmt: str) -> dict[str, tuple[str, ...]]:
     if fmt == "placement":
         return {"retarget": ("retarget", "{base:demo}", "-o", "{out}/ep.npz", "--placement", "{bad}", "--quiet")}
     if fmt == "twin":
-        return {"dry-run": ("dry-run", "{base:episode}", *run, "--twin-calibration", "{bad}")}
+        return {"dry-run": ("dry-run", "{base:episode}", *run, "--twin-calibration", "{bad}"),
+                "retarget": ("retarget", "{base:demo}", "-o", "{out}/ep.npz", "--twin-dynamics", "{bad}", "--quiet")}
     raise KeyError(fmt)
 
 
@@ -442,7 +452,8 @@ def _file_mutations() -> dict[str, dict[str, tuple[Maker, str]]]:
     twin = _json_mutations(twin_good, {
         "mass-negative": ({"object_mass": -1.0}, "object_mass"),
         "damping-length": ({"arm_damping": [1.0, 2.0]}, "arm_damping"),
-        "damping-negative": ({"arm_damping": [-1.0] * 7}, "arm_damping")})
+        "damping-negative": ({"arm_damping": [-1.0] * 7}, "arm_damping"),
+        "robot-unknown": ({"robot_name": "ur5_allegro"}, "robot_name")})
     return {"demo": demo, "spider": spider, "kinref": kinref, "episode": episode, "execlog": execlog,
             "parts": _parts_mutations(), "placement": placement, "twin": twin}
 
@@ -468,6 +479,9 @@ def generate() -> list[tuple[Case, Maker | None, str]]:
     for cmd in ("check", "dry-run", "play"):
         out.append((Case("episode", "foreign-model", cmd, _commands("episode")[cmd], "model_identity",
                          where="report"), _foreign_model, "episode"))
+    # a valid twin-dynamics file measured on another robot: retargeting for this one refuses it
+    out.append((Case("twin", "other-robot", "retarget", _commands("twin")["retarget"], "robot_name"),
+                _twin_of("fr3_allegro"), "twin"))
     out += [(c, None, "") for c in _option_cases() + _output_cases()]
     return out
 

@@ -36,11 +36,11 @@ def test_the_matrix_covers_every_format_and_command():
             ("spider", "retarget"), ("spider", "dry-run"), ("spider", "play"), ("spider", "view"),
             ("kinref", "retarget"), ("episode", "check"), ("episode", "dry-run"), ("episode", "play"),
             ("episode", "view"), ("episode", "view-log"), ("execlog", "view"), ("parts", "view"),
-            ("placement", "retarget"), ("twin", "dry-run")}
+            ("placement", "retarget"), ("twin", "dry-run"), ("twin", "retarget")}
     assert want <= pairs, sorted(want - pairs)
     kinds = {c.kind for c in CASES}
     assert {"fifo", "device", "truncated-half", "empty", "pickled-field", "forged-header", "bomb", "fps-tiny",
-            "dt-100s", "swapped-columns", "relabelled-fr3"} <= kinds
+            "dt-100s", "swapped-columns", "relabelled-fr3", "other-robot"} <= kinds
     assert len({c.id for c in CASES}) == len(CASES) > 350
 
 
