@@ -376,7 +376,7 @@ def _print_perturbed(pert: dict) -> None:
 
 def dry_run_main(args: argparse.Namespace) -> int:
     from hardware import dry_run, parse_fault_spec
-    from spider_deploy.formats.twin_dynamics import load_twin_dynamics
+    from spider_deploy.formats.twin_dynamics import load_twin_dynamics_record
 
     if not 0 <= args.perturb <= MAX_PERTURB:
         raise ConfigError(f"--perturb {args.perturb}: outside [0, {MAX_PERTURB}] twins")
@@ -385,8 +385,14 @@ def dry_run_main(args: argparse.Namespace) -> int:
     _guard_paths(args, [("--report", args.report), ("--report's figure", pathlib.Path(args.report).with_suffix(".png"))],
                  log=args.log)
     faults = parse_fault_spec(args.fault)
-    dynamics = load_twin_dynamics(args.twin_calibration) if args.twin_calibration else None
+    dynamics = None
     episode = load_episode_or_demo(args.episode, fps=args.fps)
+    if args.twin_calibration:
+        record = load_twin_dynamics_record(args.twin_calibration)
+        if record.robot_name is not None and record.robot_name != episode.robot_name:
+            raise ConfigError(f"--twin-calibration {args.twin_calibration}: the file's robot_name is "
+                              f"{record.robot_name!r}, the episode's robot {episode.robot_name!r}")
+        dynamics = record.dynamics
     report = _run_preflight(episode, args)
     print(report.to_text())
     hwc.print_calibration(args, episode.robot_name)

@@ -480,8 +480,9 @@ def generate() -> list[tuple[Case, Maker | None, str]]:
         out.append((Case("episode", "foreign-model", cmd, _commands("episode")[cmd], "model_identity",
                          where="report"), _foreign_model, "episode"))
     # a valid twin-dynamics file measured on another robot: retargeting for this one refuses it
-    out.append((Case("twin", "other-robot", "retarget", _commands("twin")["retarget"], "robot_name"),
-                _twin_of("fr3_allegro"), "twin"))
+    for cmd in ("retarget", "dry-run"):
+        out.append((Case("twin", "other-robot", cmd, _commands("twin")[cmd], "robot_name"),
+                    _twin_of("fr3_allegro"), "twin"))
     out += [(c, None, "") for c in _option_cases() + _output_cases()]
     return out
 
