@@ -94,10 +94,15 @@ def main() -> None:
         h, f = hidden[k], res.values[k]
         err = 100.0 * (f - h) / h
         lo, hi = res.ci95[k]
+        covered = lo <= h <= hi
         rows.append({"parameter": k, "hidden": h, "start": res.start[k], "fitted": f, "error_pct": err,
-                     "ci95": [lo, hi], "identifiable": res.identifiable[k], "why_not": res.why_not.get(k, "")})
-        print(f"{k:<22} {h:>10.5g} {res.start[k]:>10.5g} {f:>10.5g} {err:>7.2f}%  [{lo:.5g}, {hi:.5g}]".ljust(92)
+                     "ci95": [lo, hi], "hidden_in_ci95": covered, "identifiable": res.identifiable[k],
+                     "why_not": res.why_not.get(k, "")})
+        print(f"{k:<22} {h:>10.5g} {res.start[k]:>10.5g} {f:>10.5g} {err:>7.2f}%  [{lo:.5g}, {hi:.5g}]"
+              f"{'' if covered else ' (hidden outside)'}".ljust(92)
               + (" yes" if res.identifiable[k] else f" no: {res.why_not[k]}"))
+    n_in = sum(r["hidden_in_ci95"] for r in rows)
+    print(f"hidden values inside their 95 % interval: {n_in} of {len(rows)}")
     print("\nprediction error on the held-out log (RMS / max, rad):")
     for name, e in (("nominal twin", held_before), ("fitted twin", held_after)):
         print(f"  {name:<13} hand {e['hand_rms_rad']:.3e} / {e['hand_max_rad']:.3e}   "
@@ -109,7 +114,9 @@ def main() -> None:
               + ", ".join(f"{L * 1e3:.0f} ms {o:.4g}" for L, o in sorted(res.latency_profile.items())))
     for g, c in res.conditioning.items():
         print(f"conditioning, {g}: condition number {c['condition']:.3g}, weakest combination "
-              + ", ".join(f"{n} {w:+.2f}" for n, w in c["weakest"].items()))
+              + ", ".join(f"{n} {w:+.2f}" for n, w in c["weakest"].items())
+              + (f"; residual autocorrelation time {c['autocorrelation_time']:.1f} samples"
+                 if "autocorrelation_time" in c else ""))
     print(f"fit: {res.iterations} iterations, {res.replays} replays, {t_fit:.0f} s")
     if a.json:
         pathlib.Path(a.json).write_text(json.dumps({

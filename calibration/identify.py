@@ -32,7 +32,11 @@ the chosen parameters, with MuJoCo's Levenberg–Marquardt solver
 (:func:`mujoco.minimize.least_squares`, box bounds, finite-difference Jacobian; the
 columns of one Jacobian are replays run in parallel processes). At the solution the
 Jacobian ``J`` gives the covariance ``σ² (JᵀJ)⁻¹`` with ``σ²`` the residual variance per
-degree of freedom, hence 1-σ standard errors and 95 % intervals (± 1.96 σ). A parameter
+degree of freedom, widened by the residuals' autocorrelation time τ of the hand and of the
+arm (:func:`autocorrelation_time`: the residuals left after a fit are correlated over many
+ticks — encoder quantization of a smooth motion — so they hold about 1/τ as many
+independent samples as ticks; without it the intervals excluded the hidden values), hence
+1-σ standard errors and 95 % intervals (± 1.96 σ). A parameter
 whose interval is wider than ``identifiable_rel`` of its value (or whose column of ``J``
 is nearly a combination of the others) is reported as not identifiable from these logs.
 
@@ -345,6 +349,44 @@ def latency_search(profile_at: Callable[[int, int | None], float], coarse: Seque
         prof[j] = float(profile_at(j, near))
 
 
+def autocorrelation_time(series: np.ndarray, max_lag: int = 200) -> float:
+    """Integrated autocorrelation time τ [samples] of residual series (m, k) (time down the
+    rows, one column per joint): 1 + 2 Σ ρ_lag, the sum stopped at the first lag whose
+    variance-weighted correlation is ≤ 0 (or ``max_lag``). τ = 1 for white residuals; the
+    variance of a least-squares estimate from correlated residuals is about τ times the one
+    computed as if they were independent (the effective number of samples is m / τ)."""
+    x = np.asarray(series, dtype=float)
+    if x.ndim == 1:
+        x = x[:, None]
+    x = x - x.mean(axis=0)
+    m = x.shape[0]
+    var = float(np.sum(x * x))
+    if m < 3 or var <= 0.0:
+        return 1.0
+    tau = 1.0
+    for lag in range(1, min(max_lag, m - 1) + 1):
+        rho = float(np.sum(x[lag:] * x[:-lag])) / var
+        if rho <= 0.0:
+            break
+        tau += 2.0 * rho
+    return tau
+
+
+def _residual_blocks(r: np.ndarray, logs: Sequence[ExecLog], cfg: IdentifyConfig) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The stacked residual ``r`` back into per-log (m, n_joints) blocks: (hand blocks, arm blocks)."""
+    hand, arm = [], []
+    i = 0
+    for lg in logs:
+        k0 = play_index(lg)
+        m = len(range(int(np.searchsorted(lg.t[k0:], lg.t[k0] + WARMUP_S - 1e-9)), lg.n_ticks - k0, cfg.stride))
+        nh, na = len(lg.header.hand_joint_names), len(lg.header.arm_joint_names)
+        hand.append(r[i:i + m * nh].reshape(m, nh))
+        i += m * nh
+        arm.append(r[i:i + m * na].reshape(m, na))
+        i += m * na
+    return hand, arm
+
+
 def conditioning(J: np.ndarray, names: Sequence[str], groups: Mapping[str, Sequence[int]]) -> dict[str, dict[str, Any]]:
     """How well each subsystem's columns of ``J`` (residual rows × ``names``) are separated.
 
@@ -536,6 +578,19 @@ def identify(logs: Sequence[ExecLog], config: IdentifyConfig | None = None, *,
     cond = conditioning(J, cont, {"hand": hand_i, "arm": arm_i}) if cont else {}
     cov = np.linalg.pinv(J.T @ J) * sigma2 if cont else np.zeros((0, 0))
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0)) * scale if cont else np.zeros(0)
+    # the residuals left are correlated in time (encoder quantization of a smooth motion,
+    # unmodelled slow effects): widen each subsystem's errors by √τ, its autocorrelation time
+    tau = {"hand": 1.0, "arm": 1.0}
+    if cont and r.size == int(hand_rows.size):
+        hb, ab = _residual_blocks(r, logs, cfg)
+        w = [b.size for b in hb]
+        tau["hand"] = max(1.0, float(np.average([autocorrelation_time(b) for b in hb], weights=w)))
+        w = [b.size for b in ab]
+        tau["arm"] = max(1.0, float(np.average([autocorrelation_time(b) for b in ab], weights=w)))
+        sd = sd * np.sqrt([tau["hand"] if k.startswith("hand_") else tau["arm"] for k in cont])
+    for g in ("hand", "arm"):
+        if g in cond:
+            cond[g] = dict(cond[g], autocorrelation_time=tau[g])
     dd = np.sqrt(np.maximum(np.diag(cov), 1e-300))
     corr = cov / np.outer(dd, dd) if cont else cov
     std: dict[str, float] = {}

@@ -201,3 +201,20 @@ def test_cli_excite_and_twin(tmp_path, hidden_logs, capsys):
     assert main(["calibrate", "show", str(twin)]) == 0
     shown = capsys.readouterr().out
     assert shown.startswith("twin dynamics for franka_allegro") and "hand_damping" in shown and "held-out" in shown
+
+
+def test_autocorrelation_time_of_white_and_correlated_residuals():
+    """τ ≈ 1 for white residuals, ≈ (1 + φ) / (1 − φ) for an AR(1) series, and the blocks of
+    a stacked residual come back per log and joint."""
+    from calibration.identify import autocorrelation_time
+
+    rng = np.random.default_rng(0)
+    assert autocorrelation_time(rng.normal(size=(4000, 4))) < 1.2
+    ar = np.zeros(40000)
+    e = rng.normal(size=ar.size)
+    for i in range(1, ar.size):
+        ar[i] = 0.8 * ar[i - 1] + e[i]
+    assert autocorrelation_time(ar) == pytest.approx(9.0, rel=0.25)
+    # a staircase (a quantized ramp) is correlated over a whole step
+    assert autocorrelation_time(np.repeat(rng.normal(size=400), 20)) > 10
+    assert autocorrelation_time(np.zeros(10)) == 1.0
