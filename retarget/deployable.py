@@ -32,7 +32,7 @@ from spider_deploy.margins import DEPLOY_MARGINS, DeployMargins
 from spider_deploy.robots.spec import RobotSpec
 from spider_deploy.trajectory import SplineTrack
 
-__all__ = ["DeployCheck", "check_deployable", "position_bounds"]
+__all__ = ["EXPORT_PROJECTION_ROUNDS", "DeployCheck", "check_deployable", "limit_controls", "position_bounds"]
 
 
 @dataclass(frozen=True)
@@ -140,3 +140,49 @@ def _clearance(q: np.ndarray, robot: RobotSpec, m: mujoco.MjModel, table: float,
             out.append(f"table_clearance: site {s} {z[k, c]:.4f} m above the table, below {clear} m "
                        f"at t={times[k]:.3f} s")
     return out
+
+
+#: rounds of (padded clearance, smoothing, exact clearance) after the first, while the exact
+#: clearance still lifts rows (see :func:`limit_controls`). 0 (one round, the measured
+#: default): on manipnet_cube_med2_a three rounds halved the exported episode's pre-flight
+#: violations (35 -> 17; 2026-12-24, 2-core workstation) but it was still refused, and the
+#: rest of the development set was not re-measured with them.
+EXPORT_PROJECTION_ROUNDS = 0
+
+
+def limit_controls(ctrl: np.ndarray, dt: float, limits: dict[str, np.ndarray], clearances, rest_s: float,
+                   cutoff_hz: float, fraction: float):
+    """The optimized controls (rows, nu) for export: table clearance (``clearances[0]``, a
+    :class:`retarget.clearance.TableClearance` with a pad), smoothing to within ``fraction``
+    of the joint ``limits`` (``lower``, ``upper``, ``vel``, ``acc``, ``jerk``; at rest for
+    ``rest_s`` [s] at both ends) with ``cutoff_hz``, clearance again (``clearances[1]``,
+    exact); while that last projection still lifts rows, up to ``EXPORT_PROJECTION_ROUNDS``
+    more rounds of the three (default none), so that what is exported is both clear of the
+    table and smooth (an arm link lifted between smoothed rows asked cube_med2_a's arm for
+    86 rad/s²).
+
+    The smoothing may widen its bridges until they span the whole episode (a wrist turn
+    too fast for the arm is spread over as long as it needs), so that it ends within the
+    limits whenever the positions allow it. Returns (controls, the smoothing's report, rows
+    lifted)."""
+    from spider_deploy.trajectory import smooth_within_limits
+
+    before, after = clearances
+
+    def smooth(c: np.ndarray):
+        return smooth_within_limits(c, dt, lower=limits["lower"], upper=limits["upper"], vel=limits["vel"],
+                                    acc=limits["acc"], jerk=limits["jerk"], fraction=fraction, cutoff_hz=cutoff_hz,
+                                    rest_s=rest_s, max_rounds=max(25, c.shape[0] // 3 + 10))
+
+    ctrl, lifted = before.project(ctrl)
+    x, rep = smooth(ctrl)
+    x, n2 = after.project(x)
+    lifted += n2
+    for _ in range(EXPORT_PROJECTION_ROUNDS):
+        if n2 == 0:
+            break
+        y, n1 = before.project(x)
+        x, rep = smooth(y)
+        x, n2 = after.project(x)
+        lifted += n1 + n2
+    return x, rep, lifted

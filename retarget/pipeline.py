@@ -43,7 +43,7 @@ from retarget.contacts import (
     extract_contacts,
     robot_grasps,
 )
-from retarget.deployable import check_deployable
+from retarget.deployable import check_deployable, limit_controls
 from retarget.evaluate import TrackingMetrics, check_contacts, evaluate_tracking
 from retarget.feasibility import (
     FeasibilityConfig,
@@ -658,8 +658,8 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
             # to a smaller fraction of the limits
             for k in range(3):
                 frac = config.export_limit_fraction * 0.85 ** k
-                cmd, srep, n_clear = _limit_controls(base, problem.dt, inputs, (clr_pad, clr), config,
-                                                     float(fc), frac)
+                cmd, srep, n_clear = limit_controls(base, problem.dt, inputs.control_limits, (clr_pad, clr),
+                                                    config.export_rest_s, float(fc), frac)
                 dep = check_deployable(np.concatenate([cmd, cmd[-1:]]), problem.dt, prep.kin.spec,
                                        model=problem.model, table_height=inputs.table_height)
                 if dep.ok:
@@ -811,27 +811,6 @@ def _sim_controls(command: np.ndarray, prep: Prepared) -> np.ndarray:
     lo, hi = ctrl_range(prep.problem.model, names)
     out[:, cols] = np.clip(u, lo, hi)
     return out
-
-
-def _limit_controls(ctrl: np.ndarray, dt: float, inputs: PhysicsInputs, clearances, config: PipelineConfig,
-                    cutoff_hz: float, fraction: float):
-    """The optimized controls (rows, nu) for export: table clearance (``clearances[0]``),
-    smoothing to within ``fraction`` of the joint limits (at rest at both ends) with
-    ``cutoff_hz``, clearance again (``clearances[1]``).
-
-    The smoothing may widen its bridges until they span the whole episode (a wrist turn
-    too fast for the arm is spread over as long as it needs), so that it ends within the
-    limits whenever the positions allow it."""
-    from spider_deploy.trajectory import smooth_within_limits
-
-    before, after = clearances
-    ctrl, n1 = before.project(ctrl)
-    lim = inputs.control_limits
-    x, rep = smooth_within_limits(ctrl, dt, lower=lim["lower"], upper=lim["upper"], vel=lim["vel"], acc=lim["acc"],
-                                  jerk=lim["jerk"], fraction=fraction, cutoff_hz=cutoff_hz,
-                                  rest_s=config.export_rest_s, max_rounds=max(25, ctrl.shape[0] // 3 + 10))
-    x, n2 = after.project(x)
-    return x, rep, n1 + n2
 
 
 def _json_safe(obj):

@@ -158,3 +158,49 @@ def test_a_low_arm_link_is_lifted_and_the_hand_moves_little(setup):
     assert TableClearance(model, NAMES, (), 0.0, HAND).link_gap(q) == float("inf")
     again, n = tc.project(out)
     assert n == 0 and np.array_equal(again, out)
+
+
+def test_the_export_alternates_clearance_and_smoothing_until_both_hold(monkeypatch):
+    """retarget.deployable.limit_controls: while the exact clearance after the smoothing
+    still lifts rows, the (padded clearance, smoothing, exact clearance) round is repeated,
+    at most EXPORT_PROJECTION_ROUNDS more times (default 0: one round); the result is the
+    last round's."""
+    import retarget.deployable as dep
+
+    class Lift:  # a projection that lifts column 0 to `floor` and counts the rows it moved
+        def __init__(self, floor):
+            self.floor, self.calls = floor, 0
+
+        def project(self, x):
+            self.calls += 1
+            y = np.array(x, dtype=float, copy=True)
+            low = y[:, 0] < self.floor - 1e-9
+            y[low, 0] = self.floor
+            return y, int(low.sum())
+
+    import spider_deploy.trajectory as traj
+
+    cuts = [0.08]  # the first smoothing rounds every value down by 8 cm, the later ones by 2 cm
+
+    def undercut(c, dt, **kw):
+        y = np.array(c, dtype=float, copy=True)
+        y[:, 0] -= cuts.pop() if cuts else 0.02
+        return y, None
+
+    monkeypatch.setattr(traj, "smooth_within_limits", undercut)
+    monkeypatch.setattr(dep, "EXPORT_PROJECTION_ROUNDS", 3)
+    ctrl = np.zeros((200, 2))
+    ctrl[95:105, 0] = -1.0
+    limits = {k: np.zeros(2) for k in ("lower", "upper", "vel", "acc", "jerk")}
+    before, after = Lift(0.05), Lift(0.0)
+    x, _rep, lifted = dep.limit_controls(ctrl, 0.01, limits, (before, after), 0.1, 8.0, 0.8)
+    # round 1: padded lift of every row to 5 cm, smoothed to -3 cm, all 200 lifted by the exact
+    # projection; round 2: padded lift again, smoothed to 3 cm, nothing left to lift
+    assert (before.calls, after.calls) == (2, 2)
+    assert lifted == 600 and x[:, 0].min() == pytest.approx(0.03)
+    # never more than the first round plus EXPORT_PROJECTION_ROUNDS
+    monkeypatch.setattr(dep, "EXPORT_PROJECTION_ROUNDS", 0)
+    cuts.append(0.08)
+    before, after = Lift(0.05), Lift(0.0)
+    x0, _rep, _ = dep.limit_controls(ctrl, 0.01, limits, (before, after), 0.1, 8.0, 0.8)
+    assert (before.calls, after.calls) == (1, 1) and x0[:, 0].min() == pytest.approx(0.0)  # lifted, not smooth
