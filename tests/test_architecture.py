@@ -16,9 +16,6 @@ forbidden edge; so is any import cycle between modules. Module sizes are capped 
 * ``retarget.kinematic`` (1,256, its own cap in :data:`OVER_CAP`): the IK stage and its
   velocity-limited solve in one module; to split (being changed by other work now).
 * ``retarget.pipeline`` (909): the stages' wiring and the episode export; to split.
-* ``hardware.allegro.driver`` (898): one class, the 333 Hz host loop's state machine
-  (start-up handshake, frame handlers, torque cycle, shutdown) sharing its state; its
-  records and bus helpers are already apart (``records``, ``bus``).
 * ``spider_deploy.formats.execlog`` (848): the format, its checks and the incremental,
   crash-safe writer that must agree with them.
 * ``hardware.streamer`` (710): the 1 kHz loop's phases on one object's state.

@@ -5,7 +5,11 @@
 * :mod:`hardware.allegro.driver`: :class:`AllegroDriver` (start-up, 333 Hz host loop,
   monitoring, watchdog, shutdown, CAN log); it re-exports the two below.
 * :mod:`hardware.allegro.records`: its status codes, faults and records (:class:`HandState` ...).
-* :mod:`hardware.allegro.bus`: :func:`open_bus`, the CAN log's channel, :func:`read_hand_info`.
+* :mod:`hardware.allegro.bus`: :func:`open_bus`, the CAN log's channel, the driver's end of the
+  bus (``FrameLink``), :func:`read_hand_info`.
+* the driver's parts: :mod:`hardware.allegro.position` (position pipeline, torque law),
+  :mod:`hardware.allegro.monitor` (fault rules, the hand's reports), :mod:`hardware.allegro.startup`
+  (listening, identifying, the start-up's faults).
 * :mod:`hardware.allegro.gravity`: gravity compensation torques for a hand orientation.
 """
 
