@@ -16,8 +16,6 @@ forbidden edge; so is any import cycle between modules. Module sizes are capped 
 * ``retarget.kinematic`` (1,256, its own cap in :data:`OVER_CAP`): the IK stage and its
   velocity-limited solve in one module; to split (being changed by other work now).
 * ``retarget.pipeline`` (909): the stages' wiring and the episode export; to split.
-* ``spider_deploy.formats.execlog`` (848): the format, its checks and the incremental,
-  crash-safe writer that must agree with them.
 * ``hardware.streamer`` (710): the 1 kHz loop's phases on one object's state.
 * ``spider_deploy.viz.exec_log`` (701), ``hardware.safety`` (660), the Allegro firmware
   twin (636) and protocol codec (633): one job each, a little over.
