@@ -126,7 +126,7 @@ def build_episode_and_execution(out: Path) -> tuple[Path, Path]:
     from hardware.twin.twin import build_twin_model
     from spider_deploy.formats import load_execlog, save_episode
     from spider_deploy.robots.models import load_model
-    from spider_deploy.viz.exec_log import log_execlog
+    from spider_deploy.viz.exec_columns import log_execlog
     from spider_deploy.viz.reports import (
         execlog_figure,
         print_tables,

@@ -17,8 +17,8 @@ forbidden edge; so is any import cycle between modules. Module sizes are capped 
   velocity-limited solve in one module; to split (being changed by other work now).
 * ``retarget.pipeline`` (909): the stages' wiring and the episode export; to split.
 * ``hardware.streamer`` (710): the 1 kHz loop's phases on one object's state.
-* ``spider_deploy.viz.exec_log`` (701), ``hardware.safety`` (660), the Allegro firmware
-  twin (636) and protocol codec (633): one job each, a little over.
+* ``hardware.safety`` (660), the Allegro firmware twin (636) and protocol codec (633):
+  one job each, a little over.
 """
 
 from __future__ import annotations

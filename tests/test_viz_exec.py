@@ -11,7 +11,8 @@ import pytest
 
 from spider_deploy.errors import ConfigError, SpiderDeployError
 from spider_deploy.formats import ExecLog, ExecLogHeader, ModelIdentity
-from spider_deploy.viz.exec_log import ExecutionRerunLogger, log_execlog
+from spider_deploy.viz.exec_columns import log_execlog
+from spider_deploy.viz.exec_log import ExecutionRerunLogger
 from spider_deploy.viz.rr_util import close_recording, open_recording
 from spider_deploy.viz.rrd_read import read_column, read_rrd
 

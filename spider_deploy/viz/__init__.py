@@ -6,7 +6,8 @@ Modules (import the one you need; names below are also reachable lazily from her
   timelines, entity layout, blueprints;
 * :mod:`~spider_deploy.viz.scene_log` -- MuJoCo geometry as static entities + body poses;
 * :mod:`~spider_deploy.viz.demo_log`, :mod:`~spider_deploy.viz.retarget_log`,
-  :mod:`~spider_deploy.viz.exec_log` -- one logger per stage;
+  :mod:`~spider_deploy.viz.exec_log` -- one logger per stage (the execution's entities
+  and a saved execution log: :mod:`~spider_deploy.viz.exec_columns`);
 * :mod:`~spider_deploy.viz.reports` -- PNG figures and rich tables;
 * :mod:`~spider_deploy.viz.progress` -- the progress helper every long step uses;
 * :mod:`~spider_deploy.viz.rrd_read` -- read a written ``.rrd`` back (tests, ``view --summary``);
@@ -28,7 +29,7 @@ _LAZY = {
     "SceneLogger": "scene_log",
     "log_demo": "demo_log",
     "RetargetRecorder": "retarget_log", "log_episode": "retarget_log",
-    "ExecutionRerunLogger": "exec_log", "log_execlog": "exec_log",
+    "ExecutionRerunLogger": "exec_log", "log_execlog": "exec_columns",
     "retarget_figure": "reports", "execution_figure": "reports", "execlog_figure": "reports",
     "tracking_stats": "reports", "tracking_table": "reports", "metrics_table": "reports",
     "ablation_table": "reports", "print_tables": "reports",

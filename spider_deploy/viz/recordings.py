@@ -101,7 +101,7 @@ def build_recording(path: Path, out: Path, *, kind: str | None = None, episode_p
             close_recording(rec)
     elif kind == "execution":
         from spider_deploy.formats import load_episode, load_execlog
-        from spider_deploy.viz.exec_log import log_execlog
+        from spider_deploy.viz.exec_columns import log_execlog
         from spider_deploy.viz.rr_util import make_blueprint
 
         log = load_execlog(path)
