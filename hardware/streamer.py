@@ -8,7 +8,8 @@ velocity / acceleration / jerk limits times a safety fraction (FR3: the position
 velocity limit), the hand's every 3rd tick with the hand's limits. Everything the streamer
 sends to the arm also goes through :class:`~hardware.franka.limits.JointMotionChecker`
 (the robot's own backward-difference checks), so a violation would be counted
-(``limit_violations``).
+(``limit_violations``). Built before the run by :mod:`hardware.stream_setup` (the tracks,
+filters and checks; the hand started); the monitors' counters: :mod:`hardware.stream_monitors`.
 
 Phases of :meth:`Streamer.run`, all on the arm's cycle (each ``arm.read()`` waits for the
 next 1 ms robot cycle; in lockstep on the twin it steps the simulation):
@@ -43,9 +44,6 @@ signal handlers are to be installed); :meth:`request_stop`, :meth:`pause`,
 
 from __future__ import annotations
 
-import gc
-import operator
-import signal
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -53,9 +51,10 @@ from typing import Any
 
 import numpy as np
 
-from hardware.filters import FILTER_FINISHED, GroupedFilter, JointFilter
+from hardware.filters import FILTER_FINISHED, JointFilter
 from hardware.franka.driver import ARM_OK, FrankaArm
-from hardware.franka.limits import JointMotionChecker
+from hardware.stream_monitors import Streak, clamped_joints, hand_q, max_abs_diff
+from hardware.stream_setup import plan_stream, run_conditions, start_hand
 from hardware.stream_types import (
     ARM_DT,
     ExecLogSink,
@@ -66,17 +65,12 @@ from hardware.stream_types import (
     jitter_us,
     stats_us,
 )
-from spider_deploy.errors import ConfigError, DriverError, SafetyError
+from spider_deploy.errors import DriverError
 from spider_deploy.formats.execlog import PAUSE_EVENT, RESUME_EVENT, ExecLogDiskFull
 from spider_deploy.robots.spec import RobotSpec
 from spider_deploy.trajectory import SplineTrack
 
 __all__ = ["Streamer"]
-
-
-def _hand_q(state: Any) -> np.ndarray:
-    """Measured hand positions from a driver state (an object with ``.q`` or a tuple)."""
-    return np.asarray(state.q if hasattr(state, "q") else state[0], dtype=float)
 
 
 # phases
@@ -130,57 +124,20 @@ class Streamer:
         clock_now: Callable[[], float] = time.perf_counter,
         q_expected: np.ndarray | None = None,
     ) -> None:
-        if robot.arm is None:
-            raise ConfigError(f"Streamer: robot {robot.name} has no arm; streaming drives a Franka + Allegro")
         config = StreamConfig() if config is None else config
+        plan = plan_stream(robot, q_ref, joint_names, dt, config, t0=t0, qd0=qd0, qd1=qd1, q_expected=q_expected)
         self.robot, self.config = robot, config
         self.arm, self.hand, self.log = arm, hand, log
         self.observer, self.estop, self.hooks = observer, estop, list(hooks)
         self._now = clock_now
-        names = list(joint_names)
-        lut = {n: i for i, n in enumerate(names)}
-        arm_names, hand_names = robot.arm.joint_names, robot.hand.joint_names
-        self._arm_names: tuple[str, ...] = arm_names
-        missing = [n for n in arm_names + hand_names if n not in lut]
-        if missing:
-            raise ConfigError(f"Streamer: episode lacks joint(s) {missing}; it has {names}")
-        ia = np.array([lut[n] for n in arm_names])
-        ih = np.array([lut[n] for n in hand_names])
-        q_ref = np.asarray(q_ref, dtype=float)
-        if not np.isfinite(q_ref).all():
-            raise SafetyError("Streamer: episode targets contain NaN/inf (run the pre-flight checks)")
-
-        def track(cols: np.ndarray) -> SplineTrack:  # the episode's columns ``cols``, smoothed
-            return SplineTrack(t0, dt, q_ref[:, cols], None if qd0 is None else np.asarray(qd0)[cols],
-                               None if qd1 is None else np.asarray(qd1)[cols], smoothing_s=config.smoothing_s)
-
-        self.arm_track, self.hand_track = track(ia), track(ih)
-        la, lh = robot.arm.as_arrays(), robot.hand.as_arrays()
-        vfn = robot.arm.velocity_limits if robot.arm.position_dependent_velocity else None
-        m = config.position_margin_rad
-        self.arm_filter = JointFilter(7, ARM_DT, la["lower"], la["upper"], la["vel"], la["acc"], la["jerk"],
-                                      margin=m, velocity_fn=vfn)
-        # The hand's joints in groups, one group updated per non-sending tick of its period
-        # (3 ms: ticks 1 and 2 filter 8 joints each, tick 0 talks to the driver).
-        period = config.hand_period_ticks
-        n_groups = max(1, period - 1)
-        groups = [np.asarray(g) for g in np.array_split(np.arange(16), n_groups)]
-        self.hand_filter = GroupedFilter(groups, ARM_DT * period, lh["lower"], lh["upper"], lh["vel"],
-                                          lh["acc"], lh["jerk"], config.hand_position_margin_rad)
-        self._hand_group_tracks = [track(ih[g]) for g in groups]
-        # tick phase (tick % period) on which each group is filtered, and its lead to the send
-        self._hand_phases = [(k + 1) % period for k in range(n_groups)]
-        self._hand_leads = [((-ph) % period) * ARM_DT for ph in self._hand_phases]
-        self.checker = JointMotionChecker(robot.arm, dt=ARM_DT)
+        self._arm_names: tuple[str, ...] = plan.arm_names
+        self.arm_track, self.hand_track = plan.arm_track, plan.hand_track
+        self.arm_filter, self.hand_filter = plan.arm_filter, plan.hand_filter
+        self._hand_group_tracks = plan.hand_group_tracks
+        self._hand_phases, self._hand_leads = plan.hand_phases, plan.hand_leads
+        self.checker = plan.checker
         self.hand_open = np.asarray(robot.home[-16:] if hand_open is None else hand_open, dtype=float)
-        # the planned hand shortfall (target − expected position), for the tracking monitor
-        self.hand_shortfall: SplineTrack | None = None
-        if q_expected is not None:
-            qe = np.asarray(q_expected, dtype=float)
-            if qe.shape != q_ref.shape or not np.isfinite(qe).all():
-                raise SafetyError(f"Streamer: q_expected must be finite with the targets' shape {q_ref.shape}, "
-                                  f"got {qe.shape}")
-            self.hand_shortfall = SplineTrack(t0, dt, q_ref[:, ih] - qe[:, ih])
+        self.hand_shortfall: SplineTrack | None = plan.hand_shortfall  # for the hand's tracking monitor
         self._shortfall = np.zeros(16)
         # run state
         self._stop_request: str | None = None
@@ -210,13 +167,13 @@ class Streamer:
         self._nan7 = np.full(7, np.nan)
         # what the tick reads, bound once
         self._speed, self._ramp = config.speed, ARM_DT / config.pause_ramp_s
-        self._hand_period = period
-        self._hand_slots = [(k, ph, len(g)) for k, (ph, g) in enumerate(zip(self._hand_phases, groups, strict=True))]
+        self._hand_period = config.hand_period_ticks
+        self._hand_slots = [(k, ph, len(g)) for k, (ph, g) in
+                            enumerate(zip(self._hand_phases, self.hand_filter.groups, strict=True))]
         self._arm_t0, self._arm_dur = self.arm_track.t0, self.arm_track.duration
         self._arm_eval = self.arm_track.eval_scaled
         self._check = self.checker.check
         self._budget = config.compute_budget_s
-        self._arm_err_lim, self._err_ticks = config.arm_track_err_max_rad, config.track_err_ticks
 
     # --- control from other threads / callbacks -------------------------------------------
 
@@ -272,51 +229,11 @@ class Streamer:
         Raises only for errors before anything moved (e.g. the arm refuses to start:
         :class:`~hardware.franka.types.FrankaError`).
         """
-        old_handlers = self._install_signals()
-        gc_paused = self.config.pause_gc and gc.isenabled()
-        if gc_paused:
-            gc.collect()
-            gc.freeze()  # what exists now is never scanned during the run
-            gc.disable()
-        try:
+        with run_conditions(self.config, self.request_stop):  # signals as stop requests, GC paused
             self._begin()
             while self.phase != _DONE and self._tick():
                 pass
             return self._result()
-        finally:
-            if gc_paused:
-                gc.enable()
-                gc.unfreeze()
-            for sig, h in old_handlers:
-                signal.signal(sig, h)
-
-    def _install_signals(self) -> list[tuple[int, Any]]:
-        if not self.config.install_signal_handlers or threading.current_thread() is not threading.main_thread():
-            return []
-        def handler(signum: int, frame: Any) -> None:
-            self.request_stop(f"signal:{signal.Signals(signum).name}")
-
-        return [(sig, signal.signal(sig, handler)) for sig in (signal.SIGINT, signal.SIGTERM)]
-
-    def _start_hand(self) -> None:
-        """Bring the hand driver to running, ticking the arm (holding) meanwhile."""
-        hand = self.hand
-        phase = getattr(hand, "phase", None)
-        begin = getattr(hand, "begin", None)  # a driver with a start phase (the Allegro's)
-        if begin is not None and phase is not None and getattr(phase, "value", None) == "new":
-            begin()
-        if getattr(hand, "running", True):
-            return
-        deadline = self.config.hand_start_timeout_s
-        n = 0
-        while not getattr(hand, "running", True):
-            if hand.fault is not None:
-                raise DriverError(f"hand failed to start: {hand.fault}")
-            if n * ARM_DT > deadline:
-                raise DriverError(f"hand did not start within {deadline} s")
-            self.arm.read_idle()
-            hand.spin_once()
-            n += 1
 
     # --- the run's phases: start, one tick (monitor, arm, hand, send, account), result -----
 
@@ -324,14 +241,14 @@ class Streamer:
         """Start: the hand driver running, joint-position control started, both filters at
         the commanded / measured state; the first command is exactly the robot's ``q_d``."""
         cfg, arm = self.config, self.arm
-        self._start_hand()
+        start_hand(self.hand, arm, cfg.hand_start_timeout_s)
         state = arm.start()
         q_c = np.asarray(state.q_d, dtype=float)
         self.q_cmd[:] = q_c
         self.checker.reset(q_c)
         self.arm_filter.reset(q_c)
         self.arm_filter.set_fraction(cfg.homing_fraction, synchronized=True)
-        hq = _hand_q(self.hand.state())
+        hq = hand_q(self.hand.state())
         self.hand_meas[:] = hq
         self.hand_filter.reset(np.clip(hq, self.hand_filter.lo, self.hand_filter.hi))
         self.hand_filter.set_fraction(cfg.homing_fraction, synchronized=True)
@@ -343,9 +260,10 @@ class Streamer:
         self.tick_hand_io_s: list[float] = []
         self._periods: list[float] = []
         self._t_prev: float | None = None
-        self._arm_err_max = self._hand_err_max = 0.0
-        self._arm_err_n = self._hand_err_n = 0
-        self._over_n = self._overruns = 0
+        # tracking errors [rad] and the tick's compute time [s] against their bounds
+        self._arm_err = Streak(cfg.arm_track_err_max_rad, cfg.track_err_ticks)
+        self._hand_err = Streak(cfg.hand_track_err_max_rad, cfg.track_err_ticks)
+        self._overrun = Streak(self._budget, cfg.overrun_streak)
         self._was_paused = False
         self._arm_alive = True
         self._log_append = self.log.append if self.log is not None else None
@@ -388,17 +306,11 @@ class Streamer:
             self._fault("hand", f"hand fault: {hfault}", "hand_fault")
         elif hs is not None and int(hs) == 3 and self.phase != _STOP:  # SpinStatus.FAULT
             self._fault("hand", "hand driver reports FAULT", "hand_fault")
-        e = _max_abs_diff(st.q, st.q_d)
-        if e > self._arm_err_max:
-            self._arm_err_max = e
-        lim = self._arm_err_lim
-        if e > lim:
-            self._arm_err_n += 1
-            if self._arm_err_n >= self._err_ticks and self.phase != _STOP:
-                self._fault("stream", f"arm tracking error {e:.4f} rad exceeds {lim} rad "
-                            f"for {self._arm_err_n} ticks", "tracking_error")
-        else:
-            self._arm_err_n = 0
+        e = max_abs_diff(st.q, st.q_d)
+        arm_err = self._arm_err
+        if arm_err.update(e) and self.phase != _STOP:
+            self._fault("stream", f"arm tracking error {e:.4f} rad exceeds {arm_err.bound} rad "
+                        f"for {arm_err.n} ticks", "tracking_error")
         if self._stop_request is not None and self.phase != _STOP:
             reason = self._stop_request
             self._fault("stream" if not reason.startswith("signal") else "signal", f"stop requested: {reason}", reason)
@@ -493,7 +405,7 @@ class Streamer:
         t_a = now()
         hst = hand.state()
         t_io += now() - t_a
-        hand_meas[:] = _hand_q(hst)
+        hand_meas[:] = hand_q(hst)
         if ph >= _HOME_HAND and ph != _STOP:
             hand_exp = self._shortfall
             hand_exp[:] = hand_cmd
@@ -501,18 +413,11 @@ class Streamer:
             if shortfall is not None and (ph == _PLAY or ph == _FINISH):
                 # a grasp presses by design: bound the deviation from the planned shortfall
                 hand_exp -= shortfall.eval_scaled(shortfall.t0 + self.t_ep, 1.0)[0]
-            e = _max_abs_diff(hand_meas, hand_exp)
-            if e > self._hand_err_max:
-                self._hand_err_max = e
-            lim = self.config.hand_track_err_max_rad
-            if e > lim:
-                self._hand_err_n += self._hand_period
-                if self._hand_err_n >= self._err_ticks and self.phase != _STOP:
-                    j = int(np.argmax(np.abs(hand_meas - hand_exp)))
-                    self._fault("stream", f"hand tracking error {e:.3f} rad on "
-                                f"{self.robot.hand.joint_names[j]} exceeds {lim} rad", "tracking_error")
-            else:
-                self._hand_err_n = 0
+            e = max_abs_diff(hand_meas, hand_exp)
+            if self._hand_err.update(e, self._hand_period) and self.phase != _STOP:
+                j = int(np.argmax(np.abs(hand_meas - hand_exp)))
+                self._fault("stream", f"hand tracking error {e:.3f} rad on "
+                            f"{self.robot.hand.joint_names[j]} exceeds {self._hand_err.bound} rad", "tracking_error")
         return t_io
 
     def _send(self, arm_ph: int, r: int) -> None:
@@ -549,17 +454,11 @@ class Streamer:
     def _account(self, tick: int, st: Any, c: float, t_io: float) -> None:
         """The tick's compute time ``c`` [s] against the budget (a streak of overruns is a
         fault), and the tick to the execution log."""
-        cfg = self.config
-        if c > self._budget:
-            over = True
-            self._overruns += 1
-            self._over_n += 1
-            if self._over_n >= cfg.overrun_streak and self.phase != _STOP and self.phase != _DONE:
-                self._fault("stream", f"{self._over_n} consecutive ticks over the compute budget "
-                            f"{self._budget * 1e6:.0f} us (last {c * 1e6:.0f} us)", "overrun")
-        else:
-            over = False
-            self._over_n = 0
+        over = c > self._budget
+        ov = self._overrun
+        if ov.update(c) and self.phase != _STOP and self.phase != _DONE:
+            self._fault("stream", f"{ov.n} consecutive ticks over the compute budget "
+                        f"{self._budget * 1e6:.0f} us (last {c * 1e6:.0f} us)", "overrun")
         self.tick_compute_s.append(c)
         self.tick_hand_io_s.append(t_io)
         if self._log_append is not None:
@@ -581,15 +480,10 @@ class Streamer:
     def clamped(self) -> dict[str, dict[str, float]]:
         """Joints whose target was clamped: {joint: {"ticks": updates clamped (the arm's 1 ms
         ticks, the hand's 3 ms updates), "max_excess_rad": the largest excess [rad]}}."""
-        out: dict[str, dict[str, float]] = {}
         parts = [(self.arm_filter, list(self._arm_names))]
         parts += [(f, [self.robot.hand.joint_names[j] for j in g])
                   for f, g in zip(self.hand_filter.filters, self.hand_filter.groups, strict=True)]
-        for f, names in parts:
-            for i, n in enumerate(names):
-                if f.clamp_ticks[i]:
-                    out[n] = {"ticks": int(f.clamp_ticks[i]), "max_excess_rad": float(f.clamp_excess[i])}
-        return out
+        return clamped_joints(parts)
 
     def _result(self) -> StreamResult:
         """Wrap-up: the run's result (the stop reason, counters, timing statistics)."""
@@ -603,9 +497,9 @@ class Streamer:
         compute, hand_io, arm = self.tick_compute_s, self.tick_hand_io_s, self.arm
         return StreamResult(
             completed=self._stop_reason == "completed", stop_reason=self._stop_reason, ticks=self.tick,
-            overruns=self._overruns, missed_cycles=self.missed_cycles,
-            limit_violations=self.violations, clamped=clamped, clamped_total=total, arm_track_err_max_rad=self._arm_err_max,
-            hand_track_err_max_rad=self._hand_err_max, faults=list(self.faults), events=list(self.events),
+            overruns=self._overrun.over, missed_cycles=self.missed_cycles,
+            limit_violations=self.violations, clamped=clamped, clamped_total=total, arm_track_err_max_rad=self._arm_err.max,
+            hand_track_err_max_rad=self._hand_err.max, faults=list(self.faults), events=list(self.events),
             compute_us=stats_us(compute), period_jitter_us=jitter_us(self._periods),
             stream_compute_us=stats_us([c - h for c, h in zip(compute, hand_io, strict=True)]),
             hand_io_us=stats_us(hand_io),
@@ -704,7 +598,3 @@ class Streamer:
         except DriverError as err:
             self.event("warning", "hand", f"hand {self.config.hand_on_stop} failed: {err}")
 
-
-def _max_abs_diff(a: np.ndarray, b: np.ndarray) -> float:
-    """max |a - b| of two small arrays (cheaper on floats than three numpy calls)."""
-    return max(map(abs, map(operator.sub, a.tolist(), b.tolist())))

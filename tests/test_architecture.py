@@ -13,12 +13,12 @@ A module of a lower layer importing a higher one, or a stage importing a sibling
 forbidden edge; so is any import cycle between modules. Module sizes are capped too:
 :data:`MAX_MODULE_LINES` for every module, the aim ~600. Above 600 today (2026-12-24):
 
-* ``retarget.kinematic`` (1,256, its own cap in :data:`OVER_CAP`): the IK stage and its
+* ``retarget.kinematic`` (1,259, its own cap in :data:`OVER_CAP`): the IK stage and its
   velocity-limited solve in one module; to split (being changed by other work now).
-* ``retarget.pipeline`` (909): the stages' wiring and the episode export; to split.
-* ``hardware.streamer`` (710): the 1 kHz loop's phases on one object's state.
-* ``hardware.safety`` (660), the Allegro firmware twin (636) and protocol codec (633):
-  one job each, a little over.
+* ``retarget.pipeline`` (892): the stages' wiring and the episode export; to split. It
+  keeps :data:`MAX_MODULE_LINES` at 920 until then.
+* ``hardware.safety`` (660), the Allegro firmware twin (636) and protocol codec (633),
+  ``calibration.identify`` (628): one job each, a little over.
 """
 
 from __future__ import annotations
