@@ -43,6 +43,8 @@ streamer so that each ends in a controlled stop:
 ``overrun``    every tick from T takes 1.5 × the compute budget longer: loop overrun streak
 ``sigint``     SIGINT to this process (as Ctrl-C)       ``sigterm``  SIGTERM
 ``estop``      the e-stop callback fires
+``heavy=F``    the twin's object becomes F × heavier than the plan's (default 10, F in
+               (1, 50]; at ``@0``: from the start of the playback, before any grasp)
 =============  =====================================================================
 """
 
@@ -437,10 +439,14 @@ def _cartesian_checks(episode: Any, robot: RobotSpec, q: np.ndarray, times: np.n
 # --- fault injection ----------------------------------------------------------------------
 
 FAULT_KINDS = ("hand", "collision", "comm", "track", "overrun", "sigint", "sigterm", "estop",
-               "network", "stall", "canloss", "candelay", "cancorrupt", "canbus")
+               "network", "stall", "canloss", "candelay", "cancorrupt", "canbus", "heavy")
 #: the value a kind takes without ``=VALUE``: stall [s] (robot cycles without a command),
-#: canloss / cancorrupt (fraction of the hand's frames), candelay [s]
-FAULT_DEFAULTS = {"stall": 0.05, "canloss": 0.1, "candelay": 0.005, "cancorrupt": 0.05}
+#: canloss / cancorrupt (fraction of the hand's frames), candelay [s], heavy (factor of the
+#: object's mass)
+FAULT_DEFAULTS = {"stall": 0.05, "canloss": 0.1, "candelay": 0.005, "cancorrupt": 0.05, "heavy": 10.0}
+#: each value's range (low, high, low included) [the kind's unit]
+FAULT_VALUE_RANGES = {"stall": (0.0, 10.0, True), "canloss": (0.0, 1.0, True), "candelay": (0.0, 10.0, True),
+                      "cancorrupt": (0.0, 1.0, True), "heavy": (1.0, 50.0, False)}
 FAULT_PHASES = ("play", "homing")
 
 
@@ -463,10 +469,13 @@ class FaultSpec:
         if not (math.isfinite(self.t) and self.t >= 0):
             raise ConfigError(f"FaultSpec.t {self.t}: must be >= 0 s")
         if self.value is not None:
-            hi = 1.0 if self.kind in ("canloss", "cancorrupt") else 10.0
-            if self.kind not in FAULT_DEFAULTS or not (math.isfinite(self.value) and 0 <= self.value <= hi):
+            if self.kind not in FAULT_VALUE_RANGES:
                 raise ConfigError(f"FaultSpec {self.kind}={self.value}: a value is taken by "
-                                  f"{sorted(FAULT_DEFAULTS)} only, in [0, {hi}]")
+                                  f"{sorted(FAULT_VALUE_RANGES)} only")
+            lo, hi, closed = FAULT_VALUE_RANGES[self.kind]
+            v = self.value
+            if not (math.isfinite(v) and (lo <= v if closed else lo < v) and v <= hi):
+                raise ConfigError(f"FaultSpec {self.kind}={v}: must be in {'[' if closed else '('}{lo:g}, {hi:g}]")
 
     @property
     def arg(self) -> float:
@@ -582,6 +591,13 @@ class FaultInjector:
             os.kill(os.getpid(), signal.SIGINT if k == "sigint" else signal.SIGTERM)
         elif k == "estop":
             self.estop_on = True
+        elif k == "heavy":
+            if self.twin is None or getattr(self.twin, "object_body", -1) < 0:
+                raise ConfigError("fault 'heavy' needs the twin's object")
+            before = self.twin.object_mass()
+            self.twin.set_object_mass(before * spec.arg)
+            streamer.event("warning", "inject", f"object mass {before:.4g} kg -> {before * spec.arg:.4g} kg "
+                           f"(x{spec.arg:g})")
         elif k in ("network", "stall"):
             if self.server is None:
                 raise ConfigError(f"fault {k!r} needs the twin's Franka server")

@@ -17,7 +17,7 @@ forbidden edge; so is any import cycle between modules. Module sizes are capped 
   velocity-limited solve in one module; to split (being changed by other work now).
 * ``retarget.pipeline`` (892): the stages' wiring and the episode export; to split. It
   keeps :data:`MAX_MODULE_LINES` at 920 until then.
-* ``hardware.safety`` (660), the Allegro firmware twin (636) and protocol codec (633),
+* ``hardware.safety`` (676), the Allegro firmware twin (636) and protocol codec (633),
   ``calibration.identify`` (628): one job each, a little over.
 """
 

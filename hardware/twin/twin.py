@@ -21,6 +21,7 @@ Threading: a twin is stepped by one thread (the control loop's); not thread-safe
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Sequence
 from typing import Any, Protocol
 
@@ -221,13 +222,37 @@ class Twin:
                 getattr(m, field_name)[adr] = np.asarray(vals, dtype=float)
         if self.object_body >= 0:
             if dyn.object_mass is not None:
-                scale = dyn.object_mass / float(m.body_mass[self.object_body])
-                m.body_mass[self.object_body] = dyn.object_mass
-                m.body_inertia[self.object_body] *= scale
+                self.set_object_mass(dyn.object_mass)
             if dyn.object_friction is not None:
                 geoms = np.nonzero(m.geom_bodyid == self.object_body)[0]
                 m.geom_friction[geoms] = np.asarray(dyn.object_friction, dtype=float)
         self.set_impedance_damping(np.asarray(dyn.impedance_damping, dtype=float))
+
+    def set_object_mass(self, mass: float) -> float:
+        """Give the object ``mass`` [kg] (> 0, finite), its inertia scaled with it (the same
+        shape and mass distribution), and recompute the model's constants that derive from
+        the masses (``mj_setConst`` on a scratch ``MjData``: the run's state is untouched) as
+        compiling the scene with that mass would. Returns the mass it had [kg]. Used for
+        the twin's dynamics at construction and, mid-run, for the ``heavy`` fault (an object
+        heavier than the plan's). Without the recomputation the contact solver kept the
+        light object's regularization (``body_invweight0``): a 10 x heavier box held by the
+        hand made the simulation diverge (NaN accelerations), where the same box compiled
+        at that mass slipped out of the grasp."""
+        if self.object_body < 0:
+            raise ConfigError("twin scene has no object whose mass to set")
+        mass = float(mass)
+        if not (math.isfinite(mass) and mass > 0):
+            raise ConfigError(f"twin object mass {mass} kg: must be finite and > 0")
+        m, b = self.model, self.object_body
+        before = float(m.body_mass[b])
+        m.body_mass[b] = mass
+        m.body_inertia[b] *= mass / before
+        mujoco.mj_setConst(m, mujoco.MjData(m))
+        return before
+
+    def object_mass(self) -> float:
+        """The object's mass [kg] (NaN when the scene has no object)."""
+        return float(self.model.body_mass[self.object_body]) if self.object_body >= 0 else math.nan
 
     def set_impedance_damping(self, d: np.ndarray) -> None:
         """Damping gains D of the emulated joint-impedance controller [N·m·s/rad] (7,).

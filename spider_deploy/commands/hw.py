@@ -253,8 +253,11 @@ def add_dry_run_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="replace outputs that exist (never an input, never a killed run's .parts log)")
     p.add_argument("--realtime", action="store_true", help="pace the twin by the wall clock (default lockstep)")
     p.add_argument("--fault", default=None, metavar="SPEC",
-                   help="inject faults: KIND@SECONDS[,...] with KIND in hand, collision, comm, track, "
-                   "overrun, sigint, sigterm, estop (seconds of playback)")
+                   help="inject faults: KIND[=VALUE]@[homing+]SECONDS[,...] (seconds of playback; homing+: "
+                   "since the run's start) with KIND in hand, collision, comm, track, overrun, sigint, sigterm, "
+                   "estop, network, stall[=S], canloss[=F], candelay[=S], cancorrupt[=F], canbus, "
+                   "heavy[=FACTOR] (the twin's object FACTOR x as heavy as planned, FACTOR in (1, 50], "
+                   "default 10; heavy@0: from the start of the playback)")
     p.add_argument("--twin-calibration", default=None, metavar="FILE",
                    help="twin dynamics parameters (JSON, spider-twin-dynamics/1)")
     p.add_argument("--hand-on-stop", choices=("hold", "release"), default="hold")
