@@ -14,7 +14,8 @@ through the real command line in this process, and prints one row per input grou
   high-water mark: no case went above it).
 
 Then the faults: every case of ``tests/test_fault_suite.py`` (lockstep, seeded) injected
-on the twin through the real drivers, one row per family — injected, ended as it must (a
+on the twin through the real drivers (the heavier object's on the default demo's plan,
+``tests/data/default_seed0.episode.npz``), one row per family — injected, ended as it must (a
 controlled stop naming the fault, or the episode completed with a fault the drivers ride
 out), limit violations (the streamer's count plus the robot's own checks over the logged
 commands), drivers shut down, log complete (every tick, the fault in it). And the soak
@@ -91,7 +92,8 @@ def _commit() -> str:
 
 
 def fault_cases() -> list[tuple[str, str, list, str]]:
-    """(family, case, faults, expected stop reason or "completed") of the fault suite."""
+    """(family, case, faults, expected stop reason or "completed") of the fault suite, on its
+    synthetic 1 s episode (the heavier object's cases, on a real grasp: ``test_fault_suite.HEAVY``)."""
     import test_fault_suite as fs
     import test_stream_faults as sf
 
@@ -116,17 +118,20 @@ def run_faults(tmp: pathlib.Path) -> list[dict]:
     from spider_deploy.formats.execlog import load_execlog
 
     episode = synthetic_episode(duration=1.0, model_identity="project")
-    cases = [(fam, n, f, want, None) for fam, n, f, want in fault_cases()]
-    cases += [("log", "disk_full", [], "log_error", fs._QuotaDisk(quota=(4 << 20) + 300_000)),
-              ("log", "folder_unwritable", [], "log_error", fs._QuotaDisk(quota=(4 << 20) + 300_000, err=errno.EACCES))]
+    grasp = fs.grasp_episode()
+    cases = [(fam, n, f, want, None, episode, {}) for fam, n, f, want in fault_cases()]
+    cases += [("log", "disk_full", [], "log_error", fs._QuotaDisk(quota=(4 << 20) + 300_000), episode, {}),
+              ("log", "folder_unwritable", [], "log_error", fs._QuotaDisk(quota=(4 << 20) + 300_000, err=errno.EACCES),
+               episode, {})]
+    cases += [("object", n, f, want, None, grasp, cfg) for n, (f, cfg, want, _t, _fl) in fs.HEAVY.items()]
     out = []
-    for k, (fam, name, faults, want, disk) in enumerate(cases):
+    for k, (fam, name, faults, want, disk, ep, cfg) in enumerate(cases):
         d = tmp / f"fault{k}"
         d.mkdir()
         r = {"family": fam, "case": name, "as_expected": False, "violations": None, "shut_down": False,
              "log_complete": False}
         try:
-            rep, log_path, _ = fs._run(episode, d, faults, log_sink=None if disk is None else disk.writer)
+            rep, log_path, _ = fs._run(ep, d, faults, log_sink=None if disk is None else disk.writer, **cfg)
             r["shut_down"] = True
         except AssertionError:  # a thread left or the bus open
             out.append(r)
@@ -152,12 +157,13 @@ def run_faults(tmp: pathlib.Path) -> list[dict]:
 FAULT_LABELS = {"play": "hand silent, collision, comm. violation, tracking, overrun, signals, e-stop at 0.3 s",
                 "stop": "homing / network / stall / CAN bus error / e-stop", "stall": "a short stall (ridden out)",
                 "can": "CAN loss 1 % / 10 %, 5 ms delay, corruption (ridden out)",
-                "signal": "Ctrl-C / SIGTERM at seeded random points", "log": "disk full / log folder unwritable"}
+                "signal": "Ctrl-C / SIGTERM at seeded random points", "log": "disk full / log folder unwritable",
+                "object": "object x2 / x10 as heavy as planned (a real grasp); x10 with the hand's bound at 0.2 rad"}
 
 
 def fault_table(results: list[dict]) -> list[list[str]]:
     rows = [["faults", "injected", "ended as they must", "limit violations", "drivers shut down", "log complete"]]
-    for fam in ("play", "stop", "stall", "can", "signal", "log", "total"):
+    for fam in ("play", "stop", "stall", "can", "signal", "log", "object", "total"):
         rs = results if fam == "total" else [r for r in results if r["family"] == fam]
         if not rs:
             continue

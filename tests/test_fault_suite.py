@@ -11,16 +11,22 @@ run, with the fault in it. Faults already covered elsewhere with these checks:
 ``tests/test_stream_faults.py`` (hand silent, collision, communication violation,
 tracking, overrun, SIGINT / SIGTERM at one time, e-stop); the driver-level CAN faults in
 ``tests/test_allegro_faults.py``. Episodes of 1 s, about 1 s of wall time per case.
+
+The heavier object (``heavy``) needs a plan that grasps one: the default demo's episode
+retargeted with the default preset (``tests/data/default_seed0.episode.npz``, 5.7 s: the box
+grasped at 1.7-2.1 s, lifted 10 cm at 2.3-3.2 s, placed at 3.6-4.5 s), about 3 s per case.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import errno
+import pathlib
 import threading
 
 import numpy as np
 import pytest
-from test_stream_standins import synthetic_episode
+from test_stream_standins import project_identity, synthetic_episode
 
 from hardware.franka.limits import JointMotionChecker
 from hardware.robots import allegro_twin
@@ -28,6 +34,7 @@ from hardware.safety import FaultSpec, parse_fault_spec
 from hardware.session import dry_run, execlog_writer
 from hardware.stream_types import StreamConfig
 from spider_deploy.errors import ConfigError
+from spider_deploy.formats import ModelIdentity, load_episode
 from spider_deploy.formats.execlog import ExecLogWriter, load_execlog
 from spider_deploy.robots.franka import PANDA
 
@@ -264,6 +271,111 @@ def test_default_sink_unchanged(episode, tmp_path):
     rep, log_path, _ = _run(episode, tmp_path, log_sink=execlog_writer)
     assert rep["completed"] and rep["log_error"] is None and rep["log_errors"] == []
     assert log_path.is_file() and not (tmp_path / "log.npz.parts").exists()
+
+
+# --- an object heavier than planned (a real grasp) -----------------------------------------
+
+GRASP_EPISODE = pathlib.Path(__file__).parent / "data" / "default_seed0.episode.npz"
+
+
+def grasp_episode():
+    """The default demo's plan (``tests/data/README.md`` says how it was made), for the
+    project's current robot model: its identity is stamped anew, and
+    :func:`test_grasp_episode_lifts_the_box_on_the_nominal_twin` checks that the plan still
+    grasps and lifts the box on the twin (regenerate the file when it does not)."""
+    ep = load_episode(GRASP_EPISODE)
+    return dataclasses.replace(ep, model=ModelIdentity(*project_identity(ep.robot_name)))
+
+
+@pytest.fixture(scope="module")
+def grasped():
+    return grasp_episode()
+
+
+#: the place phase of the default demo [s of episode time] (``DEFAULT_DEMO_PHASES``)
+PLACE = (3.6, 4.5)
+
+HEAVY = {
+    # name: (faults, stream settings, stop_reason, text of the fault, the robot's error flags or None)
+    # The box slips out of the grasp during the lift; the hand's tracking monitor (0.4 rad)
+    # does not see it (the thumb closes 0.34 rad past the plan's expectation), and the empty
+    # hand comes down on the box at the place: the robot's Cartesian reflex stops the arm.
+    "heavy_object_x2": ([FaultSpec("heavy", 0.0, 2.0)], {}, "arm_error", "cartesian_reflex", {"cartesian_reflex"}),
+    "heavy_object_x10": ([FaultSpec("heavy", 0.0, 10.0)], {}, "arm_error", "cartesian_reflex", {"cartesian_reflex"}),
+    # with the hand's bound at 0.2 rad the streamer's monitor stops the run in the lift,
+    # 1.3 s before the hand reaches the box
+    "heavy_object_x10_hand_bound_0.2": ([FaultSpec("heavy", 0.0, 10.0)], {"hand_track_err_max_rad": 0.2},
+                                        "tracking_error", "hand tracking error", None),
+}
+
+
+@pytest.mark.slow
+def test_grasp_episode_lifts_the_box_on_the_nominal_twin(grasped, tmp_path):
+    """The baseline of the heavy cases: at the planned mass the twin grasps, lifts 10 cm and
+    places the box within millimetres of the plan, the hand within 0.15 rad of where the
+    plan expects it (below the 0.2 rad bound of the last case)."""
+    rep, log_path, _ = _run(grasped, tmp_path)
+    assert rep["completed"] and rep["stop_reason"] == "completed", rep["faults"]
+    assert rep["limit_violations"] == 0 and rep["faults"] == [] and rep["server"]["errors"] == []
+    vs = rep["twin_vs_plan"]
+    assert vs["ref_lift_m"] > 0.09 and 0.95 < vs["lift_ratio"] < 1.05, vs
+    assert vs["pos_err_mean_m"] < 0.003 and rep["object_pos_err_final_m"] < 0.005, vs
+    assert rep["hand_track_err_max_rad"] < 0.15
+    assert load_execlog(log_path).complete
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(HEAVY))
+def test_heavier_object_than_planned(grasped, tmp_path, name):
+    faults, cfg, reason, text, flags = HEAVY[name]
+    rep, log_path, _ = _run(grasped, tmp_path, faults, **cfg)
+    # a stop that names its cause, no limit violation in what was sent (the robot's own checks
+    # over the logged commands, the stop included), the log complete and holding the fault
+    log = _check_stop(rep, log_path, reason, text)
+    f = faults[0].arg
+    events = [e[3] for e in log.events]
+    assert f"injecting fault heavy={f}@0.0" in events
+    assert any(e.startswith("object mass 0.154 kg -> ") and e.endswith(f"(x{f:g})") for e in events), events
+    # the report shows the lost object: never lifted (the plan lifts it 10 cm), several
+    # centimetres from the plan's where the run ended
+    vs = rep["twin_vs_plan"]
+    assert vs["ref_lift_m"] > 0.09 and vs["lift_ratio"] < 0.05, vs
+    assert rep["object_pos_err_final_m"] > 0.03, rep["object_pos_err_final_m"]
+    t_stop = rep["object_err_episode_s"]  # episode time where the playback stopped
+    if flags is None:  # the streamer's monitor: in the lift (2.3-3.2 s), the robot without error
+        assert 2.3 < t_stop < 3.2, t_stop
+        assert rep["server"]["errors"] == []
+        assert np.abs(np.diff(log.arm_q_cmd[-2:], axis=0)).max() / 1e-3 < 1e-2  # the arm at rest
+        assert cfg["hand_track_err_max_rad"] < rep["hand_track_err_max_rad"] < 0.3
+    else:  # the robot's reflex, once the empty hand pushes on the box while placing it
+        assert PLACE[0] < t_stop < PLACE[1], t_stop
+        assert set(rep["server"]["errors"]) & flags, rep["server"]
+        # the fingers closed on nothing, but within the hand's default bound: the streamer
+        # did not stop the run (docs/reliability.md, the heavier object)
+        assert 0.3 < rep["hand_track_err_max_rad"] < StreamConfig().hand_track_err_max_rad
+    assert rep["arm_track_err_max_rad"] < 0.01  # the arm itself tracked: the load is not felt there
+
+
+def test_heavy_fault_needs_an_object_and_a_factor_above_one():
+    assert FaultSpec("heavy", 0.0).arg == 10.0
+    assert parse_fault_spec("heavy=5@0") == [FaultSpec("heavy", 0.0, 5.0)]
+    for bad in ("heavy=1@0", "heavy=0.5@0", "heavy=51@0", "heavy=nan@0", "heavy=-2@0"):
+        with pytest.raises(ConfigError, match=r"--fault .*heavy.*\(1, 50\]"):
+            parse_fault_spec(bad)
+    from hardware.safety import FaultInjector
+
+    class _NoObject:
+        object_body = -1
+
+    class _Streamer:
+        phase, tick = 4, 0
+
+        def event(self, *a):
+            pass
+
+    inj = FaultInjector([FaultSpec("heavy", 0.0, 3.0)], twin=_NoObject())
+    with pytest.raises(ConfigError, match="heavy.*object"):
+        inj(_Streamer(), 0.0)
 
 
 # --- the fault grammar ------------------------------------------------------------------------
