@@ -76,6 +76,7 @@ from retarget.physics_stage import (
 )
 from retarget.placement import PlacementConfig, auto_placement, transform_demo
 from retarget.problem import RetargetProblem, SimState
+from retarget.retime import RetimeConfig, prepare_retimed, retiming_record
 from retarget.twin_centre import TwinCentre, apply_twin_dynamics, centred_variations
 from spider_deploy import __version__
 from spider_deploy import geometry as geo
@@ -194,6 +195,8 @@ class PipelineConfig:
             object's start in table coordinates) records the file's hash and dates.
         twin_dynamics: a fitted twin of this robot as the world's centre (:mod:`retarget.twin_centre`);
             ``twin_dynamics`` in the report's scene and variations (and the episode's) records it.
+        retime: the demo played slower where its IK reference needs more than the joints'
+            limits (:mod:`retarget.retime`); the report's ``retime`` says where and how much.
     """
 
     robot: str = "franka_allegro"
@@ -221,6 +224,7 @@ class PipelineConfig:
     export_rest_s: float = 0.1
     calibration: CalibrationRef | None = None
     twin_dynamics: TwinCentre | None = None
+    retime: RetimeConfig = field(default_factory=RetimeConfig)
 
     def __post_init__(self) -> None:
         spec = get_robot_spec(self.robot)
@@ -286,6 +290,7 @@ class Prepared:
     problem: RetargetProblem
     scene_info: dict
     timings: dict
+    retiming: Any = None  # retarget.retime.Retiming (None: the demo's own clock)
 
 
 @dataclass(frozen=True, eq=False)
@@ -380,6 +385,9 @@ def prepare(demo, config: PipelineConfig, *, placement: Placement | str | pathli
     """
     from spider_deploy.scene import OBJECT_BODY, OBJECT_JOINT, ObjectSpec, TableSpec, build_scene
 
+    if config.retime.enabled:
+        return prepare_retimed(prepare, truncate_demo, demo, config, placement=placement, progress=progress,
+                               kinref=kinref)
     timings = {}
     if not demo.has_mesh:
         raise FormatError("retarget: the demo has no object mesh; the scene needs one")
@@ -507,13 +515,19 @@ def kinref_matches(kinref, demo, config: PipelineConfig) -> str | None:
     ident = robot_identity(config.robot, mount=config.mount)
     if kinref.model.sha256 != ident["sha256"]:
         return f"robot model sha256 {kinref.model.sha256[:12]} is not the current model's ({ident['sha256'][:12]})"
-    times = geo.resample_times(0.0, float(d.times[-1]), config.dt)
-    if kinref.n_frames != times.size or np.abs(kinref.times - times).max() > 1e-9:
-        return f"clock of {kinref.n_frames} rows does not match the {times.size}-row sim clock at dt {config.dt}"
     try:
         prov = json.loads(kinref.provenance)
     except json.JSONDecodeError:
         return "provenance is not JSON"
+    rt = prov.get("retime") or {"applied": False, "config": None}
+    if config.retime.enabled and rt.get("config") != dataclasses.asdict(config.retime):
+        return "retiming settings differ"
+    if not config.retime.enabled and rt.get("applied"):
+        return "it is of a retimed demo and retiming is off"
+    t_end = float(d.times[-1]) if not rt.get("applied") else (len(rt.get("source_times") or ()) - 1) / d.fps
+    times = geo.resample_times(0.0, max(t_end, 0.0), config.dt)
+    if kinref.n_frames != times.size or np.abs(kinref.times - times).max() > 1e-9:
+        return f"clock of {kinref.n_frames} rows does not match the {times.size}-row sim clock at dt {config.dt}"
     if prov.get("ik") != dataclasses.asdict(config.ik) or prov.get("targets") != dataclasses.asdict(config.targets):
         return "IK or target settings differ"
     return None
@@ -599,7 +613,8 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
     cached = kinref is not None
     kinref = _kinref_record(prep.reference, config.robot, prep.placement, demo.content_hash,
                             dict(provenance, stage="ik", ik=dataclasses.asdict(config.ik),
-                                 targets=dataclasses.asdict(config.targets), placement=prep.placement.to_dict()),
+                                 targets=dataclasses.asdict(config.targets), placement=prep.placement.to_dict(),
+                                 retime=retiming_record(prep.retiming, config.retime)),
                             mount=config.mount)
     timings["ik_cached"] = cached
     if kinref_path is not None:
@@ -846,7 +861,8 @@ def _calibration_report(prep: Prepared, config: PipelineConfig) -> dict:
 def _report(prep: Prepared, config: PipelineConfig, metrics: TrackingMetrics, ik: TrackingMetrics,
             feas: FeasibilityReport, result, refinement: dict, timings: dict, wall: float, sim_steps: int,
             t_opt: float) -> dict:
-    frames = int(prep.demo.n_frames)
+    rt = prep.retiming
+    frames = int(rt.summary["frames_demo"]) if rt is not None else int(prep.demo.n_frames)  # the demo's own frames
     ref = prep.reference
     rep = {
         **metrics.to_dict(),
@@ -861,8 +877,9 @@ def _report(prep: Prepared, config: PipelineConfig, metrics: TrackingMetrics, ik
         "preset": config.preset,
         "seed": config.seed,
         "optimized": bool(config.optimize),
-        "demo": {"object": prep.demo.object_name, "fps": prep.demo.fps, "duration_s": prep.demo.n_frames / prep.demo.fps,
+        "demo": {"object": prep.demo.object_name, "fps": prep.demo.fps, "duration_s": frames / prep.demo.fps,
                  "hash": prep.demo.content_hash},
+        "retime": rt.summary if rt is not None else {"applied": False},
         "placement": prep.placement.to_dict(),
         **_calibration_report(prep, config),
         "scene": prep.scene_info,
