@@ -85,6 +85,9 @@ start)
   tar xJf $B/site312.tar.xz -C /tmp
   tar xf $B/code.tar -C $W/code
   cp $B/COMMIT $B/demo_set_device.sh $W/
+  # the demos too: a later call without carry removes the carried folder while the set runs
+  # (on 2026-12-24 the two demos that started during the second call failed: "no such file")
+  rm -rf $W/demos && cp -r $B/demos $W/demos
   if [ -d $B/cache/convex ]; then cp -r $B/cache/convex $W/cache/; fi
   PP=$W/code:/tmp/site312:/tmp/site312/cmeel.prefix/lib/python3.12/site-packages
   if ! python3 -c "import rich, matplotlib" 2>/dev/null; then
@@ -104,7 +107,7 @@ print('numpy', numpy.__version__, 'mujoco', mujoco.__version__, 'pinocchio', pin
   cd $W/code
   python3 -m spider_deploy.cli retarget --help > /dev/null
   # a new process session: the set runs on between calls while the machine is held
-  setsid nohup python3 benchmarks/demo_set.py $B/demos --default --out $W/out --jobs "${JOBS:-8}" \
+  setsid nohup python3 benchmarks/demo_set.py $W/demos --default --out $W/out --jobs "${JOBS:-8}" \
     --threads "${THREADS:-2}" --commit "$(cat $B/COMMIT)" --cli "python3 -m spider_deploy.cli" --quiet \
     ${EXTRA_ARGS:-} > $W/set.log 2>&1 < /dev/null &
   echo $! > $W/set.pid
