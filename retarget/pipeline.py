@@ -19,6 +19,11 @@ Stages (each reported to the ``progress`` callback as ``("stage", name)``):
    torques (Pinocchio RNEA along the smoothed simulated motion, with the contact loads of
    the object on the links), the object track, fingertip contacts and per-link contact
    wrenches from the final replay; and the report dict (:func:`report_keys`).
+
+The configuration and the records the stages pass on (:class:`PipelineConfig`,
+:class:`ObjectConfig`, :class:`Prepared`, :class:`RetargetOutput`) live in
+:mod:`retarget.pipeline_config`, the report's assembly in :mod:`retarget.report`; both are
+re-exported here.
 """
 
 from __future__ import annotations
@@ -29,25 +34,15 @@ import math
 import pathlib
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 import mujoco
 import numpy as np
 
-from retarget.contacts import (
-    ContactConfig,
-    GraspConfig,
-    HumanContacts,
-    RobotContacts,
-    extract_contacts,
-    robot_grasps,
-)
+from retarget.contacts import HumanContacts, extract_contacts, robot_grasps
 from retarget.deployable import check_deployable, limit_controls
 from retarget.evaluate import TrackingMetrics, check_contacts, evaluate_tracking
 from retarget.feasibility import (
-    FeasibilityConfig,
-    FeasibilityReport,
     Replay,
     check_feasibility,
     inverse_dynamics,
@@ -56,11 +51,9 @@ from retarget.feasibility import (
 )
 from retarget.kinematic import (
     HandGeometry,
-    IKConfig,
     IKReference,
     ObjectProxy,
     RobotKinematics,
-    TargetConfig,
     build_reference,
     hand_targets,
     human_finger_lengths,
@@ -74,21 +67,17 @@ from retarget.physics_stage import (
     optimize_physics,
     score,
 )
-from retarget.placement import PlacementConfig, auto_placement, transform_demo
+from retarget.pipeline_config import ObjectConfig, PipelineConfig, Prepared, RetargetOutput
+from retarget.placement import auto_placement, transform_demo
 from retarget.problem import RetargetProblem, SimState
-from retarget.retime import RetimeConfig, prepare_retimed, retiming_record
-from retarget.twin_centre import TwinCentre, apply_twin_dynamics, centred_variations
+from retarget.report import _json_safe, _report, _threads_record, report_keys, variation_record
+from retarget.retime import prepare_retimed, retiming_record
+from retarget.twin_centre import apply_twin_dynamics
 from spider_deploy import __version__
 from spider_deploy import geometry as geo
-from spider_deploy.config import replace as cfg_replace
 from spider_deploy.errors import ConfigError, FormatError
-from spider_deploy.formats.demo import Demo
 from spider_deploy.formats.placement import Placement, load_placement
-from spider_deploy.margins import DEPLOY_MARGINS
 from spider_deploy.mesh import MeshSDF, convex_decomposition
-from spider_deploy.objects import DEFAULT_CONVEX, OBJECT_DENSITY, OBJECT_FRICTION
-from spider_deploy.robots import get_robot_spec
-from spider_deploy.table_frame import CalibrationRef
 
 __all__ = [
     "ObjectConfig",
@@ -105,209 +94,6 @@ __all__ = [
 ]
 
 ProgressFn = Callable[[str, object], None]
-
-#: Keys every report has (the metrics ones also inside ``report["ik_only"]``).
-METRIC_KEYS = ("success_spider", "success_strict", "object_pos_err_mean_m", "object_rot_err_mean_rad",
-               "object_pos_err_final_m", "lift_ratio")
-
-
-def report_keys() -> tuple[str, ...]:
-    """Top-level keys a retarget report always has."""
-    return METRIC_KEYS + ("ik_only", "wall_s", "frames", "frames_per_s", "sim_steps", "sim_steps_per_s",
-                          "backend", "robot", "preset")
-
-
-@dataclass(frozen=True)
-class ObjectConfig:
-    """The demo object in the scene: ``density`` [kg/m³] or total ``mass`` [kg] (mass wins),
-    friction (sliding, torsional, rolling) and the convex decomposition settings.
-
-    Demo files carry no mass: the defaults are the project's one record of them
-    (:mod:`spider_deploy.objects`, which the twin reads too). Give ``mass`` when the real
-    object's mass is known.
-    """
-
-    density: float = OBJECT_DENSITY
-    mass: float | None = None
-    friction: tuple[float, float, float] = OBJECT_FRICTION
-    convex_threshold: float = DEFAULT_CONVEX.threshold
-    max_hulls: int = DEFAULT_CONVEX.max_hulls
-    max_hull_vertices: int = DEFAULT_CONVEX.max_hull_vertices
-
-    def __post_init__(self) -> None:
-        if not self.density > 0:
-            raise ConfigError(f"ObjectConfig.density {self.density} kg/m^3 must be > 0")
-        if self.mass is not None and not self.mass > 0:
-            raise ConfigError(f"ObjectConfig.mass {self.mass} kg must be > 0")
-
-
-@dataclass(frozen=True)
-class PipelineConfig:
-    """Everything the pipeline needs besides the demo.
-
-    Attributes:
-        robot: robot name; backend: rollout backend name; preset: optimizer preset name;
-        seed: optimizer (and variation) seed; dt: sim step and control period [s].
-            5 ms, not the paper's 10 ms: plans optimized at 10 ms exploited the coarse step
-            (the default demo's box grasp lifted at 10 ms and dropped when the same controls
-            ran at 5 ms or at the twin's 1 ms); plans made at 5 ms replay at 1 ms with the
-            object within 1 mm.
-        optimizer_overrides: top-level overrides of the preset (e.g. ``{"n_samples": 32}``).
-        duration: only the first ``duration`` seconds of the demo (None: all).
-        refine: re-optimize the first divergent stretch (from one tick before it to two
-            ticks after it) with stronger guidance; kept only when the whole trajectory
-            then evaluates better.
-        refine_guidance: the refinement runs with contact guidance (also where the preset
-            leaves it off) at this factor on the guidance force (and stiffness), released a
-            quarter of the iterations later; 0 refines without guidance.
-        refine_budget_s: skip the refinement when the run so far plus its estimated cost
-            would exceed this [s]. None (default): always refine a divergent stretch, so the
-            result never depends on the machine's speed (determinism by seed).
-        optimize: False runs only the IK-only baseline (the episode then holds it).
-        threads: worker threads of the CPU backend (None: the preset's ``n_threads``,
-            which is every usable core unless the preset fixes it); the report's
-            ``threads`` records what ran. The result does not depend on it.
-        device: the Warp device of the ``warp`` backend (``"cpu"``, ``"cuda:0"``; None:
-            Warp's default device). Only ``None`` or ``"cpu"`` with the ``cpu`` backend.
-        export_limit_fraction, export_cutoff_hz: the optimized controls are what the
-            robot is sent, and sampled controls are noisy: before export they are smoothed
-            to within this fraction of the joint velocity / acceleration / jerk limits
-            (:func:`spider_deploy.trajectory.smooth_within_limits`, cutoff in Hz) and
-            simulated again; the episode and every reported metric are of that smoothed,
-            re-simulated trajectory (the report's ``export`` entry gives the metrics before
-            it). 0 exports the controls as optimized. The smoothing changes the grasp a
-            little; when its re-simulation loses the optimized plan's strict success, the
-            cutoff is doubled (at most twice: 2x, 4x) — the least smoothing that keeps the
-            result, still within the limits (the report's ``export.tries``). At most
-            :data:`spider_deploy.margins.DEPLOY_MARGINS` ``.limit_fraction`` (the pre-flight's).
-            Every candidate is checked with the pre-flight's numbers and the streamer's
-            interpolation (:func:`retarget.deployable.check_deployable`: positions within the
-            margins, rates, table and flange clearance); where it fails, it is smoothed again
-            to 0.85x and 0.7x the fraction; a deployable candidate is always preferred
-            (report ``export.deployable``).
-            ``export_rest_s``: the episode starts and ends at rest (its first and last
-            samples held that long).
-        calibration: the robot set-up's calibration (:func:`spider_deploy.table_frame.calibration_ref`):
-            its hand mount goes into every model build (scene, kinematics, the recorded
-            model identity), its table frame decides the table height — the searched
-            placement's, under the object's start; a given placement must agree with it
-            within 5 mm — and the report (``calibration``, ``placement_table``: the
-            object's start in table coordinates) records the file's hash and dates.
-        twin_dynamics: a fitted twin of this robot as the world's centre (:mod:`retarget.twin_centre`);
-            ``twin_dynamics`` in the report's scene and variations (and the episode's) records it.
-        retime: the demo played slower where its IK reference needs more than the joints'
-            limits (:mod:`retarget.retime`); the report's ``retime`` says where and how much.
-    """
-
-    robot: str = "franka_allegro"
-    backend: str = "cpu"
-    preset: str = "cpu"
-    seed: int = 0
-    dt: float = 0.005
-    optimizer_overrides: dict = field(default_factory=dict)
-    duration: float | None = None
-    object: ObjectConfig = field(default_factory=ObjectConfig)
-    contacts: ContactConfig = field(default_factory=ContactConfig)
-    grasp: GraspConfig = field(default_factory=GraspConfig)
-    ik: IKConfig = field(default_factory=IKConfig)
-    targets: TargetConfig = field(default_factory=TargetConfig)
-    placement: PlacementConfig = field(default_factory=PlacementConfig)
-    feasibility: FeasibilityConfig = field(default_factory=FeasibilityConfig)
-    refine: bool = True
-    refine_guidance: float = 2.0
-    refine_budget_s: float | None = None
-    optimize: bool = True
-    threads: int | None = None
-    device: str | None = None
-    export_limit_fraction: float = 0.8
-    export_cutoff_hz: float = 8.0
-    export_rest_s: float = 0.1
-    calibration: CalibrationRef | None = None
-    twin_dynamics: TwinCentre | None = None
-    retime: RetimeConfig = field(default_factory=RetimeConfig)
-
-    def __post_init__(self) -> None:
-        spec = get_robot_spec(self.robot)
-        if self.twin_dynamics is not None:
-            self.twin_dynamics.check_robot(self.robot)
-        if self.calibration is not None and self.calibration.robot_name != self.robot:
-            raise ConfigError(f"PipelineConfig.calibration is for robot {self.calibration.robot_name!r}, "
-                              f"not {self.robot!r}")
-        if self.mount is not None and spec.arm is None:
-            raise ConfigError(f"PipelineConfig.calibration: robot {self.robot} has no arm; a hand mount "
-                              "applies to arm robots only")
-        if not self.dt > 0:
-            raise ConfigError(f"PipelineConfig.dt {self.dt} s must be > 0")
-        if self.duration is not None and not self.duration > 0:
-            raise ConfigError(f"PipelineConfig.duration {self.duration} s must be > 0")
-        if self.seed < 0:
-            raise ConfigError(f"PipelineConfig.seed {self.seed} must be >= 0")
-        if not self.refine_guidance >= 0:
-            raise ConfigError(f"PipelineConfig.refine_guidance {self.refine_guidance} must be >= 0")
-        if not 0 <= self.export_limit_fraction <= DEPLOY_MARGINS.limit_fraction:
-            raise ConfigError(f"PipelineConfig.export_limit_fraction {self.export_limit_fraction} must be in [0, "
-                              f"{DEPLOY_MARGINS.limit_fraction}] (the pre-flight's share of the limits)")
-        if not self.export_rest_s >= 0:
-            raise ConfigError(f"PipelineConfig.export_rest_s {self.export_rest_s} must be >= 0")
-        if not self.export_cutoff_hz > 0:
-            raise ConfigError(f"PipelineConfig.export_cutoff_hz {self.export_cutoff_hz} must be > 0")
-        if self.threads is not None and self.threads < 1:
-            raise ConfigError(f"PipelineConfig.threads {self.threads} must be >= 1 (or None: every usable core)")
-        if self.backend == "cpu" and self.device not in (None, "cpu"):
-            raise ConfigError(f"PipelineConfig.device {self.device!r}: the cpu backend runs on the host only "
-                              f"(a device is for the warp backend)")
-
-    @property
-    def mount(self):
-        """The hand mount every model build takes (None: the spec's default)."""
-        return None if self.calibration is None else self.calibration.mount
-
-    def optimizer_config(self):
-        """The optimizer config: the preset with the seed and overrides applied."""
-        from retarget.config import preset
-
-        cfg = preset(self.preset)
-        changes = dict(self.optimizer_overrides)
-        changes.setdefault("seed", self.seed)
-        if self.threads is not None:
-            changes["n_threads"] = self.threads
-        cfg = cfg_replace(cfg, **changes)
-        var = centred_variations(cfg_replace(cfg.variations, seed=self.seed), self.twin_dynamics, self.dt)
-        return cfg_replace(cfg, variations=var)
-
-
-@dataclass(frozen=True, eq=False)
-class Prepared:
-    """Everything before the physics optimization (also the IK-only baseline)."""
-
-    demo: Demo  # in the demo frame (possibly truncated)
-    demo_robot: Demo  # the same demo in the robot base frame
-    placement: Placement
-    contacts: HumanContacts
-    robot_contacts: RobotContacts
-    kin: RobotKinematics
-    reference: IKReference
-    problem: RetargetProblem
-    scene_info: dict
-    timings: dict
-    retiming: Any = None  # retarget.retime.Retiming (None: the demo's own clock)
-
-
-@dataclass(frozen=True, eq=False)
-class RetargetOutput:
-    """What :func:`retarget` returns: the episode, the report, and the intermediate records."""
-
-    episode: object  # spider_deploy.formats.episode.Episode
-    report: dict
-    kinref: object  # spider_deploy.formats.kinref.KinematicReference
-    prepared: Prepared
-    result: object | None  # retarget.optimizer.RetargetResult
-    ik_only: Replay
-    final: Replay
-    ik_only_metrics: TrackingMetrics
-    metrics: TrackingMetrics
-    feasibility: FeasibilityReport
-    plan: np.ndarray | None = None  # (N-1, nu) scene controls before the export (optimized or given)
 
 
 def truncate_demo(demo, duration: float):
@@ -742,16 +528,6 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
                           feasibility=feas, plan=plan_out)
 
 
-def variation_record(vset, opt_cfg) -> dict:
-    """The episode's (and report's) record of the dynamics variations the plan was
-    optimized against: per world the drawn values (``names``, ``values``, row 0 the
-    nominal world), the seed they were drawn with, the distribution (ranges) and how a
-    sample's worlds were scored."""
-    vc = opt_cfg.variations
-    return {**vset.to_dict(), "seed": int(vc.seed), "optimizer_seed": int(opt_cfg.seed), "score": vc.score,
-            "cvar_alpha": float(vc.cvar_alpha), "distribution": dataclasses.asdict(vc)}
-
-
 def _model_kw(config: PipelineConfig) -> dict:
     """The robot model options of every model build of this run (the calibrated mount)."""
     return {} if config.mount is None else {"mount": config.mount}
@@ -762,14 +538,6 @@ def _backend_kwargs(config: PipelineConfig) -> dict:
     if config.backend == "warp" and config.device is not None:
         return {"device": config.device}
     return {}
-
-
-def _threads_record(config: PipelineConfig, opt_cfg) -> dict:
-    """The report's ``threads``: what the CPU backend ran with and why."""
-    from retarget.config import preset, usable_cores
-
-    return {"cpu_backend": opt_cfg.threads if config.backend == "cpu" else None, "requested": config.threads,
-            "preset_n_threads": preset(config.preset).n_threads, "usable_cores": usable_cores()}
 
 
 def _arm_lead(prep: Prepared) -> tuple[list[str], np.ndarray]:
@@ -826,84 +594,3 @@ def _sim_controls(command: np.ndarray, prep: Prepared) -> np.ndarray:
     lo, hi = ctrl_range(prep.problem.model, names)
     out[:, cols] = np.clip(u, lo, hi)
     return out
-
-
-def _json_safe(obj):
-    if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        f = float(obj)
-        return f if math.isfinite(f) else None
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, np.ndarray):
-        return _json_safe(obj.tolist())
-    return obj
-
-
-def _calibration_report(prep: Prepared, config: PipelineConfig) -> dict:
-    """The report's ``calibration`` (the file's hash, dates, table frame, mount) and
-    ``placement_table`` (the object's start in table coordinates: x, y, z [m], yaw [rad]),
-    when the run has a calibration."""
-    cal = config.calibration
-    if cal is None:
-        return {}
-    out: dict = {"calibration": cal.record()}
-    if cal.table is not None:
-        out["placement_table"] = cal.table.object_in_table(prep.demo_robot.object_pose[0])
-    return out
-
-
-def _report(prep: Prepared, config: PipelineConfig, metrics: TrackingMetrics, ik: TrackingMetrics,
-            feas: FeasibilityReport, result, refinement: dict, timings: dict, wall: float, sim_steps: int,
-            t_opt: float) -> dict:
-    rt = prep.retiming
-    frames = int(rt.summary["frames_demo"]) if rt is not None else int(prep.demo.n_frames)  # the demo's own frames
-    ref = prep.reference
-    rep = {
-        **metrics.to_dict(),
-        "ik_only": ik.to_dict(),
-        "wall_s": wall,
-        "frames": frames,
-        "frames_per_s": frames / wall if wall > 0 else None,
-        "sim_steps": int(sim_steps),
-        "sim_steps_per_s": sim_steps / t_opt if t_opt > 0 else None,
-        "backend": config.backend,
-        "robot": config.robot,
-        "preset": config.preset,
-        "seed": config.seed,
-        "optimized": bool(config.optimize),
-        "demo": {"object": prep.demo.object_name, "fps": prep.demo.fps, "duration_s": frames / prep.demo.fps,
-                 "hash": prep.demo.content_hash},
-        "retime": rt.summary if rt is not None else {"applied": False},
-        "placement": prep.placement.to_dict(),
-        **_calibration_report(prep, config),
-        "scene": prep.scene_info,
-        "contacts": prep.contacts.summary(),
-        "grasps": list(prep.robot_contacts.grasps),
-        "ik": {
-            "rows": int(ref.n_rows), "cached": bool(timings.get("ik_cached", False)),
-            "frames_per_s": None if timings.get("ik_cached") else ref.ik.frames_per_s,
-            "palm_pos_err_mean_m": float(ref.ik.palm_pos_err.mean()),
-            "palm_rot_err_mean_rad": float(ref.ik.palm_rot_err.mean()),
-            "tip_err_mean_m": {t: float(v) for t, v in zip(ref.tip_names, ref.ik.tip_err.mean(axis=0), strict=True)},
-            "min_limit_margin_rad": float(ref.ik.min_limit_margin.min()),
-            "limits": ref.ik.stats.get("limits"),
-        },
-        "feasibility": feas.to_dict(),
-        "refinement": refinement,
-        "timings_s": timings,
-    }
-    if result is not None:
-        rep["optimizer"] = {
-            "ticks": len(result.ticks),
-            "iterations": int(sum(t.iterations for t in result.ticks)),
-            "early_stops": int(sum(t.early_stop for t in result.ticks)),
-            "overflow_iterations": int(sum(t.overflow_iterations for t in result.ticks)),
-            "config": dataclasses.asdict(result.config),
-        }
-    return _json_safe(rep)

@@ -13,12 +13,13 @@ A module of a lower layer importing a higher one, or a stage importing a sibling
 forbidden edge; so is any import cycle between modules. Module sizes are capped too:
 :data:`MAX_MODULE_LINES` for every module, the aim ~600. Above 600 today (2026-12-24):
 
-* ``retarget.kinematic`` (1,259, its own cap in :data:`OVER_CAP`): the IK stage and its
-  velocity-limited solve in one module; to split (being changed by other work now).
-* ``retarget.pipeline`` (892): the stages' wiring and the episode export; to split. It
-  keeps :data:`MAX_MODULE_LINES` at 920 until then.
 * ``hardware.safety`` (676), the Allegro firmware twin (636) and protocol codec (633),
   ``calibration.identify`` (628): one job each, a little over.
+
+``retarget.kinematic`` (1,259) and ``retarget.pipeline`` (909) were split on 2026-12-24:
+the robot model (``retarget.kinematics_model``), the IK (``retarget.ik``), the hand mapping
+(``retarget.hand_mapping``), the pipeline's config and records
+(``retarget.pipeline_config``) and its report (``retarget.report``) are modules of their own.
 """
 
 from __future__ import annotations
@@ -30,9 +31,9 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PACKAGES = ("spider_deploy", "retarget", "hardware", "calibration")
-MAX_MODULE_LINES = 920  # the aim is ~600 (see the module docstring for those above it)
-#: modules with a cap of their own, until they are split (the docstring says why)
-OVER_CAP = {"retarget.kinematic": 1300}
+MAX_MODULE_LINES = 680  # the aim is ~600 (see the module docstring for those above it)
+#: modules with a cap of their own, until they are split (the docstring says why); none now
+OVER_CAP: dict[str, int] = {}
 
 
 def _modules() -> dict[str, pathlib.Path]:
