@@ -35,6 +35,7 @@ limit smoothing still handles what is left.
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from dataclasses import dataclass
 
@@ -234,13 +235,12 @@ def prepare_retimed(prepare, truncate, demo, config, *, placement=None, progress
     Pass 1 solves the IK of the demo as recorded, without its limit smoothing, and measures
     the slowdown (:func:`plan_retiming`); pass 2 is the whole preparation of the retimed
     demo, with pass 1's placement (``prepare`` and ``truncate``: the pipeline's
-    :func:`~retarget.pipeline.prepare` and :func:`~retarget.pipeline.truncate_demo`). With ``kinref`` (a cached reference of the retimed demo)
-    the retiming comes from its record and pass 1 is skipped. The result's ``retiming``
+    :func:`~retarget.pipeline.prepare` and :func:`~retarget.pipeline.truncate_demo`). With
+    ``kinref`` (a cached reference of the retimed demo) the retiming comes from its record
+    and pass 1 is skipped. The result's ``retiming``
     is None when the demo needed none (then pass 1's preparation is redone with the
     limit smoothing: the demo as recorded).
     """
-    import json
-
     t0 = time.perf_counter()
     off = dataclasses.replace(config, retime=dataclasses.replace(config.retime, enabled=False))
     base = truncate(demo, config.duration) if config.duration is not None else demo
