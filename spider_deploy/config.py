@@ -103,6 +103,18 @@ def to_dict(obj: Any) -> dict[str, Any]:
 
 
 def replace(obj: T, **changes: Any) -> T:
-    """``dataclasses.replace`` with the same validation as :func:`from_dict`."""
-    merged = {**to_dict(obj), **changes}
+    """``dataclasses.replace`` with the same validation as :func:`from_dict`.
+
+    A mapping given for a field that holds a nested config dataclass changes only the
+    keys it names, recursively: ``replace(cfg, variations={"object_offset": 0.02})``
+    keeps every other field of ``cfg.variations`` (a preset's CVaR score among them). A
+    dataclass instance given for such a field replaces it whole; any other field
+    (plain dicts included) is replaced by the value given."""
+    merged = to_dict(obj)
+    for k, v in changes.items():
+        cur = getattr(obj, k, None)
+        if isinstance(v, Mapping) and dataclasses.is_dataclass(cur) and not isinstance(cur, type):
+            merged[k] = to_dict(replace(cur, **v))
+        else:
+            merged[k] = v
     return from_dict(type(obj), merged)

@@ -61,3 +61,26 @@ def test_every_preset_round_trips_its_plain_data(name):
     assert C.from_dict(OptimizerConfig, C.to_dict(cfg)) == cfg
     with pytest.raises(ConfigError, match="unknown optimizer preset"):
         preset(name + "_nope")
+
+
+def test_a_nested_override_changes_only_the_keys_it_names():
+    cfg = preset("cpu")
+    out = C.replace(cfg, variations={"object_offset": 0.02})
+    assert out.variations.object_offset == 0.02
+    # the preset's other variation settings stay (a shallow merge reset them to the defaults)
+    assert out.variations.score == "cvar" and out.variations.n_variations == 4
+    assert out.guidance == cfg.guidance and out.n_samples == cfg.n_samples
+    # the same through the pipeline's optimizer_overrides (retarget --set)
+    from retarget.pipeline_config import PipelineConfig
+
+    var = PipelineConfig(optimizer_overrides={"variations": {"object_offset": 0.02}}).optimizer_config().variations
+    assert (var.object_offset, var.score, var.cvar_alpha) == (0.02, "cvar", 0.5)
+
+
+def test_a_nested_override_refuses_unknown_keys_and_a_whole_config_replaces():
+    from retarget.config import VariationConfig
+
+    with pytest.raises(ConfigError, match="unknown key"):
+        C.replace(preset("cpu"), variations={"offset": 0.02})
+    out = C.replace(preset("cpu"), variations=VariationConfig(n_variations=2))
+    assert out.variations.score == "worst"  # a config object given whole is taken whole
