@@ -54,12 +54,12 @@ pack)
   find "$tmp/sitew" -name tests -type d -prune -exec rm -rf {} +
   tar cf - -C "$tmp" sitew | xz -T0 -9 > "$tmp/sitew.tar.xz"
   rm -rf .gpu && mkdir -p .gpu/1 .gpu/2 .gpu/3 .gpu/4
-  split -b 62M -d -a 1 "$tmp/sitew.tar.xz" "$tmp/sitew.tar.xz.part"
+  split -b 45M -d -a 1 "$tmp/sitew.tar.xz" "$tmp/sitew.tar.xz.part"
   n=$(ls "$tmp"/sitew.tar.xz.part* | wc -l)
   [ "$n" -le 3 ] || { echo "the Warp/Ray tree needs $n parts (> 3)" >&2; exit 1; }
   i=1
   for p in "$tmp"/sitew.tar.xz.part*; do mv "$p" ".gpu/$i/"; i=$((i + 1)); done
-  cp .bench/sitex.tar.xz .gpu/3/
+  cp .bench/sitex.tar.xz .gpu/4/
   cp -r .bench/site312.tar.xz .bench/code.tar .bench/COMMIT .bench/demos .bench/shim benchmarks/batch_device.sh .gpu/4/
   if [ -d .bench/cache ]; then cp -r .bench/cache .gpu/4/; fi
   rm -rf "$tmp"
