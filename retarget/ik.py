@@ -123,6 +123,11 @@ class IKConfig:
             catches up, instead of asking for a jump that the limit smoothing then cuts
             through (on manipnet_teapot2_a the arm joints asked for up to 10 rad/s, and
             smoothing that reference put the fingertips 10 cm under the table).
+        hand_velocity_fraction: the same bound for the hand's joints only (0: as
+            ``velocity_fraction``). The per-frame IK of a finger whose tip is far from its
+            target can jump to another solution in one frame (ring_j3 1.57 -> 0.08 rad in
+            two 5 ms frames on manipnet_wineglass3_b); bounding the fingers alone keeps the
+            finger in its basin without making the arm lag the palm target.
     """
 
     palm_pos_weight: float = 1.0
@@ -153,13 +158,14 @@ class IKConfig:
     limit_cutoff_hz: float = 5.0
     limit_rest_s: float = 0.1
     velocity_fraction: float = 0.0
+    hand_velocity_fraction: float = 0.0
     link_table_clearance: bool = True
 
     def __post_init__(self) -> None:
         for k, v in self.__dict__.items():
             if isinstance(v, float) and not v >= 0:
                 raise ConfigError(f"IKConfig.{k} must be >= 0, got {v}")
-        for k in ("limit_fraction", "velocity_fraction"):
+        for k in ("limit_fraction", "velocity_fraction", "hand_velocity_fraction"):
             if getattr(self, k) > 1:
                 raise ConfigError(f"IKConfig.{k} must be <= 1, got {getattr(self, k)}")
         if self.limit_fraction > 0 and not self.limit_cutoff_hz > 0:

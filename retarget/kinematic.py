@@ -296,8 +296,12 @@ def build_reference(demo, kin: RobotKinematics, *, dt: float, contacts=None, sdf
         res = solver.evaluate(q_override, targets)
     else:
         bound = None
-        if ik_config.velocity_fraction > 0:
-            bound = np.asarray(kin.spec.limits()["vel"], float) * ik_config.velocity_fraction * float(dt)
+        if ik_config.velocity_fraction > 0 or ik_config.hand_velocity_fraction > 0:
+            vel = np.asarray(kin.spec.limits()["vel"], float)
+            frac = np.full(kin.n, ik_config.velocity_fraction if ik_config.velocity_fraction > 0 else np.inf)
+            if ik_config.hand_velocity_fraction > 0:
+                frac[kin.index([j.name for j in kin.spec.hand.joints])] = ik_config.hand_velocity_fraction
+            bound = vel * frac * float(dt)
         res = solver.solve(targets, q_init=q_init, step_bound=bound)
         if ik_config.limit_fraction > 0:
             # what the robot can follow: human motion (and mocap jitter) asks joints for

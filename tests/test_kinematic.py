@@ -147,6 +147,33 @@ def test_ik_step_bound_keeps_every_joint_within_its_speed(kin):
         IKConfig(velocity_fraction=1.5)
 
 
+def test_hand_step_bound_bounds_the_fingers_only(kin, demo):
+    """``hand_velocity_fraction`` bounds each frame's step of the hand's joints (velocity
+    limit x fraction x dt) and leaves the arm's free; 0 leaves both free."""
+    from retarget.kinematic import build_reference
+
+    geom = HandGeometry.from_kinematics(kin)
+    hf = human_hand_frames(demo.wrist_pose, human_palm_length(demo))
+    palm, _ = hand_targets(hf, demo.fingertips, geom, knuckles_h=demo.right_keypoints[:, [1, 5, 9, 13, 17]],
+                           finger_length_h=human_finger_lengths(demo))
+    pl = auto_placement(demo, kin, palm, PlacementConfig(n_distance=2, n_bearing=2, n_yaw=4, refine_steps=1))
+    d = transform_demo(demo, pl)
+    dt = 0.005
+    cfg = IKConfig(limit_fraction=0.0)  # the raw per-frame solutions, no limit smoothing
+    free = build_reference(d, kin, dt=dt, ik_config=cfg)
+    bounded = build_reference(d, kin, dt=dt, ik_config=dataclasses.replace(cfg, hand_velocity_fraction=0.1))
+    hand = kin.index([j.name for j in kin.spec.hand.joints])
+    arm = np.setdiff1d(np.arange(kin.n), hand)
+    cap = np.asarray(kin.spec.limits()["vel"], float)[hand] * 0.1 * dt
+    step = lambda q: np.abs(np.diff(q, axis=0))  # noqa: E731
+    assert (step(free.q)[:, hand] > cap + 1e-6).any()  # the free fingers move faster than the bound
+    assert (step(bounded.q)[:, hand] <= cap + 1e-9).all()
+    # the arm is not bounded: it moves as fast as without the hand bound somewhere
+    assert step(bounded.q)[:, arm].max() > 0.5 * step(free.q)[:, arm].max()
+    with pytest.raises(Exception, match="hand_velocity_fraction"):
+        IKConfig(hand_velocity_fraction=2.0)
+
+
 def test_placement_scores_the_joint_speeds_along_the_path(kin, demo):
     geom = HandGeometry.from_kinematics(kin)
     hf = human_hand_frames(demo.wrist_pose, human_palm_length(demo))
