@@ -173,6 +173,13 @@ class CostWeights:
     newton costs ``table_force_over`` [1/N] more: the push on the object comes back on the
     robot, and the Franka's Cartesian collision reflex (20 N by default) stops a plan that
     presses harder than that mid-grasp (the pre-flight's ``contact_load`` check).
+    ``contact_load_over`` [1/N] (not in the paper; 0 turns it off): the net force between
+    the robot and the object (a MuJoCo contact sensor, ``netforce`` over the robot's
+    subtree, world axes) — what the Franka's external-wrench estimate sees of the grasp —
+    costs this much per newton by which its largest axis exceeds ``contact_load_limit``
+    [N] (the pre-flight refuses 20 N per axis, the Cartesian reflex threshold; the default
+    15 N leaves room for the estimate's filter and the twin's differences). A squeeze is
+    internal to the hand and does not count; pushing the object into the table does.
     """
 
     obj_pos: float = 1.0
@@ -187,10 +194,13 @@ class CostWeights:
     table_force: float = 0.005
     table_force_over: float = 0.1
     table_force_limit: float = 10.0
+    contact_load_over: float = 0.0
+    contact_load_limit: float = 15.0
 
     def __post_init__(self) -> None:
         _nonneg(self, "obj_pos", "obj_rot", "palm_pos", "palm_rot", "finger_joint", "arm_joint",
-                "wrist_joint", "velocity", "contact_tip", "table_force", "table_force_over", "table_force_limit")
+                "wrist_joint", "velocity", "contact_tip", "table_force", "table_force_over", "table_force_limit",
+                "contact_load_over", "contact_load_limit")
 
 
 @dataclass(frozen=True)

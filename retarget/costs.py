@@ -23,6 +23,10 @@ normal force on the table top beyond the object's resting weight (the robot pres
 the table or pressing the object into it), ``+ w_over · max(0, F_table − m_obj g − F_lim)``
 above ``CostWeights.table_force_limit`` (a push the arm's collision reflex would stop).
 
+Optional (``CostWeights.contact_load_over``): ``+ w_cl · max(0, max_axis |F_robot,obj| − F_lim)``,
+the net robot–object contact force's largest world axis beyond ``contact_load_limit``
+(the load the Franka's collision reflex and the pre-flight's ``contact_load`` check see).
+
 Shapes: leading batch dimensions ``(...)`` then ``H`` steps, e.g. ``(B, H, 3)``.
 """
 
@@ -125,6 +129,7 @@ def step_costs(
     tip_pos: np.ndarray | None = None,
     table_force: np.ndarray | None = None,
     table_force_allow: float = 0.0,
+    contact_force: np.ndarray | None = None,
     rows: slice | np.ndarray = slice(None),
 ) -> StepErrors:
     """Per-step costs of simulated trajectories against ``window``.
@@ -142,6 +147,8 @@ def step_costs(
         table_force: (..., H) normal force on the table top [N] for the ``table_force``
             term, of which ``table_force_allow`` (the object's resting weight) is free;
             None leaves it out.
+        contact_force: (..., H, 3) net robot–object contact force [N] (world axes) for
+            the ``contact_load_over`` term; None leaves it out.
     """
     ref_p = window.object_pos[rows]
     ref_q = window.object_quat[rows]
@@ -179,6 +186,9 @@ def step_costs(
         press = np.maximum(table_force - table_force_allow, 0.0)
         cost = cost + weights.table_force * press + weights.table_force_over * np.maximum(
             press - weights.table_force_limit, 0.0)
+    if contact_force is not None and weights.contact_load_over > 0:
+        load = np.abs(contact_force).max(axis=-1)
+        cost = cost + weights.contact_load_over * np.maximum(load - weights.contact_load_limit, 0.0)
     nj = max(dj.shape[-1], 1)
     return StepErrors(
         cost=cost,

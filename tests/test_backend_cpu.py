@@ -328,3 +328,50 @@ def test_table_force_term_counts_pressing_beyond_the_objects_weight():
     # the hinge above table_force_limit: a 5 N push costs 0.1/N over a 1 N limit
     hinge = costs["low"] - costs["lin"]
     assert abs(hinge[0]) < 0.1 * 0.2 and hinge[1] > 0.1 * 3.0  # hover: only the settling transient
+
+
+def test_contact_load_term_counts_the_robots_push_on_the_object_beyond_its_limit():
+    """The contact-load cost reads the net robot–object contact force (a MuJoCo contact
+    sensor over the robot's subtree, world axes): zero before the grasp, the box's weight
+    while it is held up, the push when the grasping hand drives the box into the table;
+    only its part above the limit costs."""
+    from retarget.backends.base import build_rollout_model
+
+    p = pinch_problem(guidance=False)
+    base = small_cfg(variations={"n_variations": 1})
+    base = C.replace(base, cost=C.replace(base.cost, table_force=0.0, table_force_over=0.0))
+    assert build_rollout_model(p, base.cost, None).contact_load_adr == -1  # off by default: no sensor
+    cfg = C.replace(base, cost=C.replace(base.cost, contact_load_over=0.1, contact_load_limit=1.0))
+    rm = build_rollout_model(p, cfg.cost, None)
+    assert rm.contact_load_adr >= 0 and rm.uses_sensors_on_device
+    a = rm.contact_load_adr
+    d = mujoco.MjData(rm.model)
+    p.initial_state.apply(rm.model, d)
+    load = []
+    for t in range(len(p.ctrl_ref)):
+        d.ctrl[rm.robot_actuator_ids] = p.ctrl_ref[t]
+        mujoco.mj_step(rm.model, d)
+        load.append(d.sensordata[a:a + 3].copy())
+    load = np.array(load)
+    assert np.abs(load[:40]).max() < 1e-9  # before the fingers reach the box
+    lift = load[75:120]  # the box held up: the robot carries its weight, vertically
+    assert abs(np.median(lift[:, 2]) - 0.1 * 9.81) < 0.3 and np.abs(lift[:, :2]).max() < 0.05
+    with CpuBackend(p, base) as be:  # the box picked up and held 10 cm above the table
+        for start in range(0, 100, 20):
+            be.set_tick(p.window(start, be.horizon))
+            be.step_nominal(p.window(start, be.horizon).ctrl_ref[:20])
+        held = be.get_state()
+    costs = {}
+    for name, c in (("on", C.replace(cfg, cost=C.replace(cfg.cost, contact_load_limit=0.5))), ("off", base),
+                    ("high", C.replace(cfg, cost=C.replace(cfg.cost, contact_load_limit=1000.0)))):
+        with CpuBackend(p, c) as be:
+            be.reset(held)
+            be.set_tick(p.window(100, be.horizon))
+            u = np.repeat(p.ctrl_ref[100:101][None], be.n_samples, axis=0).repeat(be.horizon, axis=1)
+            u[1, :, 2] -= 0.12  # the wrist 12 cm lower: the held box pressed into the table
+            costs[name] = be.rollout(u).costs[:, 0]
+    extra = costs["on"] - costs["off"]
+    # holding: the weight, 0.98 N, is 0.48 N over the 0.5 N limit at 0.1 per newton
+    assert extra[0] == pytest.approx(0.1 * (0.1 * 9.81 - 0.5), abs=0.015)
+    assert extra[1] > 2 * extra[0]  # pressing the box down loads the robot more
+    np.testing.assert_allclose(costs["high"], costs["off"], atol=1e-12)  # under the limit: free

@@ -272,6 +272,25 @@ def test_contact_tip_cost_term_agrees_with_cpu_backend(compiled):
         assert "tip" not in plain.rollout(controls(plain, p, 70), terms=True).terms
 
 
+def test_contact_load_cost_term_agrees_with_cpu_backend(compiled):
+    """The robot–object contact load (a contact sensor, read on the device) costs the same
+    on both backends, in the held grasp where it is on."""
+    p = grip_problem()
+    off = small_cfg(cost={"table_force": 0.0, "table_force_over": 0.0})
+    on = small_cfg(cost={"table_force": 0.0, "table_force_over": 0.0, "contact_load_over": 0.5,
+                         "contact_load_limit": 0.05})
+    res = {}
+    for name, cfg in (("on", on), ("off", off)):
+        with warp(p, cfg) as wb, cpu(p, cfg) as cb:
+            assert (wb.rm.contact_load_adr >= 0) == (cb.rm.contact_load_adr >= 0) == (name == "on")
+            drive(cb, p, 80, step=10)
+            res[name] = _agreement(wb, cb, p, 80, 0.0, seed=5)
+            a, b = res[name]
+            np.testing.assert_allclose(a.costs, b.costs, rtol=RTOL, atol=ATOL, err_msg=name)
+    # not vacuous: the held box loads the robot beyond 0.05 N in every sample and world
+    assert np.all(res["on"][1].costs - res["off"][1].costs > 100 * ATOL)
+
+
 def test_rollouts_through_the_grasp_onset_agree_in_most_samples(compiled):
     p = grip_problem()
     with warp(p) as wb, cpu(p) as cb:

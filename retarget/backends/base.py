@@ -198,6 +198,8 @@ class RolloutModel:
         table_force_adr: sensordata column of the table-top touch sensor (−1: none, the
             ``table_force`` cost is off or the scene has no table);
         table_force_allow: [N] the object's resting weight, not penalised.
+        contact_load_adr: first of the 3 sensordata columns of the robot–object net contact
+            force (−1: none, the ``contact_load_over`` cost is off).
     """
 
     model: mujoco.MjModel
@@ -218,6 +220,12 @@ class RolloutModel:
     guidance: GuidanceElements | None
     table_force_adr: int = -1
     table_force_allow: float = 0.0
+    contact_load_adr: int = -1
+
+    @property
+    def uses_sensors_on_device(self) -> bool:
+        """A cost term reads a sensor during the rollouts (the table's touch, the contact load)."""
+        return self.table_force_adr >= 0 or self.contact_load_adr >= 0
 
     @property
     def nstate(self) -> int:
@@ -262,6 +270,18 @@ def build_rollout_model(problem: RetargetProblem, cost: CostWeights, guidance: G
                                        pos=top.tolist(), size=[*half, 0.01], group=5, rgba=[0, 0, 0, 0])
         spec.add_sensor(name=f"{_SENSOR_PREFIX}table_force", type=mujoco.mjtSensor.mjSENS_TOUCH,
                         objtype=site, objname=zone.name)
+    load = cost.contact_load_over > 0
+    if load:
+        # the net force between the robot (the subtree under its first joint's top-level
+        # body) and the object, in world axes, as the Franka's external-wrench estimate sees it
+        jb = int(base_m.jnt_bodyid[mujoco.mj_name2id(base_m, mujoco.mjtObj.mjOBJ_JOINT, problem.robot_joint_names[0])])
+        while int(base_m.body_parentid[jb]) != 0:
+            jb = int(base_m.body_parentid[jb])
+        root = mujoco.mj_id2name(base_m, mujoco.mjtObj.mjOBJ_BODY, jb)
+        spec.add_sensor(name=f"{_SENSOR_PREFIX}contact_load", type=mujoco.mjtSensor.mjSENS_CONTACT,
+                        objtype=mujoco.mjtObj.mjOBJ_XBODY, objname=root,
+                        reftype=mujoco.mjtObj.mjOBJ_BODY, refname=problem.object_body_name,
+                        intprm=[2, 3, 1])  # data: force (bit 1); reduce: netforce (3); one slot
     elems = None
     if guidance is not None and guidance.enabled and problem.has_guidance_inputs:
         ob0 = mujoco.mj_name2id(base_m, mujoco.mjtObj.mjOBJ_BODY, problem.object_body_name)
@@ -336,6 +356,7 @@ def build_rollout_model(problem: RetargetProblem, cost: CostWeights, guidance: G
         guidance=elems,
         table_force_adr=sadr(f"{_SENSOR_PREFIX}table_force") if touch else -1,
         table_force_allow=float(m.body_subtreemass[ob] * np.linalg.norm(m.opt.gravity)) if touch else 0.0,
+        contact_load_adr=sadr(f"{_SENSOR_PREFIX}contact_load") if load else -1,
     )
 
 

@@ -214,6 +214,7 @@ class CpuBackend:
             tip_pos=np.stack([se[..., a : a + 3] for a in rm.tip_pos_adr], axis=-2) if rm.tip_pos_adr.size else None,
             table_force=se[..., rm.table_force_adr] if rm.table_force_adr >= 0 else None,
             table_force_allow=rm.table_force_allow,
+            contact_force=se[..., rm.contact_load_adr:rm.contact_load_adr + 3] if rm.contact_load_adr >= 0 else None,
             rows=rows,
         )
 

@@ -153,7 +153,7 @@ class WarpBatch:
             # host (nominal execution). Sensors never act on the dynamics, so skipping them
             # on the device changes no physics and saves 8 kernel launches per step.
             # The table-force cost reads its touch sensor on the device: then sensors stay on.
-            if self.rm.table_force_adr < 0:
+            if not self.rm.uses_sensors_on_device:
                 self._m.opt.disableflags |= int(mjw.DisableBit.SENSOR)
             self.timings["put_model_s"] = time.perf_counter() - t0
             self._alloc_static()
@@ -205,7 +205,9 @@ class WarpBatch:
         self._contact_tip = float(getattr(w, "contact_tip", 0.0))
         self._weights: wp.array = wp.array([w.obj_pos, w.obj_rot, w.palm_pos, w.palm_rot, w.velocity, self._contact_tip,
                                   float(getattr(w, "table_force", 0.0)), float(getattr(w, "table_force_over", 0.0)),
-                                  float(getattr(w, "table_force_limit", 0.0))], dtype=f)
+                                  float(getattr(w, "table_force_limit", 0.0)),
+                                  float(getattr(w, "contact_load_over", 0.0)),
+                                  float(getattr(w, "contact_load_limit", 0.0))], dtype=f)
         tips = self._groups[0].problem.tip_site_names
         self._tip_sites: wp.array = wp.array(np.array([mujoco.mj_name2id(self._mjm, mujoco.mjtObj.mjOBJ_SITE, t)
                                              for t in tips], dtype=np.int32), dtype=int)
@@ -300,10 +302,10 @@ class WarpBatch:
                               self._weights, r["object_pos"], r["object_quat"], r["object_vel"],
                               r["palm_pos"], r["palm_quat"], r["joint_pos"], r["joint_vel"],
                               self._valid, self._invn, d.sensordata, self.rm.table_force_adr,
-                              float(self.rm.table_force_allow)],
+                              float(self.rm.table_force_allow), self.rm.contact_load_adr],
                       outputs=[self._pending, self._cost, self._terms])
-        if self.rm.table_force_adr >= 0:
-            mjw.forward(m, d)  # the last row's touch sensor too
+        if self.rm.uses_sensors_on_device:
+            mjw.forward(m, d)  # the last row's cost sensors too
         else:
             mjw.kinematics(m, d)
         wp.launch(K.cost_finish, dim=nw,
@@ -311,7 +313,7 @@ class WarpBatch:
                           self._obj_body, self._tip_sites, r["tip_pos_obj"], r["tip_gate"], self._weights,
                           r["palm_pos"], r["palm_quat"], self._valid, self._invn, self._pending,
                           d.overflow, PHYSICS_OVERFLOW, d.sensordata, self.rm.table_force_adr,
-                          float(self.rm.table_force_allow)],
+                          float(self.rm.table_force_allow), self.rm.contact_load_adr],
                   outputs=[self._cost, self._terms, self._flag])
 
     def _nominal_ops(self) -> None:
@@ -547,7 +549,9 @@ class WarpBatch:
             palm_quat=sens[None, :, qa:qa + 4], joint_pos=states[None, :, rm.qpos_index],
             joint_vel=states[None, :, rm.qvel_index],
             table_force=sens[None, :, rm.table_force_adr] if rm.table_force_adr >= 0 else None,
-            table_force_allow=rm.table_force_allow, rows=slice(0, h),
+            table_force_allow=rm.table_force_allow,
+            contact_force=sens[None, :, rm.contact_load_adr:rm.contact_load_adr + 3] if rm.contact_load_adr >= 0 else None,
+            rows=slice(0, h),
         )
         tips = (np.stack([sens[:, a:a + 3] for a in rm.tip_pos_adr], axis=1)
                 if rm.tip_pos_adr.size else np.zeros((h, 0, 3)))

@@ -284,6 +284,22 @@ def _finish_row(
     cost[w] += vw * (wp.sqrt(sq) + weights[4] * wp.sqrt(pending[w, 1]))
 
 
+@wp.func
+def _sensor_terms(w: int, sensordata: wp.array2d[float], tf_adr: int, tf_allow: float, cl_adr: int,
+                  weights: wp.array[float]) -> float:
+    """The sensor-read terms of one row: the table force beyond the object's weight
+    (``tf_adr`` >= 0) and the robot-object contact load beyond its limit (``cl_adr`` >= 0)."""
+    c = float(0.0)  # noqa: UP018 (a Warp variable mutated below needs a typed declaration)
+    if tf_adr >= 0:
+        press = wp.max(sensordata[w, tf_adr] - tf_allow, 0.0)
+        c += weights[6] * press + weights[7] * wp.max(press - weights[8], 0.0)
+    if cl_adr >= 0:
+        load = wp.max(wp.abs(sensordata[w, cl_adr]),
+                      wp.max(wp.abs(sensordata[w, cl_adr + 1]), wp.abs(sensordata[w, cl_adr + 2])))
+        c += weights[9] * wp.max(load - weights[10], 0.0)
+    return c
+
+
 @wp.kernel
 def cost_step(
     h: int,
@@ -318,18 +334,19 @@ def cost_step(
     sensordata: wp.array2d[float],
     tf_adr: int,
     tf_allow: float,
+    cl_adr: int,
     pending: wp.array2d[float],
     cost: wp.array[float],
     terms: wp.array2d[float],
 ):
     """After step ``h``: finish row h-1 (palm pose now known), start row h (joint state).
 
-    The table-force term of row h-1 (``tf_adr`` >= 0) reads the touch sensor step h
+    The table-force and contact-load terms of row h-1 (``tf_adr`` / ``cl_adr`` >= 0) read the sensors step h
     evaluated (sensors are computed at the start of a step, for the state after step h-1),
     (the window's last row gets it in ``cost_finish``, after a forward pass).
 
     ``weights`` = (w_obj_pos, w_obj_rot, w_palm_pos, w_palm_rot, w_velocity, w_contact_tip,
-    w_table_force, w_table_force_over, table_force_limit);
+    w_table_force, w_table_force_over, table_force_limit, w_contact_load_over, contact_load_limit);
     reference arrays are (G, H, ·) (``tip_pos_obj`` (G, H, 3 n_tips)); ``valid`` (G, H);
     ``inv_nvalid`` (G,) = 1 / max(sum valid, 1).
     ``pending[w]`` = (squared weighted object + joint error, squared velocity error) of
@@ -340,9 +357,8 @@ def cost_step(
     if h > 0:
         _finish_row(w, g, h - 1, valid, inv_nvalid, site_xpos, site_xmat, palm_site, palm_pos, palm_quat,
                     weights, xpos, xquat, obj_body, tip_sites, tip_pos_obj, tip_gate, pending, cost, terms)
-        if tf_adr >= 0:
-            press = wp.max(sensordata[w, tf_adr] - tf_allow, 0.0)
-            cost[w] += valid[g, h - 1] * inv_nvalid[g] * (weights[6] * press + weights[7] * wp.max(press - weights[8], 0.0))
+        if tf_adr >= 0 or cl_adr >= 0:
+            cost[w] += valid[g, h - 1] * inv_nvalid[g] * _sensor_terms(w, sensordata, tf_adr, tf_allow, cl_adr, weights)
     vw = valid[g, h] * inv_nvalid[g]
     # object pose and twist (free joint: pos, quat; qvel: world linear, local angular)
     p = wp.vec3(qpos[w, obj_qadr], qpos[w, obj_qadr + 1], qpos[w, obj_qadr + 2])
@@ -398,6 +414,7 @@ def cost_finish(
     sensordata: wp.array2d[float],
     tf_adr: int,
     tf_allow: float,
+    cl_adr: int,
     cost: wp.array[float],
     terms: wp.array2d[float],
     flag: wp.array[int],
@@ -408,9 +425,8 @@ def cost_finish(
     g = _group(w, gv, nvar)
     _finish_row(w, g, last, valid, inv_nvalid, site_xpos, site_xmat, palm_site, palm_pos, palm_quat,
                 weights, xpos, xquat, obj_body, tip_sites, tip_pos_obj, tip_gate, pending, cost, terms)
-    if tf_adr >= 0:
-        press = wp.max(sensordata[w, tf_adr] - tf_allow, 0.0)
-        cost[w] += valid[g, last] * inv_nvalid[g] * (weights[6] * press + weights[7] * wp.max(press - weights[8], 0.0))
+    if tf_adr >= 0 or cl_adr >= 0:
+        cost[w] += valid[g, last] * inv_nvalid[g] * _sensor_terms(w, sensordata, tf_adr, tf_allow, cl_adr, weights)
     bits = overflow[w] & overflow_mask
     if bits != 0:
         wp.atomic_or(flag, 0, bits)
