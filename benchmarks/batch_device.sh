@@ -23,9 +23,9 @@
 #          after it start from the kernel cache (WARP_CACHE_PATH=/tmp/sdg/wcache)
 #   dex0   DexMV, seed 0, alone on the GPU: retarget (warp, cpu preset) + check + dry-run on
 #          the nominal twin and 5 perturbed twins = the time to a robust plan
-#   dex12  DexMV seeds 1 and 2, half the GPU each
+#   set    (below), then dex12: DexMV seeds 1 and 2, half the GPU each
 #   set    the development set and the default demo, 8 tasks at once (1/8 GPU each), demos of
-#          one object 2 to a launch, 5 perturbed twins per plan
+#          one object 2 to a launch, SET_TWINS (default 5) perturbed twins per plan
 # collect S: waits up to S s for the rows, then puts the logs, times, manifests and summaries
 # (results.tar.xz), the episodes (episodes.tar) and the kernel cache (wcache.tar.xz, for the
 # next session: restore it into WARP_CACHE_PATH before the first row) into $OUT.
@@ -112,7 +112,7 @@ row() {
   local rc=$?
   echo "$(date -u +%T) $name rc=$rc wall_s=$(python3 -c "print(round($EPOCHREALTIME - $t0, 1))")" >> $W/times.txt
 }
-for r in ${RUNS:-warm dex0 dex12 set}; do
+for r in ${RUNS:-warm dex0 set dex12}; do
   case $r in
   warm) row warm $sd retarget default -o $W/out/warm/episode.npz --backend warp --preset ci --duration 0.5 --force --quiet ;;
   dex0) row dex0 $sd batch $W/demos -o $W/out/dex0 --only dexmv_mustard --seeds 0 --backend warp --preset cpu \
@@ -120,7 +120,7 @@ for r in ${RUNS:-warm dex0 dex12 set}; do
   dex12) row dex12 $sd batch $W/demos -o $W/out/dex12 --only dexmv_mustard --seeds 1,2 --backend warp --preset cpu \
           --gpus-per-task 0.5 --dry-run-twins 5 --quiet ;;
   set) row set $sd batch $W/demos -o $W/out/set --default --backend warp --preset cpu --gpus-per-task 0.125 \
-          --demos-per-launch 2 --dry-run-twins 5 --quiet ;;
+          --demos-per-launch 2 --dry-run-twins ${SET_TWINS:-5} --quiet ;;
   esac
 done
 echo "$(date -u +%T) all rows done" >> $W/times.txt
