@@ -152,7 +152,7 @@ class WarpBatch:
             # kernels) and states through get_state; the cost sensors are evaluated on the
             # host (nominal execution). Sensors never act on the dynamics, so skipping them
             # on the device changes no physics and saves 8 kernel launches per step.
-            # The table-force cost reads its touch sensor on the device: then sensors stay on.
+            # The table-force and contact-load costs read their sensors on the device: then sensors stay on.
             if not self.rm.uses_sensors_on_device:
                 self._m.opt.disableflags |= int(mjw.DisableBit.SENSOR)
             self.timings["put_model_s"] = time.perf_counter() - t0
