@@ -7,10 +7,13 @@ replays each of those K draws again with only one group of its values kept (the 
 the nominal twin's), so a stop can be put on the factor that causes it::
 
     python benchmarks/perturb_factors.py EPISODE.npz [--k 5] [--seed 0] [--only offset,latency]
+        [--hand-bound RAD]
 
 One line per twin: the full draw, then each factor alone — ``ok`` (completed) or ``STOP``
-with the stop reason, and the peak hand tracking error (the streamer's monitor bound is
-0.4 rad). Lockstep dry-runs on the MuJoCo twin, about one dry-run per cell.
+with the stop reason, the peak hand tracking error (the streamer's monitor bound is
+0.4 rad) and the object's final error against the plan. ``--hand-bound`` plays with
+another bound of that monitor (a look at what the monitor prevents, not a setting; ``--only
+""`` for the full draws alone). Lockstep dry-runs on the MuJoCo twin, one per cell.
 """
 
 from __future__ import annotations
@@ -45,6 +48,8 @@ def main(argv=None) -> int:
     ap.add_argument("--k", type=int, default=5, help="twins (as dry-run --perturb K; default 5)")
     ap.add_argument("--seed", type=int, default=0, help="their seed (as --perturb-seed; default 0)")
     ap.add_argument("--only", default=",".join(GROUPS), help=f"factor groups, comma separated (of {list(GROUPS)})")
+    ap.add_argument("--hand-bound", type=float, default=None, metavar="RAD",
+                    help="the hand tracking monitor's bound (default: the streamer's, 0.4 rad)")
     ap.add_argument("--json", default=None, help="also write the cells as JSON")
     args = ap.parse_args(argv)
     groups = [g for g in args.only.split(",") if g]
@@ -54,7 +59,10 @@ def main(argv=None) -> int:
 
     from hardware.perturb import PerturbationDistribution, perturbed_twin, sample_perturbations
     from hardware.session import dry_run
+    from hardware.stream_types import StreamConfig
     from spider_deploy.formats.episode import load_episode
+
+    config = None if args.hand_bound is None else StreamConfig(hand_track_err_max_rad=args.hand_bound)
 
     ep = load_episode(args.episode)
     rows = []
@@ -63,12 +71,15 @@ def main(argv=None) -> int:
         for g in ["all", *groups]:
             q = p if g == "all" else only(p, g)
             model, dyn, pose = perturbed_twin(ep, q)
-            s = dry_run(ep, log_path=None, dynamics=dyn, model=model, object_start_pose=pose).stream
+            res = dry_run(ep, log_path=None, config=config, dynamics=dyn, model=model, object_start_pose=pose)
+            s = res.stream
             cells[g] = {"completed": bool(s.completed), "stop_reason": s.stop_reason,
-                        "hand_track_err_max_rad": float(s.hand_track_err_max_rad)}
+                        "hand_track_err_max_rad": float(s.hand_track_err_max_rad),
+                        "object_pos_err_final_m": res.object_pos_err_final_m}
         rows.append({"twin": p.to_dict(), "cells": cells})
         print(f"twin {p.index}: " + " | ".join(
-            f"{g} {'ok' if c['completed'] else 'STOP ' + str(c['stop_reason'])} {c['hand_track_err_max_rad']:.2f}"
+            f"{g} {'ok' if c['completed'] else 'STOP ' + str(c['stop_reason'])} {c['hand_track_err_max_rad']:.2f} rad"
+            f" obj {100 * c['object_pos_err_final_m']:.1f} cm"
             for g, c in cells.items()), flush=True)
     for g in ["all", *groups]:
         n = sum(1 for r in rows if not r["cells"][g]["completed"])
