@@ -7,6 +7,10 @@ physics involved:
 * every 0.1 s of the reference, with the object at its demo pose: the demo's contact flags
   (index, middle, ring, thumb), each fingertip link's signed distance to the object [cm]
   (negative: inside) and the three closest other robot links;
+* with ``--summary`` (one or more demos, or a folder of them): per demo, the deepest
+  penetration of the robot's links other than the fingertip pads into the object and into
+  the table along the reference (every 20 ms) and how long some link is more than 2 mm
+  inside the object, the pads' mean distance to the object where the demo flags contact;
 * with ``--window T0 T1``: per joint, the largest difference between the reference and the
   same IK without the limit smoothing in that window, the per-frame solution's fastest
   joints there, and ``--joints`` sampled every 25 ms (raw and smoothed).
@@ -15,6 +19,7 @@ physics involved:
 
     python benchmarks/reference_check.py DEMO [--duration S] [--ik KEY=JSON ...] [--raw]
         [--window T0 T1 [--joints panda_joint5,index_j1]]
+    python benchmarks/reference_check.py --summary DEMO_OR_FOLDER ... [--default] [--ik KEY=JSON ...]
 
 ``--ik`` overrides an ``IKConfig`` field (as ``retarget --set ik.KEY=JSON``); ``--raw``
 prints the distances of the IK solution without the limit smoothing.
@@ -65,6 +70,53 @@ def distances(prep) -> None:
               + " ".join(f"{k.replace('link', '')}:{100 * v:+.1f}" for k, v in others))
 
 
+def summary(prep, every_s: float = 0.02) -> dict:
+    """Penetrations of the reference (see the module docstring), one dict per demo."""
+    import mujoco
+
+    p = prep.problem
+    m = p.model
+    d = mujoco.MjData(m)
+    ob = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, p.object_body_name)
+    collide = (m.geom_contype | m.geom_conaffinity) != 0
+    obj_geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == ob and collide[g]]
+    table = [g for g in range(m.ngeom) if m.geom_bodyid[g] == 0 and collide[g]]
+    robot = [g for g in range(m.ngeom) if m.geom_bodyid[g] not in (0, ob) and collide[g]]
+    names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "" for g in robot]
+    pads = [g for g, n in zip(robot, names, strict=True) if n.endswith("_tip_pad")]
+    links = [g for g in robot if g not in pads]
+    fromto = np.zeros(6)
+    step = max(1, round(every_s / p.dt))
+    deep_obj, deep_tab, inside_n, pad_d = 0.0, 0.0, 0, []
+    worst, worst_tab = "", ""
+    frames = range(0, p.qpos_robot_ref.shape[0], step)
+    for t in frames:
+        d.qpos[p.qpos_adr] = p.qpos_robot_ref[t]
+        d.qpos[p.object_qpos_adr:p.object_qpos_adr + 7] = p.object_ref[t]
+        mujoco.mj_forward(m, d)
+        dmin = np.inf
+        for g in links:
+            dist = min(mujoco.mj_geomDistance(m, d, g, og, 0.05, fromto) for og in obj_geoms)
+            if dist < dmin:
+                dmin = dist
+                if -dist > deep_obj:
+                    worst = f"{mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g)} t={t * p.dt:.2f}"
+            for tg in table:
+                dt_ = -mujoco.mj_geomDistance(m, d, g, tg, 0.05, fromto)
+                if dt_ > deep_tab:
+                    deep_tab = dt_
+                    worst_tab = f"{mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g)} t={t * p.dt:.2f}"
+        deep_obj = max(deep_obj, -dmin)
+        inside_n += int(dmin < -0.002)
+        if p.contact_flags is not None:
+            for k, g in enumerate(pads):
+                if k < p.contact_flags.shape[1] and p.contact_flags[t, k]:
+                    pad_d.append(min(mujoco.mj_geomDistance(m, d, g, og, 0.1, fromto) for og in obj_geoms))
+    return {"link_in_object_cm": 100 * deep_obj, "worst": worst, "link_inside_s": inside_n * step * p.dt,
+            "link_in_table_cm": 100 * deep_tab, "worst_table": worst_tab,
+            "pad_contact_gap_cm": 100 * float(np.mean(pad_d)) if pad_d else float("nan")}
+
+
 def shift(smoothed, raw, t0: float, t1: float, joints: list[str]) -> None:
     """What the limit smoothing changed in [t0, t1]: per joint, and the raw solution's speeds."""
     qa, qb = smoothed.reference.q, raw.reference.q
@@ -86,7 +138,9 @@ def shift(smoothed, raw, t0: float, t1: float, joints: list[str]) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("demo")
+    ap.add_argument("demo", nargs="+", help="demo file (with --summary: files or folders)")
+    ap.add_argument("--summary", action="store_true", help="penetrations of the reference, per demo")
+    ap.add_argument("--default", action="store_true", help="with --summary: also the embedded default demo")
     ap.add_argument("--duration", type=float, default=None, help="only the first S seconds of the demo")
     ap.add_argument("--ik", action="append", default=[], metavar="KEY=JSON", help="IKConfig override (repeatable)")
     ap.add_argument("--raw", action="store_true", help="distances of the IK without the limit smoothing")
@@ -102,7 +156,33 @@ def main(argv=None) -> int:
 
     from spider_deploy.formats.demo import load_demo
 
-    demo = load_demo(args.demo)
+    if args.summary:
+        import pathlib
+
+        files = []
+        for a in args.demo:
+            pa = pathlib.Path(a)
+            files += sorted(pa.glob("*.npz")) if pa.is_dir() else [pa]
+        rows = [(f.stem, load_demo(f)) for f in files]
+        if args.default:
+            from spider_deploy.demos.default import make_default_demo
+
+            rows.append(("default", make_default_demo()))
+        print("| demo | link in object cm (worst) | link > 2 mm inside s | link in table cm (worst) | pad gap at contact cm |")
+        print("|---|---|---|---|---|")
+        tot = []
+        for name, demo in rows:
+            r = summary(_pipeline(demo, args.duration, ik))
+            tot.append(r)
+            print(f"| {name} | {r['link_in_object_cm']:.2f} ({r['worst']}) | {r['link_inside_s']:.2f} | "
+                  f"{r['link_in_table_cm']:.2f} ({r['worst_table']}) | {r['pad_contact_gap_cm']:.2f} |", flush=True)
+        print(f"| mean | {np.mean([r['link_in_object_cm'] for r in tot]):.2f} | "
+              f"{np.mean([r['link_inside_s'] for r in tot]):.2f} | {np.mean([r['link_in_table_cm'] for r in tot]):.2f} | "
+              f"{np.nanmean([r['pad_contact_gap_cm'] for r in tot]):.2f} |")
+        return 0
+    if len(args.demo) != 1:
+        ap.error("one demo (several only with --summary)")
+    demo = load_demo(args.demo[0])
     smoothed = _pipeline(demo, args.duration, ik)
     raw = _pipeline(demo, args.duration, {**ik, "limit_fraction": 0.0}) if args.raw or args.window else None
     print(f"tips {smoothed.problem.tip_site_names}; reference {'without' if args.raw else 'with'} the limit smoothing")

@@ -65,6 +65,45 @@ class ObjectProxy:
         offsets = np.stack([np.concatenate([d, np.repeat(d[:1], m - len(d), 0)]) for d in ds])
         return ObjectProxy(normals, offsets)
 
+    def box_distance(self, centres_obj: np.ndarray, edges_obj: np.ndarray,
+                     reach: float = np.inf) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Approximate signed distance of boxes to the union of the pieces (object frame).
+
+        Boxes: centres (B, 3) and half-edge vectors (B, 3, 3) (row i: half size i times
+        axis i). Per piece, the largest over its face planes of the box's deepest corner's
+        plane distance ``n · c − d − Σ_i |n · e_i|`` (separating planes among the piece's
+        faces: exact when a face separates them or the box is inside, a lower bound
+        otherwise); the smallest over the pieces. Boxes whose centre is farther than
+        ``reach`` plus their half diagonal from every piece are left out. Returns the boxes
+        kept (K,) (indices), their binding corner (K,) (0..7: bit 2, 1, 0 set where the
+        corner is at + e_0, e_1, e_2), distance (K,) and the binding plane's normal (K, 3).
+        """
+        N = self.normals.reshape(-1, 3)
+        D = self.offsets.reshape(-1)
+        P, F = self.offsets.shape
+        if np.isfinite(reach):
+            dc, _ = self.distance(centres_obj)
+            keep = np.nonzero(dc - np.linalg.norm(edges_obj.sum(axis=1), axis=1) < reach)[0]
+            if keep.size < len(centres_obj):
+                centres_obj, edges_obj = centres_obj[keep], edges_obj[keep]
+        else:
+            keep = np.arange(len(centres_obj))
+        B = len(keep)
+        if B == 0:
+            z = np.zeros(0, int)
+            return z, z, np.zeros(0), np.zeros((0, 3))
+        ne = edges_obj.reshape(-1, 3) @ N.T  # (B * 3, P F)
+        s = centres_obj @ N.T - D - np.abs(ne).reshape(B, 3, -1).sum(axis=1)  # (B, P F)
+        s = s.reshape(B, P, F)
+        j = np.argmax(s, axis=2)  # (B, P) binding plane per piece
+        sp = np.take_along_axis(s, j[..., None], axis=2)[..., 0]
+        p = np.argmin(sp, axis=1)
+        b = np.arange(B)
+        plane = p * F + j[b, p]
+        neg = ne.reshape(B, 3, -1)[b, :, plane] < 0  # (B, 3): the deepest corner is at + e_i
+        corner = 4 * neg[:, 0] + 2 * neg[:, 1] + neg[:, 2]
+        return keep, corner.astype(int), sp[b, p], N[plane]
+
     def distance(self, points_obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Approximate signed distance (K,) of points (K, 3) (object frame) to the union of
         the pieces, and the outward normal (K, 3) of the closest piece's binding plane."""
@@ -112,6 +151,15 @@ class IKConfig:
             this cutoff [Hz], starting and ending at rest for ``limit_rest_s`` [s]), is the
             reference; 0 keeps the per-frame solution as solved (human motion and mocap
             jitter then ask the robot for several times its limits).
+        link_object_margin: clearance [m] of the hand's collision boxes (palm and
+            phalanges, :attr:`RobotKinematics.hand_boxes`) from the object and above the
+            table: each box against each convex piece by the piece's face planes (the box's
+            deepest corner per plane, so a box face straddling an object edge counts, not
+            only its corners), besides the joint origins' ``object_margin``. Negative: off
+            (the joint origins and link midpoints alone, as before). The joint-origin term
+            misses a finger link's sides: its boxes are 0.98 x 1.38 cm half thick (1.69 cm to
+            an edge) against the 1.2 cm margin, and on manipnet_wineglass3_a the reference's
+            index links sat 0.2-0.4 cm inside the glass before the grasp.
         link_table_clearance: keep the arm links' collision capsules (their ends plus radius,
             :attr:`RobotKinematics.link_points`) ``table_margin`` above the table, besides
             the joint origins (episodes whose wrist housing, panda_link6, sat 1–6 cm inside
@@ -160,9 +208,14 @@ class IKConfig:
     velocity_fraction: float = 0.0
     hand_velocity_fraction: float = 0.0
     link_table_clearance: bool = True
+    link_object_margin: float = -1.0
 
     def __post_init__(self) -> None:
         for k, v in self.__dict__.items():
+            if k == "link_object_margin":
+                if not np.isfinite(v):
+                    raise ConfigError(f"IKConfig.{k} must be finite, got {v}")
+                continue
             if isinstance(v, float) and not v >= 0:
                 raise ConfigError(f"IKConfig.{k} must be >= 0, got {v}")
         for k in ("limit_fraction", "velocity_fraction", "hand_velocity_fraction"):
@@ -283,10 +336,20 @@ class IKSolver:
                 pts.append((int(fr_.parentJoint), 0.5 * np.array(fr_.placement.translation), True))
         # the arm links' surface: their collision capsules' ends, the radius on top of the margin
         extra = np.zeros(len(pts))
+        k_link = len(pts)
         if config.link_table_clearance:
             for jid, off, _rad in kin.link_points:
                 pts.append((jid, off, False))
             extra = np.concatenate([extra, [rad for _j, _o, rad in kin.link_points]])
+        # the hand's collision boxes: their corners (table term, and the object term per box)
+        n_box = 0
+        k_box = len(pts)
+        if config.link_object_margin >= 0 and config.body_points == "all" and kin.hand_boxes:
+            for jid, corners in kin.hand_boxes:
+                for c in corners:
+                    pts.append((jid, c, True))
+            n_box = len(kin.hand_boxes)
+            extra = np.concatenate([extra, np.zeros(8 * n_box)])
         self._bp_joint = [p_[0] for p_ in pts]
         self._bp_offset = np.array([p_[1] for p_ in pts])
         self._bp_hand = np.array([p_[2] for p_ in pts])
@@ -295,10 +358,16 @@ class IKSolver:
         self.jo_table_margin = np.where(self._bp_hand, config.table_margin, 3.0 * config.table_margin)
         if config.link_table_clearance and kin.link_points:
             # link surface points: radius + table_margin (joint origins keep their 3 x margin)
-            k0 = len(pts) - len(kin.link_points)
-            self.jo_table_margin[k0:] = extra[k0:] + config.table_margin
+            k1 = k_link + len(kin.link_points)
+            self.jo_table_margin[k_link:k1] = extra[k_link:k1] + config.table_margin
+        if n_box:
+            k1 = k_box + 8 * n_box
+            self.jo_table_margin[k_box:k1] = config.link_object_margin
+            self._bp_hand[k_box:k1] = False  # the object term of the boxes is per box, below
+        # (n_box, 8) indices of each box's corners among the body points
+        self.box_corners = k_box + np.arange(8 * n_box).reshape(n_box, 8)
         self.obj_joint_idx = np.nonzero(self._bp_hand)[0]
-        max_rows = 6 + 4 * len(kin.tip_fids) + 1 + len(self._bp_joint) + len(self.obj_joint_idx)
+        max_rows = 6 + 4 * len(kin.tip_fids) + 1 + len(self._bp_joint) + len(self.obj_joint_idx) + n_box
         self._Jbuf = np.zeros((max_rows, n))
         self._rbuf = np.zeros(max_rows)
         self._P = np.zeros((1 + len(kin.tip_fids), 3))
@@ -335,6 +404,7 @@ class IKSolver:
         qp = q_prev if q_prev is not None else q0
         proxy = self.object_proxy
         use_obj = obj_pose is not None and proxy is not None and cfg.object_weight > 0
+        use_box = use_obj and self.box_corners.size > 0
         if use_obj:
             assert obj_pose is not None and proxy is not None
             R_o = geo.quat_to_matrix(obj_pose[3:])
@@ -389,6 +459,15 @@ class IKSolver:
                     jo0 = jo[ji].copy()
                     d0, nrm = proxy.distance((jo0 - p_o) @ R_o)  # type: ignore[union-attr]
                     nw = nrm @ R_o.T  # world-frame normals
+                    if use_box:
+                        C = jo[self.box_corners]  # (B, 8, 3); corner k at centre + sum ±e_i (bits of k)
+                        cen = C.mean(axis=1)
+                        E = 0.5 * (C[:, [4, 2, 1]] - C[:, [0, 0, 0]])  # half-edge vectors
+                        kb, bc, bd0, bn = proxy.box_distance(  # type: ignore[union-attr]
+                            (cen - p_o) @ R_o, E @ R_o, reach=cfg.link_object_margin + 0.02)
+                        bj = self.box_corners[kb, bc]  # binding corner of each box near the object
+                        bjo0 = jo[bj].copy()
+                        bnw = bn @ R_o.T
             if use_obj:
                 d = d0 + np.einsum("ij,ij->i", nw, jo[ji] - jo0)  # linearised half-space distance
                 act = np.nonzero(d < cfg.object_margin)[0]
@@ -400,6 +479,16 @@ class IKSolver:
                     Jbuf[m:m + k_] = cfg.object_weight * (nv_ @ Jlin - _cross(nv_, jo[ia]) @ Jang) * self._jo_mask[ia]
                     rbuf[m:m + k_] = cfg.object_weight * (d[act] - cfg.object_margin)
                     m += k_
+                if use_box:
+                    bd = bd0 + np.einsum("ij,ij->i", bnw, jo[bj] - bjo0)
+                    act = np.nonzero(bd < cfg.link_object_margin)[0]
+                    if act.size:
+                        ia = bj[act]
+                        nv_ = bnw[act]
+                        k_ = act.size
+                        Jbuf[m:m + k_] = cfg.object_weight * (nv_ @ Jlin - _cross(nv_, jo[ia]) @ Jang) * self._jo_mask[ia]
+                        rbuf[m:m + k_] = cfg.object_weight * (bd[act] - cfg.link_object_margin)
+                        m += k_
             J = Jbuf[:m]
             r = rbuf[:m]
             H = J.T @ J

@@ -42,6 +42,10 @@ class RobotKinematics:
             the ends of the arm links' collision capsules (and the corners' centre of boxes
             and spheres' centres), kept above the table by the IK with their radius added to
             the clearance (the link's surface, not only its joint origin).
+        hand_boxes: ((Pinocchio body frame name, centre (3,), axes (3, 3) as columns,
+            half sizes (3,)), ...) in that body's frame: the hand's collision boxes (palm
+            and phalanges), whose corners the IK keeps out of the object and above the
+            table (:attr:`IKConfig.link_object_margin`).
 
     The configuration vector used everywhere here is in **spec joint order**; the class
     scatters it into Pinocchio's q. Not thread-safe (one ``pinocchio.Data``).
@@ -50,7 +54,7 @@ class RobotKinematics:
     def __init__(self, spec: RobotSpec, model: pin.Model, q_index: np.ndarray,
                  tip_radius: np.ndarray | float = 0.012,
                  palm_face: tuple[np.ndarray, np.ndarray] | None = None,
-                 link_points: tuple = ()) -> None:
+                 link_points: tuple = (), hand_boxes: tuple = ()) -> None:
         self.spec = spec
         self.model = model
         self.data = model.createData()
@@ -90,6 +94,19 @@ class RobotKinematics:
             if jn not in self.names:
                 raise ConfigError(f"RobotKinematics: link point on unknown joint {jn!r}")
             self.link_points.append((self.joint_ids[self.names.index(jn)], np.asarray(off, float), float(rad)))
+        # hand boxes as (Pinocchio joint id, the 8 corners (8, 3) in that joint's frame)
+        self.hand_boxes: list[tuple[int, np.ndarray]] = []
+        for bname, c, axes, half in hand_boxes:
+            fids = [i for i, f in enumerate(model.frames) if f.name == bname and f.type == pin.FrameType.BODY]
+            if not fids:
+                raise ConfigError(f"RobotKinematics: hand box on unknown body {bname!r}")
+            half = np.asarray(half, float)
+            if half.shape != (3,) or not np.all(half > 0):
+                raise ConfigError(f"RobotKinematics: hand box on {bname!r}: half sizes {half.tolist()} must be 3 values > 0")
+            M = model.frames[fids[0]].placement
+            signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+            corners = np.asarray(c, float) + (signs * half) @ np.asarray(axes, float).T
+            self.hand_boxes.append((int(model.frames[fids[0]].parentJoint), corners @ M.rotation.T + M.translation))
         self._q = pin.neutral(model)
         # Joints of the model that are not robot joints stay at neutral.
 
@@ -128,7 +145,8 @@ class RobotKinematics:
             mujoco.mju_quat2Mat(Rs9, mj.site_quat[sid])
             Rs = Rs9.reshape(3, 3)
             face = (Rs.T @ (p_body - mj.site_pos[sid]), Rs.T @ R[:, 0])
-        return cls(spec, pm, qi, np.array(radius), palm_face=face, link_points=_arm_link_points(mj, pm, spec))
+        return cls(spec, pm, qi, np.array(radius), palm_face=face, link_points=_arm_link_points(mj, pm, spec),
+                   hand_boxes=_hand_boxes(mj, spec))
 
     def _frame(self, name: str) -> int:
         ops = [i for i, f in enumerate(self.model.frames) if f.name == name and f.type == pin.FrameType.OP_FRAME]
@@ -236,6 +254,36 @@ def _arm_link_points(mj, pm: pin.Model, spec: RobotSpec) -> tuple:
                 continue
             for p_ in pts:
                 out.append((jn, M.rotation @ p_ + M.translation, rad))
+    return tuple(out)
+
+
+def _hand_boxes(mj, spec: RobotSpec) -> tuple:
+    """The hand's collision boxes (see :class:`RobotKinematics`): every colliding box geom
+    of the palm site's body and the bodies below it, in its body's frame."""
+    import mujoco
+
+    sid = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SITE, spec.palm_site)
+    if sid < 0:
+        return ()
+    root = int(mj.site_bodyid[sid])
+
+    def below(b: int) -> bool:
+        while b > 0:
+            if b == root:
+                return True
+            b = int(mj.body_parentid[b])
+        return False
+
+    out = []
+    for g in range(mj.ngeom):
+        b = int(mj.geom_bodyid[g])
+        if mj.geom_type[g] != mujoco.mjtGeom.mjGEOM_BOX or not (mj.geom_contype[g] or mj.geom_conaffinity[g]) \
+                or not below(b):
+            continue
+        R9 = np.empty(9)
+        mujoco.mju_quat2Mat(R9, mj.geom_quat[g])
+        out.append((mujoco.mj_id2name(mj, mujoco.mjtObj.mjOBJ_BODY, b), np.array(mj.geom_pos[g]),
+                    R9.reshape(3, 3), np.array(mj.geom_size[g, :3])))
     return tuple(out)
 
 

@@ -244,3 +244,134 @@ def test_placement_file_round_trip(tmp_path):
     bad.write_text(json.dumps({"yaw": 0.0}))
     with pytest.raises(FormatError, match="format"):
         load_placement(bad)
+
+
+def _box_model(half_a, half_b) -> mujoco.MjModel:
+    xml = f"""<mujoco><worldbody>
+      <body name="a"><freejoint/><geom name="a" type="box" size="{' '.join(map(str, half_a))}"/></body>
+      <body name="b"><freejoint/><geom name="b" type="box" size="{' '.join(map(str, half_b))}"/></body>
+    </worldbody></mujoco>"""
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+def _cube_piece(half: float):
+    from spider_deploy.mesh import ConvexPiece
+
+    v = np.array([[x, y, z] for x in (-half, half) for y in (-half, half) for z in (-half, half)])
+    f = []
+    for ax in range(3):  # two triangles per face (any winding: from_pieces orients them)
+        for sgn in (0, 1):
+            ids = [i for i in range(8) if ((i >> (2 - ax)) & 1) == sgn]
+            a, b, c, d = ids  # a square's corners, (0, 1, 3) and (0, 3, 2) span it
+            f += [[a, b, d], [a, d, c]]
+    return ConvexPiece(v, np.array(f))
+
+
+def test_box_distance_is_a_lower_bound_exact_across_a_face():
+    """``ObjectProxy.box_distance`` against MuJoCo's box-box distance: never above it, equal
+    where a face of the object separates them, negative where they overlap; the binding
+    corner is the box's corner nearest the object."""
+    from retarget.ik import ObjectProxy
+
+    cube = 0.04
+    proxy = ObjectProxy.from_pieces([_cube_piece(cube)])
+    half = np.array([0.0098, 0.0138, 0.027])
+    m = _box_model([cube] * 3, half)
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(5)
+    fromto = np.zeros(6)
+    n_face = 0
+    for _ in range(300):
+        p = rng.uniform(-0.09, 0.09, 3)
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        d.qpos[7:10], d.qpos[10:14] = p, q
+        mujoco.mj_forward(m, d)
+        exact = mujoco.mj_geomDistance(m, d, 0, 1, 1.0, fromto)
+        R = geo.quat_to_matrix(q)
+        E = (R * half).T  # rows: half-edge vectors
+        keep, corner, dist, normal = proxy.box_distance(p[None], E[None])
+        assert keep.tolist() == [0]
+        assert dist[0] <= exact + 1e-6
+        if exact < -1e-4:
+            assert dist[0] < 0
+        signs = np.array([(corner[0] >> 2) & 1, (corner[0] >> 1) & 1, corner[0] & 1]) * 2 - 1
+        c = p + signs @ E
+        np.testing.assert_allclose(normal[0] @ c - cube, dist[0], atol=1e-9)  # the binding plane's corner
+        # outside one face's slab only (the nearest feature is that face): exact
+        box_lo = p - np.abs(E).sum(axis=0)
+        box_hi = p + np.abs(E).sum(axis=0)
+        k = int(np.argmax(np.abs(p)))
+        others = [i for i in range(3) if i != k]
+        if (box_lo[k] > cube or box_hi[k] < -cube) and all(box_hi[i] < cube and box_lo[i] > -cube for i in others):
+            n_face += 1
+            np.testing.assert_allclose(dist[0], exact, atol=1e-6)
+    assert n_face >= 5
+    # far boxes are left out with a finite reach
+    keep, *_ = proxy.box_distance(np.array([[0.5, 0, 0]]), np.diag(half)[None], reach=0.05)
+    assert keep.size == 0
+
+
+def test_hand_boxes_match_the_mujoco_model(kin):
+    """The hand's collision boxes as the IK sees them (corners in Pinocchio joint frames)
+    are MuJoCo's box geoms of the palm and phalanges at random configurations."""
+    m = models.load_model("franka_allegro")
+    d = mujoco.MjData(m)
+    boxes = [g for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX
+             and (m.geom_contype[g] or m.geom_conaffinity[g])
+             and mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g]).split("_")[0]
+             in ("palm", "index", "middle", "ring", "thumb")]
+    assert len(kin.hand_boxes) == len(boxes) == 17
+    rng = np.random.default_rng(1)
+    signs = np.array([[a, b, c] for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)])
+    import pinocchio as pin
+
+    for _ in range(3):
+        q = rng.uniform(kin.lower, kin.upper)
+        for i, n in enumerate(kin.names):
+            d.qpos[m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)]] = q[i]
+        mujoco.mj_forward(m, d)
+        pin.forwardKinematics(kin.model, kin.data, kin.pin_q(q))
+        for (jid, corners), g in zip(kin.hand_boxes, boxes, strict=True):
+            M = kin.data.oMi[jid]
+            ref = d.geom_xpos[g] + (signs * m.geom_size[g]) @ d.geom_xmat[g].reshape(3, 3).T
+            np.testing.assert_allclose(corners @ M.rotation.T + M.translation, ref, atol=1e-6)
+
+
+def test_ik_keeps_the_hand_boxes_out_of_the_object(kin):
+    """An object overlapping the palm's back: the joint-origin term leaves the palm box
+    inside it; ``link_object_margin`` moves the hand until every box clears the object."""
+    from retarget.ik import ObjectProxy
+
+    q0 = kin.clip(np.array(kin.spec.home, float), 0.2)
+    palm0 = kin.palm_pose(q0)
+    tips0 = kin.tip_positions(q0)
+    R = geo.quat_to_matrix(palm0[3:])
+    cube = 0.03
+    # the palm box spans x in [-0.0297, 0.0111] in the palm frame: the cube overlaps its back 1 cm
+    centre = palm0[:3] + R @ np.array([-0.0297 - cube + 0.01, 0.0, 0.0475])
+    obj = np.concatenate([centre, palm0[3:]])
+    T = 5
+    tg = IKTargets(palm=np.repeat(palm0[None], T, 0), tips=np.repeat(tips0[None], T, 0), contact=np.zeros((T, 4)),
+                   table_height=-1.0, object_pose=np.repeat(obj[None], T, 0))
+    proxy = ObjectProxy.from_pieces([_cube_piece(cube)])
+
+    def deepest(q):
+        import pinocchio as pin
+
+        pin.forwardKinematics(kin.model, kin.data, kin.pin_q(q))
+        worst = np.inf
+        for jid, corners in kin.hand_boxes:
+            M = kin.data.oMi[jid]
+            c = (corners @ M.rotation.T + M.translation - centre) @ R
+            E = 0.5 * (c[[4, 2, 1]] - c[0])
+            worst = min(worst, float(proxy.box_distance(c.mean(0)[None], E[None])[2][0]))
+        return worst
+
+    cfg = IKConfig(object_weight=30.0, first_starts=1)
+    off = IKSolver(kin, cfg, object_proxy=proxy).solve(tg, q_init=q0)
+    on = IKSolver(kin, dataclasses.replace(cfg, link_object_margin=0.002), object_proxy=proxy).solve(tg, q_init=q0)
+    assert deepest(off.q[-1]) < -0.005  # the palm box stays ~1 cm inside
+    assert deepest(on.q[-1]) > 0.0  # clear (a soft term: the palm target pulls it back towards the margin)
+    with pytest.raises(Exception, match="link_object_margin"):
+        IKConfig(link_object_margin=float("nan"))
