@@ -10,7 +10,8 @@ physics involved:
 * with ``--summary`` (one or more demos, or a folder of them): per demo, the deepest
   penetration of the robot's links other than the fingertip pads into the object and into
   the table along the reference (every 20 ms) and how long some link is more than 2 mm
-  inside the object, the pads' mean distance to the object where the demo flags contact;
+  inside the object, the deepest before the demo's first contact (the approach) and of the
+  palm, the pads' mean distance to the object where the demo flags contact;
 * with ``--window T0 T1``: per joint, the largest difference between the reference and the
   same IK without the limit smoothing in that window, the per-frame solution's fastest
   joints there, and ``--joints`` sampled every 25 ms (raw and smoothed).
@@ -89,6 +90,8 @@ def summary(prep, every_s: float = 0.02) -> dict:
     step = max(1, round(every_s / p.dt))
     deep_obj, deep_tab, inside_n, pad_d = 0.0, 0.0, 0, []
     worst, worst_tab = "", ""
+    deep_app, deep_palm = 0.0, 0.0
+    palm = [g for g, n in zip(robot, names, strict=True) if n.startswith("palm")]
     frames = range(0, p.qpos_robot_ref.shape[0], step)
     for t in frames:
         d.qpos[p.qpos_adr] = p.qpos_robot_ref[t]
@@ -107,6 +110,11 @@ def summary(prep, every_s: float = 0.02) -> dict:
                     deep_tab = dt_
                     worst_tab = f"{mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g)} t={t * p.dt:.2f}"
         deep_obj = max(deep_obj, -dmin)
+        if p.contact_flags is not None and not p.contact_flags[: t + 1].any():
+            deep_app = max(deep_app, -dmin)  # before the demo's first contact: the approach
+        if palm:
+            deep_palm = max(deep_palm, -min(mujoco.mj_geomDistance(m, d, g, og, 0.05, fromto)
+                                            for g in palm for og in obj_geoms))
         inside_n += int(dmin < -0.002)
         if p.contact_flags is not None:
             for k, g in enumerate(pads):
@@ -114,6 +122,7 @@ def summary(prep, every_s: float = 0.02) -> dict:
                     pad_d.append(min(mujoco.mj_geomDistance(m, d, g, og, 0.1, fromto) for og in obj_geoms))
     return {"link_in_object_cm": 100 * deep_obj, "worst": worst, "link_inside_s": inside_n * step * p.dt,
             "link_in_table_cm": 100 * deep_tab, "worst_table": worst_tab,
+            "approach_in_object_cm": 100 * deep_app, "palm_in_object_cm": 100 * deep_palm,
             "pad_contact_gap_cm": 100 * float(np.mean(pad_d)) if pad_d else float("nan")}
 
 
@@ -138,7 +147,7 @@ def shift(smoothed, raw, t0: float, t1: float, joints: list[str]) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("demo", nargs="+", help="demo file (with --summary: files or folders)")
+    ap.add_argument("demo", nargs="*", help="demo file (with --summary: files or folders)")
     ap.add_argument("--summary", action="store_true", help="penetrations of the reference, per demo")
     ap.add_argument("--default", action="store_true", help="with --summary: also the embedded default demo")
     ap.add_argument("--duration", type=float, default=None, help="only the first S seconds of the demo")
@@ -168,16 +177,19 @@ def main(argv=None) -> int:
             from spider_deploy.demos.default import make_default_demo
 
             rows.append(("default", make_default_demo()))
-        print("| demo | link in object cm (worst) | link > 2 mm inside s | link in table cm (worst) | pad gap at contact cm |")
-        print("|---|---|---|---|---|")
+        print("| demo | link in object cm (worst) | link > 2 mm inside s | before contact cm | palm cm "
+              "| link in table cm (worst) | pad gap at contact cm |")
+        print("|---|---|---|---|---|---|---|")
         tot = []
         for name, demo in rows:
             r = summary(_pipeline(demo, args.duration, ik))
             tot.append(r)
             print(f"| {name} | {r['link_in_object_cm']:.2f} ({r['worst']}) | {r['link_inside_s']:.2f} | "
+                  f"{r['approach_in_object_cm']:.2f} | {r['palm_in_object_cm']:.2f} | "
                   f"{r['link_in_table_cm']:.2f} ({r['worst_table']}) | {r['pad_contact_gap_cm']:.2f} |", flush=True)
         print(f"| mean | {np.mean([r['link_in_object_cm'] for r in tot]):.2f} | "
-              f"{np.mean([r['link_inside_s'] for r in tot]):.2f} | {np.mean([r['link_in_table_cm'] for r in tot]):.2f} | "
+              f"{np.mean([r['link_inside_s'] for r in tot]):.2f} | {np.mean([r['approach_in_object_cm'] for r in tot]):.2f} | "
+              f"{np.mean([r['palm_in_object_cm'] for r in tot]):.2f} | {np.mean([r['link_in_table_cm'] for r in tot]):.2f} | "
               f"{np.nanmean([r['pad_contact_gap_cm'] for r in tot]):.2f} |")
         return 0
     if len(args.demo) != 1:

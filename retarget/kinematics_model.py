@@ -43,8 +43,8 @@ class RobotKinematics:
             and spheres' centres), kept above the table by the IK with their radius added to
             the clearance (the link's surface, not only its joint origin).
         hand_boxes: ((Pinocchio body frame name, centre (3,), axes (3, 3) as columns,
-            half sizes (3,)), ...) in that body's frame: the hand's collision boxes (palm
-            and phalanges), whose corners the IK keeps out of the object and above the
+            half sizes (3,)), ...) in that body's frame: the hand's collision boxes (the
+            last arm link's, the palm's and the phalanges'), whose corners the IK keeps out of the object and above the
             table (:attr:`IKConfig.link_object_margin`).
 
     The configuration vector used everywhere here is in **spec joint order**; the class
@@ -259,13 +259,18 @@ def _arm_link_points(mj, pm: pin.Model, spec: RobotSpec) -> tuple:
 
 def _hand_boxes(mj, spec: RobotSpec) -> tuple:
     """The hand's collision boxes (see :class:`RobotKinematics`): every colliding box geom
-    of the palm site's body and the bodies below it, in its body's frame."""
+    of the last arm link's body (the flange and the hand's mount) or, without an arm, of the
+    palm site's body, and of the bodies below it, in its body's frame."""
     import mujoco
 
     sid = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SITE, spec.palm_site)
     if sid < 0:
         return ()
     root = int(mj.site_bodyid[sid])
+    if spec.arm is not None:
+        j = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_JOINT, spec.arm.joints[-1].name)
+        if j >= 0:
+            root = int(mj.jnt_bodyid[j])
 
     def below(b: int) -> bool:
         while b > 0:

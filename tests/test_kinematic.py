@@ -320,8 +320,9 @@ def test_hand_boxes_match_the_mujoco_model(kin):
     boxes = [g for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX
              and (m.geom_contype[g] or m.geom_conaffinity[g])
              and mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g]).split("_")[0]
-             in ("palm", "index", "middle", "ring", "thumb")]
-    assert len(kin.hand_boxes) == len(boxes) == 17
+             in ("palm", "index", "middle", "ring", "thumb")
+             or mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g]) == "panda_link7"]
+    assert len(kin.hand_boxes) == len(boxes) >= 18
     rng = np.random.default_rng(1)
     signs = np.array([[a, b, c] for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)])
     import pinocchio as pin
