@@ -22,7 +22,8 @@ physics involved:
         [--window T0 T1 [--joints panda_joint5,index_j1]]
     python benchmarks/reference_check.py --summary DEMO_OR_FOLDER ... [--default] [--ik KEY=JSON ...]
 
-``--ik`` overrides an ``IKConfig`` field (as ``retarget --set ik.KEY=JSON``); ``--raw``
+``--ik`` overrides an ``IKConfig`` field (as ``retarget --set ik.KEY=JSON``), ``--retime`` a
+``RetimeConfig`` field; ``--raw``
 prints the distances of the IK solution without the limit smoothing.
 """
 
@@ -35,11 +36,15 @@ import sys
 import numpy as np
 
 
+_RETIME: dict = {}
+
+
 def _pipeline(demo, duration, ik):
     from retarget.kinematic import IKConfig
     from retarget.pipeline import PipelineConfig, prepare
+    from retarget.retime import RetimeConfig
 
-    return prepare(demo, PipelineConfig(duration=duration, ik=IKConfig(**ik)))
+    return prepare(demo, PipelineConfig(duration=duration, ik=IKConfig(**ik), retime=RetimeConfig(**_RETIME)))
 
 
 def distances(prep) -> None:
@@ -152,6 +157,8 @@ def main(argv=None) -> int:
     ap.add_argument("--default", action="store_true", help="with --summary: also the embedded default demo")
     ap.add_argument("--duration", type=float, default=None, help="only the first S seconds of the demo")
     ap.add_argument("--ik", action="append", default=[], metavar="KEY=JSON", help="IKConfig override (repeatable)")
+    ap.add_argument("--retime", action="append", default=[], metavar="KEY=JSON",
+                    help="RetimeConfig override (repeatable)")
     ap.add_argument("--raw", action="store_true", help="distances of the IK without the limit smoothing")
     ap.add_argument("--window", type=float, nargs=2, default=None, metavar=("T0", "T1"))
     ap.add_argument("--joints", default="", help="with --window: joints to print, comma separated")
@@ -162,6 +169,11 @@ def main(argv=None) -> int:
         if not sep:
             ap.error(f"--ik {it!r}: expected KEY=JSON")
         ik[key] = json.loads(val)
+    for it in args.retime:
+        key, sep, val = it.partition("=")
+        if not sep:
+            ap.error(f"--retime {it!r}: expected KEY=JSON")
+        _RETIME[key] = json.loads(val)
 
     from spider_deploy.formats.demo import load_demo
 

@@ -160,6 +160,15 @@ class IKConfig:
             misses a finger link's sides: its boxes are 0.98 x 1.38 cm half thick (1.69 cm to
             an edge) against the 1.2 cm margin, and on manipnet_wineglass3_a the reference's
             index links sat 0.2-0.4 cm inside the glass before the grasp.
+        limit_repair_rounds: after the limit smoothing, this many rounds (0: none) of: find
+            the rows where a watched body point (palm, pads, joint origins, link and box
+            points) is more than ``limit_repair_tolerance`` [m] under its table clearance,
+            re-solve them (and 0.1 s around them) starting from the smoothed rows, pulled
+            towards them by ``limit_repair_weight`` [1/rad] instead of the smoothness term,
+            with the table and object terms on, and smooth the result again. The smoothing
+            cuts through joint space where the per-frame solution is faster than the
+            joints: on manipnet_cube_med2_a and teapot2_a it put the palm box 9.5 cm and
+            panda_link6 8.7 cm into the table where the per-frame solution had them above it.
         link_table_clearance: keep the arm links' collision capsules (their ends plus radius,
             :attr:`RobotKinematics.link_points`) ``table_margin`` above the table, besides
             the joint origins (episodes whose wrist housing, panda_link6, sat 1–6 cm inside
@@ -209,6 +218,9 @@ class IKConfig:
     hand_velocity_fraction: float = 0.0
     link_table_clearance: bool = True
     link_object_margin: float = -1.0
+    limit_repair_rounds: int = 0
+    limit_repair_weight: float = 1.0
+    limit_repair_tolerance: float = 0.005
 
     def __post_init__(self) -> None:
         for k, v in self.__dict__.items():
@@ -225,6 +237,8 @@ class IKConfig:
             raise ConfigError(f"IKConfig.limit_cutoff_hz must be > 0, got {self.limit_cutoff_hz}")
         if self.iterations < 1 or self.first_iterations < 1:
             raise ConfigError("IKConfig.iterations and first_iterations must be >= 1")
+        if self.limit_repair_rounds < 0:
+            raise ConfigError(f"IKConfig.limit_repair_rounds must be >= 0, got {self.limit_repair_rounds}")
         if self.body_points not in ("all", "arm"):
             raise ConfigError(f"IKConfig.body_points {self.body_points!r} must be 'all' or 'arm'")
 
@@ -579,6 +593,41 @@ class IKSolver:
         for k, f in enumerate(kin.tip_fids):
             c += (w_tips[k] ** 2) * float(np.sum((kin.data.oMf[f].translation - tips[k]) ** 2))
         return c
+
+    def table_shortfall(self, qs: np.ndarray, table: float) -> np.ndarray:
+        """(N,) how far [m] the deepest watched point of each row of ``qs`` (N, n) is under
+        its table clearance (palm ``palm_table_margin``, pads their radius + ``table_margin``,
+        body points their margins; 0 where every point is above its limit)."""
+        kin, cfg = self.kin, self.cfg
+        out = np.zeros(len(qs))
+        zmin_tip = table + kin.tip_radius + cfg.table_margin
+        zmin_palm = table + cfg.palm_table_margin
+        zmin_jo = table + self.jo_table_margin
+        joints = sorted(set(self._bp_joint))
+        for t, q in enumerate(qs):
+            pin.framesForwardKinematics(kin.model, kin.data, kin.pin_q(q))
+            short = zmin_palm - kin.data.oMf[kin.palm_fid].translation[2]
+            for k, f in enumerate(kin.tip_fids):
+                short = max(short, zmin_tip[k] - kin.data.oMf[f].translation[2])
+            z = {j: (kin.data.oMi[j].rotation[2], kin.data.oMi[j].translation[2]) for j in joints}
+            for i, (j, off) in enumerate(zip(self._bp_joint, self._bp_offset, strict=True)):
+                r, z0 = z[j]
+                short = max(short, zmin_jo[i] - (r @ off + z0))
+            out[t] = max(short, 0.0)
+        return out
+
+    def repair(self, qs: np.ndarray, targets: IKTargets, rows: np.ndarray) -> np.ndarray:
+        """``qs`` (N, n) with ``rows`` re-solved from themselves: each row starts at and is
+        pulled towards its own configuration (this solver's ``smooth_weight``), with the
+        targets, the table and the object terms of ``targets``."""
+        cfg = self.cfg
+        out = qs.copy()
+        for t in rows:
+            wpp, wpr, wt = self.weights(targets.contact[t])
+            obj = None if targets.object_pose is None else targets.object_pose[t]
+            out[t], _ = self.solve_frame(qs[t], targets.palm[t], targets.tips[t], wpp, wpr, wt,
+                                         targets.table_height, qs[t], obj, 3 * cfg.iterations)
+        return out
 
     # --- a sequence ----------------------------------------------------------------------
 

@@ -310,11 +310,35 @@ def build_reference(demo, kin: RobotKinematics, *, dt: float, contacts=None, sdf
             from spider_deploy.trajectory import smooth_within_limits
 
             lim = kin.spec.limits()  # spec joint order, as q
-            qs, rep = smooth_within_limits(
-                res.q, dt, lower=lim["lower"], upper=lim["upper"], vel=lim["vel"], acc=lim["acc"], jerk=lim["jerk"],
-                fraction=ik_config.limit_fraction, cutoff_hz=ik_config.limit_cutoff_hz, rest_s=ik_config.limit_rest_s)
+            def smooth(q):
+                return smooth_within_limits(
+                    q, dt, lower=lim["lower"], upper=lim["upper"], vel=lim["vel"], acc=lim["acc"], jerk=lim["jerk"],
+                    fraction=ik_config.limit_fraction, cutoff_hz=ik_config.limit_cutoff_hz,
+                    rest_s=ik_config.limit_rest_s)
+
+            qs, rep = smooth(res.q)
+            repair: list[dict] = []
+            if ik_config.limit_repair_rounds > 0:
+                fixer = IKSolver(kin, dataclasses.replace(ik_config, smooth_weight=ik_config.limit_repair_weight),
+                                 q_nominal=q_nominal, object_proxy=object_proxy)
+                pad = max(1, int(round(0.1 / dt)))
+                for _round in range(ik_config.limit_repair_rounds):
+                    short = fixer.table_shortfall(kin.clip(qs), table)
+                    bad = short > ik_config.limit_repair_tolerance
+                    repair.append({"rows": int(bad.sum()), "max_shortfall_m": round(float(short.max()), 4)})
+                    if not bad.any():
+                        break
+                    grow = np.convolve(bad.astype(float), np.ones(2 * pad + 1), mode="same") > 0
+                    qs, rep = smooth(fixer.repair(kin.clip(qs), targets, np.nonzero(grow)[0]))
+                else:
+                    short = fixer.table_shortfall(kin.clip(qs), table)
+                    repair.append({"rows": int((short > ik_config.limit_repair_tolerance).sum()),
+                                   "max_shortfall_m": round(float(short.max()), 4)})
             ev = solver.evaluate(kin.clip(qs), targets, res.iterations, res.wall_s)
-            res = dataclasses.replace(ev, stats=dict(res.stats, limits=rep.to_dict(kin.names)))
+            stats = dict(res.stats, limits=rep.to_dict(kin.names))
+            if repair:
+                stats["limit_repair"] = repair
+            res = dataclasses.replace(ev, stats=stats)
     return IKReference(times=times, dt=float(dt), joint_names=kin.names, q=res.q, palm=res.palm,
                               tips=res.tips, palm_target=palm_t, tip_target=tip_t, object_pose=obj,
                               contact_flags=flags.astype(bool), contact_blend=blend,

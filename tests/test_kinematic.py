@@ -376,3 +376,57 @@ def test_ik_keeps_the_hand_boxes_out_of_the_object(kin):
     assert deepest(on.q[-1]) > 0.0  # clear (a soft term: the palm target pulls it back towards the margin)
     with pytest.raises(Exception, match="link_object_margin"):
         IKConfig(link_object_margin=float("nan"))
+
+
+def test_table_shortfall_and_repair():
+    """``IKSolver.table_shortfall`` measures how far the deepest watched point is under its
+    clearance; ``IKSolver.repair`` re-solves the given rows from themselves, lifting them
+    over the table, and leaves the others as they are (a floating hand: every point can move)."""
+    kin = RobotKinematics.for_robot("allegro_floating")
+    q0 = kin.clip(np.array(kin.spec.home, float), 0.2)
+    palm0 = kin.palm_pose(q0)
+    tips0 = kin.tip_positions(q0)
+    cfg = IKConfig(smooth_weight=1.0)
+    solver = IKSolver(kin, cfg)
+    assert solver.table_shortfall(q0[None], float(palm0[2]) - 1.0)[0] == 0.0
+    table = float(palm0[2]) - 0.01  # the palm 2 cm under its 3 cm clearance
+    short = solver.table_shortfall(q0[None], table)[0]
+    pad_short = table + kin.tip_radius.max() + cfg.table_margin - tips0[:, 2].min()
+    assert short >= max(0.02, pad_short) - 1e-9
+    # piecewise linear in the table height, slope 1 where short
+    assert solver.table_shortfall(q0[None], table + 0.01)[0] == pytest.approx(short + 0.01, abs=1e-9)
+    T = 3
+    tg = IKTargets(palm=np.repeat(palm0[None], T, 0), tips=np.repeat(tips0[None], T, 0), contact=np.zeros((T, 4)),
+                   table_height=table)
+    qs = np.repeat(q0[None], T, 0)
+    fixed = solver.repair(qs, tg, np.array([1]))
+    np.testing.assert_array_equal(fixed[[0, 2]], qs[[0, 2]])
+    after = solver.table_shortfall(fixed[1:2], table)[0]
+    assert after < 0.2 * short, (short, after)
+    with pytest.raises(Exception, match="limit_repair_rounds"):
+        IKConfig(limit_repair_rounds=-1)
+
+
+def test_limit_repair_reports_and_does_not_deepen(kin, demo):
+    """``limit_repair_rounds``: the reference's stats say how many rows were under the table
+    clearance in each round, and the repaired reference is not deeper than the smoothed one."""
+    from retarget.kinematic import build_reference
+
+    geom = HandGeometry.from_kinematics(kin)
+    hf = human_hand_frames(demo.wrist_pose, human_palm_length(demo))
+    palm, _ = hand_targets(hf, demo.fingertips, geom, knuckles_h=demo.right_keypoints[:, [1, 5, 9, 13, 17]],
+                           finger_length_h=human_finger_lengths(demo))
+    pl = auto_placement(demo, kin, palm, PlacementConfig(n_distance=2, n_bearing=2, n_yaw=4, refine_steps=1))
+    d = transform_demo(demo, pl)
+    d = dataclasses.replace(d, table_height=float(d.table_height) + 0.03)  # a table 3 cm higher: rows to repair
+    base = IKConfig(limit_repair_tolerance=0.001)
+    plain = build_reference(d, kin, dt=0.01, ik_config=base)
+    fixed = build_reference(d, kin, dt=0.01, ik_config=dataclasses.replace(base, limit_repair_rounds=2))
+    assert "limit_repair" not in plain.ik.stats
+    rounds = fixed.ik.stats["limit_repair"]
+    assert 1 <= len(rounds) <= 3 and all(r["rows"] >= 0 for r in rounds)
+    s = IKSolver(kin, base)
+    before = s.table_shortfall(plain.q, float(d.table_height)).max()
+    after = s.table_shortfall(fixed.q, float(d.table_height)).max()
+    assert after <= before + 1e-3
+    assert rounds[0]["max_shortfall_m"] == pytest.approx(before, abs=1e-3)
