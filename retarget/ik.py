@@ -72,6 +72,11 @@ class IKConfig:
             misses a finger link's sides: its boxes are 0.98 x 1.38 cm half thick (1.69 cm to
             an edge) against the 1.2 cm margin, and on manipnet_wineglass3_a the reference's
             index links sat 0.2-0.4 cm inside the glass before the grasp.
+        arm_object_margin: clearance [m] of the arm links' collision capsules (their ends
+            plus radius, as for the table) from the object; negative: off (the arm is kept
+            out of the table only). With the hand's boxes kept out, the IK may take an arm
+            configuration whose forearm passes through the object (manipnet_mug3_a:
+            panda_link5 8 cm inside the mug).
         limit_repair_rounds: after the limit smoothing, this many rounds (0: none) of: find
             the rows where a watched body point (palm, pads, joint origins, link and box
             points) is more than ``limit_repair_tolerance`` [m] under its table clearance,
@@ -130,13 +135,14 @@ class IKConfig:
     hand_velocity_fraction: float = 0.0
     link_table_clearance: bool = True
     link_object_margin: float = -1.0
+    arm_object_margin: float = -1.0
     limit_repair_rounds: int = 0
     limit_repair_weight: float = 1.0
     limit_repair_tolerance: float = 0.005
 
     def __post_init__(self) -> None:
         for k, v in self.__dict__.items():
-            if k == "link_object_margin":
+            if k in ("link_object_margin", "arm_object_margin"):
                 if not np.isfinite(v):
                     raise ConfigError(f"IKConfig.{k} must be finite, got {v}")
                 continue
@@ -292,7 +298,14 @@ class IKSolver:
             self._bp_hand[k_box:k1] = False  # the object term of the boxes is per box, below
         # (n_box, 8) indices of each box's corners among the body points
         self.box_corners = k_box + np.arange(8 * n_box).reshape(n_box, 8)
-        self.obj_joint_idx = np.nonzero(self._bp_hand)[0]
+        obj_pts = self._bp_hand.copy()
+        obj_margin = np.full(len(pts), config.object_margin)
+        if config.arm_object_margin >= 0 and config.link_table_clearance and kin.link_points:
+            k1 = k_link + len(kin.link_points)
+            obj_pts[k_link:k1] = True
+            obj_margin[k_link:k1] = extra[k_link:k1] + config.arm_object_margin
+        self.obj_joint_idx = np.nonzero(obj_pts)[0]
+        self.obj_margin = obj_margin[self.obj_joint_idx]
         max_rows = 6 + 4 * len(kin.tip_fids) + 1 + len(self._bp_joint) + len(self.obj_joint_idx) + n_box
         self._Jbuf = np.zeros((max_rows, n))
         self._rbuf = np.zeros(max_rows)
@@ -396,14 +409,14 @@ class IKSolver:
                         bnw = bn @ R_o.T
             if use_obj:
                 d = d0 + np.einsum("ij,ij->i", nw, jo[ji] - jo0)  # linearised half-space distance
-                act = np.nonzero(d < cfg.object_margin)[0]
+                act = np.nonzero(d < self.obj_margin)[0]
                 if act.size:
                     ia = ji[act]
                     nv_ = nw[act]
                     k_ = act.size
                     # nᵀ (Jlin − [p]× Jang) = nᵀ Jlin − (n × p)ᵀ Jang
                     Jbuf[m:m + k_] = cfg.object_weight * (nv_ @ Jlin - _cross(nv_, jo[ia]) @ Jang) * self._jo_mask[ia]
-                    rbuf[m:m + k_] = cfg.object_weight * (d[act] - cfg.object_margin)
+                    rbuf[m:m + k_] = cfg.object_weight * (d[act] - self.obj_margin[act])
                     m += k_
                 if use_box:
                     bd = bd0 + np.einsum("ij,ij->i", bnw, jo[bj] - bjo0)

@@ -430,3 +430,70 @@ def test_limit_repair_reports_and_does_not_deepen(kin, demo):
     after = s.table_shortfall(fixed.q, float(d.table_height)).max()
     assert after <= before + 1e-3
     assert rounds[0]["max_shortfall_m"] == pytest.approx(before, abs=1e-3)
+
+
+def test_ik_keeps_the_arm_capsules_out_of_the_object_when_asked(kin):
+    """``arm_object_margin``: an object on the forearm's capsule end; off, the IK leaves the
+    capsule in it (the arm is watched against the table only); on, the capsule clears it."""
+    from retarget.ik import ObjectProxy
+
+    q0 = kin.clip(np.array(kin.spec.home, float), 0.2)
+    palm0 = kin.palm_pose(q0)
+    tips0 = kin.tip_positions(q0)
+    import pinocchio as pin
+
+    j5 = kin.joint_ids[kin.names.index("panda_joint5")]
+    pts = [(j, off, rad) for j, off, rad in kin.link_points if j == j5]
+    assert pts
+    pin.forwardKinematics(kin.model, kin.data, kin.pin_q(q0))
+    j, off, rad = pts[0]
+    M = kin.data.oMi[j]
+    p = M.rotation @ off + M.translation
+    # the arm's self-motion (the palm's pose fixed) moves the point along v: the object sits
+    # against it there, its +z face 1 cm into the capsule (turned so that +z is v)
+    arm = np.nonzero(kin.arm_mask)[0]
+    eps = 1e-6
+
+    def pose_and_point(q):
+        pin.forwardKinematics(kin.model, kin.data, kin.pin_q(q))
+        pin.updateFramePlacements(kin.model, kin.data)
+        Mj = kin.data.oMi[j]
+        oM = kin.data.oMf[kin.palm_fid]
+        return np.concatenate([oM.translation, pin.log3(oM.rotation)]), Mj.rotation @ off + Mj.translation
+
+    y0, p0 = pose_and_point(q0)
+    J, Jp = np.zeros((6, len(arm))), np.zeros((3, len(arm)))
+    for c, i in enumerate(arm):
+        dq = q0.copy()
+        dq[i] += eps
+        y, pp = pose_and_point(dq)
+        J[:, c], Jp[:, c] = (y - y0) / eps, (pp - p0) / eps
+    null = np.linalg.svd(J)[2][-1]
+    v = Jp @ null
+    v /= np.linalg.norm(v)
+    z = np.array([0.0, 0.0, 1.0])
+    ax = np.cross(z, v)
+    ang = np.arctan2(np.linalg.norm(ax), z @ v)
+    quat = np.concatenate([[np.cos(ang / 2)], np.sin(ang / 2) * ax / max(np.linalg.norm(ax), 1e-12)])
+    cube = 0.03
+    centre = p - v * (cube + rad - 0.01)
+    obj = np.concatenate([centre, quat])
+    Rq = geo.quat_to_matrix(quat)
+    T = 5
+    tg = IKTargets(palm=np.repeat(palm0[None], T, 0), tips=np.repeat(tips0[None], T, 0), contact=np.zeros((T, 4)),
+                   table_height=-1.0, object_pose=np.repeat(obj[None], T, 0))
+    proxy = ObjectProxy.from_pieces([_cube_piece(cube)])
+
+    def depth(q):
+        pin.forwardKinematics(kin.model, kin.data, kin.pin_q(q))
+        M = kin.data.oMi[j]
+        d, _ = proxy.distance(((M.rotation @ off + M.translation - centre) @ Rq)[None])
+        return float(d[0]) - rad
+
+    cfg = IKConfig(object_weight=30.0, first_starts=1)
+    off_ = IKSolver(kin, cfg, object_proxy=proxy).solve(tg, q_init=q0)
+    on = IKSolver(kin, dataclasses.replace(cfg, arm_object_margin=0.005), object_proxy=proxy).solve(tg, q_init=q0)
+    assert depth(q0) == pytest.approx(-0.01, abs=1e-6)
+    assert depth(off_.q[-1]) < -0.005
+    assert depth(on.q[-1]) > 0.0
+    assert on.palm_pos_err[-1] < 0.01  # the elbow moves out of the way, the palm stays
