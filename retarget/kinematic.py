@@ -334,6 +334,11 @@ def build_reference(demo, kin: RobotKinematics, *, dt: float, contacts=None, sdf
                     short = fixer.table_shortfall(kin.clip(qs), table)
                     repair.append({"rows": int((short > ik_config.limit_repair_tolerance).sum()),
                                    "max_shortfall_m": round(float(short.max()), 4)})
+            if repair:
+                # the shifts of the reference from the per-frame solution, over every round
+                shift = np.abs(kin.clip(qs) - res.q)
+                rep = dataclasses.replace(rep, max_shift=shift.max(0), mean_shift=shift.mean(0),
+                                          max_shift_time=shift.argmax(0) * float(dt))
             ev = solver.evaluate(kin.clip(qs), targets, res.iterations, res.wall_s)
             stats = dict(res.stats, limits=rep.to_dict(kin.names))
             if repair:

@@ -430,6 +430,11 @@ def test_limit_repair_reports_and_does_not_deepen(kin, demo):
     after = s.table_shortfall(fixed.q, float(d.table_height)).max()
     assert after <= before + 1e-3
     assert rounds[0]["max_shortfall_m"] == pytest.approx(before, abs=1e-3)
+    # the reported shifts are from the per-frame solution (every round), not the last smoothing's
+    raw = build_reference(d, kin, dt=0.01, ik_config=dataclasses.replace(base, limit_fraction=0.0))
+    shift = np.abs(fixed.q - raw.q).max(axis=0)
+    got = np.array([fixed.ik.stats["limits"]["max_shift"][n] for n in kin.names])
+    np.testing.assert_allclose(got, shift, atol=1e-4)
 
 
 def test_ik_keeps_the_arm_capsules_out_of_the_object_when_asked(kin):
