@@ -3,6 +3,7 @@
 Usage::
 
     python benchmarks/ik_speed.py [--demo PATH|default] [--robot franka_allegro] [--repeat 3]
+        [--ik KEY=JSON ...]
 
 Builds the IK targets of the demo on the 100 Hz sim clock exactly as the pipeline does
 (placement, contacts, grasp adaptation, scaled fingertip targets, projection out of the
@@ -32,7 +33,18 @@ def main() -> None:
     ap.add_argument("--demo", default="default", help="demo file or 'default' (the embedded demo)")
     ap.add_argument("--robot", default="franka_allegro")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--ik", action="append", default=[], metavar="KEY=JSON",
+                    help="IKConfig override of the timed solver (repeatable), e.g. link_object_margin=0.002")
     a = ap.parse_args()
+    import dataclasses
+    import json
+
+    over = {}
+    for it in a.ik:
+        key, sep, val = it.partition("=")
+        if not sep:
+            ap.error(f"--ik {it!r}: expected KEY=JSON")
+        over[key] = json.loads(val)
 
     from retarget.kinematic import IKSolver, IKTargets
     from retarget.pipeline import PipelineConfig, prepare
@@ -54,7 +66,7 @@ def main() -> None:
     proxy = ObjectProxy.from_pieces(convex_decomposition(demo.object_vertices, demo.object_faces))
     tg = IKTargets(palm=ref.palm_target, tips=ref.tip_target, contact=ref.contact_blend,
                    table_height=float(prep.demo_robot.table_height), object_pose=ref.object_pose)
-    solver = IKSolver(kin, PipelineConfig().ik, object_proxy=proxy)
+    solver = IKSolver(kin, dataclasses.replace(PipelineConfig().ik, **over), object_proxy=proxy)
     best_all = best_warm = cpu_all = cpu_warm = np.inf
     iters = None
     for _ in range(a.repeat):

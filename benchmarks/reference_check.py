@@ -47,6 +47,19 @@ def _pipeline(demo, duration, ik):
     return prepare(demo, PipelineConfig(duration=duration, ik=IKConfig(**ik), retime=RetimeConfig(**_RETIME)))
 
 
+def _geoms(problem) -> tuple[list[int], list[int], list[int]]:
+    """The colliding geoms of the object, of the world body (table) and of the robot."""
+    import mujoco
+
+    m = problem.model
+    ob = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, problem.object_body_name)
+    collide = (m.geom_contype | m.geom_conaffinity) != 0
+    body = m.geom_bodyid
+    return ([g for g in range(m.ngeom) if body[g] == ob and collide[g]],
+            [g for g in range(m.ngeom) if body[g] == 0 and collide[g]],
+            [g for g in range(m.ngeom) if body[g] not in (0, ob) and collide[g]])
+
+
 def distances(prep) -> None:
     """The contact flags and the hand links' signed distances to the object along the reference."""
     import mujoco
@@ -54,10 +67,7 @@ def distances(prep) -> None:
     p = prep.problem
     m = p.model
     d = mujoco.MjData(m)
-    ob = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, p.object_body_name)
-    collide = (m.geom_contype | m.geom_conaffinity) != 0
-    obj_geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == ob and collide[g]]
-    robot_geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] not in (0, ob) and collide[g]]
+    obj_geoms, _table, robot_geoms = _geoms(p)
     fromto = np.zeros(6)
     step = max(1, round(0.1 / p.dt))
     for t in range(0, p.qpos_robot_ref.shape[0], step):
@@ -83,11 +93,7 @@ def summary(prep, every_s: float = 0.02) -> dict:
     p = prep.problem
     m = p.model
     d = mujoco.MjData(m)
-    ob = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, p.object_body_name)
-    collide = (m.geom_contype | m.geom_conaffinity) != 0
-    obj_geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == ob and collide[g]]
-    table = [g for g in range(m.ngeom) if m.geom_bodyid[g] == 0 and collide[g]]
-    robot = [g for g in range(m.ngeom) if m.geom_bodyid[g] not in (0, ob) and collide[g]]
+    obj_geoms, table, robot = _geoms(p)
     names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "" for g in robot]
     pads = [g for g, n in zip(robot, names, strict=True) if n.endswith("_tip_pad")]
     links = [g for g in robot if g not in pads]

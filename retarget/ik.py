@@ -7,7 +7,8 @@ non-penetration (every joint origin and site above the table + margin), and obje
 non-penetration of the hand links (half-space distance to the object's convex pieces,
 :class:`ObjectProxy`). :class:`IKConfig` holds its weights and limits, :class:`IKTargets`
 the per-frame targets, :class:`IKResult` the solution and its diagnostics. Everything runs
-on Pinocchio frame Jacobians, on one core (≥ 200 frames/s, see ``benchmarks/ik_speed.py``).
+on Pinocchio frame Jacobians, on one core (≥ 200 frames/s without the opt-in hand boxes, see
+``benchmarks/ik_speed.py``).
 
 Units: m, rad; poses ``(x, y, z, qw, qx, qy, qz)``.
 """
@@ -395,39 +396,34 @@ class IKSolver:
                     jo[i] = M.rotation @ off + M.translation
                 if use_obj:
                     ji = self.obj_joint_idx
-                    jo0 = jo[ji].copy()
-                    d0, nrm = proxy.distance((jo0 - p_o) @ R_o)  # type: ignore[union-attr]
-                    nw = nrm @ R_o.T  # world-frame normals
+                    d0, nrm = proxy.distance((jo[ji] - p_o) @ R_o)  # type: ignore[union-attr]
+                    omargin = self.obj_margin
                     if use_box:
                         C = jo[self.box_corners]  # (B, 8, 3); corner k at centre + sum ±e_i (bits of k)
                         cen = C.mean(axis=1)
                         E = 0.5 * (C[:, [4, 2, 1]] - C[:, [0, 0, 0]])  # half-edge vectors
                         kb, bc, bd0, bn = proxy.box_distance(  # type: ignore[union-attr]
                             (cen - p_o) @ R_o, E @ R_o, reach=cfg.link_object_margin + 0.02)
-                        bj = self.box_corners[kb, bc]  # binding corner of each box near the object
-                        bjo0 = jo[bj].copy()
-                        bnw = bn @ R_o.T
+                        # each box near the object by its binding corner
+                        ji = np.concatenate([ji, self.box_corners[kb, bc]])
+                        d0 = np.concatenate([d0, bd0])
+                        nrm = np.concatenate([nrm, bn])
+                        omargin = np.concatenate([omargin, np.full(len(kb), cfg.link_object_margin)])
+                    jo0 = jo[ji].copy()
+                    nw = nrm @ R_o.T  # world-frame normals
             if use_obj:
-                d = d0 + np.einsum("ij,ij->i", nw, jo[ji] - jo0)  # linearised half-space distance
-                act = np.nonzero(d < self.obj_margin)[0]
+                # watched points (joint origins, link midpoints, arm capsule ends) and each box's
+                # binding corner: linearised half-space distance to the binding plane
+                d = d0 + np.einsum("ij,ij->i", nw, jo[ji] - jo0) - omargin
+                act = np.nonzero(d < 0)[0]
                 if act.size:
                     ia = ji[act]
                     nv_ = nw[act]
                     k_ = act.size
                     # nᵀ (Jlin − [p]× Jang) = nᵀ Jlin − (n × p)ᵀ Jang
                     Jbuf[m:m + k_] = cfg.object_weight * (nv_ @ Jlin - _cross(nv_, jo[ia]) @ Jang) * self._jo_mask[ia]
-                    rbuf[m:m + k_] = cfg.object_weight * (d[act] - self.obj_margin[act])
+                    rbuf[m:m + k_] = cfg.object_weight * d[act]
                     m += k_
-                if use_box:
-                    bd = bd0 + np.einsum("ij,ij->i", bnw, jo[bj] - bjo0)
-                    act = np.nonzero(bd < cfg.link_object_margin)[0]
-                    if act.size:
-                        ia = bj[act]
-                        nv_ = bnw[act]
-                        k_ = act.size
-                        Jbuf[m:m + k_] = cfg.object_weight * (nv_ @ Jlin - _cross(nv_, jo[ia]) @ Jang) * self._jo_mask[ia]
-                        rbuf[m:m + k_] = cfg.object_weight * (bd[act] - cfg.link_object_margin)
-                        m += k_
             J = Jbuf[:m]
             r = rbuf[:m]
             H = J.T @ J

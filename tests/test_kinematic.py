@@ -339,11 +339,19 @@ def test_hand_boxes_match_the_mujoco_model(kin):
             np.testing.assert_allclose(corners @ M.rotation.T + M.translation, ref, atol=1e-6)
 
 
+def _held_at(palm, tips, obj_pose, cube: float, T: int = 5):
+    """IK targets holding the hand at ``palm`` / ``tips`` for T frames (no table), with a
+    cube of half size ``cube`` at ``obj_pose``, and its proxy."""
+    from retarget.ik import ObjectProxy
+
+    tg = IKTargets(palm=np.repeat(palm[None], T, 0), tips=np.repeat(tips[None], T, 0), contact=np.zeros((T, 4)),
+                   table_height=-1.0, object_pose=np.repeat(obj_pose[None], T, 0))
+    return tg, ObjectProxy.from_pieces([_cube_piece(cube)])
+
+
 def test_ik_keeps_the_hand_boxes_out_of_the_object(kin):
     """An object overlapping the palm's back: the joint-origin term leaves the palm box
     inside it; ``link_object_margin`` moves the hand until every box clears the object."""
-    from retarget.ik import ObjectProxy
-
     q0 = kin.clip(np.array(kin.spec.home, float), 0.2)
     palm0 = kin.palm_pose(q0)
     tips0 = kin.tip_positions(q0)
@@ -352,10 +360,7 @@ def test_ik_keeps_the_hand_boxes_out_of_the_object(kin):
     # the palm box spans x in [-0.0297, 0.0111] in the palm frame: the cube overlaps its back 1 cm
     centre = palm0[:3] + R @ np.array([-0.0297 - cube + 0.01, 0.0, 0.0475])
     obj = np.concatenate([centre, palm0[3:]])
-    T = 5
-    tg = IKTargets(palm=np.repeat(palm0[None], T, 0), tips=np.repeat(tips0[None], T, 0), contact=np.zeros((T, 4)),
-                   table_height=-1.0, object_pose=np.repeat(obj[None], T, 0))
-    proxy = ObjectProxy.from_pieces([_cube_piece(cube)])
+    tg, proxy = _held_at(palm0, tips0, obj, cube)
 
     def deepest(q):
         import pinocchio as pin
@@ -440,8 +445,6 @@ def test_limit_repair_reports_and_does_not_deepen(kin, demo):
 def test_ik_keeps_the_arm_capsules_out_of_the_object_when_asked(kin):
     """``arm_object_margin``: an object on the forearm's capsule end; off, the IK leaves the
     capsule in it (the arm is watched against the table only); on, the capsule clears it."""
-    from retarget.ik import ObjectProxy
-
     q0 = kin.clip(np.array(kin.spec.home, float), 0.2)
     palm0 = kin.palm_pose(q0)
     tips0 = kin.tip_positions(q0)
@@ -484,10 +487,7 @@ def test_ik_keeps_the_arm_capsules_out_of_the_object_when_asked(kin):
     centre = p - v * (cube + rad - 0.01)
     obj = np.concatenate([centre, quat])
     Rq = geo.quat_to_matrix(quat)
-    T = 5
-    tg = IKTargets(palm=np.repeat(palm0[None], T, 0), tips=np.repeat(tips0[None], T, 0), contact=np.zeros((T, 4)),
-                   table_height=-1.0, object_pose=np.repeat(obj[None], T, 0))
-    proxy = ObjectProxy.from_pieces([_cube_piece(cube)])
+    tg, proxy = _held_at(palm0, tips0, obj, cube)
 
     def depth(q):
         pin.forwardKinematics(kin.model, kin.data, kin.pin_q(q))
