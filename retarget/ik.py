@@ -7,7 +7,7 @@ non-penetration (every joint origin and site above the table + margin), and obje
 non-penetration of the hand links (half-space distance to the object's convex pieces,
 :class:`ObjectProxy`). :class:`IKConfig` holds its weights and limits, :class:`IKTargets`
 the per-frame targets, :class:`IKResult` the solution and its diagnostics. Everything runs
-on Pinocchio frame Jacobians, on one core (≥ 200 frames/s without the opt-in hand boxes, see
+on Pinocchio frame Jacobians, on one core (≥ 200 frames/s, with the opt-in hand boxes too, see
 ``benchmarks/ik_speed.py``).
 
 Units: m, rad; poses ``(x, y, z, qw, qx, qy, qz)``.
@@ -284,7 +284,10 @@ class IKSolver:
             n_box = len(kin.hand_boxes)
             extra = np.concatenate([extra, np.zeros(8 * n_box)])
         self._bp_joint = [p_[0] for p_ in pts]
-        self._bp_offset = np.array([p_[1] for p_ in pts])
+        self._bp_offset = np.array([p_[1] for p_ in pts]).reshape(-1, 3)
+        # the distinct joints carrying body points, and each point's index among them
+        self._bp_joints = sorted(set(self._bp_joint))
+        self._bp_slot = np.array([self._bp_joints.index(j) for j in self._bp_joint], int)
         self._bp_hand = np.array([p_[2] for p_ in pts])
         self._jo_mask = np.stack([support(j) for j in self._bp_joint])
         self.max_step = 0.3  # [rad] trust region of one iteration
@@ -390,10 +393,7 @@ class IKSolver:
                 m += 3
             # joint origins and link points: exact once per frame, then linear prediction
             if jo is None:
-                jo = np.empty((len(self._bp_joint), 3))
-                for i, (j, off) in enumerate(zip(self._bp_joint, self._bp_offset, strict=True)):
-                    M = data.oMi[j]
-                    jo[i] = M.rotation @ off + M.translation
+                jo = self._body_points(data)
                 if use_obj:
                     ji = self.obj_joint_idx
                     d0, nrm = proxy.distance((jo[ji] - p_o) @ R_o)  # type: ignore[union-attr]
@@ -524,18 +524,25 @@ class IKSolver:
         zmin_tip = table + kin.tip_radius + cfg.table_margin
         zmin_palm = table + cfg.palm_table_margin
         zmin_jo = table + self.jo_table_margin
-        joints = sorted(set(self._bp_joint))
         for t, q in enumerate(qs):
             pin.framesForwardKinematics(kin.model, kin.data, kin.pin_q(q))
             short = zmin_palm - kin.data.oMf[kin.palm_fid].translation[2]
             for k, f in enumerate(kin.tip_fids):
                 short = max(short, zmin_tip[k] - kin.data.oMf[f].translation[2])
-            z = {j: (kin.data.oMi[j].rotation[2], kin.data.oMi[j].translation[2]) for j in joints}
-            for i, (j, off) in enumerate(zip(self._bp_joint, self._bp_offset, strict=True)):
-                r, z0 = z[j]
-                short = max(short, zmin_jo[i] - (r @ off + z0))
+            if len(self._bp_joint):
+                short = max(short, float(np.max(zmin_jo - self._body_points(kin.data)[:, 2])))
             out[t] = max(short, 0.0)
         return out
+
+    def _body_points(self, data) -> np.ndarray:
+        """(K, 3) world positions of the watched body points from ``data.oMi`` (placements
+        up to date), one read per carrying joint."""
+        if not self._bp_joints:
+            return np.zeros((0, 3))
+        R = np.stack([data.oMi[j].rotation for j in self._bp_joints])
+        p = np.stack([data.oMi[j].translation for j in self._bp_joints])
+        s = self._bp_slot
+        return np.einsum("kij,kj->ki", R[s], self._bp_offset) + p[s]
 
     def repair(self, qs: np.ndarray, targets: IKTargets, rows: np.ndarray) -> np.ndarray:
         """``qs`` (N, n) with ``rows`` re-solved from themselves: each row starts at and is
