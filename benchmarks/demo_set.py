@@ -109,6 +109,7 @@ class Features:
     threads: bool  # ``retarget --threads``
     perturb: bool  # ``dry-run --perturb``
     perturb_seed: bool  # ``dry-run --perturb-seed``
+    perturb_jobs: bool = False  # ``dry-run --perturb-jobs``
 
 
 def _help(cli: Sequence[str], command: str, env: dict) -> str:
@@ -121,7 +122,8 @@ def _help(cli: Sequence[str], command: str, env: dict) -> str:
 def detect_features(cli: Sequence[str], env: dict) -> Features:
     """Read which optional flags ``retarget`` and ``dry-run`` offer."""
     rt, dr = _help(cli, "retarget", env), _help(cli, "dry-run", env)
-    return Features(threads="--threads" in rt, perturb="--perturb" in dr, perturb_seed="--perturb-seed" in dr)
+    return Features(threads="--threads" in rt, perturb="--perturb" in dr, perturb_seed="--perturb-seed" in dr,
+                    perturb_jobs="--perturb-jobs" in dr)
 
 
 # --- demos and settings -------------------------------------------------------------------
@@ -448,6 +450,8 @@ def run_demo(job: DemoJob, *, args: argparse.Namespace, cli: list[str], features
         cmd += ["--perturb", str(args.perturb)]
         if args.perturb_seed is not None and features.perturb_seed:
             cmd += ["--perturb-seed", str(args.perturb_seed)]
+        if features.perturb_jobs:  # the demo's share of the cores, as its optimizer threads
+            cmd += ["--perturb-jobs", str(args.threads or 1)]
     r = stage("dry_run", cmd)
     dr = _read_json(dr_path)
     if dr is None:

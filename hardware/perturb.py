@@ -308,33 +308,57 @@ def run_perturbed(episode: Episode, k: int, *, seed: int = 0, distribution: Pert
                   dynamics: TwinDynamics | None = None, config: StreamConfig | None = None,
                   preflight_report: PreflightReport | None = None,
                   demo_object: tuple[np.ndarray, np.ndarray] | None = None,
-                  progress: Callable[[Perturbation, dict[str, Any]], None] | None = None) -> PerturbedRuns:
+                  progress: Callable[[Perturbation, dict[str, Any]], None] | None = None,
+                  jobs: int = 1) -> PerturbedRuns:
     """Dry-run ``episode`` on ``k`` perturbed twins (:func:`sample_perturbations` with
     ``seed``), each through :func:`hardware.session.dry_run` in lockstep with the stream
     settings ``config`` and the pre-flight report ``preflight_report`` (checked there as
     for the nominal run: an episode that fails it moves on no twin), no log, no faults.
     ``dynamics``: the nominal twin's (the draws' factors apply to it); ``demo_object``: the
     demo's object trajectory for each twin's ``twin_vs_demo``; ``progress(p, twin_record)``
-    after each twin."""
-    from hardware.session import dry_run
-
+    after each twin, in draw order. ``jobs`` > 1: that many twins at once, each in its own
+    process (spawned: a fresh interpreter, no state shared with this one; the lockstep runs
+    are deterministic, so the records are those of ``jobs=1``, wall times aside)."""
+    if jobs < 1:
+        raise ConfigError(f"run_perturbed: jobs {jobs} must be >= 1")
     dist = distribution or PerturbationDistribution()
     draws = sample_perturbations(dist, k, seed)
     opt, src = optimizer_ranges(episode)
     twins = []
     t0 = time.perf_counter()
-    for p in draws:
-        model, dyn, pose = perturbed_twin(episode, p, dynamics)
-        res = dry_run(episode, log_path=None, config=config, dynamics=dyn, model=model, object_start_pose=pose,
-                      preflight_report=preflight_report, demo_object=demo_object)
-        s = res.stream
-        rec = {**p.to_dict(), "completed": bool(s.completed), "stop_reason": s.stop_reason,
-               "object_pos_err_final_m": res.object_pos_err_final_m, "object_err_episode_s": res.object_err_episode_s,
-               "arm_track_err_max_rad": s.arm_track_err_max_rad, "hand_track_err_max_rad": s.hand_track_err_max_rad,
-               "twin_vs_plan": res.twin_vs_plan, "twin_vs_demo": res.twin_vs_demo,
-               "faults": [f.get("text") for f in s.faults], "object_mass_kg": dyn.object_mass,
-               "wall_s": res.wall_s}
-        twins.append(rec)
-        if progress is not None:
-            progress(p, rec)
+    args = (episode, dynamics, config, preflight_report, demo_object)
+    if jobs > 1 and len(draws) > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=min(jobs, len(draws)),
+                                 mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(_one_twin, p, *args) for p in draws]
+            for p, f in zip(draws, futures, strict=True):
+                twins.append(f.result())
+                if progress is not None:
+                    progress(p, twins[-1])
+    else:
+        for p in draws:
+            twins.append(_one_twin(p, *args))
+            if progress is not None:
+                progress(p, twins[-1])
     return PerturbedRuns(int(seed), dist, draws, twins, opt, src, time.perf_counter() - t0)
+
+
+def _one_twin(p: Perturbation, episode: Episode, dynamics: TwinDynamics | None, config: StreamConfig | None,
+              preflight_report: PreflightReport | None,
+              demo_object: tuple[np.ndarray, np.ndarray] | None) -> dict[str, Any]:
+    """One perturbed twin's dry-run record (module level: a worker process runs it)."""
+    from hardware.session import dry_run
+
+    model, dyn, pose = perturbed_twin(episode, p, dynamics)
+    res = dry_run(episode, log_path=None, config=config, dynamics=dyn, model=model, object_start_pose=pose,
+                  preflight_report=preflight_report, demo_object=demo_object)
+    s = res.stream
+    return {**p.to_dict(), "completed": bool(s.completed), "stop_reason": s.stop_reason,
+            "object_pos_err_final_m": res.object_pos_err_final_m, "object_err_episode_s": res.object_err_episode_s,
+            "arm_track_err_max_rad": s.arm_track_err_max_rad, "hand_track_err_max_rad": s.hand_track_err_max_rad,
+            "twin_vs_plan": res.twin_vs_plan, "twin_vs_demo": res.twin_vs_demo,
+            "faults": [f.get("text") for f in s.faults], "object_mass_kg": dyn.object_mass,
+            "wall_s": res.wall_s}

@@ -124,6 +124,23 @@ def test_perturbed_twin_applies_the_draw():
 # --- honest reports --------------------------------------------------------------------------
 
 
+def test_twins_in_parallel_processes_give_the_serial_records():
+    from hardware.perturb import run_perturbed
+
+    ep = synthetic_episode(duration=0.8, model_identity="project")
+    seen = []
+    serial = run_perturbed(ep, 3, seed=2, jobs=1)
+    par = run_perturbed(ep, 3, seed=2, jobs=3, progress=lambda p, rec: seen.append(p.seed))
+    assert seen == [p.seed for p in par.perturbations]  # in draw order
+    assert len(par.twins) == 3
+    for a, b in zip(serial.twins, par.twins, strict=True):
+        a, b = dict(a), dict(b)
+        a.pop("wall_s"), b.pop("wall_s")
+        assert json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True, default=str)
+    with pytest.raises(ConfigError, match="jobs"):
+        run_perturbed(ep, 2, jobs=0)
+
+
 def test_stopped_run_error_against_the_plan_at_the_stop():
     """A stop at ~0.2 s of a 1 s plan whose object slides 10 cm: the error is the plan's
     displacement at the stop (~2 cm), not the 10 cm to the plan's last pose."""

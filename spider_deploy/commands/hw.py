@@ -23,8 +23,10 @@
   0–10 ms), each through the same drivers in lockstep, without a log or faults; the
   report's ``perturbed`` holds ``completion_rate``, ``object_pos_err_final_m`` (one per
   twin), per twin its seed, draws, completion and stop reason, and both distributions.
-  Exit 0 when the NOMINAL run completed, 1 after its controlled stop, 2 when refused —
-  the perturbed twins never change the exit code (read ``perturbed.completion_rate``).
+  ``--perturb-jobs N``: twins at once, one process each (default K, at most the usable
+  cores). Exit 0 when the NOMINAL run completed, 1 after its controlled stop, 2 when
+  refused — the perturbed twins never change the exit code (read
+  ``perturbed.completion_rate``).
 * ``play EPISODE --robot NAME --arm franka:HOST --hand can:INTERFACE:CHANNEL [--speed F] [--yes]``:
   the pre-flight report against the robot NAMED (never the file's own claim), then asks
   to type ``yes`` at a terminal (piped input never confirms; ``--yes`` skips the question)
@@ -271,6 +273,9 @@ def add_dry_run_parser(subparsers: Any) -> argparse.ArgumentParser:
                    "optimizer's: x[0.7,1.4], x[0.6,1.2], x[0.8,1.2], none, <=1 cm, none, 0-10 ms); report key "
                    "'perturbed'; the exit code stays the nominal run's (default 0: none)")
     p.add_argument("--perturb-seed", type=int, default=0, metavar="S", help="seed of the perturbed twins (default 0)")
+    p.add_argument("--perturb-jobs", type=int, default=None, metavar="N",
+                   help="perturbed twins run at once, one process each (default: K, at most the usable cores; "
+                   "1: one after another in this process)")
     _add_rerun_args(p)
     p.add_argument("--rerun-scene", action="store_true",
                    help="also draw the twin (robot at the measured joints, object) in 3D in the recording")
@@ -385,6 +390,8 @@ def dry_run_main(args: argparse.Namespace) -> int:
         raise ConfigError(f"--perturb {args.perturb}: outside [0, {MAX_PERTURB}] twins")
     if args.perturb_seed < 0:
         raise ConfigError(f"--perturb-seed {args.perturb_seed}: must be >= 0")
+    if args.perturb_jobs is not None and args.perturb_jobs < 1:
+        raise ConfigError(f"--perturb-jobs {args.perturb_jobs}: must be >= 1")
     _guard_paths(args, [("--report", args.report), ("--report's figure", pathlib.Path(args.report).with_suffix(".png"))],
                  log=args.log)
     faults = parse_fault_spec(args.fault)
@@ -419,9 +426,11 @@ def dry_run_main(args: argparse.Namespace) -> int:
     _execution_views(args, episode, rep)
     if args.perturb:
         from hardware import run_perturbed
+        from retarget.config import usable_cores
 
+        jobs = args.perturb_jobs or min(args.perturb, usable_cores())
         pert = run_perturbed(episode, args.perturb, seed=args.perturb_seed, dynamics=dynamics,
-                             config=_stream_config(args), preflight_report=report, demo_object=demo_obj)
+                             config=_stream_config(args), preflight_report=report, demo_object=demo_obj, jobs=jobs)
         rep["perturbed"] = pert.report()
     _write_json(args.report, rep)
     print(f"dry-run ({'real time' if args.realtime else 'lockstep'}): {rep['stop_reason']}, "

@@ -151,8 +151,9 @@ def _demo_object(episode, partial: pathlib.Path):
         return None
 
 
-def _check_and_dry_run(episode, partial: pathlib.Path, settings: Settings, seconds: dict) -> dict:
-    """The pre-flight and (when asked and it passes) the dry-run and its perturbed twins; their summaries."""
+def _check_and_dry_run(episode, partial: pathlib.Path, settings: Settings, seconds: dict, twin_jobs: int = 1) -> dict:
+    """The pre-flight and (when asked and it passes) the dry-run and its perturbed twins
+    (``twin_jobs`` at once: the task's CPU share, ``--threads``); their summaries."""
     from hardware import StreamConfig, dry_run, preflight, preflight_config_for, run_perturbed
     from spider_deploy.files import write_json_atomic
     from spider_deploy.robots import get_robot_spec
@@ -183,7 +184,7 @@ def _check_and_dry_run(episode, partial: pathlib.Path, settings: Settings, secon
     rep["log_path"] = "dry_run_log.npz"  # relative: the folder is renamed
     if twins:
         pert = run_perturbed(episode, twins, seed=PERTURB_SEED, config=stream, preflight_report=pf,
-                             demo_object=demo_obj).report()
+                             demo_object=demo_obj, jobs=max(1, twin_jobs)).report()
         rep["perturbed"] = pert
         out["twins"] = {"requested": twins, "run": pert["k"], "note": None, "seed": PERTURB_SEED,
                         "completion_rate": pert["completion_rate"],
@@ -258,7 +259,7 @@ def _run_cpu(job: Job, chash: str, attempt: int, settings: Settings, options: Ta
                                   command=f"spider-deploy batch ({job.name})")
         seconds["retarget"] = round(time.perf_counter() - t0, 3)
         stage = "check"
-        extra = _check_and_dry_run(files.output.episode, partial, settings, seconds)
+        extra = _check_and_dry_run(files.output.episode, partial, settings, seconds, options.threads)
         stage = "publish"
         publish(partial, out / job.name)
         partial = None
@@ -312,7 +313,8 @@ def _run_warp(jobs: Sequence[Job], hashes: dict[str, str], attempts: dict[str, i
             stage = "check"
             try:
                 seconds = {"retarget": t_group}
-                extra = _check_and_dry_run(res.output.episode, partials[j.name], settings, seconds)
+                extra = _check_and_dry_run(res.output.episode, partials[j.name], settings, seconds,
+                                           options.threads)
                 stage = "publish"
                 publish(partials.pop(j.name), out / j.name)
                 launch = dict(res.report.get("group") or {}, device=device)
