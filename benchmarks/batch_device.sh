@@ -87,7 +87,8 @@ start)
   if ! python3 -c "import rerun" 2>/dev/null; then
     rm -rf $W/shim && cp -r $S/shim $W/shim && PP=$PP:$W/shim && echo "rerun: import-only placeholder"
   fi
-  if [ -f $S/wcache.tar.xz ]; then xz -dc $S/wcache.tar.xz | tar xf - -C $W/wcache && echo "kernel cache restored"; fi
+  # the cache travels as wcache/<warp version>/... (collect packs it from $W)
+  if [ -f $S/wcache.tar.xz ]; then xz -dc $S/wcache.tar.xz | tar xf - -C $W && echo "kernel cache restored"; fi
   cat > $W/env.sh <<EOF
 export PYTHONPATH=$PP MPLBACKEND=Agg SPIDER_DEPLOY_CACHE=$W/cache WARP_CACHE_PATH=$W/wcache PYTHONUNBUFFERED=1
 export RAY_USAGE_STATS_ENABLED=0
