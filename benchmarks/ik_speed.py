@@ -37,14 +37,10 @@ def main() -> None:
                     help="IKConfig override of the timed solver (repeatable), e.g. link_object_margin=0.002")
     a = ap.parse_args()
     import dataclasses
-    import json
 
-    over = {}
-    for it in a.ik:
-        key, sep, val = it.partition("=")
-        if not sep:
-            ap.error(f"--ik {it!r}: expected KEY=JSON")
-        over[key] = json.loads(val)
+    from bench_args import parse_overrides
+
+    over = parse_overrides(ap, "--ik", a.ik)
 
     from retarget.kinematic import IKSolver, IKTargets
     from retarget.pipeline import PipelineConfig, prepare

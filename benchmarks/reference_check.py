@@ -30,11 +30,9 @@ prints the distances of the IK solution without the limit smoothing.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 import numpy as np
-
 
 _RETIME: dict = {}
 
@@ -169,32 +167,15 @@ def main(argv=None) -> int:
     ap.add_argument("--window", type=float, nargs=2, default=None, metavar=("T0", "T1"))
     ap.add_argument("--joints", default="", help="with --window: joints to print, comma separated")
     args = ap.parse_args(argv)
-    ik = {}
-    for it in args.ik:
-        key, sep, val = it.partition("=")
-        if not sep:
-            ap.error(f"--ik {it!r}: expected KEY=JSON")
-        ik[key] = json.loads(val)
-    for it in args.retime:
-        key, sep, val = it.partition("=")
-        if not sep:
-            ap.error(f"--retime {it!r}: expected KEY=JSON")
-        _RETIME[key] = json.loads(val)
+    from bench_args import load_demos, parse_overrides
+
+    ik = parse_overrides(ap, "--ik", args.ik)
+    _RETIME.update(parse_overrides(ap, "--retime", args.retime))
 
     from spider_deploy.formats.demo import load_demo
 
     if args.summary:
-        import pathlib
-
-        files = []
-        for a in args.demo:
-            pa = pathlib.Path(a)
-            files += sorted(pa.glob("*.npz")) if pa.is_dir() else [pa]
-        rows = [(f.stem, load_demo(f)) for f in files]
-        if args.default:
-            from spider_deploy.demos.default import make_default_demo
-
-            rows.append(("default", make_default_demo()))
+        rows = load_demos(args.demo, args.default)
         print("| demo | link in object cm (worst) | link > 2 mm inside s | before contact cm | palm cm "
               "| link in table cm (worst) | pad gap at contact cm |")
         print("|---|---|---|---|---|---|---|")

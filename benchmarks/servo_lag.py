@@ -34,21 +34,6 @@ import mujoco
 import numpy as np
 
 
-def _demos(paths, default: bool):
-    from spider_deploy.formats.demo import load_demo
-
-    rows = []
-    for p in paths:
-        pa = pathlib.Path(p)
-        for f in (sorted(pa.glob("*.npz")) if pa.is_dir() else [pa]):
-            rows.append((f.stem, load_demo(f)))
-    if default:
-        from spider_deploy.demos.default import make_default_demo
-
-        rows.append(("default", make_default_demo()))
-    return rows
-
-
 def _tip_positions(problem, qpos: np.ndarray, sites: list[int]) -> np.ndarray:
     m = problem.model
     d = mujoco.MjData(m)
@@ -94,7 +79,7 @@ def play(prep, ctrl: np.ndarray) -> dict:
     tips = _tip_positions(p, rep.qpos[:first], sites)
     tips_ref = _tip_positions(p, _reference_qpos(p, rep.qpos[:first]), sites)
     lag = float(np.linalg.norm(tips - tips_ref, axis=2).max()) if first else 0.0
-    d = met.to_dict() if hasattr(met, "to_dict") else dict(vars(met))
+    d = met.to_dict()
     cc = d.get("contact_check") or {}
     return {"pos_mean_m": d["object_pos_err_mean_m"], "pos_final_m": d["object_pos_err_final_m"],
             "rot_mean_rad": d["object_rot_err_mean_rad"], "lift_ratio": d.get("lift_ratio"),
@@ -140,6 +125,8 @@ def _fmt(r: dict) -> str:
 
 
 def main(argv=None) -> int:
+    from bench_args import load_demos, parse_overrides
+
     from retarget.config import FeedforwardConfig
     from retarget.optimizer import feedforward_controls
     from retarget.pipeline import PipelineConfig, prepare
@@ -153,17 +140,17 @@ def main(argv=None) -> int:
                     help="FeedforwardConfig override (repeatable)")
     ap.add_argument("--json", help="write the figures here")
     args = ap.parse_args(argv)
-    ff = {k: json.loads(v) for k, v in (a.split("=", 1) for a in args.ff)}
+    ff = parse_overrides(ap, "--ff", args.ff)
     ffc = FeedforwardConfig(**{"enabled": True, **ff})
     if args.trace:
-        (name, demo), = _demos([args.trace], False)
+        (name, demo), = load_demos([args.trace], False)
         prep = prepare(demo, PipelineConfig())
         ctrl = feedforward_controls(prep.problem, ffc) if args.feedforward else prep.problem.ctrl_ref
         r = play(prep, ctrl)
         print(f"{name}: {'feed-forward ' + json.dumps(ff) if args.feedforward else 'reference targets'}: {_fmt(r)}")
         trace(prep, r["_rep"])
         return 0
-    rows = _demos(args.demos, args.default)
+    rows = load_demos(args.demos, args.default)
     if not rows:
         ap.error("no demos")
     out = {}
