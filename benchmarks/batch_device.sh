@@ -22,7 +22,7 @@
 #   warm   the Warp kernels compiled once (the default demo, ci preset, 0.5 s), so the rows
 #          after it start from the kernel cache (WARP_CACHE_PATH=/tmp/sdg/wcache)
 #   dex0   DexMV, seed 0, alone on the GPU: retarget (warp, cpu preset) + check + dry-run on
-#          the nominal twin and 5 perturbed twins = the time to a robust plan
+#          the nominal twin and 5 perturbed twins (in 5 processes) = the time to a robust plan
 #   set    (below), then dex12: DexMV seeds 1 and 2, half the GPU each
 #   set    the development set and the default demo, 8 tasks at once (1/8 GPU each), demos of
 #          one object 2 to a launch, SET_TWINS (default 5) perturbed twins per plan
@@ -117,11 +117,11 @@ for r in ${RUNS:-warm dex0 set dex12}; do
   case $r in
   warm) row warm $sd retarget default -o $W/out/warm/episode.npz --backend warp --preset ci --duration 0.5 --force --quiet ;;
   dex0) row dex0 $sd batch $W/demos -o $W/out/dex0 --only dexmv_mustard --seeds 0 --backend warp --preset cpu \
-          --gpus-per-task 1 --dry-run-twins 5 --quiet ;;
+          --gpus-per-task 1 --dry-run-twins 5 --threads 5 --quiet ;;
   dex12) row dex12 $sd batch $W/demos -o $W/out/dex12 --only dexmv_mustard --seeds 1,2 --backend warp --preset cpu \
-          --gpus-per-task 0.5 --dry-run-twins 5 --quiet ;;
+          --gpus-per-task 0.5 --dry-run-twins 5 --threads 5 --quiet ;;
   set) row set $sd batch $W/demos -o $W/out/set --default --backend warp --preset cpu --gpus-per-task 0.125 \
-          --demos-per-launch 2 --dry-run-twins ${SET_TWINS:-5} --quiet ;;
+          --demos-per-launch 2 --dry-run-twins ${SET_TWINS:-5} --threads 2 --quiet ;;
   esac
 done
 echo "$(date -u +%T) all rows done" >> $W/times.txt
