@@ -122,7 +122,10 @@ class TableClearance:
         c = d.geom_xpos[g]
         R = d.geom_xmat[g].reshape(3, 3)
         size = m.geom_size[g]
-        t = m.geom_type[g]
+        # a plain int: ``np.int32(3) in (mjtGeom.mjGEOM_CAPSULE, ...)`` is False (the
+        # tuple's membership test asks the enum, not the number), which sent capsules and
+        # cylinders to the bounding box below (panda_link6: 5.2 cm too low when tilted)
+        t = int(m.geom_type[g])
         if t == mujoco.mjtGeom.mjGEOM_SPHERE:
             off = np.array([0.0, 0.0, -size[0]])
         elif t == mujoco.mjtGeom.mjGEOM_BOX:

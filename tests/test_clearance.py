@@ -98,6 +98,59 @@ def test_unknown_names_are_refused(setup):
         TableClearance(model, NAMES, ("no_site",), 0.0, HAND)
 
 
+def _ray_lowest(tc: TableClearance, g: int) -> float:
+    # the lowest surface point by ray casting from below: a 1 cm grid over the geom's
+    # bounding sphere, then a 1 mm grid around the best ray
+    d, m = tc.d, tc.m
+    up = np.array([0.0, 0.0, 1.0])
+
+    def cast(cx, cy, half, n):
+        best = (np.inf, cx, cy)
+        for x in np.linspace(cx - half, cx + half, n):
+            for y in np.linspace(cy - half, cy + half, n):
+                start = np.array([x, y, d.geom_xpos[g][2] - 1.0])
+                dist = mujoco.mju_rayGeom(d.geom_xpos[g], d.geom_xmat[g], m.geom_size[g], start, up,
+                                          int(m.geom_type[g]))
+                if dist >= 0 and start[2] + dist < best[0]:
+                    best = (start[2] + dist, x, y)
+        return best
+
+    r = float(m.geom_rbound[g])
+    _, x, y = cast(d.geom_xpos[g][0], d.geom_xpos[g][1], r, int(2 * r / 0.01) + 1)
+    return cast(x, y, 0.01, 21)[0]
+
+
+def test_arm_link_lowest_points_are_exact_and_agree_with_the_preflight(setup):
+    """The arm links' capsules, tilted as in a low reach: the lowest point is the surface's
+    (MuJoCo's ray casting from below), the same as the pre-flight's, not the corner of a
+    bounding box (the geom type arrives as a numpy integer, which a membership test of the
+    enum does not match: panda_link6 came out 5.2 cm too low)."""
+    from hardware.safety import _lowest_points
+
+    model, q0, _ = setup
+    tc = TableClearance(model, NAMES, SPEC.fingertip_sites, -10.0, HAND, arm_link_clearance=0.0)
+    assert tc.link_geoms and {int(model.geom_type[g]) for g in tc.link_geoms} >= {int(mujoco.mjtGeom.mjGEOM_CAPSULE)}
+    rng = np.random.default_rng(3)
+    arm = [NAMES.index(n) for n in SPEC.arm.joint_names]
+    checked = 0
+    for _ in range(4):
+        q = q0.copy()
+        q[arm] += rng.uniform(-0.8, 0.8, len(arm))
+        q = np.clip(q, [j.lower for j in SPEC.joints], [j.upper for j in SPEC.joints])
+        tc._set(q)
+        ref = _lowest_points(tc.m, tc.d, [(g, i) for i, g in enumerate(tc.link_geoms)], len(tc.link_geoms))
+        for i, g in enumerate(tc.link_geoms):
+            z, p = tc._lowest_point(g)
+            assert p[2] == z
+            assert z == pytest.approx(ref[i], abs=1e-9)
+            if int(model.geom_type[g]) != int(mujoco.mjtGeom.mjGEOM_MESH):
+                brute = _ray_lowest(tc, g)
+                assert z <= brute + 1e-6
+                assert z == pytest.approx(brute, abs=1.5e-3)
+                checked += 1
+    assert checked >= 20
+
+
 def test_a_low_flange_is_lifted_straight_up_by_the_arm(setup):
     """An arm site (the flange) below its clearance is lifted by the arm's joints to the
     clearance, its orientation held; the hand's joints stay (no fingertips watched here)."""
@@ -129,7 +182,7 @@ def test_a_low_flange_is_lifted_straight_up_by_the_arm(setup):
 def test_a_low_arm_link_is_lifted_and_the_hand_moves_little(setup):
     """The arm links' lowest point (the first link excepted) is lifted to its clearance by
     the arm's joints, the flange held softly: in a low reach (the start of a retargeted
-    mug lift, whose wrist housing sat 7.7 cm inside the table) every link ends above the
+    mug lift, whose wrist housing's capsule reaches 3.6 cm into the table) every link ends above the
     table, the flange moves about as much as the lift needs, the fingers stay."""
     model, q, _ = setup
     q = q.copy()
@@ -142,7 +195,7 @@ def test_a_low_arm_link_is_lifted_and_the_hand_moves_little(setup):
     lows = {g: probe._lowest_point(g)[0] for g in probe.link_geoms}
     worst = min(lows, key=lows.get)
     assert mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, int(model.geom_bodyid[worst])) == "panda_link6"
-    assert probe.link_gap(q) == pytest.approx(lows[worst], abs=1e-12) and lows[worst] < -0.05
+    assert probe.link_gap(q) == pytest.approx(lows[worst], abs=1e-12) and lows[worst] < -0.03
     tc = TableClearance(model, NAMES, (), 0.0, HAND, arm_sites={"flange": -1.0}, arm_link_clearance=0.005)
     out, changed = tc.project(q[None])
     assert changed == 1 and tc.link_gap(out[0]) > -1e-3
