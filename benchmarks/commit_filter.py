@@ -18,7 +18,10 @@ preparing it as ``retarget`` does (placement, contacts, retiming, IK), no optimi
 
 ::
 
-    python benchmarks/commit_filter.py DEMO_OR_FOLDER ... [--default] [--ff KEY=JSON ...] [--json OUT]
+    python benchmarks/commit_filter.py DEMO_OR_FOLDER ... [--default] [--ff KEY=JSON ...] [--ik KEY=JSON ...]
+        [--json OUT]
+
+``--ik`` overrides an ``IKConfig`` field (as ``retarget --set ik.KEY=JSON``).
 """
 
 from __future__ import annotations
@@ -113,13 +116,20 @@ def main(argv=None) -> int:
     ap.add_argument("--default", action="store_true", help="the embedded default demo too")
     ap.add_argument("--ff", action="append", default=[], metavar="KEY=JSON",
                     help="FeedforwardConfig override (repeatable; default: the arm only, max_offset_hand=0)")
+    ap.add_argument("--ik", action="append", default=[], metavar="KEY=JSON", help="IKConfig override (repeatable)")
     ap.add_argument("--json", help="write the figures here")
     args = ap.parse_args(argv)
+    ik = parse_overrides(ap, "--ik", args.ik)
     ffc = FeedforwardConfig(**{"enabled": True, "max_offset_hand": 0.0, **parse_overrides(ap, "--ff", args.ff)})
     demos = load_demos(args.demos, args.default)
     if not demos:
         ap.error("no demos")
     cfg = PipelineConfig()
+    if ik:
+        try:
+            cfg = dataclasses.replace(cfg, ik=dataclasses.replace(cfg.ik, **ik))
+        except TypeError as err:
+            ap.error(f"--ik: {err}")
     opt_cfg = cfg.optimizer_config()
     print("| demo | rows too low: arm link / flange / finger (deepest cm) | projection's largest change arm / hand rad "
           "| reference | through the filter | feed-forward | through the filter | smoothing only | clearance only |")
@@ -142,7 +152,7 @@ def main(argv=None) -> int:
               + " | ".join(_fmt(plays[k]) for k in ("reference", "reference_filtered", "feedforward", "feedforward_both",
                                                      "feedforward_smoothing", "feedforward_clearance")) + " |", flush=True)
     if args.json:
-        pathlib.Path(args.json).write_text(json.dumps({"feedforward": dataclasses.asdict(ffc), "demos": out}, indent=1))
+        pathlib.Path(args.json).write_text(json.dumps({"feedforward": dataclasses.asdict(ffc), "ik": ik, "demos": out}, indent=1))
     return 0
 
 
