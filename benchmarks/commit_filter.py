@@ -36,17 +36,18 @@ import numpy as np
 PARTS = ("both", "smoothing", "clearance")
 
 
-def committed(prep, ctrl: np.ndarray, opt_cfg, part: str = "both") -> np.ndarray:
+def committed(prep, ctrl: np.ndarray, opt_cfg, part: str = "both", inputs=None) -> np.ndarray:
     """``ctrl`` (rows, nu) committed tick by tick through the commit filter (``part``: the
     whole filter, its smoothing or its clearance), the incoming plan kept every tick: the
-    plan is the last commit's tail plus the next tick of ``ctrl``, as in the optimizer."""
-    from retarget.optimizer import smooth_commit
+    plan is the last commit's tail plus the next tick of ``ctrl``, as in the optimizer.
+    ``inputs``: the prepared demo's ``PhysicsInputs`` (made here when None)."""
+    from retarget.optimizer import _HISTORY_ROWS, smooth_commit
     from retarget.physics_stage import PhysicsInputs
 
     if part not in PARTS:
         raise ValueError(f"part {part!r} not in {PARTS}")
     p = prep.problem
-    inputs = PhysicsInputs.from_prepared(prep)
+    inputs = PhysicsInputs.from_prepared(prep) if inputs is None else inputs
     if part == "both":
         f = inputs.commit_filter(p, opt_cfg)
     elif part == "smoothing":
@@ -68,19 +69,16 @@ def committed(prep, ctrl: np.ndarray, opt_cfg, part: str = "both") -> np.ndarray
     for tick in range(-(-p.n_steps // T)):
         s, h = tick * T, min(T, p.n_steps - tick * T)
         best = np.asarray(f(executed, np.clip(plan, lo, hi)), float)
-        executed = np.concatenate([executed, best[:h]])[-20:]
+        executed = np.concatenate([executed, best[:h]])[-_HISTORY_ROWS:]
         out.append(best[:h])
         plan = np.clip(np.concatenate([best[T:], rows(s + H, s + H + T)])[:H], lo, hi)
     c = np.concatenate(out)
     return np.concatenate([c, c[-1:]])
 
 
-def clearance_rows(prep) -> dict:
-    """The reference's clearance figures (module docstring)."""
-    from retarget.physics_stage import PhysicsInputs
-
+def clearance_rows(prep, inputs) -> dict:
+    """The reference's clearance figures (module docstring); ``inputs``: its ``PhysicsInputs``."""
     p = prep.problem
-    inputs = PhysicsInputs.from_prepared(prep)
     clr = inputs.clearance(p.model, p.tip_site_names)
     c = p.ctrl_ref
     gaps = {"arm_link": np.array([clr.link_gap(q) for q in c]), "flange": np.array([clr.arm_site_gap(q) for q in c]),
@@ -109,6 +107,7 @@ def main(argv=None) -> int:
 
     from retarget.config import FeedforwardConfig
     from retarget.optimizer import feedforward_controls
+    from retarget.physics_stage import PhysicsInputs
     from retarget.pipeline import PipelineConfig, prepare
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -138,12 +137,14 @@ def main(argv=None) -> int:
     for name, demo in demos:
         prep = prepare(demo, cfg)
         p = prep.problem
-        clr = clearance_rows(prep)
+        inputs = PhysicsInputs.from_prepared(prep)
+        clr = clearance_rows(prep, inputs)
         ff = feedforward_controls(p, ffc)
-        plays = {"reference": play(prep, p.ctrl_ref), "reference_filtered": play(prep, committed(prep, p.ctrl_ref, opt_cfg)),
+        plays = {"reference": play(prep, p.ctrl_ref),
+                 "reference_filtered": play(prep, committed(prep, p.ctrl_ref, opt_cfg, inputs=inputs)),
                  "feedforward": play(prep, ff)}
         for part in PARTS:
-            plays[f"feedforward_{part}"] = play(prep, committed(prep, ff, opt_cfg, part))
+            plays[f"feedforward_{part}"] = play(prep, committed(prep, ff, opt_cfg, part, inputs))
         out[name] = {"clearance": clr, **{k: {kk: vv for kk, vv in r.items() if not kk.startswith("_")}
                                           for k, r in plays.items()}}
         low = " / ".join(f"{clr[f'{k}_rows_low'] * 100:.1f} % ({clr[f'{k}_deepest_m'] * 100:.1f})"

@@ -646,31 +646,10 @@ def _arm_link_geoms(m: Any, robot: RobotSpec) -> tuple[list[tuple[int, int]], li
 
 def _lowest_points(m: Any, d: Any, geoms: list[tuple[int, int]], n_links: int) -> np.ndarray:
     """World z [m] (n_links,) of the lowest point of each link's collision geoms at ``d``'s
-    kinematics: exact for spheres, capsules, cylinders and boxes, mesh vertices for meshes,
-    the bounding box otherwise."""
-    import mujoco
+    kinematics (:func:`spider_deploy.scene.geom_lowest_point`)."""
+    from spider_deploy.scene import geom_lowest_point
 
     out = np.full(n_links, np.inf)
-    GT = mujoco.mjtGeom
     for g, li in geoms:
-        c = d.geom_xpos[g]
-        r = d.geom_xmat[g].reshape(3, 3)[2]  # world z of each local axis
-        sz = m.geom_size[g]
-        t = int(m.geom_type[g])
-        if t == GT.mjGEOM_SPHERE:
-            z = c[2] - sz[0]
-        elif t == GT.mjGEOM_CAPSULE:
-            z = c[2] - sz[1] * abs(r[2]) - sz[0]
-        elif t == GT.mjGEOM_CYLINDER:
-            z = c[2] - sz[1] * abs(r[2]) - sz[0] * math.sqrt(max(0.0, 1.0 - r[2] ** 2))
-        elif t == GT.mjGEOM_BOX:
-            z = c[2] - float(np.abs(r) @ sz[:3])
-        elif t == GT.mjGEOM_MESH and m.geom_dataid[g] >= 0:
-            mid = int(m.geom_dataid[g])
-            a, n = int(m.mesh_vertadr[mid]), int(m.mesh_vertnum[mid])
-            z = c[2] + float((m.mesh_vert[a:a + n] @ r).min())
-        else:
-            aabb = m.geom_aabb[g]  # (center, half sizes) in the geom frame
-            z = c[2] + float(aabb[:3] @ r) - float(np.abs(r) @ aabb[3:])
-        out[li] = min(out[li], z)
+        out[li] = min(out[li], geom_lowest_point(m, d, g)[0])
     return out

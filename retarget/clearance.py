@@ -5,9 +5,10 @@ below the table top, and a position servo then pushes into the table with all it
 (the DexMV mustard plan pressed its ring finger's two outer links on the table with
 ~90 N, which trips the Franka's Cartesian reflex at 20 N). :class:`TableClearance`
 computes, by forward kinematics of the target configuration, the lowest point of every
-collision geom of each finger (exact for boxes, spheres, capsules and cylinders; the
-bounding box for meshes) and lifts any that is below the table top plus the clearance by a
-few Gauss-Newton steps on that finger's own joints (flexing it less). The arm and the
+collision geom of each finger (:func:`spider_deploy.scene.geom_lowest_point`, the
+pre-flight's measure: exact for boxes, spheres, capsules and cylinders, the lowest vertex
+for meshes) and lifts any that is below the table top plus the clearance by a few
+Gauss-Newton steps on that finger's own joints (flexing it less). The arm and the
 other fingers are not touched.
 
 Arm sites (``arm_sites``: the flange) keep their own clearance the same way on the arm's
@@ -34,6 +35,7 @@ import mujoco
 import numpy as np
 
 from spider_deploy.errors import ConfigError
+from spider_deploy.scene import geom_lowest_point
 
 __all__ = ["TableClearance"]
 
@@ -118,32 +120,7 @@ class TableClearance:
 
     def _lowest_point(self, g: int) -> tuple[float, np.ndarray]:
         """Height [m] and world position of geom ``g``'s lowest point (current kinematics)."""
-        m, d = self.m, self.d
-        c = d.geom_xpos[g]
-        R = d.geom_xmat[g].reshape(3, 3)
-        size = m.geom_size[g]
-        # a plain int: ``np.int32(3) in (mjtGeom.mjGEOM_CAPSULE, ...)`` is False (the
-        # tuple's membership test asks the enum, not the number), which sent capsules and
-        # cylinders to the bounding box below (panda_link6: 5.2 cm too low when tilted)
-        t = int(m.geom_type[g])
-        if t == mujoco.mjtGeom.mjGEOM_SPHERE:
-            off = np.array([0.0, 0.0, -size[0]])
-        elif t == mujoco.mjtGeom.mjGEOM_BOX:
-            off = R @ (-np.sign(R[2]) * size)
-        elif t in (mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_CYLINDER):
-            axis = R[:, 2]
-            end = -np.sign(axis[2]) * size[1] * axis
-            if t == mujoco.mjtGeom.mjGEOM_CAPSULE:
-                off = end + np.array([0.0, 0.0, -size[0]])
-            else:
-                radial = np.array([0.0, 0.0, -1.0]) - axis * (-axis[2])
-                nr = np.linalg.norm(radial)
-                off = end + (size[0] * radial / nr if nr > 1e-9 else 0.0)
-        else:  # mesh / ellipsoid: its bounding box
-            aabb = m.geom_aabb[g]
-            off = R @ (aabb[:3] - np.sign(R[2]) * aabb[3:])
-        p = c + off
-        return float(p[2]), p
+        return geom_lowest_point(self.m, self.d, g)
 
     def arm_site_gap(self, q: np.ndarray) -> float:
         """Smallest (site height − table − its clearance) over the arm sites at targets

@@ -36,6 +36,7 @@ __all__ = [
     "Scene",
     "TableSpec",
     "build_scene",
+    "geom_lowest_point",
 ]
 
 OBJECT_BODY = "object"
@@ -261,3 +262,40 @@ def _arm_root(spec: mujoco.MjSpec) -> str | None:
         if b.name != OBJECT_BODY and not list(b.joints):
             return b.name
     return None
+
+
+def geom_lowest_point(m: mujoco.MjModel, d: mujoco.MjData, g: int) -> tuple[float, np.ndarray]:
+    """World height [m] and position (3,) of geom ``g``'s lowest point at ``d``'s
+    kinematics: exact for spheres, capsules, cylinders and boxes, the lowest vertex for
+    meshes, the bounding box's lowest corner otherwise. The table clearance of the plans
+    and the pre-flight's table check both measure with it."""
+    c = d.geom_xpos[g]
+    R = d.geom_xmat[g].reshape(3, 3)  # columns: the geom's axes in world; row 2: their heights
+    sz = m.geom_size[g]
+    # a plain int: a numpy integer is never `in` a tuple of the enum's members
+    t = int(m.geom_type[g])
+    GT = mujoco.mjtGeom
+    if t == GT.mjGEOM_SPHERE:
+        off = np.array([0.0, 0.0, -sz[0]])
+    elif t == GT.mjGEOM_BOX:
+        off = R @ (-np.sign(R[2]) * sz)
+    elif t == GT.mjGEOM_CAPSULE or t == GT.mjGEOM_CYLINDER:
+        axis = R[:, 2]
+        off = -np.sign(axis[2]) * sz[1] * axis
+        if t == GT.mjGEOM_CAPSULE:
+            off = off + np.array([0.0, 0.0, -sz[0]])
+        else:
+            radial = np.array([0.0, 0.0, -1.0]) + axis * axis[2]
+            nr = np.linalg.norm(radial)
+            if nr > 1e-9:
+                off = off + sz[0] * radial / nr
+    elif t == GT.mjGEOM_MESH and m.geom_dataid[g] >= 0:
+        mid = int(m.geom_dataid[g])
+        a, n = int(m.mesh_vertadr[mid]), int(m.mesh_vertnum[mid])
+        v = m.mesh_vert[a:a + n]
+        off = R @ v[int(np.argmin(v @ R[2]))]
+    else:  # ellipsoid, height field ...: the bounding box (centre, half sizes in the geom frame)
+        aabb = m.geom_aabb[g]
+        off = R @ (aabb[:3] - np.sign(R[2]) * aabb[3:])
+    p_ = c + off
+    return float(p_[2]), p_

@@ -120,13 +120,11 @@ def _ray_lowest(tc: TableClearance, g: int) -> float:
     return cast(x, y, 0.01, 21)[0]
 
 
-def test_arm_link_lowest_points_are_exact_and_agree_with_the_preflight(setup):
+def test_arm_link_lowest_points_are_exact(setup):
     """The arm links' capsules, tilted as in a low reach: the lowest point is the surface's
-    (MuJoCo's ray casting from below), the same as the pre-flight's, not the corner of a
-    bounding box (the geom type arrives as a numpy integer, which a membership test of the
-    enum does not match: panda_link6 came out 5.2 cm too low)."""
-    from hardware.safety import _lowest_points
-
+    (MuJoCo's ray casting from below), not the corner of a bounding box (the geom type
+    arrives as a numpy integer, which a membership test of the enum does not match:
+    panda_link6 came out 5.2 cm too low). The pre-flight measures with the same function."""
     model, q0, _ = setup
     tc = TableClearance(model, NAMES, SPEC.fingertip_sites, -10.0, HAND, arm_link_clearance=0.0)
     assert tc.link_geoms and {int(model.geom_type[g]) for g in tc.link_geoms} >= {int(mujoco.mjtGeom.mjGEOM_CAPSULE)}
@@ -138,11 +136,9 @@ def test_arm_link_lowest_points_are_exact_and_agree_with_the_preflight(setup):
         q[arm] += rng.uniform(-0.8, 0.8, len(arm))
         q = np.clip(q, [j.lower for j in SPEC.joints], [j.upper for j in SPEC.joints])
         tc._set(q)
-        ref = _lowest_points(tc.m, tc.d, [(g, i) for i, g in enumerate(tc.link_geoms)], len(tc.link_geoms))
-        for i, g in enumerate(tc.link_geoms):
+        for g in tc.link_geoms:
             z, p = tc._lowest_point(g)
             assert p[2] == z
-            assert z == pytest.approx(ref[i], abs=1e-9)
             if int(model.geom_type[g]) != int(mujoco.mjtGeom.mjGEOM_MESH):
                 brute = _ray_lowest(tc, g)
                 assert z <= brute + 1e-6
