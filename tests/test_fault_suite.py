@@ -197,11 +197,15 @@ def test_signals_at_random_points(episode, tmp_path, kind, phase, t):
 
 class _QuotaDisk:
     """A simulated disk of ``quota`` bytes under the writer's file-system seam: a write
-    past it raises ``OSError(ENOSPC)`` (``EACCES`` once ``read_only`` is set: the folder
-    became unwritable), as the real call would, without root or a small file system."""
+    past it raises ``OSError(err)``, as the real call would, without root or a small file
+    system. ``ENOSPC``: the disk is full (space freed is usable again); any other ``err``
+    (``EACCES``: the folder became unwritable) sets ``read_only``, and every later write
+    fails too, whatever space is freed — so the outcome does not depend on whether the run
+    had rows left to write when it closed."""
 
     def __init__(self, quota, err=errno.ENOSPC, reserve=4 << 20):
         self.quota, self.used, self.err, self.refused, self.reserve = quota, 0, err, 0, reserve
+        self.read_only = False
 
     def writer(self, path, header, *, overwrite, episode=None, model=None):
         disk = self
@@ -209,8 +213,10 @@ class _QuotaDisk:
         class Writer(ExecLogWriter):
             def _store(self, p, entries, **kw):
                 n = sum(np.asarray(v).nbytes for v in entries.values()) + 2048
-                if disk.used + n > disk.quota:
+                if disk.read_only or disk.used + n > disk.quota:
                     disk.refused += 1
+                    # a folder that became unwritable stays so, whatever space is freed
+                    disk.read_only = disk.err != errno.ENOSPC
                     raise OSError(disk.err, f"{disk.err_name}: simulated", str(p))
                 disk.used += n
                 super()._store(p, entries, **kw)
@@ -231,12 +237,15 @@ class _QuotaDisk:
         return errno.errorcode[self.err]
 
 
-@pytest.mark.parametrize("reserve,consolidated", [(4 << 20, True), (400_000, False)])
+@pytest.mark.parametrize("reserve,consolidated", [(4 << 20, True), (200_000, False)])
 def test_disk_full_while_logging_stops_and_keeps_the_log(episode, tmp_path, reserve, consolidated):
     """The disk fills 0.3 s of ticks into the run: the writer frees its reserve, the stop
     and the fault go into it. With the default 4 MiB reserve the consolidated file fits in
     what the reserve gave back (a complete log); with a small one it does not: the run's
-    result says so and the parts folder holds the whole run."""
+    result says so and the parts folder holds the whole run. (200 kB: the run's ~300 kB of
+    chunks never fit in what is left beside them, and the largest chunk, 256 ticks of
+    ~115 kB, still fits in the reserve; at 400 kB the consolidated file fitted, or not, by
+    a few kB, depending on how the ticks fell into chunks.)"""
     disk = _QuotaDisk(quota=reserve + 300_000, reserve=reserve)
     rep, log_path, _ = _run(episode, tmp_path, log_sink=disk.writer)
     assert disk.refused >= 1
