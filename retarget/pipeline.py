@@ -84,6 +84,7 @@ __all__ = [
     "PipelineConfig",
     "RetargetOutput",
     "build_problem",
+    "export_keeps",
     "report_keys",
     "retarget",
     "kinref_matches",
@@ -94,6 +95,20 @@ __all__ = [
 ]
 
 ProgressFn = Callable[[str, object], None]
+
+#: how much worse (:func:`retarget.physics_stage.score`, ≈ metres of object error) the
+#: export's re-simulation of a plan that was not strict may score than the plan itself
+#: before a lighter smoothing is tried (a strict plan's export must stay strict)
+EXPORT_KEEP_SCORE = 0.01
+
+
+def export_keeps(plan: TrackingMetrics, exported: TrackingMetrics) -> bool:
+    """Whether the export's re-simulation (``exported``) keeps the optimized ``plan``: its
+    strict success when the plan had it, else its score (:func:`retarget.physics_stage.score`)
+    within :data:`EXPORT_KEEP_SCORE`."""
+    if plan.success_strict:
+        return bool(exported.success_strict)
+    return score(exported) <= score(plan) + EXPORT_KEEP_SCORE
 
 
 def truncate_demo(demo, duration: float):
@@ -471,8 +486,9 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
                           "deployable": dep.ok, "score": score(m_s), "success_strict": bool(m_s.success_strict)})
             cands.append((cmd, srep, n_clear, rep_s, m_s, float(fc), dep))
             # the least smoothing that is needed: stop at the first cutoff whose re-simulation
-            # keeps the optimized plan's strict success (the first one when there was none)
-            if dep.ok and (m_s.success_strict or not final_metrics.success_strict):
+            # keeps the optimized plan — its strict success, or (a plan that was not strict)
+            # its score within EXPORT_KEEP_SCORE
+            if dep.ok and export_keeps(final_metrics, m_s):
                 chosen = cands[-1]
                 break
         else:  # none kept it: the best deployable one (else the default cutoff's)

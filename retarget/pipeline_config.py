@@ -96,9 +96,12 @@ class PipelineConfig:
             simulated again; the episode and every reported metric are of that smoothed,
             re-simulated trajectory (the report's ``export`` entry gives the metrics before
             it). 0 exports the controls as optimized. The smoothing changes the grasp a
-            little; when its re-simulation loses the optimized plan's strict success, the
-            cutoff is doubled (at most twice: 2x, 4x) — the least smoothing that keeps the
-            result, still within the limits (the report's ``export.tries``). At most
+            little; when its re-simulation loses the optimized plan's strict success (a plan
+            that was not strict: scores worse than the plan by more than
+            :data:`retarget.pipeline.EXPORT_KEEP_SCORE`), the cutoff is doubled (at most
+            twice: 2x, 4x) — the least smoothing that keeps the result, still within the
+            limits; when none keeps it, the deployable candidate whose re-simulation scores
+            best (the report's ``export.tries``). At most
             :data:`spider_deploy.margins.DEPLOY_MARGINS` ``.limit_fraction`` (the pre-flight's).
             Every candidate is checked with the pre-flight's numbers and the streamer's
             interpolation (:func:`retarget.deployable.check_deployable`: positions within the

@@ -261,3 +261,27 @@ def test_a_plan_made_elsewhere_exports_like_the_pipelines_own(demo, short_run):
     bad[3, 2] = np.nan
     with pytest.raises(ConfigError, match="plan must be finite"):
         retarget(demo, cfg, plan=bad, kinref=short_run.kinref)
+
+
+def test_the_export_keeps_a_plan_by_its_strict_success_or_its_score():
+    """The export tries lighter smoothing until its re-simulation keeps the plan: a strict
+    plan must stay strict; a plan that was not strict must not score worse by more than
+    EXPORT_KEEP_SCORE (an 8 Hz export that knocked a held wine glass over, 10.3 -> 22.9 cm,
+    used to be taken because the plan was not strict)."""
+    from retarget.evaluate import TrackingMetrics
+    from retarget.physics_stage import score
+    from retarget.pipeline import EXPORT_KEEP_SCORE, export_keeps
+
+    def m(pos, final, strict):
+        return TrackingMetrics(pos, final, final, 0.4, 0.4, 0.4, 0.0, 0.1, 0.0, strict, strict, strict, strict)
+
+    plan = m(0.103, 0.038, False)
+    assert not export_keeps(plan, m(0.229, 0.194, False))
+    assert export_keeps(plan, m(0.104, 0.038, False))
+    edge = m(0.103 + EXPORT_KEEP_SCORE * 0.99, 0.038, False)
+    assert score(edge) - score(plan) < EXPORT_KEEP_SCORE and export_keeps(plan, edge)
+    assert not export_keeps(plan, m(0.103 + EXPORT_KEEP_SCORE * 1.01, 0.038, False))
+    # a strict plan: only strict success counts (a better score without it does not)
+    strict = m(0.012, 0.03, True)
+    assert export_keeps(strict, m(0.015, 0.035, True))
+    assert not export_keeps(strict, m(0.011, 0.02, False))
