@@ -68,20 +68,6 @@ def measure(prep, opt_cfg, threads: int | None = None) -> dict:
     return {"ticks": rows, "n_ticks": len(result.ticks), "wall_s": time.perf_counter() - t0, "result": result}
 
 
-def _overrides(items: list[str]) -> dict:
-    out: dict = {}
-    for item in items:
-        key, sep, val = item.partition("=")
-        if not sep:
-            raise SystemExit(f"--set {item!r}: expected KEY=JSON")
-        d = out
-        *path, last = key.split(".")
-        for k in path:
-            d = d.setdefault(k, {})
-        d[last] = json.loads(val)
-    return out
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("demo", help="a demo file, or 'default'")
@@ -94,6 +80,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from retarget.files import _config, load_demo_arg
     from retarget.pipeline import prepare
+    from spider_deploy.commands.retarget import _overrides  # `retarget --set`'s own parsing
 
     over = _overrides(args.set)
     if args.duration is not None:
