@@ -26,6 +26,12 @@
 #   set    (below), then dex12: DexMV seeds 1 and 2, half the GPU each
 #   set    the development set and the default demo, 8 tasks at once (1/8 GPU each), demos of
 #          one object 2 to a launch, SET_TWINS (default 5) perturbed twins per plan
+#   mb     MB_DEMOS (default cube_med2_b, wineglass3_b, cup1_a), the cpu preset with
+#          MB_SAMPLES (default 256) samples per iteration, a third of the GPU each
+#   mb0    the same demos with the preset's 32 samples (the control of mb)
+#   cpu12  DexMV seeds 0-2 on the CPU backend, 12 iterations at most and 6 at least
+#          (2 threads each), the iteration budget measured on the machine's cores
+# RUNS2 (default none): rows run in a second lane beside RUNS (e.g. cpu12 beside GPU rows)
 # collect S: waits up to S s for the rows, then puts the logs, times, manifests and summaries
 # (results.tar.xz), the episodes (episodes.tar) and the kernel cache (wcache.tar.xz, for the
 # next session: restore it into WARP_CACHE_PATH before the first row) into $OUT.
@@ -113,7 +119,8 @@ row() {
   local rc=$?
   echo "$(date -u +%T) $name rc=$rc wall_s=$(python3 -c "print(round($EPOCHREALTIME - $t0, 1))")" >> $W/times.txt
 }
-for r in ${RUNS:-warm dex0 set dex12}; do
+lane() {
+for r in "$@"; do
   case $r in
   warm) row warm $sd retarget default -o $W/out/warm/episode.npz --backend warp --preset ci --duration 0.5 --force --quiet ;;
   dex0) row dex0 $sd batch $W/demos -o $W/out/dex0 --only dexmv_mustard --seeds 0 --backend warp --preset cpu \
@@ -122,8 +129,21 @@ for r in ${RUNS:-warm dex0 set dex12}; do
           --gpus-per-task 0.5 --dry-run-twins 5 --threads 5 --quiet ;;
   set) row set $sd batch $W/demos -o $W/out/set --default --backend warp --preset cpu --gpus-per-task 0.125 \
           --demos-per-launch 2 --dry-run-twins ${SET_TWINS:-5} --threads 2 --quiet ;;
+  mb|mb0) [ $r = mb ] && big="--set optimizer_overrides.n_samples=${MB_SAMPLES:-256}" || big=""
+      row $r $sd batch $W/demos -o $W/out/$r $(for d in ${MB_DEMOS:-manipnet_cube_med2_b manipnet_wineglass3_b \
+          manipnet_cup1_a}; do echo --only $d; done) --backend warp --preset cpu $big --gpus-per-task 0.33 \
+          --dry-run-twins 5 --threads 1 --quiet ;;
+  cpu12) for s in 0 1 2; do  # three processes, not a second Ray cluster beside the GPU rows'
+        row cpu12-s$s python3 benchmarks/demo_set.py $W/demos --out $W/out/cpu12-s$s --only dexmv_mustard \
+          --seed $s --jobs 1 --threads 2 --perturb 5 --quiet \
+          --retarget-args="--set optimizer_overrides.max_iterations=12 --set optimizer_overrides.min_iterations=6" &
+      done; wait ;;
   esac
 done
+}
+lane ${RUNS2:-} &
+lane ${RUNS:-warm dex0 set dex12}
+wait
 echo "$(date -u +%T) all rows done" >> $W/times.txt
 EOF
   setsid nohup bash $W/rows.sh > $W/rows.log 2>&1 < /dev/null &
