@@ -34,7 +34,13 @@ from spider_deploy.objects import DEFAULT_CONVEX, OBJECT_DENSITY, OBJECT_FRICTIO
 from spider_deploy.robots import get_robot_spec
 from spider_deploy.table_frame import CalibrationRef
 
-__all__ = ["ObjectConfig", "PipelineConfig", "Prepared", "RetargetOutput"]
+__all__ = ["MIN_RETARGET_S", "ObjectConfig", "PipelineConfig", "Prepared", "RetargetOutput"]
+
+#: the shortest stretch of a demo retargeting takes [s]: shorter ones (a demo of a few
+#: frames, ``--duration 0.001``; ``batch --duration 0.2`` raised a ValueError deep in the
+#: pipeline) break inside its 0.1-0.3 s contact and feasibility windows, so every entry
+#: point (``retarget``, ``batch``, the library) refuses them before any work
+MIN_RETARGET_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -161,8 +167,9 @@ class PipelineConfig:
                               "applies to arm robots only")
         if not self.dt > 0:
             raise ConfigError(f"PipelineConfig.dt {self.dt} s must be > 0")
-        if self.duration is not None and not self.duration > 0:
-            raise ConfigError(f"PipelineConfig.duration {self.duration} s must be > 0")
+        if self.duration is not None and not self.duration >= MIN_RETARGET_S:
+            raise ConfigError(f"PipelineConfig.duration {self.duration} s: retargeting needs at least "
+                              f"{MIN_RETARGET_S:g} s of the demo")
         if self.seed < 0:
             raise ConfigError(f"PipelineConfig.seed {self.seed} must be >= 0")
         if not self.refine_guidance >= 0:

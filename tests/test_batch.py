@@ -168,6 +168,7 @@ def test_summary_rates_and_frames_per_second():
     (["--address", "10.0.0.1:6379"], "ray://"),
     (["--no-ray", "--fault", "a-s0:crash"], "not with --no-ray"),
     (["--seeds", "0,x"], "--seeds"),
+    (["--duration", "0.2"], "needs at least 0.5 s"),  # was a ValueError in every job
 ])
 def test_the_command_refuses_bad_options(tmp_path, capsys, argv, message):
     _demo_files(tmp_path / "demos", seeds=(0,))

@@ -45,6 +45,6 @@ def test_filter_gap_measures_every_tick_and_leaves_the_plan_as_it_was():
 
 def test_filter_gap_main_prints_the_ticks(capsys, tmp_path):
     out = tmp_path / "gap.json"
-    assert filter_gap.main(["default", "--preset", "ci", "--duration", "0.3", "--json", str(out)]) == 0
+    assert filter_gap.main(["default", "--preset", "ci", "--duration", "0.5", "--json", str(out)]) == 0
     text = capsys.readouterr().out
     assert "ticks: filtered worse by > 10 %" in text and out.is_file()

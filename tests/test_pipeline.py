@@ -285,3 +285,13 @@ def test_the_export_keeps_a_plan_by_its_strict_success_or_its_score():
     strict = m(0.012, 0.03, True)
     assert export_keeps(strict, m(0.015, 0.035, True))
     assert not export_keeps(strict, m(0.011, 0.02, False))
+
+
+def test_a_stretch_shorter_than_half_a_second_is_refused_before_any_work(demo):
+    from retarget.pipeline import prepare
+    from spider_deploy.errors import ConfigError, FormatError
+
+    with pytest.raises(ConfigError, match=r"PipelineConfig.duration 0.2 s: retargeting needs at least 0.5 s"):
+        PipelineConfig(preset="ci", duration=0.2)
+    with pytest.raises(FormatError, match=r"the demo lasts 0.333 s \(10 frames at 30 Hz\); retargeting needs at least 0.5 s"):
+        prepare(truncate_demo(demo, 0.3), PipelineConfig(preset="ci"))

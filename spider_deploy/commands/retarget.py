@@ -323,14 +323,11 @@ def _guard_paths(args: argparse.Namespace) -> None:
         load_kinref(check_input_file(kinref, what="--kinref"))
 
 
-#: the shortest stretch of a demo retargeting takes [s]: shorter ones (a demo of a few
-#: frames, ``--duration 0.001``) broke inside the pipeline's 0.1-0.3 s contact and
-#: feasibility windows, so they are refused before any work
-MIN_RETARGET_S = 0.5
 
 
 def _check_duration(args: argparse.Namespace) -> None:
     """``--duration`` and the demo's own length at least :data:`MIN_RETARGET_S`."""
+    from retarget.pipeline_config import MIN_RETARGET_S
     from spider_deploy.errors import ConfigError, FormatError
 
     if args.duration is not None and not args.duration >= MIN_RETARGET_S:

@@ -70,8 +70,11 @@ class Settings:
     def __post_init__(self) -> None:
         if self.backend not in ("cpu", "warp"):
             raise ConfigError(f"Settings.backend {self.backend!r}: expected 'cpu' or 'warp'")
-        if self.duration is not None and not self.duration > 0:
-            raise ConfigError(f"Settings.duration {self.duration} s must be > 0")
+        from retarget.pipeline_config import MIN_RETARGET_S
+
+        if self.duration is not None and not self.duration >= MIN_RETARGET_S:
+            raise ConfigError(f"--duration {self.duration:g} s: retargeting needs at least {MIN_RETARGET_S:g} s "
+                              "of the demo")
         if self.dry_run_twins < 0:
             raise ConfigError(f"Settings.dry_run_twins {self.dry_run_twins} must be >= 0")
 
