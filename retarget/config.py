@@ -14,9 +14,13 @@ Presets:
 * ``cpu`` (the default of ``spider-deploy retarget``): domain-randomized, sized for a CPU
   machine: 32 samples × 4 worlds (the nominal one and 3 Latin-hypercube draws of object
   mass, friction, servo stiffness, object start offset and control latency), scored by
-  CVaR_0.5 (the mean of each sample's 2 worst worlds), ≤ 8 iterations, guidance off.
-  The budget: 128 rollouts per iteration, twice the 64 of the former nominal-only preset
-  (now ``quick``), so a demo costs at most about twice as long. Why this split: the plan
+  CVaR_0.5 (the mean of each sample's 2 worst worlds), 6 to 12 iterations per tick,
+  guidance off. The budget: 128 rollouts per iteration, twice the 64 of the former
+  nominal-only preset (now ``quick``); the early stop may end a tick after 6 iterations,
+  not 4, and the cap is 12, not 8 (2026-12-25: with 8 / 4, DexMV seed 1 dropped its
+  bottle and was refused; with 12 / 6 seeds 0-2 are all strict and the five ManipNet demos
+  measured hold their objects as well or better, ``docs/retargeting.md``, "Twelve
+  iterations"), so a demo costs about 1.5x the 8 / 4 budget. Why this split: the plan
   is what the robot executes open loop, so it must hold in worlds it was not made in
   (the paper scores every sample by its worst variation); three drawn worlds give each
   parameter one draw in each third of its range, so every sample is scored against a
@@ -25,7 +29,7 @@ Presets:
   deciding alone; and 32 samples still leave 4 elites per iteration (top 10 %, rounded
   up) for the weighted mean.
 * ``quick``: for quick looks, the nominal world only (64 samples, ≤ 8 iterations,
-  guidance off): about half the time of ``cpu``, not robust to the twin's or the robot's
+  guidance off): about a third of the time of ``cpu``, not robust to the twin's or the robot's
   differences. (The former ``cpu`` preset; the 4.07 s DexMV demo took 183 s on 2 cores.)
 * ``ci``: tiny, for tests and smoke runs (16 samples, short horizon, 3 iterations, 2
   worlds, one thread).
@@ -422,8 +426,8 @@ PRESETS: dict[str, OptimizerConfig] = {
     "paper": OptimizerConfig(),
     "cpu": OptimizerConfig(
         n_samples=32,
-        max_iterations=8,
-        min_iterations=4,
+        max_iterations=12,
+        min_iterations=6,
         guidance=GuidanceConfig(enabled=False),
         variations=VariationConfig(n_variations=4, score="cvar", cvar_alpha=0.5),
     ),

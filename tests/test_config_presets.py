@@ -38,11 +38,14 @@ def test_the_default_preset_is_domain_randomized():
     assert v.score in ("worst", "cvar")
 
 
-def test_the_default_costs_at_most_twice_the_quick_look():
+def test_the_default_costs_at_most_three_quick_looks():
+    # the default: twice the quick look's rollouts per iteration, 1.5x its iteration cap
+    # (12 against 8) and a later early stop (6 against 4), the budget DexMV seed 1 needed
     cpu, quick = preset("cpu"), preset("quick")
     assert quick.variations.n_variations == 1
-    assert _rollouts(cpu) <= 2 * _rollouts(quick)
-    assert (cpu.max_iterations, cpu.horizon) == (quick.max_iterations, quick.horizon)
+    assert _rollouts(cpu) <= 3 * _rollouts(quick)
+    assert cpu.horizon == quick.horizon and cpu.max_iterations > quick.max_iterations
+    assert cpu.min_iterations > quick.min_iterations
 
 
 def test_ci_stays_tiny_and_presets_use_every_core():
