@@ -18,9 +18,10 @@ Presets:
   guidance off. The budget: 128 rollouts per iteration, twice the 64 of the former
   nominal-only preset (now ``quick``); the early stop may end a tick after 6 iterations,
   not 4, and the cap is 12, not 8 (2026-12-25: with 8 / 4, DexMV seed 1 dropped its
-  bottle and was refused; with 12 / 6 seeds 0-2 are all strict and the five ManipNet demos
-  measured hold their objects as well or better, ``docs/retargeting.md``, "Twelve
-  iterations"), so a demo costs about 1.5x the 8 / 4 budget. Why this split: the plan
+  bottle and was refused; with 12 / 6 seeds 0-2 are all strict and the six ManipNet demos
+  measured track their objects as well or better, ``docs/retargeting.md``, "Twelve
+  iterations"): 1.2-1.5x the first pass's iterations, more in a long refinement (its
+  guidance holds off the early stop). Why this split: the plan
   is what the robot executes open loop, so it must hold in worlds it was not made in
   (the paper scores every sample by its worst variation); three drawn worlds give each
   parameter one draw in each third of its range, so every sample is scored against a
