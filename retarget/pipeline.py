@@ -68,11 +68,11 @@ from retarget.physics_stage import (
     score,
 )
 from retarget.pipeline_config import (
-    MIN_RETARGET_S,
     ObjectConfig,
     PipelineConfig,
     Prepared,
     RetargetOutput,
+    check_demo_length,
 )
 from retarget.placement import auto_placement, transform_demo
 from retarget.problem import RetargetProblem, SimState
@@ -192,9 +192,7 @@ def prepare(demo, config: PipelineConfig, *, placement: Placement | str | pathli
     """
     from spider_deploy.scene import OBJECT_BODY, OBJECT_JOINT, ObjectSpec, TableSpec, build_scene
 
-    if demo.duration < MIN_RETARGET_S:
-        raise FormatError(f"retarget: the demo lasts {demo.duration:.3g} s ({demo.n_frames} frames at {demo.fps:g} Hz); "
-                          f"retargeting needs at least {MIN_RETARGET_S:g} s")
+    check_demo_length(demo, "retarget")
     if config.retime.enabled:
         return prepare_retimed(prepare, truncate_demo, demo, config, placement=placement, progress=progress,
                                kinref=kinref)

@@ -26,7 +26,7 @@ from retarget.problem import RetargetProblem
 from retarget.retime import RetimeConfig
 from retarget.twin_centre import TwinCentre, centred_variations
 from spider_deploy.config import replace as cfg_replace
-from spider_deploy.errors import ConfigError
+from spider_deploy.errors import ConfigError, FormatError
 from spider_deploy.formats.demo import Demo
 from spider_deploy.formats.placement import Placement
 from spider_deploy.margins import DEPLOY_MARGINS
@@ -34,13 +34,28 @@ from spider_deploy.objects import DEFAULT_CONVEX, OBJECT_DENSITY, OBJECT_FRICTIO
 from spider_deploy.robots import get_robot_spec
 from spider_deploy.table_frame import CalibrationRef
 
-__all__ = ["MIN_RETARGET_S", "ObjectConfig", "PipelineConfig", "Prepared", "RetargetOutput"]
+__all__ = ["MIN_RETARGET_S", "ObjectConfig", "PipelineConfig", "Prepared", "RetargetOutput", "check_demo_length",
+           "check_duration"]
 
 #: the shortest stretch of a demo retargeting takes [s]: shorter ones (a demo of a few
 #: frames, ``--duration 0.001``; ``batch --duration 0.2`` raised a ValueError deep in the
 #: pipeline) break inside its 0.1-0.3 s contact and feasibility windows, so every entry
 #: point (``retarget``, ``batch``, the library) refuses them before any work
 MIN_RETARGET_S = 0.5
+
+
+def check_duration(seconds: float | None, what: str) -> None:
+    """Refuse a requested stretch (``what``: the field or option that asked for it) shorter
+    than :data:`MIN_RETARGET_S`; None (the whole demo) passes."""
+    if seconds is not None and not seconds >= MIN_RETARGET_S:
+        raise ConfigError(f"{what} {seconds:g} s: retargeting needs at least {MIN_RETARGET_S:g} s of the demo")
+
+
+def check_demo_length(demo: Demo, where: str) -> None:
+    """Refuse a demo shorter than :data:`MIN_RETARGET_S` (``where`` leads the message)."""
+    if demo.duration < MIN_RETARGET_S:
+        raise FormatError(f"{where}: the demo lasts {demo.duration:.3g} s ({demo.n_frames} frames at {demo.fps:g} Hz); "
+                          f"retargeting needs at least {MIN_RETARGET_S:g} s")
 
 
 @dataclass(frozen=True)
@@ -167,9 +182,7 @@ class PipelineConfig:
                               "applies to arm robots only")
         if not self.dt > 0:
             raise ConfigError(f"PipelineConfig.dt {self.dt} s must be > 0")
-        if self.duration is not None and not self.duration >= MIN_RETARGET_S:
-            raise ConfigError(f"PipelineConfig.duration {self.duration} s: retargeting needs at least "
-                              f"{MIN_RETARGET_S:g} s of the demo")
+        check_duration(self.duration, "PipelineConfig.duration")
         if self.seed < 0:
             raise ConfigError(f"PipelineConfig.seed {self.seed} must be >= 0")
         if not self.refine_guidance >= 0:

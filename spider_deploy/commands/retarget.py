@@ -323,22 +323,16 @@ def _guard_paths(args: argparse.Namespace) -> None:
         load_kinref(check_input_file(kinref, what="--kinref"))
 
 
-
-
 def _check_duration(args: argparse.Namespace) -> None:
-    """``--duration`` and the demo's own length at least :data:`MIN_RETARGET_S`."""
-    from retarget.pipeline_config import MIN_RETARGET_S
-    from spider_deploy.errors import ConfigError, FormatError
+    """``--duration`` and the demo's own length at least
+    :data:`retarget.pipeline_config.MIN_RETARGET_S`, before any work."""
+    from retarget.pipeline_config import check_demo_length, check_duration
 
-    if args.duration is not None and not args.duration >= MIN_RETARGET_S:
-        raise ConfigError(f"--duration {args.duration:g} s: retargeting needs at least {MIN_RETARGET_S:g} s of the demo")
+    check_duration(args.duration, "--duration")
     if str(args.demo) != "default":
         from retarget.files import load_demo_arg
 
-        d = load_demo_arg(str(args.demo), args.seed, fps=getattr(args, "fps", None))
-        if d.duration < MIN_RETARGET_S:
-            raise FormatError(f"{args.demo}: the demo lasts {d.duration:.3g} s ({d.n_frames} frames at {d.fps:g} Hz); "
-                              f"retargeting needs at least {MIN_RETARGET_S:g} s")
+        check_demo_length(load_demo_arg(str(args.demo), args.seed, fps=getattr(args, "fps", None)), str(args.demo))
 
 
 def _calibration(args: argparse.Namespace):

@@ -70,11 +70,9 @@ class Settings:
     def __post_init__(self) -> None:
         if self.backend not in ("cpu", "warp"):
             raise ConfigError(f"Settings.backend {self.backend!r}: expected 'cpu' or 'warp'")
-        from retarget.pipeline_config import MIN_RETARGET_S
+        from retarget.pipeline_config import check_duration
 
-        if self.duration is not None and not self.duration >= MIN_RETARGET_S:
-            raise ConfigError(f"--duration {self.duration:g} s: retargeting needs at least {MIN_RETARGET_S:g} s "
-                              "of the demo")
+        check_duration(self.duration, "--duration")
         if self.dry_run_twins < 0:
             raise ConfigError(f"Settings.dry_run_twins {self.dry_run_twins} must be >= 0")
 
