@@ -31,6 +31,10 @@
 #   mb0    the same demos with the preset's 32 samples (the control of mb)
 #   cpu12  DexMV seeds 0-2 on the CPU backend, 12 iterations at most and 6 at least
 #          (2 threads each), the iteration budget measured on the machine's cores
+#   cpuset CPUSET_DEMOS (all when empty; CPUSET_DEFAULT=1 adds the default demo) on the CPU
+#          backend, CPUSET_JOBS (default 6) at a time, 2 threads each, `retarget` given
+#          CPUSET_ARGS: a change of the method measured on the machine's cores
+#   cpuseeds DexMV with CPUSET_SEEDS (default "1 2"), one process each, CPUSET_ARGS as above
 # RUNS2 (default none): rows run in a second lane beside RUNS (e.g. cpu12 beside GPU rows)
 # collect S: waits up to S s for the rows, then puts the logs, times, manifests and summaries
 # (results.tar.xz), the episodes (episodes.tar) and the kernel cache (wcache.tar.xz, for the
@@ -137,6 +141,13 @@ for r in "$@"; do
         row cpu12-s$s python3 benchmarks/demo_set.py $W/demos --out $W/out/cpu12-s$s --only dexmv_mustard \
           --seed $s --jobs 1 --threads 2 --perturb 5 --quiet \
           --retarget-args="--set optimizer_overrides.max_iterations=12 --set optimizer_overrides.min_iterations=6" &
+      done; wait ;;
+  cpuset) row cpuset python3 benchmarks/demo_set.py $W/demos --out $W/out/cpuset ${CPUSET_DEFAULT:+--default} \
+          $(for d in ${CPUSET_DEMOS:-}; do echo --only $d; done) --jobs ${CPUSET_JOBS:-6} --threads 2 --perturb 5 \
+          --quiet ${CPUSET_ARGS:+"--retarget-args=$CPUSET_ARGS"} ;;
+  cpuseeds) for s in ${CPUSET_SEEDS:-1 2}; do
+        row cpuseeds-s$s python3 benchmarks/demo_set.py $W/demos --out $W/out/cpuseeds-s$s --only dexmv_mustard \
+          --seed $s --jobs 1 --threads 2 --perturb 5 --quiet ${CPUSET_ARGS:+"--retarget-args=$CPUSET_ARGS"} &
       done; wait ;;
   esac
 done

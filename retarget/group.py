@@ -42,8 +42,10 @@ from retarget.physics_stage import (
     PhysicsOutcome,
     check_first_pass,
     finish_physics,
+    iterations_per_tick,
     optimize_physics,
     plan_refinement,
+    record_iterations,
 )
 from retarget.problem import RetargetProblem
 from spider_deploy.errors import ConfigError
@@ -124,8 +126,9 @@ def optimize_physics_group(problems: Sequence[RetargetProblem], inputs: Sequence
         if progress is not None:
             progress(g, "stage", ("feasibility", None))
         firsts.append(check_first_pass(p, inp, r, feasibility))
-    plans = [plan_refinement(p, f, opt_cfg, t_first, refine=refine, refine_guidance=refine_guidance)
-             for p, f in zip(problems, firsts, strict=True)]
+    plans = [plan_refinement(p, f, opt_cfg, t_first, refine=refine, refine_guidance=refine_guidance,
+                             first_iterations_per_tick=iterations_per_tick(r))
+             for p, f, r in zip(problems, firsts, results, strict=True)]
     todo = [g for g, pl in enumerate(plans) if pl is not None]
     refined: list = [None] * G
     launches = int(st["launches"])
@@ -144,6 +147,7 @@ def optimize_physics_group(problems: Sequence[RetargetProblem], inputs: Sequence
         for i, g in enumerate(todo):
             refined[g] = res2[i]
             firsts[g].refinement["wall_s"] = t_refine
+            firsts[g].refinement.update(record_iterations(res2[i]))
     t_opt = t_first + t_refine
     outcomes = []
     for g in range(G):

@@ -39,7 +39,8 @@ from spider_deploy.config import replace as cfg_replace
 from spider_deploy.errors import ConfigError, FormatError
 
 __all__ = ["FirstPass", "PhysicsInputs", "PhysicsOutcome", "RefinementPlan", "check_first_pass", "ctrl_range",
-           "finish_physics", "optimize_physics", "plan_refinement", "score", "state_at", "sub_problem"]
+           "finish_physics", "iterations_per_tick", "least_iterations_per_tick", "optimize_physics", "plan_refinement",
+           "record_iterations", "refinement_config", "score", "state_at", "sub_problem"]
 
 _LIMIT_KEYS = ("lower", "upper", "vel", "acc", "jerk")
 
@@ -289,7 +290,8 @@ def optimize_physics(problem: RetargetProblem, inputs: PhysicsInputs, opt_cfg, *
     first = check_first_pass(problem, inputs, result, feasibility)
     elapsed = time.perf_counter() - started
     plan = plan_refinement(problem, first, opt_cfg, t_opt, refine=refine, refine_guidance=refine_guidance,
-                           refine_budget_s=refine_budget_s, elapsed_s=elapsed)
+                           refine_budget_s=refine_budget_s, elapsed_s=elapsed,
+                           first_iterations_per_tick=iterations_per_tick(result))
     res2 = None
     if plan is not None:
         t0 = time.perf_counter()
@@ -299,6 +301,7 @@ def optimize_physics(problem: RetargetProblem, inputs: PhysicsInputs, opt_cfg, *
         sim_steps += int(res2.rollout_steps)
         t_opt += time.perf_counter() - t0
         first.refinement["wall_s"] = time.perf_counter() - t0
+        first.refinement.update(record_iterations(res2))
     return finish_physics(problem, inputs, first, plan, res2, results=results, sim_steps=sim_steps, optimize_s=t_opt)
 
 
@@ -337,13 +340,58 @@ def check_first_pass(problem: RetargetProblem, inputs: PhysicsInputs, result, fe
     return FirstPass(ctrl=result.ctrl, replay=rep, metrics=metrics, feasibility=feas, refinement=refinement)
 
 
+def iterations_per_tick(result) -> float | None:
+    """The mean iterations per tick of an optimizer result (None without ticks)."""
+    ticks = getattr(result, "ticks", ())
+    return sum(t.iterations for t in ticks) / len(ticks) if ticks else None
+
+
+def record_iterations(result) -> dict:
+    """What a refinement's optimizer result ran: ticks, iterations, early stops and the
+    seconds per iteration (the report's ``refinement`` keys)."""
+    ticks = result.ticks
+    n_it = int(sum(t.iterations for t in ticks))
+    wall = float(sum(t.wall_time for t in ticks))
+    return {"ticks": len(ticks), "iterations": n_it, "early_stops": int(sum(t.early_stop for t in ticks)),
+            "seconds_per_iteration": wall / n_it if n_it else None}
+
+
+def refinement_config(opt_cfg, refine_guidance: float):
+    """The refinement's optimizer config: guidance at ``refine_guidance`` × the preset's
+    force, released a quarter of the iterations later (on also where the preset leaves it
+    off); ``refine_guidance`` 0: without guidance."""
+    g = opt_cfg.guidance
+    k = refine_guidance
+    if k > 0:
+        strong = cfg_replace(g, enabled=True, force_weight_ratio=g.force_weight_ratio * k,
+                             stiffness=g.stiffness * k, max_force=g.max_force * k,
+                             release_fraction=min(1.0, g.release_fraction + 0.25))
+    else:
+        strong = cfg_replace(g, enabled=False)
+    return cfg_replace(opt_cfg, guidance=strong)
+
+
+def least_iterations_per_tick(cfg, guided: bool) -> int:
+    """The fewest iterations a tick of ``cfg`` can run: the early stop fires from
+    ``min_iterations`` on, and with guidance only once it is released."""
+    from retarget.guidance import release_iteration
+
+    r = release_iteration(cfg.guidance, cfg.max_iterations) if guided and cfg.guidance.enabled else 0
+    return min(cfg.max_iterations, max(cfg.min_iterations, r + 1))
+
+
 def plan_refinement(problem: RetargetProblem, first: FirstPass, opt_cfg, optimize_s: float, *, refine: bool = True,
                     refine_guidance: float = 2.0, refine_budget_s: float | None = None,
-                    elapsed_s: float = 0.0) -> RefinementPlan | None:
+                    elapsed_s: float = 0.0, first_iterations_per_tick: float | None = None) -> RefinementPlan | None:
     """The refinement of the first divergent stretch of ``first`` (from one tick before it
     to two ticks after it), or None (``refine`` off, nothing diverges, the stretch is too
     short, or the run so far ``elapsed_s`` plus its estimated cost exceeds
-    ``refine_budget_s``). Records what it decided in ``first.refinement``."""
+    ``refine_budget_s``). Records what it decided in ``first.refinement``.
+
+    The estimate is the stretch's share of the first pass's ``optimize_s``, scaled by the
+    iterations per tick the refinement runs at least (:func:`least_iterations_per_tick`:
+    with guidance, 9 of 12 where the first pass stops at 6) over the first pass's
+    ``first_iterations_per_tick`` (unscaled when that is not given)."""
     feas = first.feasibility
     if not (refine and feas.divergent_segments):
         return None
@@ -351,22 +399,17 @@ def plan_refinement(problem: RetargetProblem, first: FirstPass, opt_cfg, optimiz
     tick_rows = opt_cfg.tick_steps(problem.dt)
     a = max(0, int(round(a_s / problem.dt)) - tick_rows)
     e = min(problem.n_rows, int(round(b_s / problem.dt)) + 2 * tick_rows)
-    # the refinement costs about its share of the first optimization
-    estimate = optimize_s * (e - a) / max(problem.n_rows, 1)
-    first.refinement.update(segment_s=[a_s, b_s], rows=[a, e], estimate_s=estimate)
+    rcfg = refinement_config(opt_cfg, refine_guidance)
+    factor = 1.0
+    if first_iterations_per_tick:
+        least = least_iterations_per_tick(rcfg, problem.has_guidance_inputs)
+        factor = max(1.0, least / first_iterations_per_tick)
+    estimate = optimize_s * (e - a) / max(problem.n_rows, 1) * factor
+    first.refinement.update(segment_s=[a_s, b_s], rows=[a, e], estimate_s=estimate, estimate_iteration_factor=factor)
     budget_ok = refine_budget_s is None or elapsed_s + estimate <= refine_budget_s
     if not (a < e - 2 and budget_ok):
         return None
     first.refinement.update(attempted=True)
-    g = opt_cfg.guidance
-    k = refine_guidance
-    if k > 0:  # guidance on in the refinement, also where the preset leaves it off
-        strong = cfg_replace(g, enabled=True, force_weight_ratio=g.force_weight_ratio * k,
-                             stiffness=g.stiffness * k, max_force=g.max_force * k,
-                             release_fraction=min(1.0, g.release_fraction + 0.25))
-    else:
-        strong = cfg_replace(g, enabled=False)
-    rcfg = cfg_replace(opt_cfg, guidance=strong)
     sub = sub_problem(problem, a, e, state_at(first.replay, problem, a))
     return RefinementPlan(problem=sub, config=rcfg, start=a, end=e)
 

@@ -119,3 +119,47 @@ def test_guidance_gains_scale_with_the_object_mass():
     p = pinch_problem()  # 0.1 kg box: F_max = 2.5 · 0.1 · 9.81
     rm = build_rollout_model(p, small_cfg().cost, GuidanceConfig())
     np.testing.assert_allclose(rm.model.actuator_forcerange[rm.guide_actuator_ids, 0], -2.5 * 0.1 * 9.81)
+
+
+def test_a_guided_tick_cannot_stop_before_the_guidance_is_released():
+    """The early stop fires from min_iterations on, and with guidance only once it is off:
+    the cpu preset's first pass (no guidance) can stop after 6 of 12, its refinement
+    (guidance released at 0.75) after 9."""
+    from retarget.config import preset
+    from retarget.physics_stage import least_iterations_per_tick, refinement_config
+
+    cpu = preset("cpu")
+    assert least_iterations_per_tick(cpu, guided=True) == 6  # guidance off in the preset
+    ref = refinement_config(cpu, 2.0)
+    assert ref.guidance.enabled and ref.guidance.release_fraction == pytest.approx(0.75)
+    assert least_iterations_per_tick(ref, guided=True) == 9
+    assert least_iterations_per_tick(ref, guided=False) == 6  # a scene without guidance actuators
+    assert not refinement_config(cpu, 0.0).guidance.enabled
+
+
+def test_the_refinement_estimate_counts_the_iterations_it_must_run():
+    """plan_refinement's estimate: the stretch's share of the first pass's time, times the
+    refinement's least iterations per tick over the first pass's; with a budget below it the
+    refinement is not attempted."""
+    from types import SimpleNamespace
+
+    from retarget.config import preset
+    from retarget.physics_stage import plan_refinement
+
+    cpu = preset("cpu")
+    problem = SimpleNamespace(dt=0.01, n_rows=1000, has_guidance_inputs=True)
+
+    def first():
+        return SimpleNamespace(feasibility=SimpleNamespace(divergent_segments=[(2.0, 4.0)]), refinement={})
+
+    f = first()
+    assert plan_refinement(problem, f, cpu, 100.0, refine_budget_s=1.0, first_iterations_per_tick=6.0) is None
+    rows = f.refinement["rows"]
+    assert rows == [200 - 40, 400 + 80]  # one 0.4 s tick before, two after
+    share = (rows[1] - rows[0]) / 1000
+    assert f.refinement["estimate_iteration_factor"] == pytest.approx(9 / 6)
+    assert f.refinement["estimate_s"] == pytest.approx(100.0 * share * 9 / 6)
+    assert "attempted" not in f.refinement
+    f = first()  # a first pass that ran more iterations per tick than the floor: no scaling
+    plan_refinement(problem, f, cpu, 100.0, refine_budget_s=1.0, first_iterations_per_tick=10.0)
+    assert f.refinement["estimate_s"] == pytest.approx(100.0 * share)

@@ -295,3 +295,18 @@ def test_a_stretch_shorter_than_half_a_second_is_refused_before_any_work(demo):
         PipelineConfig(preset="ci", duration=0.2)
     with pytest.raises(FormatError, match=r"the demo lasts 0.333 s \(10 frames at 30 Hz\); retargeting needs at least 0.5 s"):
         prepare(truncate_demo(demo, 0.3), PipelineConfig(preset="ci"))
+
+
+def test_the_report_counts_what_the_refinement_ran(demo):
+    """A refinement's ticks, iterations and seconds per iteration are in the report, and it
+    ran at least the iterations its estimate assumed (the guided floor per tick)."""
+    from retarget.physics_stage import least_iterations_per_tick, refinement_config
+
+    cfg = PipelineConfig(preset="ci", duration=1.5, seed=0)
+    res = retarget(demo, cfg, command="test")
+    ref = res.report["refinement"]
+    assert ref["attempted"], ref  # the 1.5 s of the default demo diverges at the grasp (0.8 s)
+    assert ref["ticks"] >= 1 and ref["seconds_per_iteration"] > 0
+    floor = least_iterations_per_tick(refinement_config(cfg.optimizer_config(), cfg.refine_guidance), guided=True)
+    assert ref["iterations"] >= ref["ticks"] * floor
+    assert ref["estimate_iteration_factor"] >= 1.0 and ref["estimate_s"] > 0
