@@ -56,11 +56,17 @@ class TableClearance:
         arm_link_clearance: lowest allowed height [m] of the arm links' collision geoms
             above the table top (None: links not checked); the first arm site (the flange)
             is held while they are lifted.
+        arm_assist: a too-low finger point is lifted by the finger's joints AND the arm's
+            (one damped least-squares step over both: a finger joint costs
+            ``FINGER_LEVER`` [m/rad] of lift, the flange's motion ``ARM_ASSIST_WEIGHT``
+            per metre), so that a finger whose own joints lift it poorly (a small
+            vertical Jacobian) is carried up by the wrist instead of being driven to its
+            joint limits in one row; False: the finger's joints only (minimum norm).
     """
 
     def __init__(self, model: mujoco.MjModel, joint_names, tip_sites, table_height: float, hand_joints, *,
                  clearance: float = 0.002, iterations: int = 8, arm_sites: dict[str, float] | None = None,
-                 arm_link_clearance: float | None = None) -> None:
+                 arm_link_clearance: float | None = None, arm_assist: bool = False) -> None:
         self.m = model
         self.d = mujoco.MjData(model)
         self.table = float(table_height)
@@ -111,6 +117,7 @@ class TableClearance:
                 raise ConfigError(f"TableClearance: arm site {name!r} given, but no arm joint moves it")
             self.arm_sites.append((int(sid), float(c)))
         self.arm_cols = arm_cols
+        self.arm_assist = bool(arm_assist) and arm_cols.size > 0
         self.link_geoms: list[int] = []
         self.link_clearance = None if arm_link_clearance is None else float(arm_link_clearance)
         if self.link_clearance is not None and arm_cols.size:
@@ -197,6 +204,40 @@ class TableClearance:
             touched = True
         return touched
 
+    #: lift [m] per radian below which a finger joint is dearer than moving the wrist
+    #: (arm_assist): the finger's own joints lift it where their lever is longer
+    FINGER_LEVER = 0.02
+    #: weight [1/m, 1/rad] of the flange's motion in an arm-assisted finger lift
+    ARM_ASSIST_WEIGHT = 1.0
+
+    def _lift_with_arm(self, q: np.ndarray, cols: np.ndarray, gap: float) -> bool:
+        """One damped least-squares step lifting the point whose Jacobian is in
+        ``self._jac`` by ``-gap`` × 1.2 over the finger's joints ``cols`` and the arm's
+        (``arm_assist``); False when the step is nil."""
+        fd, ad = self.dadr[cols], self.dadr[self.arm_cols]
+        jz = np.concatenate([self._jac[2, fd], self._jac[2, ad]])
+        k, na = fd.size, ad.size
+        H = np.outer(jz, jz)
+        H[:k, :k] += self.FINGER_LEVER ** 2 * np.eye(k)
+        hold = self.arm_sites[0][0] if self.arm_sites else None
+        Ha = 1e-4 * np.eye(na)
+        if hold is not None:
+            jp, jr = np.zeros((3, self.m.nv)), np.zeros((3, self.m.nv))
+            mujoco.mj_jacSite(self.m, self.d, jp, jr, hold)
+            Jf = np.concatenate([jp[:, ad], jr[:, ad]])
+            # the flange lifted straight up is free: only its other motions cost
+            Jf_other = Jf[[0, 1, 3, 4, 5]]
+            Ha += self.ARM_ASSIST_WEIGHT ** 2 * (Jf_other.T @ Jf_other) + 1e-2 * np.outer(Jf[2], Jf[2])
+        H[k:, k:] += Ha
+        dq = np.linalg.solve(H, jz * (-gap * 1.2))
+        if float(np.abs(dq).max()) < 1e-8:
+            return False
+        q[cols] = np.clip(q[cols] + dq[:k], self.lo[cols], self.hi[cols])
+        ac = self.arm_cols
+        q[ac] = np.clip(q[ac] + dq[k:], self.lo[ac], self.hi[ac])
+        self._set(q)
+        return True
+
     def lowest(self, q: np.ndarray) -> float:
         """Smallest (height − table − clearance) over every finger geom at targets ``q``
         (n,) [m]; negative means a geom is too low."""
@@ -231,6 +272,11 @@ class TableClearance:
                         break
                     gap, g, p = worst
                     mujoco.mj_jac(self.m, self.d, self._jac, None, p, int(self.m.geom_bodyid[g]))
+                    if self.arm_assist:
+                        if not self._lift_with_arm(q, cols, gap):
+                            break
+                        touched = True
+                        continue
                     jz = self._jac[2, self.dadr[cols]]
                     nn = float(jz @ jz)
                     if nn < 1e-10:

@@ -32,7 +32,7 @@ from spider_deploy.margins import DEPLOY_MARGINS, DeployMargins
 from spider_deploy.robots.spec import RobotSpec
 from spider_deploy.trajectory import SplineTrack
 
-__all__ = ["EXPORT_PROJECTION_ROUNDS", "DeployCheck", "check_deployable", "limit_controls", "position_bounds"]
+__all__ = ["EXPORT_ARM_ASSIST", "EXPORT_PROJECTION_ROUNDS", "DeployCheck", "check_deployable", "limit_controls", "position_bounds"]
 
 
 @dataclass(frozen=True)
@@ -148,6 +148,14 @@ def _clearance(q: np.ndarray, robot: RobotSpec, m: mujoco.MjModel, table: float,
 #: violations (35 -> 17; 2026-12-24, 2-core workstation) but it was still refused, and the
 #: rest of the development set was not re-measured with them.
 EXPORT_PROJECTION_ROUNDS = 0
+
+
+#: the export's clearance projections lift a finger that its own joints lift poorly with
+#: the wrist as well (:class:`retarget.clearance.TableClearance` ``arm_assist``): on
+#: manipnet_cube_med2_a the finger-only projection drove ring_j0 / ring_j1 to their joint
+#: limits from one 5 ms row to the next (35 rad/s, 2,212 rad/s²) after a smoothing that
+#: had ended within the limits, and the pre-flight refused the episode (2026-12-25).
+EXPORT_ARM_ASSIST = True
 
 
 def limit_controls(ctrl: np.ndarray, dt: float, limits: dict[str, np.ndarray], clearances, rest_s: float,

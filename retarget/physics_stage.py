@@ -161,18 +161,20 @@ class PhysicsInputs:
         return evaluate_tracking(rep.times - rep.times[0], rep.object_pose, self.demo_times - self.demo_times[0],
                                  self.demo_object_pose, vertices=self.object_vertices)
 
-    def clearance(self, model: mujoco.MjModel, tip_sites, *, pad: float = 0.0):
+    def clearance(self, model: mujoco.MjModel, tip_sites, *, pad: float = 0.0, arm_assist: bool = False):
         """The table-clearance projection of controls (:class:`retarget.clearance.TableClearance`):
         finger geoms 2 mm (at least ``DEPLOY_MARGINS.tip_clearance_m``) above the table, the
         flange ``DEPLOY_MARGINS.flange_clearance_m`` + ``pad`` [m] above it, the arm links'
-        geoms ``DEPLOY_MARGINS.arm_link_clearance_m`` + ``pad``."""
+        geoms ``DEPLOY_MARGINS.arm_link_clearance_m`` + ``pad``; ``arm_assist``: see
+        :class:`~retarget.clearance.TableClearance`."""
         from retarget.clearance import TableClearance
         from spider_deploy.margins import DEPLOY_MARGINS
 
         arm = {self.flange_site: DEPLOY_MARGINS.flange_clearance_m + pad} if self.flange_site else None
         return TableClearance(model, self.control_names, tip_sites, self.table_height, self.hand_joint_names,
                               clearance=max(0.002, DEPLOY_MARGINS.tip_clearance_m), arm_sites=arm,
-                              arm_link_clearance=DEPLOY_MARGINS.arm_link_clearance_m + pad if self.flange_site else None)
+                              arm_link_clearance=DEPLOY_MARGINS.arm_link_clearance_m + pad if self.flange_site else None,
+                              arm_assist=arm_assist)
 
     def commit_filter(self, problem: RetargetProblem, opt_cfg) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
         """The optimizer's commit filter: clearance, smoothing within the limits continuing

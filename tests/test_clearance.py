@@ -253,3 +253,24 @@ def test_the_export_alternates_clearance_and_smoothing_until_both_hold(monkeypat
     before, after = Lift(0.05), Lift(0.0)
     x0, _rep, _ = dep.limit_controls(ctrl, 0.01, limits, (before, after), 0.1, 8.0, 0.8)
     assert (before.calls, after.calls) == (1, 1) and x0[:, 0].min() == pytest.approx(0.0)  # lifted, not smooth
+
+
+def test_an_arm_assisted_lift_clears_the_table_and_changes_smoothly_with_the_depth(setup):
+    """arm_assist: a finger below the table is lifted by its own joints and the wrist in
+    one damped least-squares step; as the table rises through the curled fingers in 0.5 mm
+    steps, every projected pose is clear of it and the commands change by small amounts
+    from one step to the next (the finger-only projection may jump to a joint limit where
+    the finger's lever is poor), and the wrist takes part."""
+    model, q, top = setup
+    arm = [i for i, n in enumerate(NAMES) if n not in HAND]
+    prev, jumps = None, []
+    for depth in np.arange(0.0, 0.0101, 0.0005):
+        tc = TableClearance(model, NAMES, SPEC.fingertip_sites, top - 0.01 + depth, HAND, clearance=0.002,
+                            arm_sites={SPEC.flange_site: 0.0}, arm_assist=True)
+        out, n = tc.project(q[None])
+        assert tc.lowest(out[0]) >= -1e-4, depth
+        if prev is not None:
+            jumps.append(np.abs(out[0] - prev).max())
+        prev = out[0]
+    assert max(jumps) < 0.1, max(jumps)
+    assert np.abs(prev[arm] - q[arm]).max() > 1e-4  # the wrist took part
