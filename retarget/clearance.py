@@ -225,7 +225,8 @@ class TableClearance:
             jp, jr = np.zeros((3, self.m.nv)), np.zeros((3, self.m.nv))
             mujoco.mj_jacSite(self.m, self.d, jp, jr, hold)
             Jf = np.concatenate([jp[:, ad], jr[:, ad]])
-            # the flange lifted straight up is free: only its other motions cost
+            # the flange lifted straight up costs 1 % of its other motions: the wrist rises
+            # where the finger's lever is short
             Jf_other = Jf[[0, 1, 3, 4, 5]]
             Ha += self.ARM_ASSIST_WEIGHT ** 2 * (Jf_other.T @ Jf_other) + 1e-2 * np.outer(Jf[2], Jf[2])
         H[k:, k:] += Ha
