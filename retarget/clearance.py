@@ -221,10 +221,9 @@ class TableClearance:
         H[:k, :k] += self.FINGER_LEVER ** 2 * np.eye(k)
         hold = self.arm_sites[0][0] if self.arm_sites else None
         Ha = 1e-4 * np.eye(na)
-        if hold is not None:
-            jp, jr = np.zeros((3, self.m.nv)), np.zeros((3, self.m.nv))
-            mujoco.mj_jacSite(self.m, self.d, jp, jr, hold)
-            Jf = np.concatenate([jp[:, ad], jr[:, ad]])
+        if hold is not None:  # jz is read: the point Jacobian's buffers take the flange's
+            mujoco.mj_jacSite(self.m, self.d, self._jac, self._jacr, hold)
+            Jf = np.concatenate([self._jac[:, ad], self._jacr[:, ad]])
             # the flange lifted straight up costs 1 % of its other motions: the wrist rises
             # where the finger's lever is short
             Jf_other = Jf[[0, 1, 3, 4, 5]]

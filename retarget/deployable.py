@@ -151,11 +151,14 @@ EXPORT_PROJECTION_ROUNDS = 0
 
 
 #: the export's clearance projections lift a finger that its own joints lift poorly with
-#: the wrist as well (:class:`retarget.clearance.TableClearance` ``arm_assist``): on
-#: manipnet_cube_med2_a the finger-only projection drove ring_j0 / ring_j1 to their joint
-#: limits from one 5 ms row to the next (35 rad/s, 2,212 rad/s²) after a smoothing that
-#: had ended within the limits, and the pre-flight refused the episode (2026-12-25).
-EXPORT_ARM_ASSIST = True
+#: the wrist as well (:class:`retarget.clearance.TableClearance` ``arm_assist``). Opt-in:
+#: on manipnet_cube_med2_a the finger-only projection drives ring_j0 / ring_j1 to their
+#: joint limits from one 5 ms row to the next (35 rad/s, 2,212 rad/s²) after a smoothing
+#: that ended within the limits; with the assist the fingers stay within them but the
+#: wrist's lift after the smoothing is an arm acceleration jump (5.8x), so the episode is
+#: still refused; DexMV and the default demo export the same either way; the rest of the
+#: development set not measured with it (2026-12-25, 2-core workstation).
+EXPORT_ARM_ASSIST = False
 
 
 def limit_controls(ctrl: np.ndarray, dt: float, limits: dict[str, np.ndarray], clearances, rest_s: float,

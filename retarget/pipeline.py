@@ -39,8 +39,9 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from retarget import deployable
 from retarget.contacts import HumanContacts, extract_contacts, robot_grasps
-from retarget.deployable import EXPORT_ARM_ASSIST, check_deployable, limit_controls
+from retarget.deployable import check_deployable, limit_controls
 from retarget.evaluate import TrackingMetrics, check_contacts, evaluate_tracking
 from retarget.feasibility import (
     Replay,
@@ -472,8 +473,9 @@ def retarget(demo, config: PipelineConfig | None = None, *, placement: Placement
         base = _robot_command(final_rep.ctrl, prep)
         # the flange lifted with 5 mm to spare before the smoothing (which rounds the lift's
         # corners a little), to its exact clearance after it
-        clr = inputs.clearance(problem.model, problem.tip_site_names, arm_assist=EXPORT_ARM_ASSIST)
-        clr_pad = inputs.clearance(problem.model, problem.tip_site_names, pad=0.005, arm_assist=EXPORT_ARM_ASSIST)
+        assist = deployable.EXPORT_ARM_ASSIST
+        clr = inputs.clearance(problem.model, problem.tip_site_names, arm_assist=assist)
+        clr_pad = inputs.clearance(problem.model, problem.tip_site_names, pad=0.005, arm_assist=assist)
         tries, cands = [], []
         for fc in config.export_cutoff_hz * np.array([1.0, 2.0, 4.0]):
             # the smoothing measures its own spline; the streamer plays the samples through
