@@ -5,6 +5,7 @@
 #
 #   workstation:  bash benchmarks/demo_set_device.sh pack [DEMO_DIR]   # -> .bench/ (~50 MB)
 #   machine:      JOBS=11 THREADS=2 bash .bench/demo_set_device.sh start
+#                 (SEEDS="1 2" JOBS=4 EXTRA_ARGS="--only NAME ...": one set per seed, side by side)
 #                 bash /tmp/sd/demo_set_device.sh collect SECONDS       # -> $OUT
 #
 # pack: cp312 manylinux wheels of the CPU run's dependencies (not mujoco-warp / warp-lang:
@@ -107,9 +108,22 @@ print('numpy', numpy.__version__, 'mujoco', mujoco.__version__, 'pinocchio', pin
   cd $W/code
   python3 -m spider_deploy.cli retarget --help > /dev/null
   # a new process session: the set runs on between calls while the machine is held
-  setsid nohup python3 benchmarks/demo_set.py $W/demos --default --out $W/out --jobs "${JOBS:-8}" \
-    --threads "${THREADS:-2}" --commit "$(cat $B/COMMIT)" --cli "python3 -m spider_deploy.cli" --quiet \
-    ${EXTRA_ARGS:-} > $W/set.log 2>&1 < /dev/null &
+  # SEEDS="1 2": one set per optimizer seed, side by side (JOBS each), into $W/out/seedS
+  if [ -n "${SEEDS:-}" ]; then
+    {
+      for s in $SEEDS; do
+        echo "python3 benchmarks/demo_set.py $W/demos --out $W/out/seed$s --seed $s --jobs ${JOBS:-4}" \
+          "--threads ${THREADS:-2} --commit $(cat $B/COMMIT) --cli 'python3 -m spider_deploy.cli' --quiet" \
+          "${EXTRA_ARGS:-} > $W/set-seed$s.log 2>&1 &"
+      done
+      echo wait
+    } > $W/seeds.sh
+    setsid nohup bash $W/seeds.sh > $W/set.log 2>&1 < /dev/null &
+  else
+    setsid nohup python3 benchmarks/demo_set.py $W/demos --default --out $W/out --jobs "${JOBS:-8}" \
+      --threads "${THREADS:-2}" --commit "$(cat $B/COMMIT)" --cli "python3 -m spider_deploy.cli" --quiet \
+      ${EXTRA_ARGS:-} > $W/set.log 2>&1 < /dev/null &
+  fi
   echo $! > $W/set.pid
   echo "set started, pid $(cat $W/set.pid), $(date -u +%T)"
   ;;
@@ -119,12 +133,12 @@ collect)
   t0=$(date +%s)
   while kill -0 "$(cat $W/set.pid)" 2>/dev/null && [ $(( $(date +%s) - t0 )) -lt "$limit" ]; do sleep 10; done
   if kill -0 "$(cat $W/set.pid)" 2>/dev/null; then echo "still running, $(date -u +%T)"; else echo "set finished, $(date -u +%T)"; fi
-  cp $W/set.log $OUT/set.log
+  cp $W/set*.log $OUT/
   cd $W/out
-  echo "results: $(ls *.json 2>/dev/null | grep -vc summary.json)"
+  echo "results: $(find . -name '*.json' ! -name summary.json -maxdepth 2 | wc -l)"
   tar cJf $OUT/results.tar.xz --exclude='*.npz' --exclude='*.png' .
-  eps=$(ls */episode.npz 2>/dev/null || true)
-  figs=$(ls */*.png 2>/dev/null || true)
+  eps=$(ls */episode.npz */*/episode.npz 2>/dev/null || true)
+  figs=$(ls */*.png */*/*.png 2>/dev/null || true)
   if [ -n "$eps" ]; then tar cf $OUT/episodes.tar $eps; fi
   if [ -n "$figs" ]; then tar cf $OUT/figures.tar $figs; fi
   ls -la $OUT
