@@ -5,7 +5,8 @@
 #
 #   workstation:  bash benchmarks/demo_set_device.sh pack [DEMO_DIR]   # -> .bench/ (~50 MB)
 #   machine:      JOBS=11 THREADS=2 bash .bench/demo_set_device.sh start
-#                 (SEEDS="1 2" JOBS=4 EXTRA_ARGS="--only NAME ...": one set per seed, side by side)
+#                 (SEEDS="1 2" JOBS=4 EXTRA_ARGS="--only NAME ...": one set per seed, side by side;
+#                  SETS=$'NAME ARGS\n...': one set per line with its own arguments)
 #                 bash /tmp/sd/demo_set_device.sh collect SECONDS       # -> $OUT
 #
 # pack: cp312 manylinux wheels of the CPU run's dependencies (not mujoco-warp / warp-lang:
@@ -108,14 +109,18 @@ print('numpy', numpy.__version__, 'mujoco', mujoco.__version__, 'pinocchio', pin
   cd $W/code
   python3 -m spider_deploy.cli retarget --help > /dev/null
   # a new process session: the set runs on between calls while the machine is held
-  # SEEDS="1 2": one set per optimizer seed, side by side (JOBS each), into $W/out/seedS
-  if [ -n "${SEEDS:-}" ]; then
+  # SEEDS="1 2": one set per optimizer seed, side by side (JOBS each), into $W/out/seedS;
+  # SETS: one line per set, "NAME ARGS" (its own arguments of demo_set.py), into $W/out/NAME,
+  # e.g. SETS=$'seed1 --seed 1\nref0 --seed 0 --retarget-args="--set optimizer_overrides.X=true"'
+  if [ -n "${SETS:-}" ] || [ -n "${SEEDS:-}" ]; then
+    sets=${SETS:-$(for s in $SEEDS; do echo "seed$s --seed $s"; done)}
     {
-      for s in $SEEDS; do
-        echo "python3 benchmarks/demo_set.py $W/demos --out $W/out/seed$s --seed $s --jobs ${JOBS:-4}" \
+      while read -r name args; do
+        [ -n "$name" ] || continue
+        echo "python3 benchmarks/demo_set.py $W/demos --out $W/out/$name $args --jobs ${JOBS:-4}" \
           "--threads ${THREADS:-2} --commit $(cat $B/COMMIT) --cli 'python3 -m spider_deploy.cli' --quiet" \
-          "${EXTRA_ARGS:-} > $W/set-seed$s.log 2>&1 &"
-      done
+          "${EXTRA_ARGS:-} > $W/set-$name.log 2>&1 &"
+      done <<< "$sets"
       echo wait
     } > $W/seeds.sh
     setsid nohup bash $W/seeds.sh > $W/set.log 2>&1 < /dev/null &

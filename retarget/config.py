@@ -362,6 +362,10 @@ class OptimizerConfig:
             cutoff [Hz]) before the nominal world executes them, so each tick plans from
             the state the robot can really reach. Needs the limits (``optimize(...,
             limits=)``); 0 commits the sampled controls as they are (the paper).
+        reference_sample: in every iteration the second-to-last sample slot holds the
+            reference controls of the window (the optimizer's nominal: ``ctrl_ref``, what
+            the IK-only baseline plays open loop, with the feed-forward when that is on),
+            so the tick can always fall back on the reference from the state it is in. Off by default (measured on the set first).
     """
 
     n_samples: int = 1024
@@ -380,6 +384,7 @@ class OptimizerConfig:
     feedforward: FeedforwardConfig = field(default_factory=FeedforwardConfig)
     commit_limit_fraction: float = 0.8
     commit_cutoff_hz: float = 8.0
+    reference_sample: bool = False
 
     def __post_init__(self) -> None:
         if not 0 <= self.commit_limit_fraction <= 1:

@@ -30,7 +30,9 @@ iteration the candidate is the mean (sample 0) unless a sample beats it by at le
 ``tolerance`` (then that sample). In guidance-free iterations the last sample slot holds
 the incumbent (the best guidance-free plan so far; at first the tick's incoming plan),
 so the commitment is never worse than the incoming plan even when the guided iterations
-led the mean astray. Preferring the evaluated mean keeps the executed
+led the mean astray. With ``reference_sample`` the slot before it holds the window's
+reference controls, so it is never worse than replaying the reference from this state
+either. Preferring the evaluated mean keeps the executed
 controls free of single-sample noise; evaluating every candidate guidance-free keeps
 the commitment honest (never worse than the incoming plan under guidance-free physics).
 """
@@ -456,6 +458,7 @@ def _optimize(problem, cfg, backend, progress, tail, commit_filter=None) -> Reta
         backend.set_tick(window)
         mean = np.clip(plan, lo, hi)
         best_u, best_score, best_terms = mean.copy(), np.inf, {}  # best_u: incumbent
+        ref_window = np.clip(ref_rows(start, start + H), lo, hi)
         mean_hist, best_hist, g_hist = [], [], []
         early = False
         it = 0
@@ -464,6 +467,8 @@ def _optimize(problem, cfg, backend, progress, tail, commit_filter=None) -> Reta
             g = curriculum(cfg.guidance, it, N_iter) if guided else 0.0
             sigma = sk[:, None] * cj[None, :] * gi[it]
             U = sample_controls(rng, mean, sigma, interp, S, n_exp, cfg.noise.exploit_scale, lo, hi, udtype)
+            if cfg.reference_sample and S >= 4:
+                U[-2] = ref_window
             if g == 0.0 and S >= 3:
                 # incumbent: the best guidance-free plan so far (at first: the incoming plan,
                 # which guided iterations never scored without guidance) takes the last slot

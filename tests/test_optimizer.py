@@ -343,3 +343,36 @@ def test_committed_controls_continue_the_executed_ones_within_limits():
     assert np.abs(out - plan).mean() < 0.03  # follows the plan, less its steps
     with pytest.raises(ConfigError, match="commit_limit_fraction"):
         OptimizerConfig(commit_limit_fraction=1.5)
+
+
+class RecordingBackend(PointMassBackend):
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.seen = []
+
+    def rollout(self, controls, guidance_scale=0.0, *, terms=False):
+        self.seen.append(np.array(controls))
+        return super().rollout(controls, guidance_scale, terms=terms)
+
+
+def test_reference_sample_holds_the_window_reference_and_wins_when_it_is_best():
+    p, cfg, target = toy_setup(max_iterations=2, min_iterations=2, n_samples=8, reference_sample=True)
+    # the reference is the optimum from row 40 on: before, it holds the start
+    ref = np.tile(p.qpos_robot_ref[0], (p.n_rows, 1))
+    ref[40:] = target
+    p = dataclasses.replace(p, ctrl_ref=ref)
+    be = RecordingBackend(p, cfg, target)
+    res = optimize(p, cfg, backend=be)
+    H, T = cfg.horizon_steps(p.dt), cfg.tick_steps(p.dt)
+    for i, U in enumerate(be.seen):
+        start = (i // 2) * T
+        rows = np.minimum(np.arange(start, start + H), p.n_rows - 1)
+        np.testing.assert_array_equal(U[-2], ref[rows])
+    # from the second tick on the reference (at the target) beats 8 noisy samples: committed
+    np.testing.assert_allclose(res.ctrl[2 * T :], target[None].repeat(p.n_steps - 2 * T, 0), atol=1e-12)
+    # off: the slot holds an ordinary sample
+    p2, cfg2, _ = toy_setup(max_iterations=2, min_iterations=2, n_samples=8)
+    p2 = dataclasses.replace(p2, ctrl_ref=ref)
+    be2 = RecordingBackend(p2, cfg2, target)
+    optimize(p2, cfg2, backend=be2)
+    assert not np.array_equal(be2.seen[-1][-2], be.seen[-1][-2])
