@@ -25,7 +25,11 @@ seed, duration, extra arguments, perturbed twins, and the demo file's sha256) sk
 already answered; a demo whose stage was killed by a signal is not recorded and runs again;
 one whose stage answered with an error or ran past ``--stage-timeout`` is recorded as failed
 and runs again only with ``--retry-failed``. ``--force`` redoes everything; ``--report-only``
-runs nothing and tabulates the results found in ``OUT`` (brought back from another machine).
+runs nothing and tabulates the results found in ``OUT`` (brought back from another machine);
+with ``--best-of OUT2`` (repeatable: other seeds' result folders) it tabulates, per demo, the
+best of the plans in ``OUT`` and ``OUT2 ...`` by the batch's portfolio rank
+(:func:`spider_deploy.commands.batching.summary.plan_rank`; the row's name gives the seed, its
+wall time the sum over the seeds).
 
 Output: one table (rich) and one JSON summary (``OUT/summary.json``, or ``--json``) with per
 demo: strict / SPIDER success, object position error mean and final, rotation error mean and
@@ -525,6 +529,30 @@ def build_summary(results: Sequence[dict], *, worse_tolerance_m: float = 0.001) 
     return rates
 
 
+def _result_rank(r: dict) -> tuple:
+    from spider_deploy.commands.batching.summary import plan_rank
+
+    rt, chk, dr = r.get("retarget") or {}, r.get("check") or {}, r.get("dry_run") or {}
+    rate = (dr.get("perturbed") or {}).get("completion_rate")
+    return plan_rank(deployable=r.get("status") == "done" and bool(chk.get("ok")) and bool(dr.get("completed")),
+                     strict=bool(rt.get("success_strict")), spider=bool(rt.get("success_spider")),
+                     perturbed_rate=rate if isinstance(rate, (int, float)) else None,
+                     pos_err_m=rt.get("object_pos_err_mean_m"))
+
+
+def best_of(candidates: Sequence[dict]) -> dict:
+    """The best of one demo's results (one per seed) by the batch's portfolio rank, named
+    ``demo [sS of k]``, its wall times summed over the candidates (the portfolio's cost)."""
+    best = dict(min(candidates, key=_result_rank))
+    seed = (best.get("settings") or {}).get("seed")
+    best["name_of_demo"] = best["name"]
+    best["name"] = f"{best['name']} [s{seed} of {len(candidates)}]"
+    walls = [r.get("wall_s") or {} for r in candidates]
+    best["wall_s"] = {k: sum(float(w.get(k) or 0.0) for w in walls) for k in ("retarget", "check", "dry_run")}
+    best["best_of"] = [{"seed": (r.get("settings") or {}).get("seed"), "strict": _strict(r)} for r in candidates]
+    return best
+
+
 def _cm(v: Any) -> str:
     return "-" if v is None else f"{100 * v:.1f}"
 
@@ -644,6 +672,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: the table and summary of the results in OUT, whatever their settings "
                    "(e.g. results brought back from another machine)")
+    p.add_argument("--best-of", action="append", default=[], type=pathlib.Path, metavar="OUT2",
+                   help="with --report-only: per demo the best of the results in OUT and OUT2 (repeatable)")
     p.add_argument("--force", action="store_true", help="redo demos already done")
     p.add_argument("--retry-failed", action="store_true", help="redo demos recorded as failed")
     p.add_argument("--worse-tolerance", type=float, default=0.001, metavar="M",
@@ -664,6 +694,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         setattr(args, k, shlex.split(getattr(args, k)))
     if args.folder is None and not args.default:
         raise SystemExit("give a demo folder, --default, or both")
+    if args.best_of and not args.report_only:
+        raise SystemExit("--best-of tabulates results: give it with --report-only")
     if args.threads is not None and args.threads < 1:
         raise SystemExit(f"--threads {args.threads} must be >= 1")
     cores = machine_info()["cpus_usable"] or 1
@@ -768,6 +800,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     results = [new.get(j.name) or done.get(j.name) for j in jobs]
     results = [r for r in results if r is not None]
+    if args.best_of:
+        merged = []
+        for j in jobs:
+            cands = [r for r in [done.get(j.name)] + [load_result(d, j.name) for d in args.best_of] if r is not None]
+            if cands:
+                merged.append(best_of(cands))
+        results = merged
     rates = build_summary(results, worse_tolerance_m=args.worse_tolerance)
     commits = sorted({r.get("commit") for r in results})
     machines = sorted({json.dumps({k: r["machine"].get(k) for k in ("cpu_count", "cpu_model")}) for r in results

@@ -18,7 +18,13 @@ import pytest
 from spider_deploy.cli import main
 from spider_deploy.commands.batching.jobs import Job, Settings, config_hash, find_jobs, group_jobs
 from spider_deploy.commands.batching.manifest import Manifest, failed_record, plan_resume
-from spider_deploy.commands.batching.summary import successful, summarize, table_rows
+from spider_deploy.commands.batching.summary import (
+    best_per_demo,
+    plan_rank,
+    successful,
+    summarize,
+    table_rows,
+)
 from spider_deploy.commands.batching.work import publish
 
 # --- jobs and config hashes ---------------------------------------------------------------
@@ -158,6 +164,37 @@ def test_summary_rates_and_frames_per_second():
     assert summarize([rec("a", "done")], ran=["a"], wall_s=1.0)["per_gpu"] is None
 
 
+def test_the_best_of_seeds_is_a_demos_playable_strict_plan_before_a_closer_one():
+    def rec(demo, seed, *, strict, err, pre=True, completed=True, rate=None, status="done"):
+        return {"job": f"{demo}-s{seed}", "demo": demo, "seed": seed, "status": status, "frames": 10,
+                "episode": f"{demo}-s{seed}/episode.npz",
+                "metrics": {"success_strict": strict, "success_spider": strict, "object_pos_err_mean_m": err},
+                "preflight": {"ok": pre}, "dry_run": {"ran": pre, "completed": completed},
+                "twins": {"completion_rate": rate}}
+
+    records = [
+        rec("a", 0, strict=True, err=0.01, pre=False),  # strict but refused by the pre-flight
+        rec("a", 1, strict=False, err=0.10),  # playable: picked before the refused strict plan
+        rec("b", 0, strict=True, err=0.02, rate=0.2),
+        rec("b", 1, strict=True, err=0.025, rate=0.6),  # more perturbed twins completed: picked
+        rec("c", 0, strict=False, err=0.08),
+        rec("c", 1, strict=False, err=0.05, status="failed"),  # failed jobs are never picked
+        rec("d", 0, strict=False, err=0.3, status="failed"),
+    ]
+    best = best_per_demo(records)
+    assert {d: r["seed"] for d, r in best.items()} == {"a": 1, "b": 1, "c": 0}
+    assert plan_rank(deployable=True, strict=False, spider=False, perturbed_rate=None, pos_err_m=0.1) < \
+        plan_rank(deployable=False, strict=True, spider=True, perturbed_rate=1.0, pos_err_m=0.0)
+    assert plan_rank(deployable=True, strict=True, spider=True, perturbed_rate=float("nan"), pos_err_m=None) == \
+        (False, False, False, -0.0, float("inf"))
+    b = summarize(records, ran=[], wall_s=1.0)["best_of_seeds"]
+    assert (b["demos"], b["seeds"], b["strict"], b["successful"]) == (4, [0, 1], 1, 1)
+    assert b["picked"]["b"] == {"job": "b-s1", "seed": 1, "episode": "b-s1/episode.npz", "strict": True,
+                                "successful": True}
+    assert b["no_done_plan"] == ["d"]
+    assert summarize(records[:1], ran=[], wall_s=1.0)["best_of_seeds"] is None  # one seed: no portfolio
+
+
 # --- the command's refusals ----------------------------------------------------------------
 
 
@@ -197,6 +234,22 @@ def test_without_ray_the_command_says_how_to_install_it(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
     with pytest.raises(ConfigError, match=r"spider-deploy\[batch\]"):
         cluster.import_ray()
+
+
+def test_two_seeds_of_a_demo_name_its_best_plan_in_best_json(tmp_path):
+    out = tmp_path / "out"
+    code = main(["batch", "-o", str(out), "--default", "--no-ray", "--preset", "ci", "--duration", "0.5",
+                 "--seeds", "0,1", "--no-dry-run", "--threads", "1", "--quiet"])
+    assert code == 0
+    best = json.loads((out / "best.json").read_text())
+    records = {r["job"]: r for r in _records(out)}
+    assert best["seeds"] == [0, 1] and set(best["picked"]) == {"default"}
+    pick = best["picked"]["default"]
+    assert (out / pick["episode"]).is_file() and pick["job"] in records
+    other = records["default-s1" if pick["job"] == "default-s0" else "default-s0"]
+    assert best_per_demo(list(records.values()))["default"]["job"] == pick["job"]
+    assert other["status"] == "done"  # both seeds ran
+    assert json.loads((out / "summary.json").read_text())["summary"]["best_of_seeds"]["picked"] == best["picked"]
 
 
 # --- end to end ------------------------------------------------------------------------------

@@ -56,6 +56,25 @@ def test_settings_key_changes_with_the_experiment_only():
     assert demo_set.settings_key(s, "abd") != k
 
 
+def test_best_of_seeds_picks_the_playable_plan_and_sums_the_wall_time():
+    def res(seed, **kw):
+        r = _result("a", **kw)
+        return dict(r, settings={"seed": seed}, wall_s={"retarget": 100.0, "check": 1.0, "dry_run": 10.0})
+
+    strict_refused = res(0, strict=True, pos=0.01, ik_pos=0.2)  # no dry-run: refused by the pre-flight
+    playable = res(1, strict=False, pos=0.08, ik_pos=0.2, completed=True, pert=0.4)
+    playable_strict = res(2, strict=True, pos=0.02, ik_pos=0.2, completed=True, pert=0.2)
+    b = demo_set.best_of([strict_refused, playable])
+    assert b["name"] == "a [s1 of 2]" and b["settings"]["seed"] == 1
+    assert b["wall_s"] == {"retarget": 200.0, "check": 2.0, "dry_run": 20.0}
+    assert b["best_of"] == [{"seed": 0, "strict": True}, {"seed": 1, "strict": False}]
+    assert demo_set.best_of([strict_refused, playable, playable_strict])["settings"]["seed"] == 2
+    failed = dict(res(3, strict=False, pos=None, ik_pos=None, status="failed"))
+    assert demo_set.best_of([failed, playable])["settings"]["seed"] == 1
+    with pytest.raises(SystemExit, match="--report-only"):
+        demo_set.main(["--default", "--out", "x", "--best-of", "y"])
+
+
 @pytest.mark.slow
 def test_set_runs_records_a_broken_file_and_resumes(tmp_path, dexmv_path, capsys):
     demos = tmp_path / "demos"

@@ -19,7 +19,9 @@ joins that cluster (every node needs spider-deploy and ``OUT_DIR`` at the same p
 reference and placement, ``retarget.json``, ``preflight.json``, ``dry_run.json``,
 ``dry_run_log.npz``), renamed into place when the job is over; ``OUT_DIR/manifest.jsonl``
 one record per finished attempt (:mod:`spider_deploy.commands.batching.manifest`);
-``OUT_DIR/summary.json`` the figures of the last run. A rerun skips the jobs done with the
+``OUT_DIR/summary.json`` the figures of the last run; with several seeds,
+``OUT_DIR/best.json`` each demo's best plan over its seeds (the optimizer's restarts as a
+portfolio, ranked by the plans' own checks: :func:`~spider_deploy.commands.batching.summary.plan_rank`). A rerun skips the jobs done with the
 same settings (config hash), retries the failed ones up to ``--max-retries`` times, and
 re-runs everything whose settings changed. A demo that raises or kills its worker is
 recorded as failed; the others go on.
@@ -393,6 +395,8 @@ def _finish(args, jobs, plan, new: dict, hashes, settings, out_dir: pathlib.Path
            "ran": sorted(new), "resumed": sorted(plan.done), "interrupted": code == EXIT_INTERRUPTED,
            "summary": summary, "config_hashes": hashes}
     write_json_atomic(out_dir / "summary.json", doc, default=str)
+    if summary["best_of_seeds"]:
+        write_json_atomic(out_dir / "best.json", {"format": "spider-deploy/batch-best/1", **summary["best_of_seeds"]})
     if code == EXIT_INTERRUPTED:
         return code
     return EXIT_OK if summary["failed"] == 0 and len(records) == len(jobs) else EXIT_FAILED

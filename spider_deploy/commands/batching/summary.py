@@ -10,14 +10,22 @@ in THIS run and the run's wall time (start of the cluster to the last record):
   successful plans");
 * ``per_gpu``: these divided by the GPUs the run's tasks were given (distinct host / GPU
   pairs; None without a GPU); ``per_host``: frames, jobs and task seconds per host.
+
+With several seeds per demo (``--seeds``) the optimizer's restarts form a portfolio:
+:func:`best_per_demo` picks each demo's plan by :func:`plan_rank` (its own checks, best
+first: pre-flight passed and dry-run completed, strict rule, SPIDER rule, perturbed twins
+completed, mean object error), and the summary's ``best_of_seeds`` gives the rates over
+demos of the picked plans (``OUT_DIR/best.json`` names them).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
-__all__ = ["SUMMARY_FORMAT", "print_summary", "successful", "summarize", "table_rows"]
+__all__ = ["SUMMARY_FORMAT", "best_per_demo", "plan_rank", "print_summary", "successful", "summarize",
+           "table_rows"]
 
 SUMMARY_FORMAT = "spider-deploy/batch-summary/1"
 
@@ -35,6 +43,61 @@ def successful(r: dict) -> bool:
         return False
     dr = r.get("dry_run") or {}
     return bool(dr.get("completed")) if dr.get("ran") else True
+
+
+def plan_rank(*, deployable: bool, strict: bool, spider: bool, perturbed_rate: float | None,
+              pos_err_m: float | None) -> tuple:
+    """Sort key of one demo's plans, the best smallest: a plan that can be played (passed the
+    pre-flight and, when it ran, completed the dry-run) before one that cannot, then the
+    strict rule, the SPIDER rule, the perturbed twins' completion rate, the mean object error.
+
+    Every criterion is the plan's own check against the demo and the twin: nothing that a
+    user's run would not have.
+    """
+    rate = 0.0 if perturbed_rate is None or not math.isfinite(perturbed_rate) else float(perturbed_rate)
+    err = math.inf if pos_err_m is None or not math.isfinite(pos_err_m) else float(pos_err_m)
+    return (not deployable, not strict, not spider, -rate, err)
+
+
+def _record_rank(r: dict) -> tuple:
+    m = r.get("metrics") or {}
+    dr = r.get("dry_run") or {}
+    deployable = bool((r.get("preflight") or {}).get("ok")) and (bool(dr.get("completed")) if dr.get("ran") else True)
+    rate = (r.get("twins") or {}).get("completion_rate")
+    return plan_rank(deployable=deployable, strict=bool(m.get("success_strict")), spider=bool(m.get("success_spider")),
+                     perturbed_rate=rate if isinstance(rate, (int, float)) else None,
+                     pos_err_m=m.get("object_pos_err_mean_m"))
+
+
+def best_per_demo(records: Sequence[dict]) -> dict[str, dict]:
+    """Each demo's best done record by :func:`plan_rank` (ties: the lower seed); demos with
+    no done record are absent."""
+    best: dict[str, dict] = {}
+    for r in sorted(records, key=lambda r: int(r.get("seed") or 0)):
+        if r.get("status") != "done":
+            continue
+        d = str(r.get("demo"))
+        if d not in best or _record_rank(r) < _record_rank(best[d]):
+            best[d] = r
+    return best
+
+
+def _best_of_seeds(records: Sequence[dict]) -> dict | None:
+    demos = sorted({str(r.get("demo")) for r in records})
+    seeds = sorted({int(r.get("seed") or 0) for r in records})
+    if len(seeds) < 2:
+        return None
+    best = best_per_demo(records)
+    picked = list(best.values())
+    n = len(demos)
+    strict = sum(1 for r in picked if (r.get("metrics") or {}).get("success_strict"))
+    good = sum(1 for r in picked if successful(r))
+    return {"demos": n, "seeds": seeds, "strict": strict, "strict_rate": _rate(strict, n), "successful": good,
+            "successful_rate": _rate(good, n),
+            "picked": {d: {"job": r.get("job"), "seed": r.get("seed"), "episode": r.get("episode"),
+                           "strict": bool((r.get("metrics") or {}).get("success_strict")), "successful": successful(r)}
+                       for d, r in sorted(best.items())},
+            "no_done_plan": [d for d in demos if d not in best]}
 
 
 def summarize(records: Sequence[dict], *, ran: Sequence[str], wall_s: float, given_up: Sequence[str] = ()) -> dict:
@@ -84,6 +147,7 @@ def summarize(records: Sequence[dict], *, ran: Sequence[str], wall_s: float, giv
         "per_gpu": None if not gpus else {"frames_per_s": fps / len(gpus) if fps is not None else None,
                                           "strict_frames_per_s": gfps / len(gpus) if gfps is not None else None},
         "per_host": hosts,
+        "best_of_seeds": _best_of_seeds(records),
     }
 
 
@@ -143,6 +207,11 @@ def summary_lines(s: dict) -> list[str]:
                                f"{_f(s['per_gpu']['strict_frames_per_s'], '.2f')} frames/s") +
         ("" if s["per_gpu"] else "; per GPU: - (no GPU)"),
     ]
+    b = s.get("best_of_seeds")
+    if b:
+        lines.append(f"best of seeds {','.join(map(str, b['seeds']))} per demo: strict {b['strict']} of {b['demos']} "
+                     f"({pct(b['strict_rate'])}), successful {b['successful']} ({pct(b['successful_rate'])}); "
+                     "picked: " + ", ".join(f"{d} s{v['seed']}" for d, v in b["picked"].items()))
     if len(s["per_host"]) > 1:
         lines.append("per host: " + ", ".join(f"{h} {v['done']}/{v['jobs']} jobs, {v['frames']} frames"
                                               for h, v in sorted(s["per_host"].items())))
