@@ -365,7 +365,9 @@ class OptimizerConfig:
         reference_sample: in every iteration the second-to-last sample slot holds the
             reference controls of the window (the optimizer's nominal: ``ctrl_ref``, what
             the IK-only baseline plays open loop, with the feed-forward when that is on),
-            so the tick can always fall back on the reference from the state it is in. Off by default (measured on the set first).
+            so the tick can always fall back on the reference from the state it is in.
+            Off by default: on four demos it changed no plan's class, and its changes were
+            within the seed spread (docs/retargeting.md, "The optimizer's seed").
     """
 
     n_samples: int = 1024

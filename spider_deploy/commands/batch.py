@@ -21,7 +21,8 @@ reference and placement, ``retarget.json``, ``preflight.json``, ``dry_run.json``
 one record per finished attempt (:mod:`spider_deploy.commands.batching.manifest`);
 ``OUT_DIR/summary.json`` the figures of the last run; with several seeds,
 ``OUT_DIR/best.json`` each demo's best plan over its seeds (the optimizer's restarts as a
-portfolio, ranked by the plans' own checks: :func:`~spider_deploy.commands.batching.summary.plan_rank`). A rerun skips the jobs done with the
+portfolio, ranked by the plans' own checks:
+:func:`~spider_deploy.commands.batching.summary.plan_rank`). A rerun skips the jobs done with the
 same settings (config hash), retries the failed ones up to ``--max-retries`` times, and
 re-runs everything whose settings changed. A demo that raises or kills its worker is
 recorded as failed; the others go on.
