@@ -221,7 +221,7 @@ class TableClearance:
         H[:k, :k] += self.FINGER_LEVER ** 2 * np.eye(k)
         hold = self.arm_sites[0][0] if self.arm_sites else None
         Ha = 1e-4 * np.eye(na)
-        if hold is not None:  # jz is read: the point Jacobian's buffers take the flange's
+        if hold is not None:  # jz is copied out above, so the flange's Jacobian may reuse the buffers
             mujoco.mj_jacSite(self.m, self.d, self._jac, self._jacr, hold)
             Jf = np.concatenate([self._jac[:, ad], self._jacr[:, ad]])
             # the flange lifted straight up costs 1 % of its other motions: the wrist rises

@@ -458,7 +458,7 @@ def _optimize(problem, cfg, backend, progress, tail, commit_filter=None) -> Reta
         backend.set_tick(window)
         mean = np.clip(plan, lo, hi)
         best_u, best_score, best_terms = mean.copy(), np.inf, {}  # best_u: incumbent
-        ref_window = np.clip(ref_rows(start, start + H), lo, hi)
+        ref_window = np.clip(ref_rows(start, start + H), lo, hi) if cfg.reference_sample else None
         mean_hist, best_hist, g_hist = [], [], []
         early = False
         it = 0
